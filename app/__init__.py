@@ -1,0 +1,1 @@
+"""Application layer: CLI, scene schema and loader, renderer, viewer, exporter, bench."""

@@ -1,0 +1,80 @@
+"""Taichi runtime: one place that picks the arch, the precision and the kernel cache.
+
+``init`` is the only function in the package that calls ``ti.init``.  It resets every
+field and kernel of the process, so a ``World`` must be built after it.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import taichi as ti
+
+ARCHES = ("cpu", "cuda", "vulkan", "auto")
+PRECISIONS = ("f32", "f64")
+
+
+class ArchUnavailable(RuntimeError):
+    """The requested arch cannot start on this machine."""
+
+
+@dataclass(frozen=True)
+class Runtime:
+    arch: str          # resolved: "cpu" | "cuda" | "vulkan"
+    precision: str     # "f32" | "f64"
+    threads: int       # CPU threads Taichi may use (cpu arch)
+
+    @property
+    def real(self):
+        return ti.f64 if self.precision == "f64" else ti.f32
+
+    @property
+    def eps(self) -> float:
+        """Unit round-off of the working precision."""
+        return 2.0 ** -52 if self.precision == "f64" else 2.0 ** -23
+
+
+_current: Runtime | None = None
+
+_TI_ARCH = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}
+
+
+def _arch_name(arch) -> str:
+    if arch == ti.cuda:
+        return "cuda"
+    if arch == ti.vulkan:
+        return "vulkan"
+    return "cpu"
+
+
+def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
+         debug: bool = False) -> Runtime:
+    """Start Taichi on ``arch`` ("auto": cuda where present, else cpu) with ``precision``.
+
+    Raises ``ArchUnavailable`` where an explicitly named arch cannot start (Taichi itself
+    would silently fall back to the CPU).
+    """
+    global _current
+    if arch not in ARCHES:
+        raise ValueError(f"arch must be one of {', '.join(ARCHES)} (got {arch!r})")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
+    threads = int(threads or os.cpu_count() or 1)
+    fp = ti.f64 if precision == "f64" else ti.f32
+    kwargs = dict(default_fp=fp, default_ip=ti.i32, offline_cache=True, debug=debug,
+                  log_level=ti.WARN, random_seed=0)
+    want = "cuda" if arch == "auto" else arch
+    ti.init(arch=_TI_ARCH[want], cpu_max_num_threads=threads, **kwargs)
+    got = _arch_name(ti.lang.impl.current_cfg().arch)
+    if got != want:
+        if arch != "auto":
+            raise ArchUnavailable(f"arch {arch!r} is not available on this machine "
+                                  f"(Taichi fell back to {got})")
+    _current = Runtime(arch=got, precision=precision, threads=threads)
+    return _current
+
+
+def current() -> Runtime:
+    if _current is None:
+        raise RuntimeError("sim.runtime.init() has not been called")
+    return _current
