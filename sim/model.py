@@ -50,6 +50,11 @@ class State:
         self.particle_x = ti.Vector.field(3, real, self.capacity)   # [m], (capacity, 3)
         self.particle_v = ti.Vector.field(3, real, self.capacity)   # [m/s], (capacity, 3)
         self.particle_count = ti.field(ti.i32, ())                  # live particles [0, count)
+        # Time-of-impact bookkeeping written by the collision solver and read by the
+        # position update, so a fast particle bounces from where it hit:
+        #   x_end = x + h * (s * v_impact + (1 - s) * v),  s = particle_impact_toi
+        self.particle_v_impact = ti.Vector.field(3, real, self.capacity)  # [m/s] velocity before impulses
+        self.particle_impact_toi = ti.field(real, self.capacity)          # [-] s in [0,1]; 0 = no impact
 
     def load(self, x: np.ndarray, v: np.ndarray, count: int) -> None:
         np_real = np.float64 if self.real == ti.f64 else np.float32
