@@ -15,7 +15,6 @@ Pushing past the capacity never writes out of bounds: the count keeps rising, so
 ``overflowed()`` reports it and the caller grows the buffer (a new ``Contacts``) and redoes
 the step.  Contacts are never dropped silently.
 """
-from __future__ import annotations
 
 import taichi as ti
 

@@ -5,7 +5,6 @@ when a world is built, sized to ``capacity`` (all particles the scene will ever 
 emitted ones included).  Particles ``[0, particle_count)`` are live; emission only raises
 ``particle_count`` (particles are stored in order of emission time).
 """
-from __future__ import annotations
 
 import numpy as np
 import taichi as ti

@@ -1,0 +1,31 @@
+# Two commands set everything up on a fresh machine (Python >= 3.10, make, network to PyPI):
+#   make demo   - creates .venv, installs, runs the main job on a shipped scene -> out/<scene>/
+#   make test   - creates .venv, installs with the test extra, runs the default test suite
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+DEMO_SCENE ?= scenes/drop.toml
+DEMO_FRAMES ?= 240
+
+.PHONY: demo test test-slow bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/sandbox run $(DEMO_SCENE) --headless --frames $(DEMO_FRAMES) --out out/$(basename $(notdir $(DEMO_SCENE))) --video out/$(basename $(notdir $(DEMO_SCENE))).mp4
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -q -m slow
+
+bench: $(VENV)/.installed
+	$(VENV)/bin/sandbox bench scenes/drop.toml --arch cpu,vulkan --frames 30 --json out/bench_drop.json
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

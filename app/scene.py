@@ -1,0 +1,611 @@
+"""Scene files: TOML -> validated, frozen dataclasses with defaults and units.
+
+Every user mistake raises ``SceneError`` whose one-line message names the file and the key
+path, e.g. ``drop.toml: particles[0].radius: must be > 0 (got -1.0)``.  The CLI turns it
+into exit status 2.  Paths inside a scene are relative to the scene file.
+
+Units: metres, seconds, kilograms; angles in degrees.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+
+class SceneError(ValueError):
+    """A scene (or its inputs) is invalid; ``str()`` is one line naming file and key."""
+
+
+# ---------------------------------------------------------------------------- dataclasses
+
+Vec3 = tuple[float, float, float]
+
+STAGE_NAMES = ("collisions", "ccd", "clusters", "collision_impulses", "contact_impulses", "colliders")
+
+
+@dataclass(frozen=True)
+class SceneMeta:
+    name: str = "scene"
+    seed: int = 0
+    fps: float = 60.0                 # [1/s] frames per second of the output
+    substeps: int = 4                 # simulation steps per frame: h = 1 / (fps * substeps)
+    frames: int = 120                 # default frame count of `sandbox run`
+    arch: str = "auto"                # cpu | cuda | vulkan | auto
+    precision: str = "f32"            # f32 | f64
+
+    @property
+    def dt(self) -> float:
+        """[s] step size h."""
+        return 1.0 / (self.fps * self.substeps)
+
+
+@dataclass(frozen=True)
+class Physics:
+    gravity: Vec3 = (0.0, -9.81, 0.0)     # [m/s^2]
+    restitution: float = 0.5              # [-] particle-particle and default wall restitution
+    restitution_threshold: float = -1.0   # [m/s] below this approach speed no bounce; <0: auto (2|g|h)
+    solver_iterations: int = 8            # Gauss-Seidel sweeps per step
+    ccd: str = "auto"                     # auto | on | off
+    max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
+    contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
+    deterministic: bool | None = None     # None: on for cpu
+    stages: dict = field(default_factory=dict)   # explicit on/off per stage
+
+
+@dataclass(frozen=True)
+class Domain:
+    min: Vec3
+    max: Vec3
+    restitution: float | None = None      # None: physics.restitution
+
+
+@dataclass(frozen=True)
+class ParticleGroup:
+    """Particles of one ``[[particles]]`` entry, already expanded to arrays (list, block)
+    or to be computed from audio at build time (audio)."""
+    kind: str                             # list | block | audio
+    index: int                            # position in the file, for messages
+    positions: np.ndarray | None = None   # [m] (n, 3)
+    velocities: np.ndarray | None = None  # [m/s] (n, 3)
+    radii: np.ndarray | None = None       # [m] (n,)
+    masses: np.ndarray | None = None      # [kg] (n,)
+    audio: "AudioSpec | None" = None
+
+    @property
+    def count(self) -> int:
+        if self.audio is not None:
+            return self.audio.count
+        return int(self.positions.shape[0])
+
+
+@dataclass(frozen=True)
+class AudioSpec:
+    file: Path
+    count: int = 5000
+    frame_size: int = 1024
+    hop: int = 512
+    window: str = "hann"
+    mapping: str = "spectral"             # paper | spectral
+    emit: str = "start"                   # start | stream
+    radius: float = 0.02
+    position_min: Vec3 = (-1.0, 0.0, -1.0)
+    position_max: Vec3 = (1.0, 1.0, 1.0)
+    velocity_min: Vec3 = (-1.0, 0.0, -1.0)
+    velocity_max: Vec3 = (1.0, 3.0, 1.0)
+    mass_min: float = 0.5
+    mass_max: float = 2.0
+
+
+@dataclass(frozen=True)
+class Collider:
+    shape: str                            # plane | box | sphere | capsule | convex
+    restitution: float | None = None
+    static: bool = True
+    point: Vec3 | None = None             # plane
+    normal: Vec3 | None = None            # plane (normalised here)
+    center: Vec3 | None = None            # box, sphere
+    half_extents: Vec3 | None = None      # box
+    rotation: Vec3 | None = None          # box: Euler angles XYZ [deg]
+    radius: float | None = None           # sphere, capsule
+    a: Vec3 | None = None                 # capsule end
+    b: Vec3 | None = None                 # capsule end
+    points: tuple | None = None           # convex: hull of these points
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+
+@dataclass(frozen=True)
+class Camera:
+    eye: Vec3 | None = None               # None: framed from the domain
+    target: Vec3 | None = None
+    up: Vec3 = (0.0, 1.0, 0.0)
+    fov: float = 45.0                     # [deg] vertical
+
+
+@dataclass(frozen=True)
+class Render:
+    width: int = 640
+    height: int = 480
+    camera: Camera = Camera()
+    color_by: str = "speed"               # speed | cluster | mass | frequency
+    background: Vec3 = (0.08, 0.09, 0.11)
+
+
+@dataclass(frozen=True)
+class Output:
+    dir: Path | None = None
+    png: bool = True
+    video: Path | None = None
+    audio: bool | None = None             # mux the scene's audio into the video; None: when it has audio
+
+
+@dataclass(frozen=True)
+class Scene:
+    path: Path
+    meta: SceneMeta
+    physics: Physics
+    domain: Domain | None
+    particles: tuple
+    colliders: tuple
+    render: Render
+    output: Output
+
+    @property
+    def particle_count(self) -> int:
+        return sum(g.count for g in self.particles)
+
+    @property
+    def audio_files(self) -> list[Path]:
+        return [g.audio.file for g in self.particles if g.audio is not None]
+
+
+# ---------------------------------------------------------------------------- validation helpers
+
+_MISSING = object()
+
+
+class _Reader:
+    """Reads one TOML table, tracking its key path and rejecting unknown keys."""
+
+    def __init__(self, ctx: "_Ctx", table: Any, path: str, allowed: tuple[str, ...]):
+        self.ctx, self.path = ctx, path
+        if not isinstance(table, dict):
+            ctx.fail(path, f"must be a table (got {_show(table)})")
+        for key in table:
+            if key not in allowed:
+                ctx.fail(self.key(key), f"unknown key (expected one of: {', '.join(allowed)})")
+        self.table = table
+
+    def key(self, k: str) -> str:
+        return f"{self.path}.{k}" if self.path else k
+
+    def has(self, k: str) -> bool:
+        return k in self.table
+
+    def raw(self, k: str, default=_MISSING):
+        if k not in self.table:
+            if default is _MISSING:
+                self.ctx.fail(self.key(k), "missing required key")
+            return default
+        return self.table[k]
+
+    def number(self, k, default=_MISSING, *, gt=None, ge=None, le=None, integer=False):
+        v = self.raw(k, default)
+        if v is default and default is not _MISSING:
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
+            self.ctx.fail(self.key(k), f"must be {'an integer' if integer else 'a number'} (got {_show(v)})")
+        if not math.isfinite(v):
+            self.ctx.fail(self.key(k), f"must be finite (got {v})")
+        if gt is not None and not v > gt:
+            self.ctx.fail(self.key(k), f"must be > {gt} (got {v})")
+        if ge is not None and not v >= ge:
+            self.ctx.fail(self.key(k), f"must be >= {ge} (got {v})")
+        if le is not None and not v <= le:
+            self.ctx.fail(self.key(k), f"must be <= {le} (got {v})")
+        return int(v) if integer else float(v)
+
+    def boolean(self, k, default=_MISSING):
+        v = self.raw(k, default)
+        if not isinstance(v, bool):
+            self.ctx.fail(self.key(k), f"must be true or false (got {_show(v)})")
+        return v
+
+    def string(self, k, default=_MISSING, choices: tuple[str, ...] | None = None):
+        v = self.raw(k, default)
+        if not isinstance(v, str):
+            self.ctx.fail(self.key(k), f"must be a string (got {_show(v)})")
+        if choices and v not in choices:
+            self.ctx.fail(self.key(k), f"must be one of {', '.join(repr(c) for c in choices)} (got {v!r})")
+        return v
+
+    def vec3(self, k, default=_MISSING, *, positive=False) -> Vec3:
+        v = self.raw(k, default)
+        if v is default and default is not _MISSING:
+            return v
+        vec = _as_vec3(self.ctx, self.key(k), v)
+        if positive and min(vec) <= 0:
+            self.ctx.fail(self.key(k), f"components must be > 0 (got {list(vec)})")
+        return vec
+
+    def array(self, k, shape_tail: tuple[int, ...], default=_MISSING) -> np.ndarray:
+        v = self.raw(k, default)
+        if v is default and default is not _MISSING:
+            return v
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            self.ctx.fail(self.key(k), "must be an array of numbers")
+        want = "(n, 3)" if shape_tail == (3,) else "(n,)"
+        if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or a.shape[0] == 0:
+            self.ctx.fail(self.key(k), f"must be a non-empty array of shape {want} (got shape {a.shape})")
+        bad = np.argwhere(~np.isfinite(a))
+        if bad.size:
+            self.ctx.fail(f"{self.key(k)}[{bad[0][0]}]", "must be finite")
+        return a
+
+
+def _show(v) -> str:
+    s = repr(v)
+    return s if len(s) <= 40 else s[:37] + "..."
+
+
+def _as_vec3(ctx, path, v) -> Vec3:
+    if (not isinstance(v, list) or len(v) != 3
+            or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in v)):
+        ctx.fail(path, f"must be 3 numbers [x, y, z] (got {_show(v)})")
+    if not all(math.isfinite(c) for c in v):
+        ctx.fail(path, f"must be finite (got {v})")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+@dataclass
+class _Ctx:
+    file: Path
+
+    def fail(self, key: str, problem: str):
+        raise SceneError(f"{self.file.name}: {key}: {problem}")
+
+
+# ---------------------------------------------------------------------------- sections
+
+def _meta(ctx: _Ctx, t) -> SceneMeta:
+    r = _Reader(ctx, t, "scene", ("name", "seed", "fps", "substeps", "frames", "arch", "precision"))
+    d = SceneMeta()
+    return SceneMeta(
+        name=r.string("name", d.name),
+        seed=r.number("seed", d.seed, ge=0, integer=True),
+        fps=r.number("fps", d.fps, gt=0),
+        substeps=r.number("substeps", d.substeps, ge=1, integer=True),
+        frames=r.number("frames", d.frames, ge=0, integer=True),
+        arch=r.string("arch", d.arch, ("auto", "cpu", "cuda", "vulkan")),
+        precision=r.string("precision", d.precision, ("f32", "f64")),
+    )
+
+
+def _physics(ctx: _Ctx, t) -> Physics:
+    r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
+                                    "ccd", "max_push_speed", "contact_margin", "deterministic", "stages"))
+    d = Physics()
+    stages = {}
+    if r.has("stages"):
+        s = _Reader(ctx, r.raw("stages"), "physics.stages", STAGE_NAMES)
+        stages = {k: s.boolean(k) for k in s.table}
+    det = r.raw("deterministic", None)
+    if det is not None:
+        det = r.boolean("deterministic")
+    return Physics(
+        gravity=r.vec3("gravity", d.gravity),
+        restitution=r.number("restitution", d.restitution, ge=0, le=1),
+        restitution_threshold=r.number("restitution_threshold", d.restitution_threshold),
+        solver_iterations=r.number("solver_iterations", d.solver_iterations, ge=1, integer=True),
+        ccd=r.string("ccd", d.ccd, ("auto", "on", "off")),
+        max_push_speed=r.number("max_push_speed", d.max_push_speed),
+        contact_margin=r.number("contact_margin", d.contact_margin, ge=0),
+        deterministic=det,
+        stages=stages,
+    )
+
+
+def _domain(ctx: _Ctx, t) -> Domain:
+    r = _Reader(ctx, t, "domain", ("min", "max", "restitution"))
+    lo, hi = r.vec3("min"), r.vec3("max")
+    for ax in range(3):
+        if not hi[ax] > lo[ax]:
+            ctx.fail("domain.max", f"must be greater than domain.min on every axis (got min {list(lo)}, max {list(hi)})")
+    rest = r.raw("restitution", None)
+    if rest is not None:
+        rest = r.number("restitution", ge=0, le=1)
+    return Domain(lo, hi, rest)
+
+
+def _per_particle(r: _Reader, n: int, single: str, many: str, what: str) -> np.ndarray:
+    if r.has(single) and r.has(many):
+        r.ctx.fail(r.key(many), f"give either {single} or {many}, not both")
+    if r.has(many):
+        a = r.array(many, ())
+        if a.shape[0] != n:
+            r.ctx.fail(r.key(many), f"must have one entry per position ({n}), got {a.shape[0]}")
+        bad = np.flatnonzero(a <= 0)
+        if bad.size:
+            r.ctx.fail(f"{r.key(many)}[{bad[0]}]", f"{what} must be > 0 (got {a[bad[0]]})")
+        return a
+    v = r.number(single, gt=0) if r.has(single) else r.ctx.fail(r.key(single), "missing required key")
+    return np.full(n, v)
+
+
+def _particles_list(ctx, r: _Reader, i: int) -> ParticleGroup:
+    x = r.array("positions", (3,))
+    n = x.shape[0]
+    v = r.array("velocities", (3,), None)
+    if v is None:
+        v = np.zeros((n, 3))
+    elif v.shape[0] != n:
+        ctx.fail(r.key("velocities"), f"must have one entry per position ({n}), got {v.shape[0]}")
+    radii = _per_particle(r, n, "radius", "radii", "radius")
+    masses = _per_particle(r, n, "mass", "masses", "mass")
+    return ParticleGroup("list", i, x, v, radii, masses)
+
+
+MAX_BLOCK_PARTICLES = 50_000_000
+
+
+def _particles_block(ctx, r: _Reader, i: int, seed: int) -> ParticleGroup:
+    lo, hi = r.vec3("min"), r.vec3("max")
+    spacing = r.number("spacing", gt=0)
+    for ax in range(3):
+        if not hi[ax] >= lo[ax]:
+            ctx.fail(r.key("max"), f"must be >= min on every axis (got min {list(lo)}, max {list(hi)})")
+    radius = r.number("radius", 0.5 * spacing, gt=0)
+    jitter = r.number("jitter", 0.0, ge=0, le=0.5)
+    density = r.number("density", 1000.0, gt=0)
+    vel = r.vec3("velocity", (0.0, 0.0, 0.0))
+    counts = [int(math.floor((hi[ax] - lo[ax]) / spacing + 1e-9)) + 1 for ax in range(3)]
+    n = counts[0] * counts[1] * counts[2]
+    if n > MAX_BLOCK_PARTICLES:
+        ctx.fail(r.key("spacing"), f"gives {n} particles, more than {MAX_BLOCK_PARTICLES}")
+    axes = [lo[ax] + spacing * np.arange(counts[ax]) for ax in range(3)]
+    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+    x = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    if jitter > 0:
+        rng = np.random.default_rng([seed, i])
+        x = x + rng.uniform(-jitter, jitter, x.shape) * spacing
+    mass = density * 4.0 / 3.0 * math.pi * radius ** 3
+    return ParticleGroup("block", i, x, np.tile(np.asarray(vel), (n, 1)), np.full(n, radius), np.full(n, mass))
+
+
+def _particles_audio(ctx, r: _Reader, i: int, base: Path) -> ParticleGroup:
+    d = AudioSpec(file=Path())
+    fname = r.string("file")
+    path = (base / fname).resolve()
+    if not path.is_file():
+        ctx.fail(r.key("file"), f"no such audio file '{fname}'")
+    frame_size = r.number("frame_size", d.frame_size, ge=2, integer=True)
+    hop = r.number("hop", d.hop, ge=1, integer=True)
+    spec = AudioSpec(
+        file=path,
+        count=r.number("count", d.count, ge=1, integer=True),
+        frame_size=frame_size,
+        hop=hop,
+        window=r.string("window", d.window, ("hann", "rect")),
+        mapping=r.string("mapping", d.mapping, ("paper", "spectral")),
+        emit=r.string("emit", d.emit, ("start", "stream")),
+        radius=r.number("radius", d.radius, gt=0),
+        position_min=r.vec3("position_min", d.position_min),
+        position_max=r.vec3("position_max", d.position_max),
+        velocity_min=r.vec3("velocity_min", d.velocity_min),
+        velocity_max=r.vec3("velocity_max", d.velocity_max),
+        mass_min=r.number("mass_min", d.mass_min, gt=0),
+        mass_max=r.number("mass_max", d.mass_max, gt=0),
+    )
+    for lo_key, hi_key in (("position_min", "position_max"), ("velocity_min", "velocity_max")):
+        lo, hi = getattr(spec, lo_key), getattr(spec, hi_key)
+        if any(h < l for l, h in zip(lo, hi)):
+            ctx.fail(r.key(hi_key), f"must be >= {lo_key} on every axis (got {list(lo)} and {list(hi)})")
+    if spec.mass_max < spec.mass_min:
+        ctx.fail(r.key("mass_max"), f"must be >= mass_min (got {spec.mass_min} and {spec.mass_max})")
+    return ParticleGroup("audio", i, audio=spec)
+
+
+_PARTICLE_KEYS = {
+    "list": ("kind", "positions", "velocities", "radius", "radii", "mass", "masses"),
+    "block": ("kind", "min", "max", "spacing", "jitter", "radius", "density", "velocity"),
+    "audio": ("kind", "file", "count", "frame_size", "hop", "window", "mapping", "emit", "radius",
+              "position_min", "position_max", "velocity_min", "velocity_max", "mass_min", "mass_max"),
+}
+
+
+def _particles(ctx, entries, base: Path, seed: int) -> tuple:
+    if not isinstance(entries, list):
+        ctx.fail("particles", "must be an array of tables ([[particles]])")
+    groups = []
+    for i, t in enumerate(entries):
+        path = f"particles[{i}]"
+        if not isinstance(t, dict):
+            ctx.fail(path, "must be a table")
+        kind = t.get("kind", _MISSING)
+        if kind is _MISSING:
+            ctx.fail(f"{path}.kind", "missing required key (one of 'list', 'block', 'audio')")
+        if kind not in _PARTICLE_KEYS:
+            ctx.fail(f"{path}.kind", f"must be one of 'list', 'block', 'audio' (got {_show(kind)})")
+        r = _Reader(ctx, t, path, _PARTICLE_KEYS[kind])
+        if kind == "list":
+            groups.append(_particles_list(ctx, r, i))
+        elif kind == "block":
+            groups.append(_particles_block(ctx, r, i, seed))
+        else:
+            groups.append(_particles_audio(ctx, r, i, base))
+    return tuple(groups)
+
+
+_COLLIDER_KEYS = {
+    "plane": ("point", "normal"),
+    "box": ("center", "half_extents", "rotation"),
+    "sphere": ("center", "radius"),
+    "capsule": ("a", "b", "radius"),
+    "convex": ("points",),
+}
+
+
+def _colliders(ctx, entries) -> tuple:
+    if not isinstance(entries, list):
+        ctx.fail("colliders", "must be an array of tables ([[colliders]])")
+    out = []
+    for i, t in enumerate(entries):
+        path = f"colliders[{i}]"
+        if not isinstance(t, dict):
+            ctx.fail(path, "must be a table")
+        shape = t.get("shape", _MISSING)
+        if shape not in _COLLIDER_KEYS:
+            ctx.fail(f"{path}.shape", f"must be one of {', '.join(repr(s) for s in _COLLIDER_KEYS)} (got "
+                     f"{'nothing' if shape is _MISSING else _show(shape)})")
+        r = _Reader(ctx, t, path, ("shape", "restitution", "static") + _COLLIDER_KEYS[shape])
+        rest = r.number("restitution", ge=0, le=1) if r.has("restitution") else None
+        static = r.boolean("static", True)
+        if not static:
+            ctx.fail(r.key("static"), "only static colliders are supported (got false)")
+        kw: dict[str, Any] = {}
+        if shape == "plane":
+            kw["point"] = r.vec3("point")
+            nrm = np.asarray(r.vec3("normal"))
+            ln = float(np.linalg.norm(nrm))
+            if ln < 1e-12:
+                ctx.fail(r.key("normal"), "must not be zero")
+            kw["normal"] = tuple(float(c) for c in nrm / ln)
+        elif shape == "box":
+            kw["center"] = r.vec3("center")
+            kw["half_extents"] = r.vec3("half_extents", positive=True)
+            kw["rotation"] = r.vec3("rotation", (0.0, 0.0, 0.0))
+        elif shape == "sphere":
+            kw["center"] = r.vec3("center")
+            kw["radius"] = r.number("radius", gt=0)
+        elif shape == "capsule":
+            kw["a"], kw["b"] = r.vec3("a"), r.vec3("b")
+            kw["radius"] = r.number("radius", gt=0)
+        else:
+            pts = r.array("points", (3,))
+            if pts.shape[0] < 4:
+                ctx.fail(r.key("points"), f"needs at least 4 points for a 3-D hull (got {pts.shape[0]})")
+            centred = pts - pts.mean(axis=0)
+            if np.linalg.matrix_rank(centred, tol=1e-9 * max(1.0, float(np.abs(centred).max()))) < 3:
+                ctx.fail(r.key("points"), "are coplanar: the hull has no volume")
+            kw["points"] = tuple(tuple(float(c) for c in p) for p in pts)
+        out.append(Collider(shape=shape, restitution=rest, static=static, **kw))
+    return tuple(out)
+
+
+def _render(ctx, t) -> Render:
+    r = _Reader(ctx, t, "render", ("width", "height", "camera", "color_by", "background"))
+    d = Render()
+    cam = Camera()
+    if r.has("camera"):
+        c = _Reader(ctx, r.raw("camera"), "render.camera", ("eye", "target", "up", "fov"))
+        cam = Camera(eye=c.vec3("eye", None), target=c.vec3("target", None), up=c.vec3("up", cam.up),
+                     fov=c.number("fov", cam.fov, gt=0, le=170))
+        if cam.eye is not None and cam.target is not None and np.allclose(cam.eye, cam.target):
+            ctx.fail("render.camera.target", "must differ from render.camera.eye")
+    bg = r.vec3("background", d.background)
+    if any(not 0 <= c <= 1 for c in bg):
+        ctx.fail("render.background", f"components must lie in [0, 1] (got {list(bg)})")
+    return Render(
+        width=r.number("width", d.width, ge=16, le=8192, integer=True),
+        height=r.number("height", d.height, ge=16, le=8192, integer=True),
+        camera=cam,
+        color_by=r.string("color_by", d.color_by, ("speed", "cluster", "mass", "frequency")),
+        background=bg,
+    )
+
+
+def _output(ctx, t, base: Path) -> Output:
+    r = _Reader(ctx, t, "output", ("dir", "png", "video", "audio"))
+    d = r.string("dir", None) if r.has("dir") else None
+    video = r.string("video", None) if r.has("video") else None
+    if video is not None and not video.lower().endswith((".mp4", ".mkv", ".mov", ".webm")):
+        ctx.fail("output.video", f"must end in .mp4, .mkv, .mov or .webm (got {video!r})")
+    return Output(
+        dir=(base / d) if d else None,
+        png=r.boolean("png", True),
+        video=Path(video) if video else None,
+        audio=r.boolean("audio") if r.has("audio") else None,
+    )
+
+
+def _check_inside(ctx, domain: Domain, groups) -> None:
+    lo, hi = np.asarray(domain.min), np.asarray(domain.max)
+    for g in groups:
+        if g.positions is None:
+            if g.audio is not None:
+                a = g.audio
+                if any(a.position_min[k] - a.radius < lo[k] or a.position_max[k] + a.radius > hi[k]
+                       for k in range(3)):
+                    ctx.fail(f"particles[{g.index}].position_min",
+                             f"position range {list(a.position_min)}..{list(a.position_max)} (radius {a.radius}) "
+                             f"is not inside the domain {list(domain.min)}..{list(domain.max)}")
+            continue
+        r = g.radii[:, None]
+        bad = np.flatnonzero(np.any((g.positions - r < lo) | (g.positions + r > hi), axis=1))
+        if bad.size:
+            k = int(bad[0])
+            key = "positions" if g.kind == "list" else "min"
+            sub = f"[{k}]" if g.kind == "list" else ""
+            ctx.fail(f"particles[{g.index}].{key}{sub}",
+                     f"particle at {g.positions[k].round(6).tolist()} with radius {g.radii[k]:g} is outside "
+                     f"the domain {list(domain.min)}..{list(domain.max)}")
+
+
+# ---------------------------------------------------------------------------- entry points
+
+TOP_KEYS = ("scene", "physics", "domain", "particles", "colliders", "render", "output")
+
+
+def parse_scene(text: str, path: Path) -> Scene:
+    path = Path(path)
+    ctx = _Ctx(path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{path.name}: TOML syntax error: {e}") from None
+    top = _Reader(ctx, data, "", TOP_KEYS)
+    base = path.resolve().parent
+    meta = _meta(ctx, top.raw("scene", {}))
+    physics = _physics(ctx, top.raw("physics", {}))
+    domain = _domain(ctx, top.raw("domain")) if top.has("domain") else None
+    if not top.has("particles"):
+        ctx.fail("particles", "missing: a scene needs at least one [[particles]] entry")
+    groups = _particles(ctx, top.raw("particles"), base, meta.seed)
+    if not groups:
+        ctx.fail("particles", "is empty: a scene needs at least one [[particles]] entry")
+    colliders = _colliders(ctx, top.raw("colliders", []))
+    if domain is not None:
+        _check_inside(ctx, domain, groups)
+    return Scene(path=path, meta=meta, physics=physics, domain=domain, particles=groups,
+                 colliders=colliders, render=_render(ctx, top.raw("render", {})),
+                 output=_output(ctx, top.raw("output", {}), base))
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file; raises ``SceneError`` with a one-line message."""
+    path = Path(path)
+    if not path.exists():
+        raise SceneError(f"{path.name}: no such scene file ({path})")
+    if path.is_dir():
+        raise SceneError(f"{path.name}: is a directory, not a scene file")
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise SceneError(f"{path.name}: cannot read ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SceneError(f"{path.name}: not a UTF-8 text file") from None
+    return parse_scene(text, path)

@@ -1,0 +1,247 @@
+"""World: allocates every field once, builds the stage plan, steps the pipeline.
+
+A step is the paper's pipeline, stage by stage, each timed:
+
+    emission -> integrate_velocities (Eq. 3) -> broad_phase -> narrow_phase (DCD/CCD)
+    -> clusters -> collision_impulses (Eq. 9-10) -> contact_impulses (Eq. 11)
+    -> integrate_positions (Eq. 4, walls at time of impact)
+
+The plan is derived from the configuration: a stage the scene does not need is neither
+compiled nor run, and ``plan`` records why each stage is on or off.
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import taichi as ti
+
+from . import dynamics
+from .health import HealthProbe
+from .model import Model, State
+from .runtime import current
+
+
+class NumericalError(RuntimeError):
+    """A non-finite value or blow-up, with the step, particle and stage where it appeared."""
+
+    def __init__(self, step: int, particle: int, stage: str, detail: str):
+        self.step, self.particle, self.stage, self.detail = step, particle, stage, detail
+        super().__init__(f"numerical failure at step {step}, particle {particle}, stage {stage}: {detail}")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything a world needs, in SI units; built from a scene by ``app.builder``."""
+    dt: float                                   # [s] step size h
+    gravity: tuple = (0.0, -9.81, 0.0)          # [m/s^2]
+    restitution: float = 0.5                    # [-] particle-particle
+    restitution_threshold: float = -1.0         # [m/s]; <0: auto = 2 |g| h (+ tiny floor)
+    solver_iterations: int = 8
+    ccd: str = "auto"                           # auto | on | off
+    max_push_speed: float = -1.0                # [m/s]; <0: auto
+    contact_margin: float = 0.0                 # [m]
+    deterministic: bool = True
+    domain_min: tuple | None = None             # [m]
+    domain_max: tuple | None = None             # [m]
+    domain_restitution: float | None = None     # None: restitution
+    colliders: tuple = ()                       # static collider specs (dicts)
+    stages: dict = field(default_factory=dict)  # explicit on/off overrides
+    audio: bool = False                         # initial state came from audio (fourier ran)
+    speed_limit: float = 1e6                    # [m/s] beyond this a step is a blow-up
+
+    @property
+    def has_domain(self) -> bool:
+        return self.domain_min is not None
+
+    def auto_threshold(self) -> float:
+        g = float(np.linalg.norm(self.gravity))
+        return self.restitution_threshold if self.restitution_threshold >= 0 else 2.0 * g * self.dt + 1e-9
+
+
+@dataclass
+class Stage:
+    name: str
+    enabled: bool
+    reason: str
+
+
+PIPELINE = ("emission", "integrate_velocities", "broad_phase", "narrow_phase", "clusters",
+            "collision_impulses", "contact_impulses", "integrate_positions")
+
+
+def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage]:
+    """Which stages this scene needs, and why (explicit ``stages`` overrides last)."""
+    g = float(np.linalg.norm(cfg.gravity))
+    want_collisions = cfg.stages.get("collisions", particle_count > 1 or bool(cfg.colliders))
+    plan = [
+        Stage("emission", emits, "particles enter over time" if emits else "all particles start at t = 0"),
+        Stage("integrate_velocities", True, "Eq. 3: gravity" if g > 0 else "Eq. 3 (no gravity: v unchanged)"),
+    ]
+    det = want_collisions and _have_detection()
+    why_det = ("not built in this version" if want_collisions and not det
+               else "pairs can touch" if det else "single particle and no colliders, or stages.collisions = false")
+    plan += [
+        Stage("broad_phase", det, why_det),
+        Stage("narrow_phase", det, why_det),
+        Stage("clusters", det and cfg.stages.get("clusters", True), why_det),
+        Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True), why_det),
+        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", g > 0),
+              why_det if not det else ("resting contact under gravity" if g > 0 else "no gravity: no resting contact")),
+        Stage("integrate_positions", True,
+              "Eq. 4 with domain walls at time of impact" if cfg.has_domain else "Eq. 4 (unbounded)"),
+    ]
+    return plan
+
+
+def _have_detection() -> bool:
+    return False
+
+
+@ti.kernel
+def _copy_xv(src_x: ti.template(), src_v: ti.template(), dst_x: ti.template(), dst_v: ti.template(), n: ti.i32):
+    for i in range(n):
+        dst_x[i] = src_x[i]
+        dst_v[i] = src_v[i]
+
+
+class World:
+    """Model + State + stage plan for one scene; fields are allocated here, once."""
+
+    def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None):
+        rt = current()
+        self.cfg = cfg
+        self.runtime = rt
+        x = np.asarray(x, np.float64).reshape(-1, 3)
+        n = x.shape[0]
+        if n == 0:
+            raise ValueError("a world needs at least one particle")
+        emit_time = np.zeros(n) if emit_time is None else np.asarray(emit_time, np.float64)
+        if np.any(np.diff(emit_time) < 0):
+            raise ValueError("particles must be ordered by emission time")
+        self.capacity = n
+        self.emit_time = emit_time
+        self.model = Model(n, rt.real)
+        self.state = State(n, rt.real)
+        self.model.load(radius, mass, emit_time, tag)
+        initial = int(np.searchsorted(emit_time, 0.0, side="right"))
+        self.state.load(x, v, initial)
+        self.health_probe = HealthProbe(rt.real)
+        self._backup_x = ti.Vector.field(3, rt.real, n)   # [m] snapshot for replaying a failed frame
+        self._backup_v = ti.Vector.field(3, rt.real, n)   # [m/s]
+        self.plan = build_plan(cfg, n, emits=initial < n)
+        self.enabled = {s.name for s in self.plan if s.enabled}
+        self.h = float(cfg.dt)
+        self.gravity = tuple(float(c) for c in cfg.gravity)
+        self.threshold = cfg.auto_threshold()
+        e_wall = cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution
+        self.wall_restitution = float(e_wall)
+        self.step_index = 0
+        self.time = 0.0
+        self.stage_seconds = {s: 0.0 for s in PIPELINE if s in self.enabled}
+        self.stage_calls = 0
+        self.max_radius = float(np.max(radius))
+        span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
+            float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
+        self.position_limit = 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
+
+    # ------------------------------------------------------------------ stages
+
+    def _stage_emission(self):
+        live = int(np.searchsorted(self.emit_time, self.time + 0.5 * self.h, side="right"))
+        if live != self.state.count():
+            self.state.particle_count[None] = live
+
+    def _stage_integrate_velocities(self):
+        dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
+
+    def _stage_integrate_positions(self):
+        if self.cfg.has_domain:
+            dynamics.integrate_positions_box(self.state, self.model, self.cfg.domain_min, self.cfg.domain_max,
+                                             self.wall_restitution, self.threshold, self.h)
+        else:
+            dynamics.integrate_positions_free(self.state, self.h)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, check: bool = False) -> None:
+        """One step of length h.  With ``check`` every stage is followed by a finiteness
+        check, so a failure names its stage (used to replay a failed frame)."""
+        for name in PIPELINE:
+            if name not in self.enabled:
+                continue
+            t0 = time.perf_counter()
+            getattr(self, "_stage_" + name)()
+            ti.sync()
+            self.stage_seconds[name] += time.perf_counter() - t0
+            if check:
+                self._check(name)
+        self.stage_calls += 1
+        self.step_index += 1
+        self.time = self.step_index * self.h
+
+    def _check(self, stage: str) -> None:
+        bad = self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit)
+        if bad >= 0:
+            x = self.state.particle_x[bad].to_numpy()
+            v = self.state.particle_v[bad].to_numpy()
+            what = "non-finite value" if not (np.all(np.isfinite(x)) and np.all(np.isfinite(v))) else "blow-up"
+            raise NumericalError(self.step_index, bad, stage,
+                                 f"{what} (x = {x.tolist()}, v = {v.tolist()})")
+
+    def advance(self, steps: int) -> None:
+        """Run ``steps`` steps, checking health once at the end; on failure replay the
+        steps from a snapshot with a check after every stage to name the culprit."""
+        snap = self.snapshot()
+        for _ in range(steps):
+            self.step()
+        if self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit) >= 0:
+            self.restore(snap)
+            for _ in range(steps):
+                self.step(check=True)
+            self._check("integrate_positions")  # replay did not reproduce: report at the end
+
+    def snapshot(self):
+        """Keep x and v on the device (preallocated backup fields) plus the counters."""
+        _copy_xv(self.state.particle_x, self.state.particle_v, self._backup_x, self._backup_v,
+                 self.state.particle_count[None])
+        return (self.state.count(), self.step_index)
+
+    def restore(self, snap) -> None:
+        count, step = snap
+        _copy_xv(self._backup_x, self._backup_v, self.state.particle_x, self.state.particle_v, count)
+        self.state.particle_count[None] = count
+        self.step_index = step
+        self.time = step * self.h
+
+    # ------------------------------------------------------------------ reporting
+
+    def health(self) -> dict:
+        lo = self.cfg.domain_min
+        return self.health_probe.measure(self.state, self.model, self.gravity, lo, self.cfg.domain_max)
+
+    def stage_ms(self) -> dict:
+        """Mean milliseconds per step for each stage that ran."""
+        n = max(1, self.stage_calls)
+        return {k: 1e3 * s / n for k, s in self.stage_seconds.items()}
+
+    def contact_report(self) -> dict:
+        """Contact and penetration figures of the latest step (no detection: nothing to report)."""
+        return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
+                "penetration_max": 0.0, "penetration_mean": 0.0}
+
+    def cluster_report(self) -> dict:
+        return {"cluster_count": 0, "largest_cluster": 0, "size_histogram": []}
+
+    def plan_report(self) -> list[dict]:
+        return [{"stage": s.name, "enabled": s.enabled, "reason": s.reason} for s in self.plan]
+
+    def arrays(self) -> dict:
+        """Live particles as float64 numpy arrays (x, v, m, r)."""
+        n = self.state.count()
+        return {
+            "x": self.state.particle_x.to_numpy()[:n].astype(np.float64),
+            "v": self.state.particle_v.to_numpy()[:n].astype(np.float64),
+            "m": self.model.particle_mass.to_numpy()[:n].astype(np.float64),
+            "r": self.model.particle_radius.to_numpy()[:n].astype(np.float64),
+        }

@@ -1,0 +1,43 @@
+"""Arch matrix: the same scene on cpu and vulkan (lavapipe here) gives the same result.
+
+Reference: the cpu run.  Tolerance from precision: the two backends may round each of the
+~4 floating-point operations of a step differently (FMA contraction, division), so after
+k steps positions agree to 8 k eps (1 + max|x|), eps = 2^-23 in f32.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import SCENES, require_arch
+from test_cli import sandbox
+
+
+@pytest.fixture(scope="module")
+def cpu_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cpu")
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", "cpu")
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+@pytest.mark.vulkan
+def test_vulkan_matches_cpu(cpu_run, tmp_path):
+    require_arch("vulkan")
+    out = tmp_path / "vk"
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", "vulkan")
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((out / "run.json").read_text())
+    assert doc["arch"] == "vulkan"
+    a, b = np.load(cpu_run / "state.npz"), np.load(out / "state.npz")
+    k = doc["steps"]
+    eps = 2.0 ** -23
+    tol = 8 * k * eps * (1 + np.abs(a["x"]).max())
+    np.testing.assert_allclose(b["x"], a["x"], rtol=0, atol=tol)
+    np.testing.assert_allclose(b["v"], a["v"], rtol=0, atol=8 * k * eps * (1 + np.abs(a["v"]).max()))
+    np.testing.assert_array_equal(b["m"], a["m"])
+    # the frames agree too: at most a few pixels on sphere silhouettes may differ
+    import imageio.v3 as iio
+    fa = iio.imread(cpu_run / "frame_00003.png").astype(int)
+    fb = iio.imread(out / "frame_00003.png").astype(int)
+    assert np.mean(np.abs(fa - fb)) < 1.0

@@ -1,0 +1,83 @@
+"""`sandbox run` end to end: frames, run.json and state.npz as DESIGN.md specifies, and the
+exit-3 contract for numerical failures."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import ROOT, SCENES
+
+RUN_FIELDS = ("scene", "arch", "precision", "particle_count", "frames", "steps", "wall_time_s", "stage_ms",
+              "stages_run", "clusters", "contacts", "health", "time_to_first_frame_s")
+HEALTH_FIELDS = ("kinetic_energy", "potential_energy", "total_energy", "linear_momentum", "nonfinite_count",
+                 "outside_domain", "penetration_max", "penetration_mean", "contacts", "contact_overflow")
+
+
+def sandbox(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "app.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+def test_run_writes_frames_run_json_and_state(tmp_path):
+    out = tmp_path / "out"
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 3, "--out", out, "--arch", "cpu")
+    assert p.returncode == 0, p.stderr
+    import imageio.v3 as iio
+    frames = sorted(out.glob("frame_*.png"))
+    assert [f.name for f in frames] == ["frame_00000.png", "frame_00001.png", "frame_00002.png"]
+    for f in frames:
+        img = iio.imread(f)
+        assert img.shape == (72, 96, 3) and img.dtype == np.uint8
+        assert img.reshape(-1, 3).astype(float).var(axis=0).sum() > 50.0   # not blank
+    state = np.load(out / "state.npz")
+    n = json.loads((out / "run.json").read_text())["particle_count"]
+    assert set(state.files) == {"x", "v", "m", "r"}
+    for k, shape in (("x", (n, 3)), ("v", (n, 3)), ("m", (n,)), ("r", (n,))):
+        assert state[k].dtype == np.float64 and state[k].shape == shape
+    doc = json.loads((out / "run.json").read_text())
+    for k in RUN_FIELDS:
+        assert k in doc, k
+    for k in HEALTH_FIELDS:
+        assert k in doc["health"], k
+    assert doc["arch"] == "cpu" and doc["frames"] == 3 and doc["steps"] == 2 * 2
+    assert doc["particle_count"] == 9 * 9 * 9
+    assert "integrate_velocities" in doc["stages_run"] and "integrate_positions" in doc["stages_run"]
+    assert "emission" not in doc["stages_run"]          # nothing is emitted later: stage skipped
+    assert doc["health"]["nonfinite_count"] == 0 and doc["health"]["outside_domain"] == 0
+    assert all(v >= 0 for v in doc["stage_ms"].values())
+
+
+def test_frames_change_over_time(tmp_path):
+    out = tmp_path / "o"
+    assert sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out,
+                   "--arch", "cpu").returncode == 0
+    import imageio.v3 as iio
+    a, b = iio.imread(out / "frame_00000.png"), iio.imread(out / "frame_00003.png")
+    assert np.abs(a.astype(int) - b.astype(int)).sum() > 0
+
+
+def test_numerical_blow_up_exits_3_naming_step_particle_stage(tmp_path):
+    # gravity of 1e37 m/s^2: after one velocity update |v| ~ 1e35 m/s, far past the speed limit
+    scene = (SCENES / "test_small.toml").read_text().replace("gravity = [0.0, -9.81, 0.0]",
+                                                             "gravity = [0.0, -1e37, 0.0]")
+    scene = scene.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")
+    path = tmp_path / "boom.toml"
+    path.write_text(scene)
+    p = sandbox("run", path, "--headless", "--frames", 3, "--out", tmp_path / "o", "--arch", "cpu")
+    assert p.returncode == 3, p.stderr
+    msg = p.stderr.strip().splitlines()[-1]
+    assert "step 0" in msg and "particle 0" in msg and "stage integrate_velocities" in msg, msg  # |v| passes the limit first
+    assert "Traceback" not in p.stderr
+    doc = json.loads((tmp_path / "o" / "run.json").read_text())
+    assert doc["status"] == "numerical_failure" and doc["failure"]["stage"] == "integrate_velocities"
+
+
+def test_sandbox_without_display_says_headless(tmp_path):
+    env_run = subprocess.run([sys.executable, "-m", "app.cli", str(SCENES / "test_small.toml"), "--frames", "2",
+                              "--out", str(tmp_path / "h"), "--arch", "cpu"], capture_output=True, text=True,
+                             cwd=ROOT, env={k: v for k, v in __import__("os").environ.items()
+                                            if k not in ("DISPLAY", "WAYLAND_DISPLAY")})
+    assert env_run.returncode == 0, env_run.stderr
+    assert "running headless" in env_run.stderr
+    assert len(list((tmp_path / "h").glob("frame_*.png"))) == 2
