@@ -383,7 +383,8 @@ class Renderer:
     def _shade(self, state: ti.template(), eye: ti.types.vector(3, ti.f32), fwd: ti.types.vector(3, ti.f32),
                right: ti.types.vector(3, ti.f32), up: ti.types.vector(3, ti.f32), tan_half: ti.f32,
                aspect: ti.f32, model: ti.template(), bg: ti.types.vector(3, ti.f32),
-               dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32), has_domain: ti.i32):
+               dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32), has_domain: ti.template(),
+               has_colliders: ti.template()):
         light = ti.Vector([0.4, 0.8, 0.45]).normalized()
         for px, py in self.image:
             d = self._pixel_ray(px, py, eye, fwd, right, up, tan_half, aspect)
@@ -402,12 +403,13 @@ class Renderer:
                     hv = (light - d).normalized()
                     spec = ti.pow(ti.max(n.dot(hv), 0.0), 40.0)
                     col = base * (0.28 + 0.72 * diff) + 0.25 * spec
-            tc, nc = self._ray_colliders(eye, d)
-            if tc > 0 and tc < t_best:
-                t_best = tc
-                diff = ti.abs(nc.dot(light))
-                col = ti.Vector([0.62, 0.64, 0.70]) * (0.35 + 0.65 * diff)
-            if has_domain and t_best > 1e29:
+            if ti.static(has_colliders):  # compiled only for scenes with colliders
+                tc, nc = self._ray_colliders(eye, d)
+                if tc > 0 and tc < t_best:
+                    t_best = tc
+                    diff = ti.abs(nc.dot(light))
+                    col = ti.Vector([0.62, 0.64, 0.70]) * (0.35 + 0.65 * diff)
+            if ti.static(has_domain) and t_best > 1e29:
                 # inside of the domain box: the far walls, where the ray leaves the box
                 t_exit = 1e30
                 ax = 0
@@ -452,7 +454,8 @@ class Renderer:
         self._clear()
         self._splat_depth(state, model, *args, far)
         self._claim(state, model, *args, far)
-        self._shade(state, *args, model, self.background, self.domain_lo, self.domain_hi, self.has_domain)
+        self._shade(state, *args, model, self.background, self.domain_lo, self.domain_hi, bool(self.has_domain),
+                    self.collider_count > 0)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma."""
