@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import SCENES, require_arch
+from conftest import ARCH_MATRIX, SCENES, require_arch
 from test_cli import sandbox
 
 
@@ -21,14 +21,14 @@ def cpu_run(tmp_path_factory):
     return out
 
 
-@pytest.mark.vulkan
-def test_vulkan_matches_cpu(cpu_run, tmp_path):
-    require_arch("vulkan")
-    out = tmp_path / "vk"
-    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", "vulkan")
+@pytest.mark.parametrize("other", [a for a in ARCH_MATRIX if a != "cpu"])
+def test_other_arch_matches_cpu(cpu_run, tmp_path, other):
+    require_arch(other)
+    out = tmp_path / other
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", other)
     assert p.returncode == 0, p.stderr
     doc = json.loads((out / "run.json").read_text())
-    assert doc["arch"] == "vulkan"
+    assert doc["arch"] == other
     a, b = np.load(cpu_run / "state.npz"), np.load(out / "state.npz")
     k = doc["steps"]
     eps = 2.0 ** -23

@@ -81,3 +81,27 @@ def test_sandbox_without_display_says_headless(tmp_path):
     assert env_run.returncode == 0, env_run.stderr
     assert "running headless" in env_run.stderr
     assert len(list((tmp_path / "h").glob("frame_*.png"))) == 2
+
+
+def test_video_export_has_every_frame(tmp_path):
+    out, video = tmp_path / "o", tmp_path / "clip.mp4"
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 5, "--out", out, "--arch", "cpu",
+                "--video", video, "--no-png")
+    assert p.returncode == 0, p.stderr
+    assert not list(out.glob("frame_*.png"))
+    import imageio_ffmpeg
+    reader = imageio_ffmpeg.read_frames(str(video))
+    meta = next(reader)
+    assert tuple(meta["size"]) == (96, 72)
+    n = sum(1 for _ in reader)
+    assert n == 5
+
+
+def test_bench_writes_json_per_arch(tmp_path):
+    js = tmp_path / "b.json"
+    p = sandbox("bench", SCENES / "test_small.toml", "--arch", "cpu", "--frames", 2, "--repeats", 1, "--json", js)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(js.read_text())
+    (res,) = doc["results"]
+    assert res["arch"] == "cpu" and res["steps"] == 4 and res["ms_per_step"] > 0
+    assert set(res["stage_ms"]) == set(res["stages_run"])
