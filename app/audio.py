@@ -2,7 +2,7 @@
 
 WAV, FLAC, OGG (Vorbis/Opus) and MP3 (libsndfile >= 1.1) at any sample rate, integer or
 float samples.  Multichannel files are mixed down to mono by the mean of the channels, so a
-stereo file with equal channels gives exactly that channel.  Every way a file can be
+stereo file with two equal channels gives exactly that channel.  Every way a file can be
 unusable raises ``AudioError`` whose ``str()`` is one line, ``"<file>: <problem>"``; the CLI
 turns it into exit status 2.
 
@@ -50,7 +50,7 @@ def load_audio(path: str | Path, min_samples: int = 1) -> tuple[np.ndarray, int]
         raise AudioError(path, f"cannot read audio here: the soundfile package is unavailable ({err})")
     try:
         data, sample_rate = soundfile.read(str(path), dtype="float64", always_2d=True)
-    except Exception as err:   # soundfile raises LibsndfileError / RuntimeError / TypeError
+    except Exception as err:  # noqa: BLE001 -- libsndfile errors come as LibsndfileError, RuntimeError, TypeError, EOFError
         raise AudioError(path, f"not a readable audio file ({err})") from None
     if data.shape[0] == 0:
         raise AudioError(path, "contains no audio frames")

@@ -146,6 +146,18 @@ def complex_mul(a, b):
     return ti.Vector([a[0] * b[0] - a[1] * b[1], a[0] * b[1] + a[1] * b[0]])
 
 
+@ti.func
+def hypot(a, b):
+    """sqrt(a² + b²) without under/overflow of the squares (quiet signals in f32)."""
+    big = ti.max(ti.abs(a), ti.abs(b))
+    result = big
+    if big > 0:
+        ra = a / big
+        rb = b / big
+        result = big * ti.sqrt(ra * ra + rb * rb)
+    return result
+
+
 @ti.data_oriented
 class FourierTransform:
     """Fields and kernels for the spectra of one clip length / framing, allocated once.
@@ -227,7 +239,7 @@ class FourierTransform:
     @ti.func
     def store_bin(self, f, k, value):
         self.bin_value[f, k] = value
-        self.bin_magnitude[f, k] = ti.sqrt(value[0] * value[0] + value[1] * value[1])
+        self.bin_magnitude[f, k] = hypot(value[0], value[1])
 
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 

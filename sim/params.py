@@ -48,6 +48,7 @@ from sim import fourier, runtime
 MAPPINGS = ("paper", "spectral")
 EMITS = ("start", "stream")
 SPECTRAL_DYNAMIC_RANGE_DB = 60.0     # magnitudes this far below the loudest bin get VMin
+LN10 = math.log(10.0)
 _MAPPING_ID = {"paper": 0, "spectral": 1}
 _EMIT_ID = {"start": 0, "stream": 1}
 
@@ -82,7 +83,9 @@ def select_bins(magnitude: np.ndarray, count: int, rng: np.random.Generator) -> 
     bins with zero energy are never drawn.  Returns int64 arrays (count,).
     """
     magnitude = np.asarray(magnitude, np.float64)
-    energy = (magnitude * magnitude).reshape(-1)
+    peak = float(magnitude.max()) if magnitude.size else 0.0
+    scaled = magnitude / peak if peak > 0 else magnitude       # shares are scale-free; no underflow
+    energy = (scaled * scaled).reshape(-1)
     cumulative = np.cumsum(energy)
     total = float(cumulative[-1]) if cumulative.size else 0.0
     if not (total > 0.0 and math.isfinite(total)):
@@ -100,13 +103,26 @@ def select_bins(magnitude: np.ndarray, count: int, rng: np.random.Generator) -> 
 # scalars (6,):   mass_min, mass_max, rf_max, bin_hz = sr/N, frame_seconds = hop/sr, half = N/2
 
 @ti.func
-def pitch_fraction(k, half):
+def log_real(value, log_in_f32: ti.template()):
+    """Natural log; in f32 where the backend has no 64-bit log (SPIR-V GLSL.std.450 Log is
+    32-bit only, so vulkan + f64).  Pitch and loudness fractions only place particles, so an
+    f32 log (relative error ~6e-8) is ample there."""
+    result = ti.cast(0.0, float)            # float = the runtime precision
+    if ti.static(log_in_f32):
+        result = ti.cast(ti.log(ti.cast(value, ti.f32)), float)
+    else:
+        result = ti.log(value)
+    return result
+
+
+@ti.func
+def pitch_fraction(k, half, log_in_f32: ti.template()):
     """log(1 + k) / log(1 + N/2): 0 at DC, 1 at Nyquist, octaves equally spaced."""
-    return ti.log(1.0 + k) / ti.log(1.0 + half)
+    return log_real(1.0 + k, log_in_f32) / log_real(1.0 + half, log_in_f32)
 
 
 @ti.kernel
-def map_kernel(mapping: ti.template(), emit: ti.template(),
+def map_kernel(mapping: ti.template(), emit: ti.template(), log_in_f32: ti.template(),
                frame: ti.types.ndarray(ndim=1), bin_index: ti.types.ndarray(ndim=1),
                rf: ti.types.ndarray(ndim=1), rf_last: ti.types.ndarray(ndim=1),
                unit: ti.types.ndarray(ndim=2), ranges: ti.types.ndarray(ndim=2),
@@ -131,10 +147,10 @@ def map_kernel(mapping: ti.template(), emit: ti.template(),
             out_v[i, 2] = remap(k / half, ranges[2, 2], ranges[3, 2])
             out_m[i] = remap(fp2, scalars[0], scalars[1])
         else:                                            # spectral: the picture shows the sound
-            pitch = pitch_fraction(k, half)
+            pitch = pitch_fraction(k, half, log_in_f32)
             speed = 0.0
             if fp > 0:
-                speed = 1.0 + (20.0 / SPECTRAL_DYNAMIC_RANGE_DB) * ti.log(fp) / ti.log(10.0)
+                speed = 1.0 + (20.0 / SPECTRAL_DYNAMIC_RANGE_DB) * log_real(fp, log_in_f32) / LN10
             out_x[i, 0] = remap(pitch, ranges[0, 0], ranges[1, 0])
             for c in ti.static(range(1, 3)):
                 out_x[i, c] = remap(unit[i, c], ranges[0, c], ranges[1, c])
@@ -182,11 +198,13 @@ def map_particles_reference(mapping: str, emit: str, frame, bin_index, rf, rf_la
 
 def map_particles(mapping: str, emit: str, frame, bin_index, rf, rf_last, unit, ranges, scalars) -> dict:
     """Launch ``map_kernel`` in the runtime's precision; outputs float64 numpy."""
-    np_real = np.float64 if runtime.current().precision == "f64" else np.float32
+    rt = runtime.current()
+    np_real = np.float64 if rt.precision == "f64" else np.float32
+    log_in_f32 = rt.precision == "f64" and rt.arch == "vulkan"
     n = int(np.asarray(frame).size)
     out = {"x": np.zeros((n, 3), np_real), "v": np.zeros((n, 3), np_real), "m": np.zeros(n, np_real),
            "emit_time": np.zeros(n, np_real), "tag": np.zeros(n, np_real)}
-    map_kernel(_MAPPING_ID[mapping], _EMIT_ID[emit],
+    map_kernel(_MAPPING_ID[mapping], _EMIT_ID[emit], log_in_f32,
                np.ascontiguousarray(frame, np.int32), np.ascontiguousarray(bin_index, np.int32),
                np.ascontiguousarray(rf, np_real), np.ascontiguousarray(rf_last, np_real),
                np.ascontiguousarray(unit, np_real), np.ascontiguousarray(ranges, np_real),
@@ -208,7 +226,7 @@ def _vector3(spec, name: str) -> np.ndarray:
 
 def check_spec(spec) -> None:
     """ValueError naming the attribute for anything ``audio_particles`` cannot map."""
-    count = getattr(spec, "count")
+    count = spec.count
     if isinstance(count, bool) or int(count) != count or count < 1:
         raise ValueError(f"count must be an integer >= 1 (got {count!r})")
     fourier.check_framing(spec.frame_size, spec.hop, getattr(spec, "window", "hann"))
