@@ -13,6 +13,7 @@ Targets (issue 5): (1) 10 s clip parameterized (transform + bin selection + mapp
 transform ≥ 10,000× faster than the paper's sequential 6966.87 ms.
 Prints a markdown table for docs/benchmarks.md.
 """
+# ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
 from __future__ import annotations
 
 import argparse
@@ -26,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim import fourier, params, runtime  # noqa: E402
+from sim import fourier, params, runtime
 
 PAPER_SEQUENTIAL_MS = 6966.87       # the paper's N = 1024 DFT, sequential (Intel i7, §6)
 SAMPLE_RATE = 44100
