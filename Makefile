@@ -4,8 +4,8 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
-DEMO_SCENE ?= scenes/drop.toml
-DEMO_FRAMES ?= 240
+DEMO_SCENE ?= scenes/fountain.toml
+DEMO_FRAMES ?= 150
 
 .PHONY: demo test test-slow bench clean
 

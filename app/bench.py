@@ -34,13 +34,13 @@ def bench_one(scene_path: str, arch: str, frames: int, repeats: int, precision, 
             compile_s = first
             continue
         w = s.world
-        w.stage_seconds = {k: 0.0 for k in w.stage_seconds}
-        w.stage_calls = 0
+        w.reset_timers()
+        steps_before = w.step_index
         t0 = time.perf_counter()
         for _ in range(frames):
             s.advance_frame()
         wall = time.perf_counter() - t0
-        runs.append({"wall_s": wall, "stage_ms": w.stage_ms(), "steps": w.stage_calls})
+        runs.append({"wall_s": wall, "stage_ms": w.stage_ms(), "steps": w.step_index - steps_before})
     final = s.world.arrays()
     np.savez(state_out, **final)
     steps = runs[0]["steps"]

@@ -84,7 +84,10 @@ def _audio_group(scene: Scene, g) -> dict:
         samples, rate = load_audio(g.audio.file, min_samples=g.audio.frame_size)
     except AudioError as e:
         raise SceneError(f"{scene.path.name}: particles[{g.index}].file: {e}") from None
-    return audio_particles(samples, rate, g.audio, seed=scene.meta.seed + 7919 * g.index)
+    try:
+        return audio_particles(samples, rate, g.audio, seed=scene.meta.seed + 7919 * g.index)
+    except ValueError as e:  # e.g. a silent clip, a frame larger than the clip
+        raise SceneError(f"{scene.path.name}: particles[{g.index}]: {e}") from None
 
 
 def build_world(scene: Scene, deterministic: bool | None = None):

@@ -199,6 +199,8 @@ class Renderer:
                 s = ti.cast(state.particle_v[i].norm(), ti.f32)
             elif mode == 1:
                 s = ti.cast(model.particle_mass[i], ti.f32)
+            elif mode == 3:
+                s = ti.log(ti.max(model.particle_tag[i], 1e-6))   # frequency: log scale, like pitch
             else:
                 s = model.particle_tag[i]
             self.particle_color[i] = _colormap((s - lo) / ti.max(hi - lo, 1e-12))
@@ -212,7 +214,7 @@ class Renderer:
         if color_by == "cluster" and labels is not None:
             self._color_label(state, labels)
             return
-        mode = {"speed": 0, "mass": 1, "frequency": 2, "cluster": 2}[color_by]
+        mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
         self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))
 
     # ------------------------------------------------------------------ passes

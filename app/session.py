@@ -49,6 +49,9 @@ class Session:
         init = self.initial
         if by == "mass":
             return float(init.mass.min()), float(init.mass.max())
+        if by == "frequency" and self.initial.fourier_seconds > 0:   # audio tags are Hz: log scale
+            f = np.log(np.maximum(init.tag, 1e-6))
+            return float(f.min()), float(max(f.max(), f.min() + 1e-9))
         if by in ("frequency", "cluster"):
             return float(init.tag.min()), float(max(init.tag.max(), init.tag.min() + 1e-9))
         g = float(np.linalg.norm(self.world.gravity))

@@ -138,8 +138,9 @@ class World:
         self.wall_restitution = float(e_wall)
         self.step_index = 0
         self.time = 0.0
-        self.stage_seconds = {s: 0.0 for s in PIPELINE if s in self.enabled}
-        self.stage_calls = 0
+        self.stage_seconds = {s: 0.0 for s in PIPELINE if s in self.enabled}   # excluding first calls
+        self.stage_counts = {s: 0 for s in self.stage_seconds}
+        self.stage_first_call_s = {}   # first call of each stage: kernel compile / cache load
         self.max_radius = float(np.max(radius))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
             float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
@@ -173,10 +174,14 @@ class World:
             t0 = time.perf_counter()
             getattr(self, "_stage_" + name)()
             ti.sync()
-            self.stage_seconds[name] += time.perf_counter() - t0
+            dt = time.perf_counter() - t0
+            if name in self.stage_first_call_s:
+                self.stage_seconds[name] += dt
+                self.stage_counts[name] += 1
+            else:
+                self.stage_first_call_s[name] = dt
             if check:
                 self._check(name)
-        self.stage_calls += 1
         self.step_index += 1
         self.time = self.step_index * self.h
 
@@ -221,9 +226,14 @@ class World:
         return self.health_probe.measure(self.state, self.model, self.gravity, lo, self.cfg.domain_max)
 
     def stage_ms(self) -> dict:
-        """Mean milliseconds per step for each stage that ran."""
-        n = max(1, self.stage_calls)
-        return {k: 1e3 * s / n for k, s in self.stage_seconds.items()}
+        """Mean milliseconds per step for each stage that ran (first calls, which compile,
+        excluded: see ``stage_first_call_s``)."""
+        return {k: 1e3 * s / max(1, self.stage_counts[k]) for k, s in self.stage_seconds.items()}
+
+    def reset_timers(self) -> None:
+        """Forget the timings so far (first calls stay recorded as such)."""
+        self.stage_seconds = {k: 0.0 for k in self.stage_seconds}
+        self.stage_counts = {k: 0 for k in self.stage_seconds}
 
     def contact_report(self) -> dict:
         """Contact and penetration figures of the latest step (no detection: nothing to report)."""
