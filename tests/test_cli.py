@@ -105,3 +105,35 @@ def test_bench_writes_json_per_arch(tmp_path):
     (res,) = doc["results"]
     assert res["arch"] == "cpu" and res["steps"] == 4 and res["ms_per_step"] > 0
     assert set(res["stage_ms"]) == set(res["stages_run"])
+
+
+def _streams(path):
+    import imageio_ffmpeg
+    p = subprocess.run([imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-i", str(path)], capture_output=True,
+                       text=True)
+    return [line for line in p.stderr.splitlines() if "Stream #" in line]
+
+
+def test_audio_scene_streams_particles_and_muxes_its_sound(tmp_path):
+    out, video = tmp_path / "o", tmp_path / "a.mp4"
+    p = sandbox("run", SCENES / "test_audio.toml", "--headless", "--frames", 6, "--out", out, "--arch", "cpu",
+                "--video", video)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((out / "run.json").read_text())
+    assert "emission" in doc["stages_run"]
+    live = [h["live_particles"] for h in doc["health_series"]]
+    assert live == sorted(live) and live[-1] > live[0]          # particles enter over time
+    streams = _streams(video)
+    assert any("Video:" in s for s in streams) and any("Audio:" in s for s in streams), streams
+
+
+def test_bad_audio_file_exits_2_naming_the_file(tmp_path):
+    (tmp_path / "noise.wav").write_bytes(b"RIFF this is not a wave file at all" * 10)
+    scene = (SCENES / "test_audio.toml").read_text().replace("../assets/chord.wav", "noise.wav")
+    path = tmp_path / "s.toml"
+    path.write_text(scene)
+    p = sandbox("run", path, "--headless", "--frames", 2, "--out", tmp_path / "o", "--arch", "cpu")
+    assert p.returncode == 2
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith("s.toml: particles[0].file:") and "noise.wav" in line, line
+    assert not (tmp_path / "o").exists()
