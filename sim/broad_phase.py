@@ -1,0 +1,374 @@
+"""Broad phase: a two-level uniform grid rebuilt every step by counting sort.
+
+Each particle gets an *extent* ``e_i = r_i + h |v_i| + margin / 2``: the radius plus the
+distance it moves in the step (the paper's displacement-based pruning, §5, made exact) plus
+half the contact margin.  A pair can become a contact in the step only if
+
+    |x_i - x_j| <= e_i + e_j                                                 (candidate test)
+
+because the surfaces close by at most ``h |v_i - v_j| <= h |v_i| + h |v_j|``.  The grid
+reports every pair that passes this test, exactly once, and no other (tests compare with
+the brute-force references in ``sim.reference_pairs``).
+
+Levels (mixed radii stay exact and bounded in memory).  The cell size of level 0 is
+``c0 = 2 min(e_max, split_ratio * e_min)`` (never below ``cell_size_hint``); particles with
+``e_i <= c0 / 2`` are *small* and live in level 0, the others are *large* and live in level
+1, whose cell size is ``c1 = max(2 e_max, c0)``.  Every particle is in exactly one cell of
+one level, so ``cell_entries`` never needs more than ``capacity`` slots.  Pairs:
+
+* small–small: found in the 27 level-0 cells around the lower-index particle;
+* small–large: the small particle scans the 27 level-1 cells around it
+  (``e_small + e_large <= c1``);
+* large–large: the lower-index large particle scans the 27 level-1 cells around it.
+
+With uniform radii and speeds every particle is small and level 1 is empty (and skipped).
+The cell sizes are recomputed **every step** on the device (from reductions of the extents;
+no host round trip), so a grid sized once serves a calm pile and a fast gas alike.
+
+Cells.  ``dense`` cells index a bounded domain box (``(cx * ny + cy) * nz + cz``; particles
+outside the box are clamped into the border cells, which only merges cells and so keeps the
+search exact); when the cell count would exceed ``cell_budget`` the cell size grows until it
+fits.  ``hashed`` cells map integer cell coordinates through a hash onto a table of
+``2^k >= 2 * count`` slots per level (memory follows the particles, not the box); colliding
+cells are told apart by re-deriving each entry's cell coordinates.
+
+Counting sort per level: atomic counts per cell, a parallel blocked prefix sum (block sums in
+parallel, a short serial scan over the ``cells / 1024`` block totals, offsets added in
+parallel) into ``cell_start``, then an atomic scatter into ``cell_entries``.  The order of
+particles inside a cell varies from run to run (atomics); the pair *set* does not.
+
+The paper has no grid: its §5 tests all n(n-1)/2 pairs (kept in ``sim.reference_pairs``).
+"""
+
+import numpy as np
+import taichi as ti
+
+SCAN_BLOCK = 1024  # cells per block of the parallel prefix sum
+
+_NEIGHBOURS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+
+
+def _next_pow2(n: int) -> int:
+    return 1 << max(0, int(n - 1).bit_length())
+
+
+@ti.data_oriented
+class Grid:
+    """Two-level uniform grid (dense or hashed cells), allocated once from capacities."""
+
+    def __init__(self, capacity: int, real, domain_min=None, domain_max=None,
+                 cell_size_hint: float | None = None, hashed: bool | None = None,
+                 cell_budget: int | None = None, split_ratio: float = 2.0):
+        self.capacity = int(capacity)
+        self.real = real
+        bounded = domain_min is not None and domain_max is not None
+        self.cell_budget = int(cell_budget or max(4096, 2 * _next_pow2(self.capacity)))
+        if hashed is None:
+            # dense only where a bounded box at the hinted cell size fits the budget
+            hashed = True
+            if bounded and cell_size_hint:
+                span = np.asarray(domain_max, float) - np.asarray(domain_min, float)
+                cells = np.prod(np.maximum(1, np.ceil(span / float(cell_size_hint))))
+                hashed = bool(cells > self.cell_budget)
+        if not hashed and not bounded:
+            raise ValueError("a dense grid needs domain_min and domain_max")
+        self.hashed = bool(hashed)
+        self.split_ratio = float(split_ratio)
+        self.cell_size_min = float(cell_size_hint or 0.0)
+        self.domain_min = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
+        self.domain_max = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
+        self.slot_count = self.cell_budget if not self.hashed else max(64, 2 * _next_pow2(self.capacity))
+        self.block_count = (self.slot_count + SCAN_BLOCK - 1) // SCAN_BLOCK
+        n, s = self.capacity, self.slot_count
+        # per particle
+        self.particle_extent = ti.field(real, n)            # [m] r + h|v| + margin/2, (capacity,)
+        self.particle_level = ti.field(ti.i32, n)           # 0 small, 1 large, (capacity,)
+        self.particle_cell = ti.field(ti.i32, n)            # cell id in its level, (capacity,)
+        # per level (2 levels)
+        self.cell_count = ti.field(ti.i32, (2, s))          # particles per cell, (2, slot_count)
+        self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
+        self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
+        self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
+        self.block_sum = ti.field(ti.i32, (2, self.block_count))  # prefix-sum block totals
+        self.level_cell_size = ti.field(real, 2)            # [m] c0, c1
+        self.level_dims = ti.Vector.field(3, ti.i32, 2)     # dense cells per axis
+        self.level_cell_total = ti.field(ti.i32, 2)         # cells in use per level (<= slot_count)
+        self.level_count = ti.field(ti.i32, 2)              # particles per level
+        self.extent_max = ti.field(real, ())                # [m]
+        self.extent_min = ti.field(real, ())                # [m]
+        self.particle_total = ti.field(ti.i32, ())          # particles in the last build
+
+    # ------------------------------------------------------------------ cell maths (funcs)
+    @ti.func
+    def cell_coord(self, lvl, x):
+        """Integer cell coordinates of point x in level lvl (dense: clamped into the box)."""
+        c = self.level_cell_size[lvl]
+        q = ti.Vector([0, 0, 0])
+        if ti.static(self.hashed):
+            q = ti.floor(x / c).cast(ti.i32)
+        else:
+            lo = ti.Vector(self.domain_min)
+            q = ti.floor((x - lo) / c).cast(ti.i32)
+            q = ti.max(0, ti.min(q, self.level_dims[lvl] - 1))
+        return q
+
+    @ti.func
+    def cell_id(self, lvl, q):
+        """Slot of cell q in level lvl: dense linear index, or hash modulo the level's table."""
+        cid = 0
+        if ti.static(self.hashed):
+            hsh = (q[0] * 73856093) ^ (q[1] * 19349663) ^ (q[2] * 83492791)
+            cid = (hsh & 0x7FFFFFFF) % self.level_cell_total[lvl]
+        else:
+            dims = self.level_dims[lvl]
+            cid = (q[0] * dims[1] + q[1]) * dims[2] + q[2]
+        return cid
+
+    @ti.func
+    def cell_valid(self, lvl, q):
+        ok = True
+        if ti.static(not self.hashed):
+            dims = self.level_dims[lvl]
+            ok = (q >= 0).all() and (q < dims).all()
+        return ok
+
+    @ti.func
+    def _scan_cell(self, lvl, i, q, x, owner_only: ti.template(), visitor: ti.template()):
+        """Visit candidates j in cell q of level lvl (j > i when owner_only)."""
+        if self.cell_valid(lvl, q):
+            cid = self.cell_id(lvl, q)
+            start = self.cell_start[lvl, cid]
+            xi = x[i]
+            ei = self.particle_extent[i]
+            for k in range(start, start + self.cell_count[lvl, cid]):
+                j = self.cell_entries[lvl, k]
+                take = j != i
+                if ti.static(owner_only):
+                    take = j > i
+                if take:
+                    same = True
+                    if ti.static(self.hashed):   # slot shared by another cell: not ours
+                        same = (self.cell_coord(lvl, x[j]) == q).all()
+                    if same and (xi - x[j]).norm() <= ei + self.particle_extent[j]:
+                        visitor.visit(i, j)
+
+    @ti.func
+    def for_each_candidate(self, i, x, visitor: ti.template()):
+        """Call ``visitor.visit(i, j)`` for every candidate pair owned by particle i.
+
+        Every unordered pair {i, j} passing the candidate test is visited exactly once, from
+        one of its two particles (which one depends on the levels; callers sort a, b).
+        ``x`` must be the positions the grid was built from.
+        """
+        li = self.particle_level[i]
+        if li == 0:
+            q0 = self.cell_coord(0, x[i])
+            for o in ti.static(_NEIGHBOURS):
+                self._scan_cell(0, i, q0 + ti.Vector(o), x, True, visitor)
+        if self.level_count[1] > 0:
+            q1 = self.cell_coord(1, x[i])
+            for o in ti.static(_NEIGHBOURS):
+                if li == 0:
+                    self._scan_cell(1, i, q1 + ti.Vector(o), x, False, visitor)
+                else:
+                    self._scan_cell(1, i, q1 + ti.Vector(o), x, True, visitor)
+
+    # ------------------------------------------------------------------ build kernels
+    @ti.kernel
+    def _extent_kernel(self, x: ti.template(), v: ti.template(), radius: ti.template(),
+                       count: ti.template(), h: ti.f64, margin: ti.f64):
+        hh = ti.cast(h, self.real)
+        half_margin = ti.cast(0.5 * margin, self.real)
+        for i in range(count[None]):
+            e = radius[i] + hh * v[i].norm() + half_margin
+            self.particle_extent[i] = e
+            ti.atomic_max(self.extent_max[None], e)
+            ti.atomic_min(self.extent_min[None], e)
+
+    @ti.kernel
+    def _reset_kernel(self, count: ti.template()):
+        self.extent_max[None] = 0.0
+        self.extent_min[None] = 3.0e38 if ti.static(self.real == ti.f32) else 1.0e300
+        self.particle_total[None] = count[None]
+        for lvl in ti.static(range(2)):
+            self.level_count[lvl] = 0
+
+    @ti.kernel
+    def _plan_kernel(self, cell_size_min: ti.f64):
+        # one thread: choose the cell sizes of both levels (and dense dims under the budget)
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            e_max = ti.max(self.extent_max[None], 1e-30)
+            e_min = ti.min(self.extent_min[None], e_max)
+            c0 = ti.max(2.0 * ti.min(e_max, self.split_ratio * e_min), ti.cast(cell_size_min, self.real))
+            c1 = ti.max(2.0 * e_max, c0)
+            cs = ti.Vector([c0, c1])
+            for lvl in ti.static(range(2)):
+                c = cs[lvl]
+                if ti.static(not self.hashed):
+                    span = ti.Vector(self.domain_max) - ti.Vector(self.domain_min)
+                    dims = ti.max(1, ti.ceil(span / c).cast(ti.i32))
+                    while dims[0] * dims[1] * dims[2] > self.cell_budget:
+                        c *= 1.25
+                        dims = ti.max(1, ti.ceil(span / c).cast(ti.i32))
+                    self.level_dims[lvl] = dims
+                    self.level_cell_total[lvl] = dims[0] * dims[1] * dims[2]
+                if ti.static(lvl == 0):
+                    c0 = c
+                    c1 = ti.max(c1, c0)
+                    cs[1] = c1
+                self.level_cell_size[lvl] = c
+
+    @ti.kernel
+    def _classify_kernel(self):
+        half = 0.5 * self.level_cell_size[0]
+        for i in range(self.particle_total[None]):
+            lvl = 0
+            if self.particle_extent[i] > half:
+                lvl = 1
+            self.particle_level[i] = lvl
+            ti.atomic_add(self.level_count[lvl], 1)
+
+    @ti.kernel
+    def _table_kernel(self):
+        # hashed: a table of 2^k >= 2 * count slots per level (memory follows the particles)
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            if ti.static(self.hashed):
+                for lvl in ti.static(range(2)):
+                    want = 64
+                    while want < 2 * self.level_count[lvl] and want < self.slot_count:
+                        want *= 2
+                    self.level_cell_total[lvl] = ti.min(want, self.slot_count)
+
+    @ti.kernel
+    def _clear_kernel(self):
+        for lvl, c in ti.ndrange(2, self.slot_count):
+            if c < self.level_cell_total[lvl]:
+                self.cell_count[lvl, c] = 0
+
+    @ti.kernel
+    def _count_kernel(self, x: ti.template()):
+        for i in range(self.particle_total[None]):
+            lvl = self.particle_level[i]
+            cid = self.cell_id(lvl, self.cell_coord(lvl, x[i]))
+            self.particle_cell[i] = cid
+            ti.atomic_add(self.cell_count[lvl, cid], 1)
+
+    @ti.kernel
+    def _block_sum_kernel(self):
+        for lvl, b in ti.ndrange(2, self.block_count):
+            total = self.level_cell_total[lvl]
+            s = 0
+            for k in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, total)):
+                s += self.cell_count[lvl, k]
+            self.block_sum[lvl, b] = s
+
+    @ti.kernel
+    def _block_scan_kernel(self):
+        # serial over the block totals only (slot_count / 1024 of them): exclusive scan
+        for lvl in range(2):
+            nb = (self.level_cell_total[lvl] + SCAN_BLOCK - 1) // SCAN_BLOCK
+            run = 0
+            for b in range(nb):
+                s = self.block_sum[lvl, b]
+                self.block_sum[lvl, b] = run
+                run += s
+
+    @ti.kernel
+    def _block_offset_kernel(self):
+        for lvl, b in ti.ndrange(2, self.block_count):
+            total = self.level_cell_total[lvl]
+            run = self.block_sum[lvl, b]
+            for k in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, total)):
+                self.cell_start[lvl, k] = run
+                self.cell_cursor[lvl, k] = run
+                run += self.cell_count[lvl, k]
+
+    @ti.kernel
+    def _scatter_kernel(self):
+        for i in range(self.particle_total[None]):
+            lvl = self.particle_level[i]
+            k = ti.atomic_add(self.cell_cursor[lvl, self.particle_cell[i]], 1)
+            self.cell_entries[lvl, k] = i
+
+    # ------------------------------------------------------------------ launcher
+    def build(self, state, model, h: float, margin: float = 0.0) -> None:
+        """Rebuild the grid from positions at step start and the step's displacement h v."""
+        self._reset_kernel(state.particle_count)
+        self._extent_kernel(state.particle_x, state.particle_v, model.particle_radius,
+                            state.particle_count, float(h), float(margin))
+        self._plan_kernel(self.cell_size_min)
+        self._classify_kernel()
+        self._table_kernel()
+        self._clear_kernel()
+        self._count_kernel(state.particle_x)
+        self._block_sum_kernel()
+        self._block_scan_kernel()
+        self._block_offset_kernel()
+        self._scatter_kernel()
+
+    # ------------------------------------------------------------------ inspection (tests)
+    def stats(self) -> dict:
+        return dict(cell_size=self.level_cell_size.to_numpy().tolist(),
+                    level_count=self.level_count.to_numpy().tolist(),
+                    cells=self.level_cell_total.to_numpy().tolist(),
+                    hashed=self.hashed)
+
+    def candidate_pairs(self, state, pair_capacity: int | None = None) -> np.ndarray:
+        """Candidate pairs (a < b) of the last build as an (m, 2) int array, sorted (tests)."""
+        cap = int(pair_capacity or max(1024, 64 * self.capacity))
+        col = _PairCollector(cap)
+        col.collect(self, state.particle_x)
+        return col.pairs()
+
+
+@ti.data_oriented
+class _PairCollector:
+    """Collects the pairs a grid visits (a test / tool helper, not a step stage)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self.pair_a = ti.field(ti.i32, self.capacity)
+        self.pair_b = ti.field(ti.i32, self.capacity)
+        self.pair_count = ti.field(ti.i32, ())
+
+    @ti.func
+    def visit(self, i, j):
+        k = ti.atomic_add(self.pair_count[None], 1)
+        if k < self.capacity:
+            self.pair_a[k] = ti.min(i, j)
+            self.pair_b[k] = ti.max(i, j)
+
+    @ti.kernel
+    def _collect_kernel(self, grid: ti.template(), x: ti.template()):
+        for i in range(grid.particle_total[None]):
+            grid.for_each_candidate(i, x, self)
+
+    def collect(self, grid, x) -> None:
+        self.pair_count[None] = 0
+        self._collect_kernel(grid, x)
+        if self.pair_count[None] > self.capacity:
+            raise RuntimeError(f"pair buffer overflow: {self.pair_count[None]} > {self.capacity}")
+
+    def pairs(self) -> np.ndarray:
+        m = int(self.pair_count[None])
+        p = np.stack([self.pair_a.to_numpy()[:m], self.pair_b.to_numpy()[:m]], 1)
+        return sort_pairs(p)
+
+
+def sort_pairs(pairs: np.ndarray) -> np.ndarray:
+    """(m, 2) int pairs in lexicographic order (a, b)."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if len(pairs) == 0:
+        return pairs
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order]
+
+
+def cell_size_for(radius: float, speed: float, h: float, margin: float = 0.0) -> float:
+    """The level-0 cell size a uniform system gets: 2 (r + h |v| + margin / 2)."""
+    return 2.0 * (radius + h * speed + 0.5 * margin)
+
+
+__all__ = ["Grid", "sort_pairs", "cell_size_for", "SCAN_BLOCK"]
