@@ -45,9 +45,6 @@ import taichi as ti
 
 SCAN_BLOCK = 1024  # cells per block of the parallel prefix sum
 
-_NEIGHBOURS = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
-
-
 def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
@@ -133,8 +130,8 @@ class Grid:
         return ok
 
     @ti.func
-    def _scan_cell(self, lvl, i, q, x, owner_only: ti.template(), visitor: ti.template()):
-        """Visit candidates j in cell q of level lvl (j > i when owner_only)."""
+    def _scan_cell(self, lvl, i, q, x, owner_only, visitor: ti.template()):
+        """Visit candidates j in cell q of level lvl (only j > i when owner_only)."""
         if self.cell_valid(lvl, q):
             cid = self.cell_id(lvl, q)
             start = self.cell_start[lvl, cid]
@@ -142,9 +139,7 @@ class Grid:
             ei = self.particle_extent[i]
             for k in range(start, start + self.cell_count[lvl, cid]):
                 j = self.cell_entries[lvl, k]
-                take = j != i
-                if ti.static(owner_only):
-                    take = j > i
+                take = j > i or (j != i and not owner_only)
                 if take:
                     same = True
                     if ti.static(self.hashed):   # slot shared by another cell: not ours
@@ -158,20 +153,19 @@ class Grid:
 
         Every unordered pair {i, j} passing the candidate test is visited exactly once, from
         one of its two particles (which one depends on the levels; callers sort a, b).
-        ``x`` must be the positions the grid was built from.
+        ``x`` must be the positions the grid was built from.  The loops are runtime loops
+        (not unrolled) so the visitor is inlined once: unrolling 2 x 27 copies of a narrow
+        phase test makes LLVM compile for minutes.
         """
         li = self.particle_level[i]
-        if li == 0:
-            q0 = self.cell_coord(0, x[i])
-            for o in ti.static(_NEIGHBOURS):
-                self._scan_cell(0, i, q0 + ti.Vector(o), x, True, visitor)
-        if self.level_count[1] > 0:
-            q1 = self.cell_coord(1, x[i])
-            for o in ti.static(_NEIGHBOURS):
-                if li == 0:
-                    self._scan_cell(1, i, q1 + ti.Vector(o), x, False, visitor)
-                else:
-                    self._scan_cell(1, i, q1 + ti.Vector(o), x, True, visitor)
+        for lvl in range(2):
+            # level 0 holds small particles only: a large i finds smalls from their side
+            if (lvl == 0 and li == 0) or (lvl == 1 and self.level_count[1] > 0):
+                q = self.cell_coord(lvl, x[i])
+                owner_only = lvl == 0 or li == 1
+                for o in range(27):
+                    off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
+                    self._scan_cell(lvl, i, q + off, x, owner_only, visitor)
 
     # ------------------------------------------------------------------ build kernels
     @ti.kernel

@@ -1,0 +1,241 @@
+"""Narrow phase: discrete and continuous (speculative) contacts into the ``Contacts`` buffer.
+
+For every candidate pair from the grid (``sim.broad_phase``) and every particle–collider
+pair, with step length ``h``, positions ``x`` and velocities ``v`` at step start:
+
+    gap = |x_a - x_b| - r_a - r_b,   n = (x_a - x_b) / |x_a - x_b|   (b -> a)
+    contact  <=>  gap + h min(0, (v_a - v_b) . n) <= margin                 (speculative test)
+
+The test is conservative: |p + t d| >= (p + t d) . n = |p| + t d . n, so two spheres that
+touch at some t in [0, 1] pass it (for convex colliders by the convexity of phi, see
+``sim.colliders``).  Each contact carries ``contact_toi``:
+
+* 0 when the pair already touches or penetrates (``gap <= 0``);
+* the closed-form TOI (``sim.ccd``; colliders: closed form or conservative advancement)
+  when the gap can close within the step;
+* 1 when it passes the speculative test but does not touch within the step under the step's
+  velocities (a speculative contact: the solver may only limit its approach speed).
+
+``ccd_mode``:
+
+* ``"auto"`` (default): the TOI is computed only for pairs whose motion in the step can close
+  their gap (they pass the test with ``gap > 0``); pairs already in contact get DCD (toi 0).
+* ``"on"``: the TOI is computed for *every* candidate pair, also those the test rejects (a
+  pair the TOI finds is kept even then); in exact arithmetic it finds the same contacts as
+  "auto" — the test that proves "auto" loses nothing.
+* ``"off"``: discrete only, at the step's *end*: a pair is a contact when it overlaps (within
+  the margin) at step start or at ``x + h v``; toi = 0, the normal is taken at the end
+  positions for pairs that only overlap there.  A particle that passes through another or
+  through a thin collider inside one step is missed (tunnelling; tested).
+
+Departures from the paper (§5).  The paper keeps one forward link per particle
+(``sim.reference_pairs.swap_nstack_2000``) and loses contacts where a particle touches two
+others that do not touch each other; here every pair is a contact in the buffer (each
+unordered pair once, a < b).  The paper finds sphere–sphere TOIs by conservative
+advancement; the closed form replaces it here.  Contacts are found only where the grid says
+the displacement-inflated spheres overlap, which is exact, not a pruning heuristic.
+
+Overflow: ``Contacts.push`` keeps counting past the capacity; the caller checks
+``contacts.overflowed()`` after ``detect`` and grows the buffer (a new ``Contacts``, e.g.
+``2 * contacts.pushed()``) and redoes the step.  Nothing is dropped silently.
+"""
+import numpy as np
+import taichi as ti
+
+from sim import ccd
+from sim.colliders import SHAPE_DOMAIN
+
+CCD_MODES = {"auto": 0, "on": 1, "off": 2}
+_AUTO, _ON, _OFF = 0, 1, 2
+
+
+@ti.func
+def _unit(p, fallback):
+    dist = p.norm()
+    n = fallback
+    if dist > 0:
+        n = p / dist
+    return n, dist
+
+
+@ti.data_oriented
+class _PairVisitor:
+    """Speculative sphere–sphere contact test, called by the grid for each candidate pair."""
+
+    def __init__(self, state, model, contacts, narrow, mode: int):
+        self.x = state.particle_x
+        self.v = state.particle_v
+        self.radius = model.particle_radius
+        self.contacts = contacts
+        self.narrow = narrow
+        self.mode = mode
+
+    @ti.func
+    def visit(self, i, j):
+        a = ti.min(i, j)
+        b = ti.max(i, j)
+        h = self.narrow.step_h[None]
+        margin = self.narrow.step_margin[None]
+        p = self.x[a] - self.x[b]
+        R = self.radius[a] + self.radius[b]
+        n, dist = _unit(p, ti.Vector([0.0, 1.0, 0.0]))   # coincident centres: any unit normal
+        gap = dist - R
+        d = h * (self.v[a] - self.v[b])                   # relative displacement in the step
+        if ti.static(self.mode == _OFF):
+            pe = p + d
+            ne, dist_e = _unit(pe, n)
+            if gap <= margin:
+                self.contacts.push(a, b, n, gap, 0.0)
+            elif dist_e - R <= margin:
+                self.contacts.push(a, b, ne, gap, 0.0)
+        else:
+            if gap + ti.min(0.0, d.dot(n)) <= margin:    # speculative test
+                toi = 0.0
+                if gap > 0:                               # motion can close the gap: CCD
+                    toi = ccd.sphere_sphere_toi(p, d, R, gap)
+                    if toi > 1.0:
+                        toi = 1.0                         # speculative only: no touch this step
+                self.contacts.push(a, b, n, gap, toi)
+            elif ti.static(self.mode == _ON):
+                toi = ccd.sphere_sphere_toi(p, d, R, gap)
+                if toi <= 1.0:
+                    self.contacts.push(a, b, n, gap, toi)
+
+
+@ti.kernel
+def _pair_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+    for i in range(grid.particle_total[None]):
+        grid.for_each_candidate(i, x, visitor)
+
+
+@ti.func
+def _collider_contact(contacts, colliders, c, i, x, radius, n, gap, d, margin, tol, mode: ti.template(),
+                      is_wall: ti.template()):
+    """Speculative particle–collider test for one (possibly wall) surface with normal n."""
+    b = -(c + 1)
+    if ti.static(mode == _OFF):
+        if gap <= margin:
+            contacts.push(i, b, n, gap, 0.0)
+        else:
+            gap_e = gap + d.dot(n)
+            ne = n
+            if ti.static(not is_wall):
+                phi_e, ne = colliders.distance(c, x + d)
+                gap_e = phi_e - radius
+            if gap_e <= margin:
+                contacts.push(i, b, ne, gap, 0.0)
+    else:
+        rate = d.dot(n)
+        passes = gap + ti.min(0.0, rate) <= margin
+        if passes or ti.static(mode == _ON):
+            toi = 0.0
+            if gap > 0:
+                toi = gap * 0.0 + ccd.TOI_NONE
+                if ti.static(is_wall):
+                    if rate < 0 and gap <= -rate:
+                        toi = gap / (-rate)               # plane: linear closed form
+                else:
+                    toi = colliders.sphere_toi(c, x, radius, d, gap, tol)
+            if passes:
+                contacts.push(i, b, n, gap, ti.min(toi, 1.0))
+            elif toi <= 1.0:
+                contacts.push(i, b, n, gap, toi)
+
+
+@ti.kernel
+def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
+                     colliders: ti.template(), contacts: ti.template(), h: ti.f64, margin: ti.f64,
+                     mode: ti.template()):
+    hh = ti.cast(h, colliders.real)
+    mm = ti.cast(margin, colliders.real)
+    eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
+    for i in range(count[None]):
+        xi = x[i]
+        ri = radius[i]
+        d = hh * v[i]
+        tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
+        for c in range(colliders.count):
+            if colliders.collider_shape[c] == SHAPE_DOMAIN:
+                for w in ti.static(range(6)):
+                    phi, n = colliders.wall_distance(c, w, xi)
+                    _collider_contact(contacts, colliders, c, i, xi, ri, n, phi - ri, d, mm, tol, mode, True)
+            else:
+                phi, n = colliders.distance(c, xi)
+                _collider_contact(contacts, colliders, c, i, xi, ri, n, phi - ri, d, mm, tol, mode, False)
+
+
+@ti.data_oriented
+class NarrowPhase:
+    """Per-step scalars of the pair test (allocated once; one per World)."""
+
+    def __init__(self, real):
+        self.real = real
+        self.step_h = ti.field(real, ())         # [s] step length of the last detect
+        self.step_margin = ti.field(real, ())    # [m] contact margin of the last detect
+        self._visitors = {}
+
+    def _visitor(self, state, model, contacts, mode: int):
+        key = (id(state), id(model), id(contacts), mode)
+        vis = self._visitors.get(key)
+        if vis is None:
+            vis = _PairVisitor(state, model, contacts, self, mode)
+            self._visitors[key] = vis
+        return vis
+
+    def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
+               margin: float = 0.0, clear: bool = True) -> None:
+        """Fill ``contacts`` with particle–particle and particle–collider contacts.
+
+        ``grid`` must have been built this step from the same state (``grid.build(state,
+        model, h, margin)``).  ``colliders`` may be None.  Check ``contacts.overflowed()``.
+        """
+        if ccd_mode not in CCD_MODES:
+            raise ValueError(f"ccd must be one of {', '.join(CCD_MODES)} (got {ccd_mode!r})")
+        mode = CCD_MODES[ccd_mode]
+        if clear:
+            contacts.clear()
+        self.step_h[None] = h
+        self.step_margin[None] = margin
+        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode))
+        if colliders is not None and colliders.count > 0:
+            _collider_kernel(state.particle_x, state.particle_v, model.particle_radius,
+                             state.particle_count, colliders, contacts, float(h), float(margin), mode)
+
+
+def _default_narrow(grid) -> NarrowPhase:
+    narrow = getattr(grid, "_narrow_phase", None)
+    if narrow is None:
+        narrow = NarrowPhase(grid.real)
+        grid._narrow_phase = narrow
+    return narrow
+
+
+def detect(state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
+           margin: float = 0.0) -> None:
+    """Launcher: ``NarrowPhase.detect`` with a NarrowPhase kept on the grid (made on first use)."""
+    _default_narrow(grid).detect(state, model, grid, colliders, contacts, h, ccd_mode, margin)
+
+
+def contact_arrays(contacts) -> dict:
+    """The stored contacts as numpy arrays (tests, statistics): a, b, normal, gap, toi."""
+    m = contacts.count()
+    return dict(a=contacts.contact_a.to_numpy()[:m], b=contacts.contact_b.to_numpy()[:m],
+                normal=contacts.contact_normal.to_numpy()[:m].astype(np.float64),
+                gap=contacts.contact_gap.to_numpy()[:m].astype(np.float64),
+                toi=contacts.contact_toi.to_numpy()[:m].astype(np.float64))
+
+
+def detect_pairs(state, model, grid, contacts, h: float, ccd_mode: str = "auto",
+                 margin: float = 0.0) -> np.ndarray:
+    """Launcher for tests: grid build + detect without colliders; the sorted (a, b) pairs.
+
+    Raises on overflow (tests size the buffer; the World grows it instead)."""
+    grid.build(state, model, h, margin)
+    detect(state, model, grid, None, contacts, h, ccd_mode, margin)
+    if contacts.overflowed():
+        raise RuntimeError(f"contact buffer overflow: {contacts.pushed()} > {contacts.capacity}")
+    c = contact_arrays(contacts)
+    pairs = np.stack([c["a"], c["b"]], 1).astype(np.int64)
+    if len(pairs) == 0:
+        return pairs.reshape(0, 2)
+    return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
