@@ -81,6 +81,9 @@ class Grid:
         self.particle_extent = ti.field(real, n)            # [m] r + h|v| + margin/2, (capacity,)
         self.particle_level = ti.field(ti.i32, n)           # 0 small, 1 large, (capacity,)
         self.particle_cell = ti.field(ti.i32, n)            # cell id in its level, (capacity,)
+        # integer cell coordinates in both levels, stored once per build so that every kernel
+        # sees the same cell for a particle (fast-math may round x / c differently per kernel)
+        self.particle_cell_q = ti.Vector.field(3, ti.i32, (2, n))   # (2, capacity, 3)
         # per level (2 levels)
         self.cell_count = ti.field(ti.i32, (2, s))          # particles per cell, (2, slot_count)
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
@@ -114,8 +117,11 @@ class Grid:
         """Slot of cell q in level lvl: dense linear index, or hash modulo the level's table."""
         cid = 0
         if ti.static(self.hashed):
-            hsh = (q[0] * 73856093) ^ (q[1] * 19349663) ^ (q[2] * 83492791)
-            cid = (hsh & 0x7FFFFFFF) % self.level_cell_total[lvl]
+            # unsigned arithmetic: wrapping is defined (signed overflow let the Vulkan
+            # driver's optimiser assume no wrap, and it then mis-hashed inside loops)
+            qu = ti.cast(q, ti.u32)
+            hsh = (qu[0] * ti.u32(73856093)) ^ (qu[1] * ti.u32(19349663)) ^ (qu[2] * ti.u32(83492791))
+            cid = ti.cast(hsh % ti.cast(self.level_cell_total[lvl], ti.u32), ti.i32)
         else:
             dims = self.level_dims[lvl]
             cid = (q[0] * dims[1] + q[1]) * dims[2] + q[2]
@@ -139,11 +145,13 @@ class Grid:
             ei = self.particle_extent[i]
             for k in range(start, start + self.cell_count[lvl, cid]):
                 j = self.cell_entries[lvl, k]
-                take = j > i or (j != i and not owner_only)
+                take = j != i
+                if owner_only:
+                    take = j > i
                 if take:
                     same = True
                     if ti.static(self.hashed):   # slot shared by another cell: not ours
-                        same = (self.cell_coord(lvl, x[j]) == q).all()
+                        same = (self.particle_cell_q[lvl, j] == q).all()
                     if same and (xi - x[j]).norm() <= ei + self.particle_extent[j]:
                         visitor.visit(i, j)
 
@@ -158,11 +166,15 @@ class Grid:
         phase test makes LLVM compile for minutes.
         """
         li = self.particle_level[i]
-        for lvl in range(2):
+        for lvl in ti.static(range(2)):
             # level 0 holds small particles only: a large i finds smalls from their side
-            if (lvl == 0 and li == 0) or (lvl == 1 and self.level_count[1] > 0):
-                q = self.cell_coord(lvl, x[i])
-                owner_only = lvl == 0 or li == 1
+            scan = li == 0
+            owner_only = True
+            if ti.static(lvl == 1):
+                scan = self.level_count[1] > 0
+                owner_only = li == 1
+            if scan:
+                q = self.particle_cell_q[lvl, i]
                 for o in range(27):
                     off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
                     self._scan_cell(lvl, i, q + off, x, owner_only, visitor)
@@ -245,7 +257,14 @@ class Grid:
     def _count_kernel(self, x: ti.template()):
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
-            cid = self.cell_id(lvl, self.cell_coord(lvl, x[i]))
+            q0 = self.cell_coord(0, x[i])
+            q1 = self.cell_coord(1, x[i])
+            self.particle_cell_q[0, i] = q0
+            self.particle_cell_q[1, i] = q1
+            q = q0
+            if lvl == 1:
+                q = q1
+            cid = self.cell_id(lvl, q)
             self.particle_cell[i] = cid
             ti.atomic_add(self.cell_count[lvl, cid], 1)
 
