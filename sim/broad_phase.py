@@ -16,10 +16,11 @@ Levels (mixed radii stay exact and bounded in memory).  The cell size of level 0
 1, whose cell size is ``c1 = max(2 e_max, c0)``.  Every particle is in exactly one cell of
 one level, so ``cell_entries`` never needs more than ``capacity`` slots.  Pairs:
 
-* small–small: found in the 27 level-0 cells around the lower-index particle;
+* small–small: found in the level-0 half shell (own cell with the lower index as owner, and
+  the 13 lexicographically forward neighbour cells);
 * small–large: the small particle scans the 27 level-1 cells around it
   (``e_small + e_large <= c1``);
-* large–large: the lower-index large particle scans the 27 level-1 cells around it.
+* large–large: the level-1 half shell, as for small–small.
 
 With uniform radii and speeds every particle is small and level 1 is empty (and skipped).
 The cell sizes are recomputed **every step** on the device (from reductions of the extents;
@@ -145,9 +146,9 @@ class Grid:
             ei = self.particle_extent[i]
             for k in range(start, start + self.cell_count[lvl, cid]):
                 j = self.cell_entries[lvl, k]
-                take = j != i
+                take = j != i                     # all of a forward cell / other level
                 if owner_only:
-                    take = j > i
+                    take = j > i                  # own cell: the lower index owns the pair
                 if take:
                     same = True
                     if ti.static(self.hashed):   # slot shared by another cell: not ours
@@ -175,9 +176,16 @@ class Grid:
                 owner_only = li == 1
             if scan:
                 q = self.particle_cell_q[lvl, i]
-                for o in range(27):
+                # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
+                # and the 13 lexicographically forward neighbours (o = 14..26) with every j:
+                # a pair in cells A != B is seen only from the cell that has the other one
+                # forward.  Small i vs large j (other level): all 27 cells.
+                o_first = 13
+                if not owner_only:
+                    o_first = 0
+                for o in range(o_first, 27):
                     off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
-                    self._scan_cell(lvl, i, q + off, x, owner_only, visitor)
+                    self._scan_cell(lvl, i, q + off, x, owner_only and o == 13, visitor)
 
     # ------------------------------------------------------------------ build kernels
     @ti.kernel
@@ -370,6 +378,70 @@ class _PairCollector:
         return sort_pairs(p)
 
 
+@ti.data_oriented
+class CellOrder:
+    """Optional reordering of particle data by grid cell (memory locality for the narrow phase).
+
+    Measured (docs/benchmarks.md): a 10k–1M pile in random order runs the detection about
+    2x slower than the same pile sorted by cell, because neighbours are far apart in memory.
+    The World applies it *between* steps (before the broad phase, every few steps; the order
+    from the last grid build is good enough for locality), permuting **every** per-particle
+    field of Model and State together over the live range [0, particle_count):
+    ``order.apply(grid, [model.particle_radius, model.particle_mass, ...,
+    state.particle_x, state.particle_v, ...])``.  Indices held elsewhere (contacts, clusters)
+    are invalid after it; emitted-but-not-live particles (>= count) are untouched.
+    ``particle_order[k]`` is the old index of the particle now at k.
+    """
+
+    def __init__(self, capacity: int, real):
+        self.capacity = int(capacity)
+        self.real = real
+        self.particle_order = ti.field(ti.i32, self.capacity)     # old index at new slot k
+        self._scratch = {}
+        for key, make in (("s", lambda: ti.field(real, self.capacity)),
+                          ("v", lambda: ti.Vector.field(3, real, self.capacity)),
+                          ("f32", lambda: ti.field(ti.f32, self.capacity)),
+                          ("i32", lambda: ti.field(ti.i32, self.capacity))):
+            self._scratch[key] = make()
+
+    @ti.kernel
+    def _order_kernel(self, grid: ti.template()):
+        n0 = grid.level_count[0]
+        for k in range(grid.particle_total[None]):
+            if k < n0:
+                self.particle_order[k] = grid.cell_entries[0, k]
+            else:
+                self.particle_order[k] = grid.cell_entries[1, k - n0]
+
+    @ti.kernel
+    def _gather_kernel(self, field: ti.template(), scratch: ti.template(), count: ti.i32):
+        for k in range(count):
+            scratch[k] = field[self.particle_order[k]]
+
+    @ti.kernel
+    def _copy_kernel(self, field: ti.template(), scratch: ti.template(), count: ti.i32):
+        for k in range(count):
+            field[k] = scratch[k]
+
+    def _scratch_for(self, field):
+        if hasattr(field, "n"):                      # Vector field
+            return self._scratch["v"]
+        if field.dtype == ti.i32:
+            return self._scratch["i32"]
+        if field.dtype == ti.f32 and self.real != ti.f32:
+            return self._scratch["f32"]
+        return self._scratch["s"]
+
+    def apply(self, grid, fields) -> None:
+        """Permute each field in ``fields`` by the cell order of the grid's last build."""
+        self._order_kernel(grid)
+        count = int(grid.particle_total[None])
+        for f in fields:
+            scratch = self._scratch_for(f)
+            self._gather_kernel(f, scratch, count)
+            self._copy_kernel(f, scratch, count)
+
+
 def sort_pairs(pairs: np.ndarray) -> np.ndarray:
     """(m, 2) int pairs in lexicographic order (a, b)."""
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
@@ -384,4 +456,4 @@ def cell_size_for(radius: float, speed: float, h: float, margin: float = 0.0) ->
     return 2.0 * (radius + h * speed + 0.5 * margin)
 
 
-__all__ = ["Grid", "sort_pairs", "cell_size_for", "SCAN_BLOCK"]
+__all__ = ["Grid", "CellOrder", "sort_pairs", "cell_size_for", "SCAN_BLOCK"]

@@ -177,3 +177,25 @@ def test_grid_on_arch(arch, request):
     loose = set(map(tuple, sort_pairs(brute_force_candidate_pairs(x, r + slack, None, 0, 0))))
     assert strict <= got <= loose
     assert len(strict) > 20
+
+
+def test_cell_order_permutes_all_fields_consistently():
+    # after CellOrder.apply, particle k holds old particle order[k] in every field, the
+    # order is a permutation, and the pair set maps onto the old one through it
+    rt = runtime_for("cpu", "f64")
+    from sim.broad_phase import CellOrder, Grid, sort_pairs
+    rng = np.random.default_rng(21)
+    x, r, v = _config("mixed_1_10", rng)
+    model, state = _load(rt, x, r, v)
+    grid = Grid(len(x), rt.real, hashed=True)
+    grid.build(state, model, H, MARGIN)
+    before = grid.candidate_pairs(state)
+    order = CellOrder(len(x), rt.real)
+    order.apply(grid, [model.particle_radius, state.particle_x, state.particle_v])
+    perm = order.particle_order.to_numpy()
+    np.testing.assert_array_equal(np.sort(perm), np.arange(len(x)))
+    np.testing.assert_array_equal(state.particle_x.to_numpy(), x[perm])
+    np.testing.assert_array_equal(model.particle_radius.to_numpy(), r[perm])
+    grid.build(state, model, H, MARGIN)
+    after = perm[grid.candidate_pairs(state)]
+    np.testing.assert_array_equal(sort_pairs(np.sort(after, axis=1)), before)
