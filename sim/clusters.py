@@ -1,0 +1,376 @@
+"""Clusters: connected components of the particle-particle contact graph (paper §6, Fig. 1-2).
+
+A *cluster* (an "island") is a connected component of the graph whose nodes are particles
+and whose edges are particle-particle contacts.  Contacts with a static collider
+(``contact_b < 0``) belong to the cluster of their particle but never join two clusters: a
+collider has infinite mass, so nothing propagates through it.
+
+Departure from the paper: the paper links each particle to one other ("singly-linked
+collision chains"), which drops a particle that touches two others.  Here the components
+are exact, found in parallel on every arch by hooking and pointer jumping:
+
+* every particle starts as its own root, ``particle_cluster[i] = i``;
+* *hook*: for every contact (a, b) whose labels differ, ``atomic_min(label[max], min)``
+  (an i32 ``atomic_min``, which the SPIR-V backend supports);
+* *jump*: every particle follows its parent chain to the root;
+* repeat until a hook round changes nothing.
+
+Labels only decrease and always name a particle of the same component, so at the fixed
+point every component carries one label, and it is its smallest particle index (the
+canonical, deterministic label).
+
+Contacts are then ordered by key, deterministically, whatever order the narrow phase
+pushed them in (atomic pushes): an incidence list per particle (CSR: counting sort by
+particle), each list sorted by the contact key ``(a, b, gap, normal)``, which ranks every
+contact; then a stable LSD radix sort by cluster label groups the ranked contacts by
+cluster.  ``contact_order[j]`` is the buffer index of the ``j``-th contact in
+(cluster, key) order; cluster ``c`` owns ``contact_order[cluster_start[c] :
+cluster_start[c] + cluster_contact_count[c]]``.  Clusters are numbered by increasing label.
+
+Every field is allocated once in the constructor, sized from the capacities.
+"""
+
+import numpy as np
+import taichi as ti
+
+BLOCK = 256          # elements per block of the parallel scan and the radix sort
+RADIX_BITS = 8       # digit width of the radix sort
+RADIX = 1 << RADIX_BITS
+HISTOGRAM_BINS = 32  # log2 size bins: bin i holds clusters of 2**i .. 2**(i+1) - 1 particles
+
+
+def _blocks(n: int) -> int:
+    return max(1, (n + BLOCK - 1) // BLOCK)
+
+
+@ti.data_oriented
+class PrefixScan:
+    """Exclusive prefix sum of an i32 field, in place, parallel over blocks of ``BLOCK``.
+
+    Three kernels: per-block sums (parallel), a serial scan of the block sums (a few
+    thousand at most), the per-block scan with its offset (parallel).  Integer sums, so the
+    result does not depend on the thread count.  ``total[None]`` holds the sum afterwards.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self.block_sum = ti.field(ti.i32, _blocks(self.capacity) + 1)  # (blocks,)
+        self.total = ti.field(ti.i32, ())
+
+    @ti.kernel
+    def _block_sums(self, data: ti.template(), n: ti.i32):
+        for blk in range((n + BLOCK - 1) // BLOCK):
+            s = 0
+            for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
+                s += data[i]
+            self.block_sum[blk] = s
+
+    @ti.kernel
+    def _scan_block_sums(self, n: ti.i32):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            run = 0
+            for blk in range((n + BLOCK - 1) // BLOCK):
+                s = self.block_sum[blk]
+                self.block_sum[blk] = run
+                run += s
+            self.total[None] = run
+
+    @ti.kernel
+    def _scan_blocks(self, data: ti.template(), n: ti.i32):
+        for blk in range((n + BLOCK - 1) // BLOCK):
+            run = self.block_sum[blk]
+            for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
+                s = data[i]
+                data[i] = run
+                run += s
+
+    def exclusive(self, data, n: int) -> None:
+        """data[i] <- sum(data[:i]) for i < n; total[None] <- sum(data[:n])."""
+        assert n <= self.capacity
+        self._block_sums(data, n)
+        self._scan_block_sums(n)
+        self._scan_blocks(data, n)
+
+
+@ti.data_oriented
+class Clusters:
+    """Connected components of the contact graph, contacts grouped by cluster, statistics.
+
+    ``build(contacts, particle_count)`` fills, for the live particles ``[0, n)`` and the
+    stored contacts ``[0, m)``:
+
+    * ``particle_cluster[i]``: cluster label, the smallest particle index of i's component;
+    * ``particle_contact_start[i] .. [i + 1]``: i's incident contacts in
+      ``particle_contact_list`` (both sides of a pair; sorted by contact key when
+      ``deterministic``), the adjacency the colouring reads;
+    * ``contact_key_rank[k]``: rank of contact k in key order (a, b, gap, normal);
+    * ``contact_order[j]``: contacts in (cluster label, key) order;
+    * ``cluster_count[None]`` clusters (components with >= 1 contact, wall-only ones
+      included), and for ``c < cluster_count``: ``cluster_root[c]`` (its label),
+      ``cluster_start[c]``, ``cluster_contact_count[c]``, ``cluster_size[c]`` (particles);
+    * ``cluster_size_histogram[i]``: clusters of ``2**i <= size < 2**(i+1)`` particles;
+      ``cluster_largest[None]``: particles in the largest cluster.
+
+    ``deterministic=False`` skips the per-particle key sort: cheaper, but the key ranks,
+    the order inside a cluster and the colouring then follow the push order.
+    """
+
+    def __init__(self, particle_capacity: int, contact_capacity: int, deterministic: bool = True):
+        P = self.particle_capacity = int(particle_capacity)
+        C = self.contact_capacity = int(contact_capacity)
+        self.deterministic = bool(deterministic)
+        self.particle_cluster = ti.field(ti.i32, P)            # label, (P,)
+        self.particle_contact_start = ti.field(ti.i32, P + 1)  # CSR offsets into the list, (P+1,)
+        self.particle_contact_fill = ti.field(ti.i32, P)       # write cursor while filling, (P,)
+        self.particle_contact_list = ti.field(ti.i32, 2 * C)   # incident contact indices, (2C,)
+        self.particle_key_start = ti.field(ti.i32, P + 1)      # first key rank of contacts with a=i
+        self.particle_label_size = ti.field(ti.i32, P)         # particles per label (scratch), (P,)
+        self.contact_key_rank = ti.field(ti.i32, C)            # rank in key order, (C,)
+        self.contact_order = ti.field(ti.i32, C)               # buffer index, (cluster, key) order
+        self.contact_label = ti.field(ti.i32, C)               # label of contact_order[j], (C,)
+        self.sort_key = ti.field(ti.i32, C)                    # radix ping-pong scratch
+        self.sort_value = ti.field(ti.i32, C)
+        self.radix_histogram = ti.field(ti.i32, RADIX * _blocks(C) + 1)  # (digit, block) counts
+        self.cluster_mark = ti.field(ti.i32, C + 1)            # scan of "starts a cluster" flags
+        self.cluster_root = ti.field(ti.i32, C)                # label of cluster c, (C,)
+        self.cluster_start = ti.field(ti.i32, C + 1)           # first position in contact_order
+        self.cluster_contact_count = ti.field(ti.i32, C)       # contacts of cluster c
+        self.cluster_size = ti.field(ti.i32, C)                # particles of cluster c
+        self.cluster_count = ti.field(ti.i32, ())
+        self.cluster_largest = ti.field(ti.i32, ())
+        self.cluster_size_histogram = ti.field(ti.i32, HISTOGRAM_BINS)
+        self.changed = ti.field(ti.i32, ())
+        self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1))
+        self.radix_passes = max(1, ((max(P - 1, 1)).bit_length() + RADIX_BITS - 1) // RADIX_BITS)
+        self.hook_rounds = 0        # rounds the last build needed (for tests and statistics)
+        self.contact_stored = 0     # m of the last build
+        self.build_serial = 0       # increments every build (solvers re-colour when it changes)
+
+    # ---------------------------------------------------------------- components
+    @ti.kernel
+    def _reset(self, n: ti.i32):
+        for i in range(n):
+            self.particle_cluster[i] = i
+            self.particle_contact_start[i] = 0
+            self.particle_key_start[i] = 0
+            self.particle_label_size[i] = 0
+        self.particle_contact_start[n] = 0
+        self.particle_key_start[n] = 0
+
+    @ti.kernel
+    def _hook(self, contacts: ti.template(), m: ti.i32):
+        for k in range(m):
+            b = contacts.contact_b[k]
+            if b >= 0:  # static-collider contacts never merge clusters
+                la = self.particle_cluster[contacts.contact_a[k]]
+                lb = self.particle_cluster[b]
+                if la != lb:
+                    ti.atomic_min(self.particle_cluster[ti.max(la, lb)], ti.min(la, lb))
+                    self.changed[None] = 1
+
+    @ti.kernel
+    def _jump(self, n: ti.i32):
+        for i in range(n):
+            root = self.particle_cluster[i]
+            while True:
+                parent = self.particle_cluster[root]
+                if parent == root:
+                    break
+                root = parent
+            self.particle_cluster[i] = root
+
+    # ---------------------------------------------------------------- key order
+    @ti.kernel
+    def _count_incidence(self, contacts: ti.template(), m: ti.i32):
+        for k in range(m):
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            ti.atomic_add(self.particle_contact_start[a], 1)
+            ti.atomic_add(self.particle_key_start[a], 1)
+            if b >= 0:
+                ti.atomic_add(self.particle_contact_start[b], 1)
+
+    @ti.kernel
+    def _fill_incidence(self, contacts: ti.template(), m: ti.i32):
+        for k in range(m):
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            slot = ti.atomic_add(self.particle_contact_fill[a], 1)
+            self.particle_contact_list[slot] = k
+            if b >= 0:
+                slot = ti.atomic_add(self.particle_contact_fill[b], 1)
+                self.particle_contact_list[slot] = k
+
+    @ti.kernel
+    def _copy_start_to_fill(self, n: ti.i32):
+        for i in range(n):
+            self.particle_contact_fill[i] = self.particle_contact_start[i]
+
+    @ti.func
+    def _key_less(self, contacts: ti.template(), k1, k2):
+        """Contact key order: (a, b, gap, normal); equal keys mean identical contacts."""
+        less = False
+        decided = False
+        a1, a2 = contacts.contact_a[k1], contacts.contact_a[k2]
+        b1, b2 = contacts.contact_b[k1], contacts.contact_b[k2]
+        if a1 != a2:
+            less = a1 < a2
+            decided = True
+        elif b1 != b2:
+            less = b1 < b2
+            decided = True
+        if not decided:
+            g1, g2 = contacts.contact_gap[k1], contacts.contact_gap[k2]
+            if g1 != g2:
+                less = g1 < g2
+                decided = True
+        if not decided:
+            n1, n2 = contacts.contact_normal[k1], contacts.contact_normal[k2]
+            for d in ti.static(range(3)):
+                if not decided and n1[d] != n2[d]:
+                    less = n1[d] < n2[d]
+                    decided = True
+        return less
+
+    @ti.kernel
+    def _sort_incidence(self, contacts: ti.template(), n: ti.i32):
+        for i in range(n):  # insertion sort of each (short) incidence list by key
+            lo = self.particle_contact_start[i]
+            hi = self.particle_contact_start[i + 1]
+            for j in range(lo + 1, hi):
+                k = self.particle_contact_list[j]
+                p = j - 1
+                while p >= lo and self._key_less(contacts, k, self.particle_contact_list[p]):
+                    self.particle_contact_list[p + 1] = self.particle_contact_list[p]
+                    p -= 1
+                self.particle_contact_list[p + 1] = k
+
+    @ti.kernel
+    def _rank_keys(self, contacts: ti.template(), n: ti.i32):
+        for i in range(n):
+            # Contacts with a == i are contiguous in i's sorted list and in key order.
+            r = self.particle_key_start[i]
+            for j in range(self.particle_contact_start[i], self.particle_contact_start[i + 1]):
+                k = self.particle_contact_list[j]
+                if contacts.contact_a[k] == i:
+                    self.contact_key_rank[k] = r
+                    self.sort_value[r] = k
+                    self.sort_key[r] = self.particle_cluster[i]
+                    r += 1
+
+    # ---------------------------------------------------------------- radix sort by label
+    @ti.kernel
+    def _radix_count(self, key: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
+        for e in range(RADIX * nb):
+            self.radix_histogram[e] = 0
+        for i in range(m):  # i32 atomics: the counts do not depend on the commit order
+            d = (key[i] >> shift) & (RADIX - 1)
+            ti.atomic_add(self.radix_histogram[d * nb + i // BLOCK], 1)
+
+    @ti.kernel
+    def _radix_scatter(self, key_in: ti.template(), value_in: ti.template(), key_out: ti.template(),
+                       value_out: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
+        for blk in range(nb):  # each block scatters its own slice in order: a stable sort
+            for i in range(blk * BLOCK, ti.min(m, (blk + 1) * BLOCK)):
+                key = key_in[i]
+                slot = (key >> shift) & (RADIX - 1)
+                pos = self.radix_histogram[slot * nb + blk]
+                self.radix_histogram[slot * nb + blk] = pos + 1
+                key_out[pos] = key
+                value_out[pos] = value_in[i]
+
+    # ---------------------------------------------------------------- cluster ranges
+    @ti.kernel
+    def _mark_cluster_starts(self, key: ti.template(), m: ti.i32):
+        for j in range(m):
+            self.cluster_mark[j] = 1 if (j == 0 or key[j] != key[j - 1]) else 0
+        self.cluster_mark[m] = 0
+
+    @ti.kernel
+    def _cluster_ranges(self, key: ti.template(), value: ti.template(), m: ti.i32):
+        for j in range(m):
+            self.contact_order[j] = value[j]
+            self.contact_label[j] = key[j]
+            c = self.cluster_mark[j]  # clusters starting before j
+            if j == 0 or key[j] != key[j - 1]:
+                self.cluster_start[c] = j
+                self.cluster_root[c] = key[j]
+        self.cluster_count[None] = self.scan.total[None]
+        self.cluster_start[self.scan.total[None]] = m
+
+    @ti.kernel
+    def _cluster_statistics(self, n: ti.i32):
+        for i in range(n):
+            if self.particle_contact_start[i + 1] > self.particle_contact_start[i]:
+                ti.atomic_add(self.particle_label_size[self.particle_cluster[i]], 1)
+        for b in range(HISTOGRAM_BINS):
+            self.cluster_size_histogram[b] = 0
+        self.cluster_largest[None] = 0
+        for c in range(self.cluster_count[None]):
+            self.cluster_contact_count[c] = self.cluster_start[c + 1] - self.cluster_start[c]
+            size = self.particle_label_size[self.cluster_root[c]]
+            self.cluster_size[c] = size
+            bin_ = 0
+            s = size
+            while s > 1:
+                s >>= 1
+                bin_ += 1
+            ti.atomic_add(self.cluster_size_histogram[ti.min(bin_, HISTOGRAM_BINS - 1)], 1)
+            ti.atomic_max(self.cluster_largest[None], size)
+
+    # ---------------------------------------------------------------- launcher
+    def build(self, contacts, particle_count: int) -> None:
+        """Components, key order and cluster grouping of ``contacts`` over ``[0, particle_count)``."""
+        n = int(particle_count)
+        m = contacts.count()
+        if contacts.overflowed():
+            raise RuntimeError(f"contact buffer overflowed ({contacts.pushed()} > {contacts.capacity}); "
+                               "grow it and redo the step")
+        assert n <= self.particle_capacity and m <= self.contact_capacity
+        self.contact_stored = m
+        self.build_serial += 1
+        self._reset(n)
+        # Components: hook and jump until a hook round changes nothing.
+        rounds = 0
+        while True:
+            self.changed[None] = 0
+            self._hook(contacts, m)
+            rounds += 1
+            if self.changed[None] == 0:
+                break
+            self._jump(n)
+        self.hook_rounds = rounds
+        # Incidence lists (counting sort by particle) and the key order.
+        self._count_incidence(contacts, m)
+        self.scan.exclusive(self.particle_contact_start, n + 1)
+        self.scan.exclusive(self.particle_key_start, n + 1)
+        self._copy_start_to_fill(n)
+        self._fill_incidence(contacts, m)
+        if self.deterministic:
+            self._sort_incidence(contacts, n)
+        self._rank_keys(contacts, n)
+        # Stable LSD radix sort of the key-ordered contacts by cluster label.
+        nb = _blocks(m)
+        src = (self.sort_key, self.sort_value)
+        dst = (self.contact_label, self.contact_order)
+        for p in range(self.radix_passes):
+            self._radix_count(src[0], m, p * RADIX_BITS, nb)
+            self.scan.exclusive(self.radix_histogram, RADIX * nb)
+            self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
+            src, dst = dst, src
+        # Cluster ranges: a cluster starts where the label changes.
+        self._mark_cluster_starts(src[0], m)
+        self.scan.exclusive(self.cluster_mark, m + 1)
+        self._cluster_ranges(src[0], src[1], m)
+        self._cluster_statistics(n)
+
+    # ---------------------------------------------------------------- host views
+    def statistics(self) -> dict:
+        """The paper's "cluster events" for ``run.json``: count, largest, log2 size histogram."""
+        hist = self.cluster_size_histogram.to_numpy()
+        last = int(np.max(np.nonzero(hist)[0])) + 1 if hist.any() else 0
+        return {"cluster_count": int(self.cluster_count[None]),
+                "cluster_largest": int(self.cluster_largest[None]),
+                "cluster_size_histogram_log2": [int(x) for x in hist[:last]],
+                "hook_rounds": int(self.hook_rounds)}
