@@ -87,6 +87,42 @@ def speculative_contacts(x, v, radius, h, box_min=None, box_max=None, margin=0.0
     return a, b, normal, gap, toi
 
 
+def _pow2(n: int) -> int:
+    return 1 << max(6, int(n - 1).bit_length())
+
+
+_BUFFERS: dict = {}
+
+
+def _buffers(particle_capacity, contact_capacity, deterministic):
+    """Model/State/Contacts/Clusters/ImpulseSolver reused across harnesses of one runtime.
+
+    Every new data-oriented instance compiles its kernels again (about a second), so tests
+    share instances sized to a power of two; ``ti.init`` (a new runtime) invalidates them.
+    """
+    import taichi as ti
+
+    from sim.clusters import Clusters
+    from sim.contacts import Contacts
+    from sim.impulses import ImpulseSolver
+    from sim.model import Model, State
+    from sim.runtime import current
+
+    rt = current()
+    key = (particle_capacity, contact_capacity, deterministic)
+    if _BUFFERS.get("runtime") is not rt:
+        _BUFFERS.clear()
+        _BUFFERS["runtime"] = rt
+    if key not in _BUFFERS:
+        real = rt.real
+        restitution = ti.field(real, 1)
+        _BUFFERS[key] = (Model(particle_capacity, real), State(particle_capacity, real),
+                         Contacts(contact_capacity, real),
+                         Clusters(particle_capacity, contact_capacity, deterministic=deterministic),
+                         ImpulseSolver(particle_capacity, contact_capacity, real), restitution)
+    return _BUFFERS[key]
+
+
 class ContactHarness:
     """A tiny world for solver tests: particles in an AABB, gravity, the two solvers."""
 
@@ -94,12 +130,6 @@ class ContactHarness:
                  restitution=0.0, wall_restitution=0.0, iterations=8, contact_iterations=None,
                  threshold=0.0, max_push_speed=0.05, margin=None, mode="parallel",
                  shuffle_seed=None, contact_capacity=None, deterministic=True):
-        import taichi as ti
-
-        from sim.clusters import Clusters
-        from sim.contacts import Contacts
-        from sim.impulses import ImpulseSolver
-        from sim.model import Model, State
         from sim.runtime import current
 
         self.real = current().real
@@ -121,22 +151,24 @@ class ContactHarness:
         self.mode = mode
         self.rng = None if shuffle_seed is None else np.random.default_rng(shuffle_seed)
         cap = int(contact_capacity or max(64, 16 * n))
-        self.model = Model(n, self.real)
-        self.model.load(radius, mass)
-        self.state = State(n, self.real)
-        self.state.load(x, np.asarray(v, np.float64), n)
-        self.contacts = Contacts(cap, self.real)
-        self.clusters = Clusters(n, cap, deterministic=deterministic)
-        self.solver = ImpulseSolver(n, cap, self.real)
-        self.collider_restitution = ti.field(self.real, 1)
+        parts = _buffers(_pow2(n), _pow2(cap), deterministic)
+        self.model, self.state, self.contacts, self.clusters, self.solver, self.collider_restitution = parts
+        P = self.model.capacity
+        pad = P - n
+        self.model.load(np.concatenate([radius, np.full(pad, radius.max())]),
+                        np.concatenate([mass, np.ones(pad)]))
+        far = 1e6 * (1 + np.arange(pad))[:, None] * np.ones((1, 3))
+        self.state.load(np.concatenate([x, far]), np.concatenate([np.asarray(v, np.float64), np.zeros((pad, 3))]), n)
+        self.state.particle_impact_toi.fill(0)
+        self.state.particle_v_impact.fill(0)
         self.collider_restitution[0] = wall_restitution
         self.peak_penetration = 0.0
         self.steps = 0
 
     # ------------------------------------------------------------------ stepping
     def generate_contacts(self):
-        x = self.state.particle_x.to_numpy().astype(np.float64)
-        v = self.state.particle_v.to_numpy().astype(np.float64)
+        x = self.x()
+        v = self.v()
         a, b, normal, gap, toi = speculative_contacts(x, v, self.radius, self.h, self.box_min,
                                                       self.box_max, self.margin)
         if self.rng is not None:
@@ -149,7 +181,7 @@ class ContactHarness:
 
     def solve(self):
         """Clusters and both solvers on the loaded contacts (velocities only)."""
-        self.clusters.build(self.contacts, self.n)
+        self.clusters.build(self.contacts, self.n)  # particles [n, capacity) are padding, far away
         self.solver.solve_collisions(self.state, self.model, self.contacts, self.clusters,
                                      self.collider_restitution, h=self.h, iterations=self.iterations,
                                      restitution=self.restitution, threshold=self.threshold,
@@ -161,7 +193,7 @@ class ContactHarness:
     def step(self):
         st = self.state
         v = st.particle_v.to_numpy()
-        v = (v + (self.h * self.gravity).astype(self.np_real)).astype(self.np_real)
+        v[: self.n] = (v[: self.n] + (self.h * self.gravity).astype(self.np_real)).astype(self.np_real)
         st.particle_v.from_numpy(v)
         st.particle_v_impact.from_numpy(v)
         self.generate_contacts()
@@ -176,10 +208,10 @@ class ContactHarness:
 
     # ------------------------------------------------------------------ measures (f64)
     def x(self):
-        return self.state.particle_x.to_numpy().astype(np.float64)
+        return self.state.particle_x.to_numpy()[: self.n].astype(np.float64)
 
     def v(self):
-        return self.state.particle_v.to_numpy().astype(np.float64)
+        return self.state.particle_v.to_numpy()[: self.n].astype(np.float64)
 
     def kinetic_energy(self):
         return 0.5 * float(np.sum(self.mass * np.sum(self.v() ** 2, axis=1)))

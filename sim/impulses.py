@@ -1,0 +1,406 @@
+"""Impulse solvers: collision impulses (paper §6, Eq. 9-10) and contact impulses (§7, Eq. 11).
+
+Both solvers iterate over the contacts of each cluster in Gauss-Seidel order.  Three modes:
+
+* ``"parallel"`` (default): the contact graph (contacts adjacent when they share a
+  particle) is coloured, deterministically, by Jones-Plassmann with fixed priorities
+  (a hash of each contact's key rank, ties broken by the rank).  Gauss-Seidel then runs
+  colour by colour, one parallel loop per colour: contacts of one colour share no
+  particle, so each particle is written at most once per colour, without atomics, and
+  the result does not depend on the order inside a colour, the thread count or the push
+  order of the narrow phase.  This is parallel inside one big cluster too.
+* ``"cluster"``: the paper's parallel algorithm (clusters in parallel, each cluster's
+  contacts one after another in key order).  It degrades to one thread when one cluster
+  holds nearly every particle (piles, dam breaks), which is why it is not the default;
+  kept as the benchmark's baseline.
+* ``"sequential"``: the paper's sequential algorithm, the reference: one thread, clusters
+  one after another, contacts in (cluster, key) order (``Clusters.contact_order``).
+
+Collision impulses (Eq. 9-10), iterative form.  For a contact with normal n (b -> a) and
+relative normal velocity ``v_ab . n = (v_a - v_b) . n``:
+
+    J = -(1 + e) (v_ab . n) / (1/m_a + 1/m_b)          # Eq. 10, n . n = 1
+    v_a += J/m_a n,   v_b -= J/m_b n                    # Eq. 9
+
+applied to the *current* approach velocity, only while the pair approaches and the gap
+closes within the step (``gap + h v_ab.n < 0``), sweep after sweep until no contact
+approaches (or ``iterations`` sweeps).  Computing restitution once from the pre-solve
+velocity would turn a touching Newton's cradle into a lump; the iterative form passes the
+impulse down the chain.  Restitution ``e`` applies only where the approach speed exceeds
+``threshold`` (else ``e = 0``), so resting piles do not jitter.  Particle-particle contacts
+use ``restitution``; contacts with static collider c use ``collider_restitution[c]``.
+Each particle's ``particle_impact_toi`` gets the smallest ``contact_toi`` of the contacts
+that gave it an impulse (0 where none), so the position update
+``x + h (s v_impact + (1 - s) v)`` bounces it from where it hit.
+
+Contact impulses (Eq. 11), departure from the paper.  The paper's ``J = m penetration/h``
+pushes the whole penetration out as velocity every step, which adds energy to a settling
+pile.  Here the contact impulse is a projected Gauss-Seidel on the velocity constraint
+
+    v_ab . n >= -gap/h                         (gap >= 0: the gap may close, not more)
+    v_ab . n >= min(-gap/h, max_push_speed)    (gap <  0: push out, capped)
+
+with the accumulated normal impulse of each contact clamped to stay >= 0 (contacts push,
+never pull).  With the cap, a penetration of depth d is removed in d / (h max_push_speed)
+steps, and the push-out adds at most ``m max_push_speed**2 / 2`` of kinetic energy.
+"""
+
+import numpy as np
+import taichi as ti
+
+MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
+MODES = ("parallel", "cluster", "sequential")
+_NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
+
+
+@ti.func
+def _hash_u32(x):
+    """lowbias32 integer hash: fixed, arch-independent priorities for the colouring."""
+    h = ti.cast(x, ti.u32)
+    h ^= h >> ti.u32(16)
+    h *= ti.u32(0x7FEB352D)
+    h ^= h >> ti.u32(15)
+    h *= ti.u32(0x846CA68B)
+    h ^= h >> ti.u32(16)
+    return h
+
+
+@ti.data_oriented
+class ImpulseSolver:
+    """Collision (Eq. 9-10) and contact (Eq. 11) impulses; colouring; sequential reference.
+
+    All fields are allocated here, sized from the capacities.  Call, once per substep after
+    ``Clusters.build``: ``solve_collisions(...)`` then ``solve_contacts(...)``.
+    """
+
+    def __init__(self, particle_capacity: int, contact_capacity: int, real):
+        self.particle_capacity = int(particle_capacity)
+        C = self.contact_capacity = int(contact_capacity)
+        self.real = real
+        self.contact_colour = ti.field(ti.i32, C)             # colour of contact k, (C,)
+        self.contact_colour_next = ti.field(ti.i32, C)        # colour after this JP round, (C,)
+        self.contact_impulse = ti.field(real, C)              # [N s] accumulated Eq. 11 impulse >= 0
+        self.colour_size = ti.field(ti.i32, MAX_COLOURS)      # contacts per colour
+        self.colour_start = ti.field(ti.i32, MAX_COLOURS + 1)  # offsets into colour_contact
+        self.colour_fill = ti.field(ti.i32, MAX_COLOURS)       # write cursor
+        self.colour_contact = ti.field(ti.i32, C)             # contacts grouped by colour, (C,)
+        self.colour_count = ti.field(ti.i32, ())
+        self.uncoloured = ti.field(ti.i32, ())
+        self.colour_overflow = ti.field(ti.i32, ())
+        self.hits = ti.field(ti.i32, ())                      # collision impulses in a sweep
+        self.sweeps_max = ti.field(ti.i32, ())                # most sweeps any cluster needed
+        # [h, restitution, threshold, max_push_speed]; a field, so kernels compile once.
+        self.parameter = ti.field(real, 4)
+        self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
+        self._np_real = np.float64 if real == ti.f64 else np.float32
+        self._coloured_build = None
+        self.colours = 0
+        self.colour_rounds = 0
+        self.last_sweeps = 0
+
+    # ================================================================ colouring
+    @ti.func
+    def _higher(self, clusters: ti.template(), q, k):
+        """Jones-Plassmann priority order: hash of the key rank, ties by the rank."""
+        rq = clusters.contact_key_rank[q]
+        rk = clusters.contact_key_rank[k]
+        hq = _hash_u32(rq)
+        hk = _hash_u32(rk)
+        return (hq > hk) or (hq == hk and rq > rk)
+
+    @ti.kernel
+    def _colour_reset(self, m: ti.i32):
+        for k in range(m):
+            self.contact_colour[k] = -1
+            self.contact_colour_next[k] = -1
+
+    @ti.kernel
+    def _colour_round(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
+        for k in range(m):
+            if self.contact_colour[k] < 0:
+                is_max = 1
+                used_low = ti.u32(0)
+                used_high = ti.u32(0)
+                for side in ti.static(range(2)):
+                    p = contacts.contact_a[k] if side == 0 else contacts.contact_b[k]
+                    if p >= 0:
+                        for j in range(clusters.particle_contact_start[p],
+                                       clusters.particle_contact_start[p + 1]):
+                            q = clusters.particle_contact_list[j]
+                            if q != k:
+                                cq = self.contact_colour[q]   # colours of the previous rounds
+                                if cq < 0:
+                                    if self._higher(clusters, q, k):
+                                        is_max = 0
+                                elif cq < 32:
+                                    used_low |= ti.u32(1) << ti.cast(cq, ti.u32)
+                                else:
+                                    used_high |= ti.u32(1) << ti.cast(cq - 32, ti.u32)
+                if is_max == 1:
+                    colour = -1
+                    for c in range(MAX_COLOURS):
+                        if colour < 0:
+                            used = ti.u32(0)
+                            if c < 32:
+                                used = (used_low >> ti.cast(c, ti.u32)) & ti.u32(1)
+                            else:
+                                used = (used_high >> ti.cast(c - 32, ti.u32)) & ti.u32(1)
+                            if used == 0:
+                                colour = c
+                    if colour < 0:
+                        self.colour_overflow[None] = 1
+                        colour = MAX_COLOURS - 1
+                    self.contact_colour_next[k] = colour
+                else:
+                    self.uncoloured[None] = 1
+
+    @ti.kernel
+    def _colour_commit(self, m: ti.i32):
+        for k in range(m):
+            self.contact_colour[k] = self.contact_colour_next[k]
+
+    @ti.kernel
+    def _colour_group(self, m: ti.i32):
+        for c in range(MAX_COLOURS):
+            self.colour_size[c] = 0
+        for k in range(m):
+            ti.atomic_add(self.colour_size[self.contact_colour[k]], 1)
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            run = 0
+            used = 0
+            for c in range(MAX_COLOURS):
+                self.colour_start[c] = run
+                self.colour_fill[c] = run
+                run += self.colour_size[c]
+                if self.colour_size[c] > 0:
+                    used = c + 1
+            self.colour_start[MAX_COLOURS] = run
+            self.colour_count[None] = used
+        for k in range(m):
+            # Order inside a colour is free: its contacts share no particle.
+            slot = ti.atomic_add(self.colour_fill[self.contact_colour[k]], 1)
+            self.colour_contact[slot] = k
+
+    def colour(self, contacts, clusters) -> int:
+        """Colour the contact graph of the last ``clusters.build``; returns the colour count."""
+        m = clusters.contact_stored
+        self._colour_reset(m)
+        self.colour_overflow[None] = 0
+        rounds = 0
+        while True:
+            self.uncoloured[None] = 0
+            self._colour_round(contacts, clusters, m)
+            self._colour_commit(m)
+            rounds += 1
+            if self.uncoloured[None] == 0:
+                break
+        if self.colour_overflow[None]:
+            raise RuntimeError(f"contact graph needs more than {MAX_COLOURS} colours")
+        self._colour_group(m)
+        self.colours = int(self.colour_count[None])
+        self.colour_rounds = rounds
+        self._coloured_build = (id(clusters), clusters.build_serial)
+        return self.colours
+
+    def _ensure_coloured(self, contacts, clusters) -> None:
+        if self._coloured_build != (id(clusters), clusters.build_serial):
+            self.colour(contacts, clusters)
+
+    # ================================================================ collision impulses
+    @ti.func
+    def _collide(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                 collider_restitution: ti.template(), k):
+        """One Eq. 9-10 impulse on contact k if it approaches and closes within the step."""
+        h = self.parameter[0]
+        threshold = self.parameter[2]
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        n = contacts.contact_normal[k]
+        wa = model.particle_inv_mass[a]
+        va = state.particle_v[a]
+        wb = ti.cast(0.0, self.real)
+        vb = ti.Vector.zero(self.real, 3)
+        e = self.parameter[1]
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+            vb = state.particle_v[b]
+        else:
+            e = collider_restitution[-b - 1]
+        vn = (va - vb).dot(n)
+        hit = 0
+        if vn < 0 and contacts.contact_gap[k] + h * vn < 0 and wa + wb > 0:
+            if -vn <= threshold:
+                e = 0.0
+            j = -(1.0 + e) * vn / (wa + wb)            # Eq. 10
+            state.particle_v[a] = va + (j * wa) * n    # Eq. 9
+            toi = contacts.contact_toi[k]
+            state.particle_impact_toi[a] = ti.min(state.particle_impact_toi[a], toi)
+            if b >= 0:
+                state.particle_v[b] = vb - (j * wb) * n
+                state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
+            hit = 1
+        return hit
+
+    @ti.kernel
+    def _impact_reset(self, state: ti.template()):
+        for i in range(state.particle_count[None]):
+            state.particle_impact_toi[i] = _NOT_HIT
+
+    @ti.kernel
+    def _impact_finish(self, state: ti.template()):
+        for i in range(state.particle_count[None]):
+            if state.particle_impact_toi[i] > 1.0:
+                state.particle_impact_toi[i] = 0.0
+
+    @ti.kernel
+    def _collide_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                        collider_restitution: ti.template(), c: ti.i32):
+        for j in range(self.colour_start[c], self.colour_start[c + 1]):
+            if self._collide(state, model, contacts, collider_restitution, self.colour_contact[j]):
+                self.hits[None] = 1
+
+    @ti.func
+    def _collide_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                         clusters: ti.template(), collider_restitution: ti.template(), c, iterations):
+        lo = clusters.cluster_start[c]
+        hi = lo + clusters.cluster_contact_count[c]
+        sweeps = 0
+        for _ in range(iterations):
+            hits = 0
+            for j in range(lo, hi):
+                hits += self._collide(state, model, contacts, collider_restitution,
+                                      clusters.contact_order[j])
+            sweeps += 1
+            if hits == 0:
+                break
+        ti.atomic_max(self.sweeps_max[None], sweeps)
+
+    @ti.kernel
+    def _collide_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                            clusters: ti.template(), collider_restitution: ti.template(),
+                            iterations: ti.i32):
+        ti.loop_config(serialize=True)
+        for c in range(clusters.cluster_count[None]):
+            self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
+
+    @ti.kernel
+    def _collide_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                          clusters: ti.template(), collider_restitution: ti.template(),
+                          iterations: ti.i32):
+        for c in range(clusters.cluster_count[None]):
+            self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
+
+    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0):
+        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed], self._np_real))
+
+    def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
+                         h: float, iterations: int = 8, restitution: float = 0.0,
+                         threshold: float = 0.0, mode: str = "parallel") -> int:
+        """Collision impulses (Eq. 9-10) on the contacts of the last ``clusters.build``.
+
+        Sweeps until no contact approaches, at most ``iterations``; returns the sweeps used
+        (the most any cluster needed in the cluster modes).  Writes ``particle_v`` and
+        ``particle_impact_toi``.  ``collider_restitution``: a real field, e per collider.
+        """
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
+        rest = self.no_collider_restitution if collider_restitution is None else collider_restitution
+        self._set_parameters(h, restitution, threshold)
+        self._impact_reset(state)
+        sweeps = 0
+        if mode == "parallel":
+            self._ensure_coloured(contacts, clusters)
+            for _ in range(int(iterations)):
+                self.hits[None] = 0
+                for c in range(self.colours):
+                    self._collide_colour(state, model, contacts, rest, c)
+                sweeps += 1
+                if self.hits[None] == 0:
+                    break
+        else:
+            self.sweeps_max[None] = 0
+            launch = self._collide_sequential if mode == "sequential" else self._collide_clusters
+            launch(state, model, contacts, clusters, rest, int(iterations))
+            sweeps = int(self.sweeps_max[None])
+        self._impact_finish(state)
+        self.last_sweeps = sweeps
+        return sweeps
+
+    # ================================================================ contact impulses
+    @ti.func
+    def _contact(self, state: ti.template(), model: ti.template(), contacts: ti.template(), k):
+        """One projected Gauss-Seidel update of contact k's accumulated impulse (Eq. 11)."""
+        h = self.parameter[0]
+        max_push = self.parameter[3]
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        n = contacts.contact_normal[k]
+        gap = contacts.contact_gap[k]
+        wa = model.particle_inv_mass[a]
+        va = state.particle_v[a]
+        wb = ti.cast(0.0, self.real)
+        vb = ti.Vector.zero(self.real, 3)
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+            vb = state.particle_v[b]
+        if wa + wb > 0:
+            target = -gap / h                            # gap closes exactly by the step's end
+            if gap < 0:
+                target = ti.min(target, max_push)        # capped push-out of penetration
+            vn = (va - vb).dot(n)
+            old = self.contact_impulse[k]
+            new = ti.max(old + (target - vn) / (wa + wb), 0.0)  # accumulated impulse >= 0
+            dj = new - old
+            self.contact_impulse[k] = new
+            state.particle_v[a] = va + (dj * wa) * n
+            if b >= 0:
+                state.particle_v[b] = vb - (dj * wb) * n
+
+    @ti.kernel
+    def _contact_reset(self, m: ti.i32):
+        for k in range(m):
+            self.contact_impulse[k] = 0.0
+
+    @ti.kernel
+    def _contact_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
+        for j in range(self.colour_start[c], self.colour_start[c + 1]):
+            self._contact(state, model, contacts, self.colour_contact[j])
+
+    @ti.func
+    def _contact_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                         clusters: ti.template(), c, iterations):
+        lo = clusters.cluster_start[c]
+        hi = lo + clusters.cluster_contact_count[c]
+        for _ in range(iterations):
+            for j in range(lo, hi):
+                self._contact(state, model, contacts, clusters.contact_order[j])
+
+    @ti.kernel
+    def _contact_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                            clusters: ti.template(), iterations: ti.i32):
+        ti.loop_config(serialize=True)
+        for c in range(clusters.cluster_count[None]):
+            self._contact_cluster(state, model, contacts, clusters, c, iterations)
+
+    @ti.kernel
+    def _contact_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                          clusters: ti.template(), iterations: ti.i32):
+        for c in range(clusters.cluster_count[None]):
+            self._contact_cluster(state, model, contacts, clusters, c, iterations)
+
+    def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
+                       max_push_speed: float = 0.05, mode: str = "parallel") -> None:
+        """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps."""
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
+        self._set_parameters(h, max_push_speed=max_push_speed)
+        self._contact_reset(clusters.contact_stored)
+        if mode == "parallel":
+            self._ensure_coloured(contacts, clusters)
+            for _ in range(int(iterations)):
+                for c in range(self.colours):
+                    self._contact_colour(state, model, contacts, c)
+        else:
+            launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
+            launch(state, model, contacts, clusters, int(iterations))

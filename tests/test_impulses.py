@@ -1,0 +1,319 @@
+"""Collision (Eq. 9-10) and contact (Eq. 11) impulse solvers, through the test harness.
+
+Each test names its reference equation.  Tolerances come from the working precision's unit
+round-off ``eps`` (``sim.runtime.current().eps``) and the step size h.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import runtime_for
+from tests.contact_harness import ContactHarness
+
+ROOT = Path(__file__).resolve().parents[1]
+G = 9.81
+
+
+def head_on(e, ratio, mode):
+    """Two spheres touching along x, approaching: one collision solve, no gravity."""
+    r = 0.05
+    x = np.array([[0.0, 0.0, 0.0], [2 * r, 0.0, 0.0]])
+    v = np.array([[1.0, 0.0, 0.0], [-0.5, 0.0, 0.0]])
+    m = np.array([1.0, ratio])
+    hn = ContactHarness(x, v, r, m, h=1e-3, gravity=(0, 0, 0), restitution=e, threshold=0.0, mode=mode)
+    hn.generate_contacts()
+    hn.solve()
+    return hn.v(), v, m
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+@pytest.mark.parametrize("mode", ["parallel", "sequential"])
+def test_two_body_head_on_matches_analytic(precision, mode):
+    rt = runtime_for("cpu", precision)
+    for e in (0.0, 0.5, 1.0):
+        for ratio in (1.0, 10.0, 1000.0):
+            got, v, m = head_on(e, ratio, mode)
+            # Reference (1-D impact with restitution e, from Eq. 9-10):
+            #   v1' = (m1 v1 + m2 v2 + m2 e (v2 - v1)) / (m1 + m2)
+            #   v2' = (m1 v1 + m2 v2 + m1 e (v1 - v2)) / (m1 + m2)
+            (v1, v2), (m1, m2) = v[:, 0], m
+            ref1 = (m1 * v1 + m2 * v2 + m2 * e * (v2 - v1)) / (m1 + m2)
+            ref2 = (m1 * v1 + m2 * v2 + m1 * e * (v1 - v2)) / (m1 + m2)
+            # ~10 rounded operations on speeds of order |v1 - v2| = 1.5.
+            tol = 16 * rt.eps * 1.5
+            assert abs(got[0, 0] - ref1) <= tol, (e, ratio, got[0, 0], ref1)
+            assert abs(got[1, 0] - ref2) <= tol, (e, ratio, got[1, 0], ref2)
+            assert np.all(np.abs(got[:, 1:]) <= tol)
+
+
+def random_gas(seed, n, box=1.0, r=0.03, speed=1.0):
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(n ** (1 / 3)))
+    grid = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n]
+    spacing = (box - 4 * r) / side
+    x = 2 * r + (grid + 0.5) * spacing + rng.uniform(-0.2, 0.2, (n, 3)) * (spacing - 2 * r)
+    v = rng.normal(size=(n, 3)) * speed
+    return x, v
+
+
+@pytest.mark.parametrize("precision,rel_tol", [("f32", 1e-6), ("f64", 1e-12)])
+def test_linear_momentum_conserved(precision, rel_tol):
+    # Reference: sum_i m_i v_i is invariant under Eq. 9 (J n/m_a m_a - J n/m_b m_b = 0) and
+    # under the pair contact impulses; no gravity, particle-particle contacts only (the walls
+    # of the closed box are never reached in these 60 steps: checked below).
+    runtime_for("cpu", precision)
+    n, r = 300, 0.02
+    x, v = random_gas(4, n, box=0.5, r=r, speed=1.0)
+    x += 0.75                                  # a 0.5 m gas in the middle of a 2 m box
+    m = np.random.default_rng(5).uniform(0.5, 2.0, n)
+    hn = ContactHarness(x, v, r, m, h=2e-3, gravity=(0, 0, 0), box_min=(0, 0, 0), box_max=(2, 2, 2),
+                        restitution=0.7, threshold=0.0)
+    p0 = hn.momentum()
+    scale = float(np.sum(m * np.linalg.norm(v, axis=1)))
+    impulses = 0
+    for _ in range(60):
+        hn.step()
+        impulses += hn.solver.last_sweeps > 0
+        assert np.all(hn.contacts.contact_b.to_numpy()[: hn.contacts.count()] >= 0), "reached a wall"
+    assert impulses > 20, "too few collisions to test anything"
+    assert np.max(np.abs(hn.momentum() - p0)) <= rel_tol * scale
+
+
+@pytest.mark.parametrize("mode", ["parallel", "sequential"])
+def test_newtons_cradle(mode):
+    # Reference: a line of equal touching elastic balls (e = 1) passes the first ball's
+    # momentum to the last one: v_last -> v_0, every other ball -> 0 (Eq. 10 applied to
+    # the current approach velocity, sweep after sweep down the chain).
+    runtime_for("cpu", "f64")
+    r = 0.05
+    x = np.array([[2 * r * i, 0.0, 0.0] for i in range(5)])
+    v = np.zeros((5, 3))
+    v[0, 0] = 1.0
+    hn = ContactHarness(x, v, r, 1.0, h=1e-3, gravity=(0, 0, 0), restitution=1.0, threshold=0.01,
+                        mode=mode)
+    for _ in range(20):
+        hn.step()
+    vx = hn.v()[:, 0]
+    assert vx[4] >= 0.95
+    assert np.all(np.abs(vx[:4]) <= 0.05)
+
+
+def settle(hn, steps):
+    """Run; returns kinetic energy and max penetration (fraction of r) per step."""
+    ke, pen = [], []
+    for _ in range(steps):
+        hn.step()
+        ke.append(hn.kinetic_energy())
+        pen.append(hn.max_penetration())
+    return np.array(ke), np.array(pen)
+
+
+def check_settled(ke, pen, settle_from):
+    # Reference: a resting stack is static, v = 0: after settling the kinetic energy stays
+    # below 1e-4 of its peak (no jitter, no explosion), and every gap stays >= -0.01 r.
+    assert np.max(pen[settle_from:]) <= 0.01, np.max(pen[settle_from:])
+    assert np.max(ke[settle_from:]) <= 1e-4 * np.max(ke), (np.max(ke[settle_from:]), np.max(ke))
+
+
+def test_resting_column_settles():
+    runtime_for("cpu", "f32")
+    r, n = 0.05, 10
+    y = r + np.arange(n) * 2.1 * r + 0.05 * r   # gaps of 0.1 r: the column drops onto itself
+    x = np.stack([np.zeros(n), y, np.zeros(n)], 1)
+    hn = ContactHarness(x, np.zeros((n, 3)), r, 1.0, h=1 / 600, box_min=(-0.5, 0, -0.5),
+                        box_max=(0.5, 3, 0.5), restitution=0.5, wall_restitution=0.5,
+                        threshold=0.1, max_push_speed=0.02)
+    ke, pen = settle(hn, 600)
+    check_settled(ke, pen, 300)
+    np.testing.assert_allclose(hn.x()[:, [0, 2]], 0.0, atol=1e-6)   # symmetric: no drift
+
+
+def test_small_pile_settles():
+    runtime_for("cpu", "f32")
+    rng = np.random.default_rng(8)
+    r = 0.025
+    g = np.stack(np.meshgrid(np.arange(8), np.arange(6), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    x = 0.05 + g * 2.2 * r + rng.uniform(-0.05, 0.05, g.shape) * r
+    hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=1 / 600, box_min=(0.0, 0.0, 0.0),
+                        box_max=(0.45, 1.0, 0.45), restitution=0.3, wall_restitution=0.3,
+                        threshold=0.1, max_push_speed=0.02)
+    ke, pen = settle(hn, 900)
+    check_settled(ke, pen, 600)
+
+
+def test_elastic_gas_keeps_energy():
+    # Reference: elastic impulses (e = 1, walls too) conserve kinetic energy exactly; the
+    # capped push-out is the only source, so |E - E0| <= 1% over the run.
+    runtime_for("cpu", "f64")
+    x, v = random_gas(11, 300, box=1.0, r=0.03, speed=1.0)
+    hn = ContactHarness(x, v, 0.03, 1.0, h=2e-3, gravity=(0, 0, 0), box_min=(0, 0, 0),
+                        box_max=(1, 1, 1), restitution=1.0, wall_restitution=1.0, threshold=0.0)
+    e0 = hn.kinetic_energy()
+    worst = 0.0
+    for _ in range(800):
+        hn.step()
+        worst = max(worst, abs(hn.kinetic_energy() - e0) / e0)
+    assert worst <= 0.01, worst
+
+
+@pytest.mark.slow
+def test_elastic_gas_5000_particles_10000_steps():
+    runtime_for("cpu", "f32")
+    x, v = random_gas(12, 5000, box=1.0, r=0.012, speed=1.0)
+    hn = ContactHarness(x, v, 0.012, 1.0, h=1e-3, gravity=(0, 0, 0), box_min=(0, 0, 0),
+                        box_max=(1, 1, 1), restitution=1.0, wall_restitution=1.0, threshold=0.0)
+    e0 = hn.kinetic_energy()
+    for step in range(10000):
+        hn.step()
+        if step % 100 == 0:
+            assert abs(hn.kinetic_energy() - e0) <= 0.01 * e0
+    assert abs(hn.kinetic_energy() - e0) <= 0.01 * e0
+
+
+def pile_snapshot(seed=3):
+    """A settling pile in the middle of its fall: a dense contact set for solver comparisons."""
+    rng = np.random.default_rng(seed)
+    r = 0.025
+    g = np.stack(np.meshgrid(np.arange(6), np.arange(5), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
+    x = 0.05 + g * 2.05 * r + rng.uniform(-0.02, 0.02, g.shape) * r
+    return x, r
+
+
+@pytest.mark.parametrize("precision", ["f64"])
+def test_parallel_contact_solve_converges_to_sequential(precision):
+    # Reference: the contact solve is the projection of v onto {v : v_ab.n >= target_k}
+    # in the mass metric, whose solution is unique; projected Gauss-Seidel converges to it
+    # in any order.  The coloured order and the sequential (paper) order must agree once
+    # both have converged: to 1e-6 of g h after 3000 sweeps.
+    rt = runtime_for("cpu", precision)
+    x, r = pile_snapshot()
+    h = 1 / 600
+    results = {}
+    for mode in ("parallel", "sequential"):
+        hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
+                            contact_iterations=3000, mode=mode, max_push_speed=0.05)
+        v = np.zeros_like(x)
+        v[:, 1] = -G * h * np.linspace(1, 3, len(x))   # uneven approach: many active contacts
+        hn.state.particle_v.from_numpy(v.astype(hn.np_real))
+        hn.generate_contacts()
+        hn.clusters.build(hn.contacts, hn.n)
+        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=3000,
+                                 max_push_speed=0.05, mode=mode)
+        results[mode] = hn.v()
+    assert int(hn.clusters.cluster_largest[None]) > 0.9 * len(x)
+    np.testing.assert_allclose(results["parallel"], results["sequential"], atol=1e-6 * G * h + 100 * rt.eps)
+
+
+def test_collision_modes_agree_on_disjoint_pairs():
+    # Reference: when every cluster is one pair, all orders are the same computation: the
+    # three modes give bitwise identical velocities (Eq. 10 once per pair).
+    runtime_for("cpu", "f64")
+    rng = np.random.default_rng(9)
+    n = 200
+    x = np.repeat(rng.uniform(0, 10, (n // 2, 3)) * np.array([[1, 1, 1]]), 2, axis=0)
+    x[1::2, 0] += 0.1
+    v = rng.normal(size=(n, 3))
+    v[0::2, 0] = np.abs(v[0::2, 0]) + 0.5
+    v[1::2, 0] = -np.abs(v[1::2, 0]) - 0.5
+    out = []
+    for mode in ("parallel", "cluster", "sequential"):
+        hn = ContactHarness(x, v, 0.05, rng.uniform(1, 2, n) if not out else masses, h=1e-3,
+                            gravity=(0, 0, 0), restitution=0.8, mode=mode)
+        masses = hn.mass
+        hn.generate_contacts()
+        hn.solve()
+        out.append(hn.v())
+    assert hn.clusters.cluster_count[None] == n // 2
+    np.testing.assert_array_equal(out[0], out[1])
+    np.testing.assert_array_equal(out[0], out[2])
+
+
+def test_impact_toi_recorded():
+    # Reference: a particle at height y0 = r + d falling at speed u meets the floor at
+    # s = d / (u h); the position update x + h (s v_impact + (1 - s) v) with e = 1 puts it
+    # at r + (1 - s) h u: it bounces from where it hit, not from below the floor.
+    rt = runtime_for("cpu", "f64")
+    r, h, u, d = 0.05, 0.01, 10.0, 0.04
+    hn = ContactHarness([[0.5, r + d, 0.5]], [[0.0, -u, 0.0]], r, 1.0, h=h, gravity=(0, 0, 0),
+                        box_min=(0, 0, 0), box_max=(1, 1, 1), wall_restitution=1.0, threshold=0.0)
+    hn.step()
+    s = d / (u * h)
+    assert abs(hn.state.particle_impact_toi[0] - s) <= 8 * rt.eps
+    assert abs(hn.x()[0, 1] - (r + (1 - s) * h * u)) <= 64 * rt.eps
+    assert abs(hn.v()[0, 1] - u) <= 8 * rt.eps * u
+
+
+def test_arch_matrix_cradle_and_head_on(arch):
+    rt = runtime_for(arch, "f32")
+    got, v, m = head_on(0.5, 10.0, "parallel")
+    ref1 = (m[0] * v[0, 0] + m[1] * v[1, 0] + m[1] * 0.5 * (v[1, 0] - v[0, 0])) / m.sum()  # analytic
+    assert abs(got[0, 0] - ref1) <= 16 * rt.eps * 1.5
+    r = 0.05
+    x = np.array([[2 * r * i, 0.0, 0.0] for i in range(5)])
+    vc = np.zeros((5, 3))
+    vc[0, 0] = 1.0
+    hn = ContactHarness(x, vc, r, 1.0, h=1e-3, gravity=(0, 0, 0), restitution=1.0, threshold=0.01)
+    for _ in range(5):
+        hn.step()
+    vx = hn.v()[:, 0]
+    assert vx[4] >= 0.95 and np.all(np.abs(vx[:4]) <= 0.05)
+
+
+# ---------------------------------------------------------------------------- determinism
+DETERMINISM_SCRIPT = r"""
+import hashlib, json, sys
+import numpy as np
+sys.path.insert(0, {root!r})
+from sim import runtime
+arch, threads, shuffle, mode = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+runtime.init(arch, "f32", threads=threads)
+from tests.contact_harness import ContactHarness
+rng = np.random.default_rng(21)
+r = 0.025
+g = np.stack(np.meshgrid(np.arange(6), np.arange(5), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
+x = 0.05 + g * 2.1 * r + rng.uniform(-0.05, 0.05, g.shape) * r
+v = rng.normal(size=x.shape) * 0.3
+hn = ContactHarness(x, v, r, rng.uniform(0.5, 2, len(x)), h=1 / 600, box_min=(0, 0, 0),
+                    box_max=(0.4, 1, 0.4), restitution=0.5, wall_restitution=0.5, threshold=0.05,
+                    mode=mode, shuffle_seed=shuffle)
+for _ in range(int(sys.argv[5])):
+    hn.step()
+blob = hn.state.particle_x.to_numpy().tobytes() + hn.state.particle_v.to_numpy().tobytes()
+print(json.dumps({{"sha": hashlib.sha256(blob).hexdigest(), "largest": int(hn.clusters.cluster_largest[None])}}))
+"""
+
+
+def run_determinism(arch, threads, shuffle, mode, steps):
+    code = DETERMINISM_SCRIPT.format(root=str(ROOT))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    out = subprocess.run([sys.executable, "-c", code, arch, str(threads), str(shuffle), mode, str(steps)],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("mode", ["parallel", "sequential"])
+def test_bitwise_deterministic_across_runs_threads_and_push_order(mode):
+    # Reference: identical input gives identical bits: no float atomics, contacts ranked by
+    # key, colours from fixed priorities.  The push order of the contacts is shuffled
+    # differently in every run (the narrow phase's atomic pushes give no order).
+    runs = [run_determinism("cpu", t, s, mode, 120) for t, s in ((1, 1), (2, 2), (2, 3))]
+    assert runs[0]["largest"] > 50
+    assert len({r["sha"] for r in runs}) == 1, runs
+
+
+def test_vulkan_deterministic_across_runs(arch):
+    # Measured: vulkan (lavapipe) repeats bitwise too, whatever the push order.
+    if arch != "vulkan":
+        pytest.skip("vulkan case of the arch matrix")
+    runs = [run_determinism("vulkan", 2, s, "parallel", 20) for s in (1, 2)]
+    assert runs[0]["sha"] == runs[1]["sha"], runs
+
+
