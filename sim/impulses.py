@@ -30,7 +30,7 @@ impulse down the chain.  Restitution ``e`` applies only where the approach speed
 ``threshold`` (else ``e = 0``), so resting piles do not jitter.  Particle-particle contacts
 use ``restitution``; contacts with static collider c use ``collider_restitution[c]``.
 Each particle's ``particle_impact_toi`` gets the smallest ``contact_toi`` of the contacts
-that gave it an impulse (0 where none), so the position update
+that gave it a restitution impulse (e > 0 after the threshold; 0 where none), so the position update
 ``x + h (s v_impact + (1 - s) v)`` bounces it from where it hit.
 
 Contact impulses (Eq. 11), departure from the paper.  The paper's ``J = m penetration/h``
@@ -89,8 +89,15 @@ class ImpulseSolver:
         self.colour_overflow = ti.field(ti.i32, ())
         self.hits = ti.field(ti.i32, ())                      # collision impulses in a sweep
         self.sweeps_max = ti.field(ti.i32, ())                # most sweeps any cluster needed
-        # [h, restitution, threshold, max_push_speed]; a field, so kernels compile once.
-        self.parameter = ti.field(real, 4)
+        # Warm start: last step's accumulated contact impulses by key rank, matched by key.
+        P = self.particle_capacity
+        self.previous_key_start = ti.field(ti.i32, P + 1)      # last step's particle_key_start
+        self.previous_b = ti.field(ti.i32, C)                  # contact_b by last key rank
+        self.previous_normal = ti.Vector.field(3, real, C)     # contact_normal by last key rank
+        self.previous_impulse = ti.field(real, C)              # [N s] by last key rank
+        self.previous_count = 0                                # particles of the last step (0: none)
+        # [h, restitution, threshold, max_push_speed, warm_start]; a field: kernels compile once.
+        self.parameter = ti.field(real, 5)
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self._coloured_build = None
@@ -229,15 +236,17 @@ class ImpulseSolver:
             e = collider_restitution[-b - 1]
         vn = (va - vb).dot(n)
         hit = 0
-        if vn < 0 and contacts.contact_gap[k] + h * vn < 0 and wa + wb > 0:
-            if -vn <= threshold:
-                e = 0.0
+        # A collision: approaching faster than the threshold, and closing within the step.
+        # Slower approaches are resting contact, left to the contact solver (Eq. 11).
+        if -vn > threshold and vn < 0 and contacts.contact_gap[k] + h * vn < 0 and wa + wb > 0:
             j = -(1.0 + e) * vn / (wa + wb)            # Eq. 10
             state.particle_v[a] = va + (j * wa) * n    # Eq. 9
+            if b >= 0:
+                state.particle_v[b] = vb - (j * wb) * n
+            # The particle bounces from the impact point, not from where it would have gone.
             toi = contacts.contact_toi[k]
             state.particle_impact_toi[a] = ti.min(state.particle_impact_toi[a], toi)
             if b >= 0:
-                state.particle_v[b] = vb - (j * wb) * n
                 state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
             hit = 1
         return hit
@@ -291,8 +300,9 @@ class ImpulseSolver:
         for c in range(clusters.cluster_count[None]):
             self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
 
-    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0):
-        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed], self._np_real))
+    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0, warm_start=0.0):
+        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed, warm_start],
+                                           self._np_real))
 
     def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
                          h: float, iterations: int = 8, restitution: float = 0.0,
@@ -363,6 +373,44 @@ class ImpulseSolver:
             self.contact_impulse[k] = 0.0
 
     @ti.kernel
+    def _warm_start_match(self, contacts: ti.template(), previous_particles: ti.i32, m: ti.i32):
+        for k in range(m):
+            # The same contact last step: same (a, b) and, for a collider, a normal within
+            # ~18 degrees (a particle can touch collider 0 on several walls).  First match in
+            # last step's key order: deterministic.
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            n = contacts.contact_normal[k]
+            found = ti.cast(0.0, self.real)
+            if a < previous_particles:
+                for r in range(self.previous_key_start[a], self.previous_key_start[a + 1]):
+                    if found == 0.0 and self.previous_b[r] == b and self.previous_normal[r].dot(n) > 0.95:
+                        found = self.previous_impulse[r]
+            self.contact_impulse[k] = self.parameter[4] * found
+
+    @ti.kernel
+    def _warm_start_apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                          clusters: ti.template()):
+        for i in range(state.particle_count[None]):
+            # Gather over i's incident contacts in key order: a fixed float summation order.
+            dv = ti.Vector.zero(self.real, 3)
+            for j in range(clusters.particle_contact_start[i], clusters.particle_contact_start[i + 1]):
+                k = clusters.particle_contact_list[j]
+                side = 1.0 if contacts.contact_a[k] == i else -1.0
+                dv += side * self.contact_impulse[k] * contacts.contact_normal[k]
+            state.particle_v[i] += model.particle_inv_mass[i] * dv
+
+    @ti.kernel
+    def _warm_start_store(self, contacts: ti.template(), clusters: ti.template(), n: ti.i32, m: ti.i32):
+        for k in range(m):
+            r = clusters.contact_key_rank[k]
+            self.previous_b[r] = contacts.contact_b[k]
+            self.previous_normal[r] = contacts.contact_normal[k]
+            self.previous_impulse[r] = self.contact_impulse[k]
+        for i in range(n + 1):
+            self.previous_key_start[i] = clusters.particle_key_start[i]
+
+    @ti.kernel
     def _contact_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
         for j in range(self.colour_start[c], self.colour_start[c + 1]):
             self._contact(state, model, contacts, self.colour_contact[j])
@@ -390,12 +438,23 @@ class ImpulseSolver:
             self._contact_cluster(state, model, contacts, clusters, c, iterations)
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
-                       max_push_speed: float = 0.05, mode: str = "parallel") -> None:
-        """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps."""
+                       max_push_speed: float = 0.05, warm_start: float = 1.0,
+                       mode: str = "parallel") -> None:
+        """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps.
+
+        ``warm_start``: fraction of last step's accumulated impulse each matching contact
+        starts from (0 = cold start).  Call ``forget()`` when the particles are reloaded.
+        """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
-        self._set_parameters(h, max_push_speed=max_push_speed)
-        self._contact_reset(clusters.contact_stored)
+        m = clusters.contact_stored
+        n = state.count()
+        self._set_parameters(h, max_push_speed=max_push_speed, warm_start=warm_start)
+        if warm_start > 0 and self.previous_count > 0:
+            self._warm_start_match(contacts, self.previous_count, m)
+            self._warm_start_apply(state, model, contacts, clusters)
+        else:
+            self._contact_reset(m)
         if mode == "parallel":
             self._ensure_coloured(contacts, clusters)
             for _ in range(int(iterations)):
@@ -404,3 +463,9 @@ class ImpulseSolver:
         else:
             launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
             launch(state, model, contacts, clusters, int(iterations))
+        self._warm_start_store(contacts, clusters, n, m)
+        self.previous_count = n
+
+    def forget(self) -> None:
+        """Drop the warm-start impulses (new scene, reloaded or reordered particles)."""
+        self.previous_count = 0
