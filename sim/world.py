@@ -49,6 +49,8 @@ class WorldConfig:
     stages: dict = field(default_factory=dict)  # explicit on/off overrides
     audio: bool = False                         # initial state came from audio (fourier ran)
     speed_limit: float = 1e6                    # [m/s] beyond this a step is a blow-up
+    solver_mode: str = "parallel"               # parallel | cluster | sequential (sim.impulses.MODES)
+    contact_capacity: int = 0                   # initial contact buffer; 0: auto (grows on overflow)
 
     @property
     def has_domain(self) -> bool:
@@ -95,7 +97,26 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
 
 
 def _have_detection() -> bool:
-    return False
+    return True
+
+
+@ti.kernel
+def _penetration(contacts: ti.template(), model: ti.template(), m: ti.i32, out: ti.template()):
+    """Penetration at the start of the step (= end of the previous one) over the contacts:
+    out[0] = max depth / radius, out[1] = sum of depth / radius, out[2] = overlapping contacts.
+    Radius: the smaller of the pair's (the particle's for a collider contact)."""
+    for k in range(m):
+        gap = contacts.contact_gap[k]
+        if gap < 0:
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            r = model.particle_radius[a]
+            if b >= 0:
+                r = ti.min(r, model.particle_radius[b])
+            frac = ti.cast(-gap / r, ti.f64)
+            ti.atomic_max(out[0], frac)
+            ti.atomic_add(out[1], frac)
+            ti.atomic_add(out[2], 1.0)
 
 
 @ti.kernel
@@ -142,9 +163,62 @@ class World:
         self.stage_counts = {s: 0 for s in self.stage_seconds}
         self.stage_first_call_s = {}   # first call of each stage: kernel compile / cache load
         self.max_radius = float(np.max(radius))
+        self._init_detection(n, np.asarray(radius, np.float64))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
             float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
         self.position_limit = 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
+
+    # ------------------------------------------------------------------ detection + solver buffers
+
+    def _init_detection(self, n: int, radius: np.ndarray) -> None:
+        """Grid, colliders, contact buffer, clusters and solver: allocated once, here (the
+        contact buffer is replaced by a bigger one if a step overflows it)."""
+        self.contacts = None
+        self.clusters = None
+        self.colliders = None
+        self.contact_max = 0
+        self.contact_grows = 0
+        self.penetration = {"penetration_max": 0.0, "penetration_mean": 0.0, "overlapping_contacts": 0}
+        self._frame_penetration_max = 0.0
+        if "broad_phase" not in self.enabled:
+            return
+        from .broad_phase import Grid
+        from .colliders import Colliders
+        from .narrow_phase import NarrowPhase
+        cfg, real = self.cfg, self.runtime.real
+        specs = []
+        if cfg.has_domain:
+            specs.append({"shape": "domain", "min": cfg.domain_min, "max": cfg.domain_max,
+                          "restitution": self.wall_restitution})
+        for c in cfg.colliders:
+            spec = dict(c)
+            if spec.get("restitution") is None:
+                spec["restitution"] = cfg.restitution
+            specs.append(spec)
+        self.colliders = Colliders(specs, real) if specs else None
+        r_max = float(radius.max())
+        self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
+        self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=2.0 * r_max + self.margin)
+        self.narrow = NarrowPhase(real)
+        self.penetration_out = ti.field(ti.f64, 3)
+        r_min = float(radius.min())
+        self.max_push_speed = cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.05 * r_min / self.h
+        self._allocate_contacts(cfg.contact_capacity or max(1024, 8 * n))
+
+    def _allocate_contacts(self, capacity: int) -> None:
+        from .clusters import Clusters
+        from .contacts import Contacts
+        from .impulses import ImpulseSolver
+        real = self.runtime.real
+        capacity = int(capacity)
+        self.contacts = Contacts(capacity, real)
+        self.clusters = Clusters(self.capacity, capacity, deterministic=self.cfg.deterministic)
+        self.solver = ImpulseSolver(self.capacity, capacity, real)
+
+    @property
+    def particle_cluster(self):
+        """Cluster label per particle (for colouring), or None without a cluster stage."""
+        return self.clusters.particle_cluster if "clusters" in self.enabled else None
 
     # ------------------------------------------------------------------ stages
 
@@ -155,6 +229,45 @@ class World:
 
     def _stage_integrate_velocities(self):
         dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
+
+    def _stage_broad_phase(self):
+        self.grid.build(self.state, self.model, self.h, self.margin)
+
+    def _stage_narrow_phase(self):
+        self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
+                           self.cfg.ccd, self.margin)
+        pushed = self.contacts.pushed()
+        if pushed > self.contacts.capacity:
+            # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
+            self.contact_grows += 1
+            self._allocate_contacts(2 * pushed)
+            self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
+                               self.cfg.ccd, self.margin)
+            pushed = self.contacts.pushed()
+            if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
+                raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
+        self.contact_max = max(self.contact_max, pushed)
+        self.contact_last = pushed
+        out = self.penetration_out
+        out.fill(0)
+        _penetration(self.contacts, self.model, pushed, out)
+        self._frame_penetration = out.to_numpy()
+        self._frame_penetration_max = max(self._frame_penetration_max, float(self._frame_penetration[0]))
+
+    def _stage_clusters(self):
+        self.clusters.build(self.contacts, self.state.count())
+
+    def _stage_collision_impulses(self):
+        rest = self.colliders.collider_restitution if self.colliders is not None else None
+        self.collision_sweeps = self.solver.solve_collisions(
+            self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
+            iterations=self.cfg.solver_iterations, restitution=self.cfg.restitution,
+            threshold=self.threshold, mode=self.cfg.solver_mode)
+
+    def _stage_contact_impulses(self):
+        self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
+                                   iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
+                                   mode=self.cfg.solver_mode)
 
     def _stage_integrate_positions(self):
         if self.cfg.has_domain:
@@ -236,12 +349,26 @@ class World:
         self.stage_counts = {k: 0 for k in self.stage_seconds}
 
     def contact_report(self) -> dict:
-        """Contact and penetration figures of the latest step (no detection: nothing to report)."""
-        return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
-                "penetration_max": 0.0, "penetration_mean": 0.0}
+        """Contacts of the latest step and penetration (depth / radius) at its start, i.e. at
+        the end of the step before; ``penetration_frame_max``: the largest since the last call."""
+        if self.contacts is None:
+            return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
+                    "contact_grows": 0, "penetration_max": 0.0, "penetration_mean": 0.0,
+                    "penetration_frame_max": 0.0, "overlapping_contacts": 0}
+        p = getattr(self, "_frame_penetration", np.zeros(3))
+        doc = {"contacts": int(getattr(self, "contact_last", 0)), "contacts_max": int(self.contact_max),
+               "contact_capacity": self.contacts.capacity,
+               "contact_overflow": False,          # overflow grows the buffer and redoes detection
+               "contact_grows": self.contact_grows,
+               "penetration_max": float(p[0]), "penetration_mean": float(p[1] / p[2]) if p[2] > 0 else 0.0,
+               "penetration_frame_max": self._frame_penetration_max, "overlapping_contacts": int(p[2])}
+        self._frame_penetration_max = 0.0
+        return doc
 
     def cluster_report(self) -> dict:
-        return {"cluster_count": 0, "largest_cluster": 0, "size_histogram": []}
+        if "clusters" not in self.enabled:
+            return {"cluster_count": 0, "cluster_largest": 0, "cluster_size_histogram_log2": []}
+        return self.clusters.statistics()
 
     def plan_report(self) -> list[dict]:
         return [{"stage": s.name, "enabled": s.enabled, "reason": s.reason} for s in self.plan]

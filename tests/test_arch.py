@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from conftest import ARCH_MATRIX, SCENES, require_arch
-from test_cli import sandbox
+from tests.conftest import ARCH_MATRIX, SCENES, require_arch
+from tests.test_cli import sandbox
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import soundfile
-from conftest import ROOT
+from tests.conftest import ROOT
 
 from app.audio import AudioError, load_audio
 

@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 
-from conftest import ROOT, SCENES
+from tests.conftest import ROOT, SCENES
 
 RUN_FIELDS = ("scene", "arch", "precision", "particle_count", "frames", "steps", "wall_time_s", "stage_ms",
               "stages_run", "clusters", "contacts", "health", "time_to_first_frame_s")

@@ -5,7 +5,7 @@ import pytest
 from sim.dynamics import free_fall_reference
 from sim.world import World, WorldConfig
 
-from conftest import runtime_for
+from tests.conftest import runtime_for
 
 
 def _world(cfg, x, v, r=0.01, m=1.0):

@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import tomllib
-from conftest import ROOT, runtime_for
+from tests.conftest import ROOT, runtime_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

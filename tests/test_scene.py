@@ -12,7 +12,7 @@ import pytest
 from app.cli import main
 from app.scene import SceneError, load_scene, parse_scene
 
-from conftest import ROOT, SCENES
+from tests.conftest import ROOT, SCENES
 
 GOOD = """
 [scene]

@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, SCENES, require_arch
+from tests.conftest import ROOT, SCENES, require_arch
 
 pytestmark = pytest.mark.window
 
