@@ -62,6 +62,7 @@ def run_one(threads: int, sizes, configs, repeats: int, reorder: bool, refs: boo
     from sim import runtime
     rt = runtime.init("cpu", "f32", threads=threads)
     import taichi as ti
+
     from sim.broad_phase import CellOrder, Grid
     from sim.colliders import Colliders
     from sim.contacts import Contacts

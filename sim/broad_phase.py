@@ -456,4 +456,4 @@ def cell_size_for(radius: float, speed: float, h: float, margin: float = 0.0) ->
     return 2.0 * (radius + h * speed + 0.5 * margin)
 
 
-__all__ = ["Grid", "CellOrder", "sort_pairs", "cell_size_for", "SCAN_BLOCK"]
+__all__ = ["SCAN_BLOCK", "CellOrder", "Grid", "cell_size_for", "sort_pairs"]
