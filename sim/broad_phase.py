@@ -157,6 +157,45 @@ class Grid:
                         visitor.visit(i, j)
 
     @ti.func
+    def _scan_entries(self, lvl, i, k0, k1, x, owner_only, visitor: ti.template()):
+        """Visit candidates j in entries [k0, k1) of level lvl (dense rows: no cell check)."""
+        xi = x[i]
+        ei = self.particle_extent[i]
+        for k in range(k0, k1):
+            j = self.cell_entries[lvl, k]
+            take = j != i
+            if owner_only:
+                take = j > i
+            if take and (xi - x[j]).norm() <= ei + self.particle_extent[j]:
+                visitor.visit(i, j)
+
+    @ti.func
+    def _scan_rows(self, lvl, i, q, x, owner_only, visitor: ti.template()):
+        """Dense grid: cells are contiguous along z, so each (dx, dy) row of up to 3 cells is
+        one contiguous entry range.  Half shell: rows (dx, dy) after (0, 0) in full, and in
+        the own row the own cell (j > i) and the cell at dz = +1; all 9 rows otherwise."""
+        dims = self.level_dims[lvl]
+        r_first = 0
+        if owner_only:
+            r_first = 4
+        for rr in range(r_first, 9):
+            cx = q[0] + rr // 3 - 1
+            cy = q[1] + rr % 3 - 1
+            if 0 <= cx < dims[0] and 0 <= cy < dims[1]:
+                zlo = ti.max(q[2] - 1, 0)
+                zhi = ti.min(q[2] + 1, dims[2] - 1)
+                if owner_only and rr == 4:
+                    own = self.cell_id(lvl, q)
+                    st = self.cell_start[lvl, own]
+                    self._scan_entries(lvl, i, st, st + self.cell_count[lvl, own], x, True, visitor)
+                    zlo = q[2] + 1
+                if zlo <= zhi:
+                    c0 = self.cell_id(lvl, ti.Vector([cx, cy, zlo]))
+                    c1 = self.cell_id(lvl, ti.Vector([cx, cy, zhi]))
+                    self._scan_entries(lvl, i, self.cell_start[lvl, c0],
+                                       self.cell_start[lvl, c1] + self.cell_count[lvl, c1], x, False, visitor)
+
+    @ti.func
     def for_each_candidate(self, i, x, visitor: ti.template()):
         """Call ``visitor.visit(i, j)`` for every candidate pair owned by particle i.
 
@@ -174,7 +213,10 @@ class Grid:
             if ti.static(lvl == 1):
                 scan = self.level_count[1] > 0
                 owner_only = li == 1
-            if scan:
+            if ti.static(not self.hashed):
+                if scan:
+                    self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], x, owner_only, visitor)
+            elif scan:
                 q = self.particle_cell_q[lvl, i]
                 # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
                 # and the 13 lexicographically forward neighbours (o = 14..26) with every j:
