@@ -381,7 +381,10 @@ class Grid:
     def candidate_pairs(self, state, pair_capacity: int | None = None) -> np.ndarray:
         """Candidate pairs (a < b) of the last build as an (m, 2) int array, sorted (tests)."""
         cap = int(pair_capacity or max(1024, 64 * self.capacity))
-        col = _PairCollector(cap)
+        col = getattr(self, "_collector", None)
+        if col is None or col.capacity != cap:       # kept: a new collector recompiles
+            col = _PairCollector(cap)
+            self._collector = col
         col.collect(self, state.particle_x)
         return col.pairs()
 
@@ -424,8 +427,8 @@ class _PairCollector:
 class CellOrder:
     """Optional reordering of particle data by grid cell (memory locality for the narrow phase).
 
-    Measured (docs/benchmarks.md): a 10k–1M pile in random order runs the detection about
-    2x slower than the same pile sorted by cell, because neighbours are far apart in memory.
+    Measured (docs/benchmarks.md): a pile in random (emission) order runs the detection
+    1.8x (100k) to 7.9x (1M) slower than the same pile sorted by cell (cache misses).
     The World applies it *between* steps (before the broad phase, every few steps; the order
     from the last grid build is good enough for locality), permuting **every** per-particle
     field of Model and State together over the live range [0, particle_count):

@@ -40,11 +40,13 @@ def _config(name: str, rng):
     return x, r, v
 
 
-def _load(rt, x, r, v, capacity=None):
+def _load(rt, x, r, v, capacity=None, into=(None, None)):
     from sim.model import Model, State
     n = len(x)
     cap = capacity or n
-    model, state = Model(cap, rt.real), State(cap, rt.real)
+    model, state = into
+    if model is None:
+        model, state = Model(cap, rt.real), State(cap, rt.real)
     pad = lambda a, k: np.concatenate([a, np.zeros((cap - n,) + a.shape[1:])])  # noqa: E731
     model.load(pad(r, 1) + (np.arange(cap) >= n) * 1.0, np.ones(cap))
     state.load(pad(x, 3), pad(v, 3), n)
@@ -62,12 +64,16 @@ def test_grid_pairs_equal_brute_force(hashed):
     from sim.narrow_phase import detect_pairs
     from sim.reference_pairs import brute_force_candidate_pairs, brute_force_contact_pairs
     rng = np.random.default_rng(1234)
+    cap = 600
+    # one grid / state for all configurations (each new object would recompile the kernels);
+    # the dense box covers every configuration, the cell size adapts per build
+    grid = Grid(cap, rt.real, (-3.2,) * 3, (1.2,) * 3, cell_size_hint=0.01, hashed=hashed,
+                cell_budget=1 << 20)
+    contacts = Contacts(200_000, rt.real)
+    model = state = None
     for name in CONFIGS:
         x, r, v = _config(name, rng)
-        model, state = _load(rt, x, r, v)
-        lo, hi = x.min(0) - 0.1, x.max(0) + 0.1
-        grid = Grid(len(x), rt.real, lo, hi, cell_size_hint=2 * r.min(), hashed=hashed)
-        contacts = Contacts(200_000, rt.real)
+        model, state = _load(rt, x, r, v, capacity=cap, into=(model, state))
         got_contacts = detect_pairs(state, model, grid, contacts, H, "auto", MARGIN)
         got_candidates = grid.candidate_pairs(state)
         ref_candidates = sort_pairs(brute_force_candidate_pairs(x, r, v, H, MARGIN))

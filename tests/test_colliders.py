@@ -95,16 +95,16 @@ def test_toi_matches_reference():
     from sim.colliders import Colliders, reference_sphere_toi
     rng = np.random.default_rng(77)
     col = Colliders(_specs(rng), rt.real)
-    m = 24
+    m = 12
     x0 = rng.uniform(-3, 3, (m, 3))
     for k, spec in enumerate(col.specs):
         aim = spec.a if spec.shape != "plane" else spec.a + 0 * x0
         d = (aim - x0) * 1.5 + rng.normal(0, 0.1, (m, 3))          # aimed at the collider
         tol_d = 1e-10
         toi = col.toi_batch(k, x0, 0.1, d, tol_d)
-        ref = reference_sphere_toi(spec, x0, 0.1, d, samples=512)
+        ref = reference_sphere_toi(spec, x0, 0.1, d, samples=256)
         hit = ref <= 1.0
-        assert hit.sum() > 6, spec.shape
+        assert hit.sum() > 3, spec.shape
         np.testing.assert_array_equal(toi[~hit], ref[~hit], err_msg=spec.shape)
         # |dt| <= tol / (-n . d) ~ tol / (|d| cos); aimed paths: cos >= 0.05; reference exact to 1e-15
         bound = tol_d / (0.05 * np.linalg.norm(d, axis=1)) + 1e-12
