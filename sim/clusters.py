@@ -47,8 +47,8 @@ def _blocks(n: int) -> int:
 class PrefixScan:
     """Exclusive prefix sum of an i32 field, in place, parallel over blocks of ``BLOCK``.
 
-    Three kernels: per-block sums (parallel), a serial scan of the block sums (a few
-    thousand at most), the per-block scan with its offset (parallel).  Integer sums, so the
+    Three loops in one kernel: per-block sums (parallel), a serial scan of the block sums
+    (a few thousand at most), the per-block scan with its offset (parallel).  Integer sums, so the
     result does not depend on the thread count.  ``total[None]`` holds the sum afterwards.
     """
 
@@ -58,15 +58,13 @@ class PrefixScan:
         self.total = ti.field(ti.i32, ())
 
     @ti.kernel
-    def _block_sums(self, data: ti.template(), n: ti.i32):
+    def _exclusive(self, data: ti.template(), n: ti.i32):
+        # Three parallel loops in one launch; a kernel's top-level loops run one after another.
         for blk in range((n + BLOCK - 1) // BLOCK):
             s = 0
             for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
                 s += data[i]
             self.block_sum[blk] = s
-
-    @ti.kernel
-    def _scan_block_sums(self, n: ti.i32):
         ti.loop_config(serialize=True)
         for _ in range(1):
             run = 0
@@ -75,9 +73,6 @@ class PrefixScan:
                 self.block_sum[blk] = run
                 run += s
             self.total[None] = run
-
-    @ti.kernel
-    def _scan_blocks(self, data: ti.template(), n: ti.i32):
         for blk in range((n + BLOCK - 1) // BLOCK):
             run = self.block_sum[blk]
             for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
@@ -88,9 +83,7 @@ class PrefixScan:
     def exclusive(self, data, n: int) -> None:
         """data[i] <- sum(data[:i]) for i < n; total[None] <- sum(data[:n])."""
         assert n <= self.capacity
-        self._block_sums(data, n)
-        self._scan_block_sums(n)
-        self._scan_blocks(data, n)
+        self._exclusive(data, n)
 
 
 @ti.data_oriented
@@ -158,8 +151,8 @@ class Clusters:
         self.particle_contact_start[n] = 0
         self.particle_key_start[n] = 0
 
-    @ti.kernel
-    def _hook(self, contacts: ti.template(), m: ti.i32):
+    @ti.func
+    def _hook_loop(self, contacts: ti.template(), m):
         for k in range(m):
             b = contacts.contact_b[k]
             if b >= 0:  # static-collider contacts never merge clusters
@@ -170,7 +163,13 @@ class Clusters:
                     self.changed[None] = 1
 
     @ti.kernel
-    def _jump(self, n: ti.i32):
+    def _hook_and_jump(self, contacts: ti.template(), m: ti.i32, n: ti.i32):
+        self.changed[None] = 0
+        self._hook_loop(contacts, m)
+        self._jump_loop(n)
+
+    @ti.func
+    def _jump_loop(self, n):
         for i in range(n):
             root = self.particle_cluster[i]
             while True:
@@ -334,12 +333,10 @@ class Clusters:
         # Components: hook and jump until a hook round changes nothing.
         rounds = 0
         while True:
-            self.changed[None] = 0
-            self._hook(contacts, m)
+            self._hook_and_jump(contacts, m, n)
             rounds += 1
             if self.changed[None] == 0:
                 break
-            self._jump(n)
         self.hook_rounds = rounds
         # Incidence lists (counting sort by particle) and the key order.
         self._count_incidence(contacts, m)

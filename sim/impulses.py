@@ -49,6 +49,7 @@ import numpy as np
 import taichi as ti
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
+COLOUR_STEP = 4      # sweep kernels are compiled for colour counts rounded up to a multiple of this
 MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
 
@@ -96,8 +97,10 @@ class ImpulseSolver:
         self.previous_normal = ti.Vector.field(3, real, C)     # contact_normal by last key rank
         self.previous_impulse = ti.field(real, C)              # [N s] by last key rank
         self.previous_count = 0                                # particles of the last step (0: none)
-        # [h, restitution, threshold, max_push_speed, warm_start]; a field: kernels compile once.
-        self.parameter = ti.field(real, 5)
+        self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
+        self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
+        # [h, restitution, threshold, max_push_speed, warm_start, slop]; a field: kernels compile once.
+        self.parameter = ti.field(real, 6)
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self._coloured_build = None
@@ -160,10 +163,7 @@ class ImpulseSolver:
                     self.contact_colour_next[k] = colour
                 else:
                     self.uncoloured[None] = 1
-
-    @ti.kernel
-    def _colour_commit(self, m: ti.i32):
-        for k in range(m):
+        for k in range(m):  # commit the round (a second parallel loop: after the first)
             self.contact_colour[k] = self.contact_colour_next[k]
 
     @ti.kernel
@@ -198,7 +198,6 @@ class ImpulseSolver:
         while True:
             self.uncoloured[None] = 0
             self._colour_round(contacts, clusters, m)
-            self._colour_commit(m)
             rounds += 1
             if self.uncoloured[None] == 0:
                 break
@@ -209,6 +208,11 @@ class ImpulseSolver:
         self.colour_rounds = rounds
         self._coloured_build = (id(clusters), clusters.build_serial)
         return self.colours
+
+    def _sweep_colours(self) -> int:
+        """Colour count the sweep kernels unroll (compiled once per value; empty colours are
+        empty loops): the colours rounded up to a multiple of ``COLOUR_STEP``."""
+        return max(COLOUR_STEP, -(-self.colours // COLOUR_STEP) * COLOUR_STEP)
 
     def _ensure_coloured(self, contacts, clusters) -> None:
         if self._coloured_build != (id(clusters), clusters.build_serial):
@@ -263,6 +267,15 @@ class ImpulseSolver:
                 state.particle_impact_toi[i] = 0.0
 
     @ti.kernel
+    def _collide_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template(),
+                       collider_restitution: ti.template()):
+        # One Gauss-Seidel sweep: one parallel loop per colour (unrolled), in colour order.
+        for c in ti.static(range(colours)):
+            for j in range(self.colour_start[c], self.colour_start[c + 1]):
+                if self._collide(state, model, contacts, collider_restitution, self.colour_contact[j]):
+                    self.hits[None] = 1
+
+    @ti.kernel
     def _collide_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
                         collider_restitution: ti.template(), c: ti.i32):
         for j in range(self.colour_start[c], self.colour_start[c + 1]):
@@ -300,8 +313,9 @@ class ImpulseSolver:
         for c in range(clusters.cluster_count[None]):
             self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
 
-    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0, warm_start=0.0):
-        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed, warm_start],
+    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0, warm_start=0.0,
+                        slop=0.0):
+        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed, warm_start, slop],
                                            self._np_real))
 
     def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
@@ -323,8 +337,7 @@ class ImpulseSolver:
             self._ensure_coloured(contacts, clusters)
             for _ in range(int(iterations)):
                 self.hits[None] = 0
-                for c in range(self.colours):
-                    self._collide_colour(state, model, contacts, rest, c)
+                self._collide_sweep(self._sweep_colours(), state, model, contacts, rest)
                 sweeps += 1
                 if self.hits[None] == 0:
                     break
@@ -342,7 +355,6 @@ class ImpulseSolver:
     def _contact(self, state: ti.template(), model: ti.template(), contacts: ti.template(), k):
         """One projected Gauss-Seidel update of contact k's accumulated impulse (Eq. 11)."""
         h = self.parameter[0]
-        max_push = self.parameter[3]
         a = contacts.contact_a[k]
         b = contacts.contact_b[k]
         n = contacts.contact_normal[k]
@@ -355,9 +367,10 @@ class ImpulseSolver:
             wb = model.particle_inv_mass[b]
             vb = state.particle_v[b]
         if wa + wb > 0:
-            target = -gap / h                            # gap closes exactly by the step's end
-            if gap < 0:
-                target = ti.min(target, max_push)        # capped push-out of penetration
+            # v_ab.n >= -gap/h: a gap may close by the step's end, no more; a penetration
+            # may not deepen (target 0).  Push-out is done on positions (``_push``), so it
+            # adds no kinetic energy and does not feed back through the warm start.
+            target = -ti.max(gap, 0.0) / h
             vn = (va - vb).dot(n)
             old = self.contact_impulse[k]
             new = ti.max(old + (target - vn) / (wa + wb), 0.0)  # accumulated impulse >= 0
@@ -366,6 +379,89 @@ class ImpulseSolver:
             state.particle_v[a] = va + (dj * wa) * n
             if b >= 0:
                 state.particle_v[b] = vb - (dj * wb) * n
+
+    @ti.func
+    def _push(self, state: ti.template(), model: ti.template(), contacts: ti.template(), k):
+        """Split-impulse push-out: one PGS update on displacements (positions only).
+
+        With the end-of-step gap the velocities predict, ``p = gap + h v_ab.n``:
+        ``(dx_a - dx_b).n >= min(-(p + slop), h max_push_speed)``, accumulated >= 0.  A
+        penetration deeper than ``slop`` shrinks by at most ``h max_push_speed`` per step,
+        and a push never drives a particle into a neighbour (contacts with p > 0 bound it
+        too).  Resting contacts keep a penetration of about ``slop``: their gap is < 0, so
+        the velocity solve allows no approach, and the pile does not turn sub-slop gaps
+        into velocity ``gap / h`` every step (jitter).
+        """
+        h = self.parameter[0]
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        n = contacts.contact_normal[k]
+        wa = model.particle_inv_mass[a]
+        da = self.particle_push[a]
+        va = state.particle_v[a]
+        wb = ti.cast(0.0, self.real)
+        db = ti.Vector.zero(self.real, 3)
+        vb = ti.Vector.zero(self.real, 3)
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+            db = self.particle_push[b]
+            vb = state.particle_v[b]
+        if wa + wb > 0:
+            predicted = contacts.contact_gap[k] + h * (va - vb).dot(n)
+            target = ti.min(-(predicted + self.parameter[5]), h * self.parameter[3])
+            old = self.contact_push[k]
+            new = ti.max(old + (target - (da - db).dot(n)) / (wa + wb), 0.0)
+            dj = new - old
+            if dj != 0.0:
+                self.contact_push[k] = new
+                self.particle_push[a] = da + (dj * wa) * n
+                if b >= 0:
+                    self.particle_push[b] = db - (dj * wb) * n
+
+    @ti.kernel
+    def _push_reset(self, state: ti.template(), m: ti.i32):
+        for i in range(state.particle_count[None]):
+            self.particle_push[i] = ti.Vector.zero(self.real, 3)
+        for k in range(m):
+            self.contact_push[k] = 0.0
+
+    @ti.kernel
+    def _push_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template()):
+        for c in ti.static(range(colours)):
+            for j in range(self.colour_start[c], self.colour_start[c + 1]):
+                self._push(state, model, contacts, self.colour_contact[j])
+
+    @ti.kernel
+    def _push_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
+        for j in range(self.colour_start[c], self.colour_start[c + 1]):
+            self._push(state, model, contacts, self.colour_contact[j])
+
+    @ti.func
+    def _push_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(), c,
+                      iterations):
+        lo = clusters.cluster_start[c]
+        hi = lo + clusters.cluster_contact_count[c]
+        for _ in range(iterations):
+            for j in range(lo, hi):
+                self._push(state, model, contacts, clusters.contact_order[j])
+
+    @ti.kernel
+    def _push_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                         iterations: ti.i32):
+        ti.loop_config(serialize=True)
+        for c in range(clusters.cluster_count[None]):
+            self._push_cluster(state, model, contacts, clusters, c, iterations)
+
+    @ti.kernel
+    def _push_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                       iterations: ti.i32):
+        for c in range(clusters.cluster_count[None]):
+            self._push_cluster(state, model, contacts, clusters, c, iterations)
+
+    @ti.kernel
+    def _push_apply(self, state: ti.template()):
+        for i in range(state.particle_count[None]):
+            state.particle_x[i] += self.particle_push[i]
 
     @ti.kernel
     def _contact_reset(self, m: ti.i32):
@@ -411,6 +507,12 @@ class ImpulseSolver:
             self.previous_key_start[i] = clusters.particle_key_start[i]
 
     @ti.kernel
+    def _contact_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template()):
+        for c in ti.static(range(colours)):
+            for j in range(self.colour_start[c], self.colour_start[c + 1]):
+                self._contact(state, model, contacts, self.colour_contact[j])
+
+    @ti.kernel
     def _contact_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
         for j in range(self.colour_start[c], self.colour_start[c + 1]):
             self._contact(state, model, contacts, self.colour_contact[j])
@@ -438,9 +540,12 @@ class ImpulseSolver:
             self._contact_cluster(state, model, contacts, clusters, c, iterations)
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
-                       max_push_speed: float = 0.05, warm_start: float = 1.0,
-                       mode: str = "parallel") -> None:
-        """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps.
+                       max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
+                       push_iterations=None, mode: str = "parallel") -> None:
+        """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps,
+        then the push-out of penetrations on positions (``push_iterations`` sweeps, default
+        ``iterations``; ``max_push_speed`` [m/s] caps it; penetrations up to ``slop`` [m] stay).  Writes ``particle_v`` and, where
+        contacts penetrate, ``particle_x``.
 
         ``warm_start``: fraction of last step's accumulated impulse each matching contact
         starts from (0 = cold start).  Call ``forget()`` when the particles are reloaded.
@@ -449,7 +554,7 @@ class ImpulseSolver:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         m = clusters.contact_stored
         n = state.count()
-        self._set_parameters(h, max_push_speed=max_push_speed, warm_start=warm_start)
+        self._set_parameters(h, max_push_speed=max_push_speed, warm_start=warm_start, slop=slop)
         if warm_start > 0 and self.previous_count > 0:
             self._warm_start_match(contacts, self.previous_count, m)
             self._warm_start_apply(state, model, contacts, clusters)
@@ -458,12 +563,21 @@ class ImpulseSolver:
         if mode == "parallel":
             self._ensure_coloured(contacts, clusters)
             for _ in range(int(iterations)):
-                for c in range(self.colours):
-                    self._contact_colour(state, model, contacts, c)
+                self._contact_sweep(self._sweep_colours(), state, model, contacts)
         else:
             launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
             launch(state, model, contacts, clusters, int(iterations))
         self._warm_start_store(contacts, clusters, n, m)
+        push_iterations = int(iterations if push_iterations is None else push_iterations)
+        if max_push_speed > 0 and push_iterations > 0:
+            self._push_reset(state, m)
+            if mode == "parallel":
+                for _ in range(push_iterations):
+                    self._push_sweep(self._sweep_colours(), state, model, contacts)
+            else:
+                launch = self._push_sequential if mode == "sequential" else self._push_clusters
+                launch(state, model, contacts, clusters, push_iterations)
+            self._push_apply(state)
         self.previous_count = n
 
     def forget(self) -> None:

@@ -129,7 +129,7 @@ class ContactHarness:
     def __init__(self, x, v, radius, mass, *, h, box_min=None, box_max=None, gravity=(0.0, -9.81, 0.0),
                  restitution=0.0, wall_restitution=0.0, iterations=8, contact_iterations=None,
                  threshold=0.0, max_push_speed=0.05, margin=None, mode="parallel",
-                 shuffle_seed=None, contact_capacity=None, deterministic=True, warm_start=1.0):
+                 shuffle_seed=None, contact_capacity=None, deterministic=True, warm_start=1.0, slop=None):
         from sim.runtime import current
 
         self.real = current().real
@@ -164,6 +164,7 @@ class ContactHarness:
         self.collider_restitution[0] = wall_restitution
         self.solver.forget()
         self.warm_start = float(warm_start)
+        self.slop = 0.005 * float(radius.max()) if slop is None else float(slop)
         self.peak_penetration = 0.0
         self.steps = 0
 
@@ -190,7 +191,7 @@ class ContactHarness:
                                      mode=self.mode)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.contact_iterations,
-                                   max_push_speed=self.max_push_speed, warm_start=self.warm_start,
+                                   max_push_speed=self.max_push_speed, warm_start=self.warm_start, slop=self.slop,
                                    mode=self.mode)
 
     def step(self):

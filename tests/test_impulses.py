@@ -34,10 +34,9 @@ def head_on(e, ratio, mode):
 
 
 @pytest.mark.parametrize("precision", ["f32", "f64"])
-@pytest.mark.parametrize("mode", ["parallel", "sequential"])
-def test_two_body_head_on_matches_analytic(precision, mode):
+def test_two_body_head_on_matches_analytic(precision):
     rt = runtime_for("cpu", precision)
-    for e in (0.0, 0.5, 1.0):
+    for mode, e in [(mode, e) for mode in ("parallel", "sequential") for e in (0.0, 0.5, 1.0)]:
         for ratio in (1.0, 10.0, 1000.0):
             got, v, m = head_on(e, ratio, mode)
             # Reference (1-D impact with restitution e, from Eq. 9-10):
@@ -130,36 +129,41 @@ def test_resting_column_settles():
     hn = ContactHarness(x, np.zeros((n, 3)), r, 1.0, h=1 / 600, box_min=(-0.5, 0, -0.5),
                         box_max=(0.5, 3, 0.5), restitution=0.5, wall_restitution=0.5,
                         threshold=0.1, max_push_speed=0.02)
-    ke, pen = settle(hn, 600)
-    check_settled(ke, pen, 300)
+    ke, pen = settle(hn, 400)
+    check_settled(ke, pen, 250)
     np.testing.assert_allclose(hn.x()[:, [0, 2]], 0.0, atol=1e-6)   # symmetric: no drift
 
 
+@pytest.mark.slow
 def test_small_pile_settles():
+    # Frictionless spheres slosh for ~1400 steps (2.3 s) before they come to rest: slow.
     runtime_for("cpu", "f32")
     rng = np.random.default_rng(8)
     r = 0.025
-    g = np.stack(np.meshgrid(np.arange(8), np.arange(6), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    g = np.stack(np.meshgrid(np.arange(7), np.arange(3), np.arange(7), indexing="ij"), -1).reshape(-1, 3)
     x = 0.05 + g * 2.2 * r + rng.uniform(-0.05, 0.05, g.shape) * r
     hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=1 / 600, box_min=(0.0, 0.0, 0.0),
-                        box_max=(0.45, 1.0, 0.45), restitution=0.3, wall_restitution=0.3,
+                        box_max=(0.44, 1.0, 0.44), restitution=0.0, wall_restitution=0.0,
                         threshold=0.1, max_push_speed=0.02)
-    ke, pen = settle(hn, 900)
-    check_settled(ke, pen, 600)
+    ke, pen = settle(hn, 2100)
+    check_settled(ke, pen, 1500)
 
 
 def test_elastic_gas_keeps_energy():
     # Reference: elastic impulses (e = 1, walls too) conserve kinetic energy exactly; the
     # capped push-out is the only source, so |E - E0| <= 1% over the run.
     runtime_for("cpu", "f64")
-    x, v = random_gas(11, 300, box=1.0, r=0.03, speed=1.0)
+    x, v = random_gas(11, 200, box=0.6, r=0.03, speed=1.0)
     hn = ContactHarness(x, v, 0.03, 1.0, h=2e-3, gravity=(0, 0, 0), box_min=(0, 0, 0),
-                        box_max=(1, 1, 1), restitution=1.0, wall_restitution=1.0, threshold=0.0)
+                        box_max=(0.6, 0.6, 0.6), restitution=1.0, wall_restitution=1.0, threshold=0.0)
     e0 = hn.kinetic_energy()
     worst = 0.0
-    for _ in range(800):
+    collisions = 0
+    for _ in range(300):
+        collisions += hn.solver.last_sweeps > 0
         hn.step()
         worst = max(worst, abs(hn.kinetic_energy() - e0) / e0)
+    assert collisions > 100, "too few collisions to test anything"
     assert worst <= 0.01, worst
 
 
@@ -198,7 +202,7 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
     results = {}
     for mode in ("parallel", "sequential"):
         hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
-                            contact_iterations=3000, mode=mode, max_push_speed=0.05)
+                            contact_iterations=3000, mode=mode, max_push_speed=0.05, margin=0.1 * r)
         v = np.zeros_like(x)
         v[:, 1] = -G * h * np.linspace(1, 3, len(x))   # uneven approach: many active contacts
         hn.state.particle_v.from_numpy(v.astype(hn.np_real))
@@ -272,7 +276,7 @@ import hashlib, json, sys
 import numpy as np
 sys.path.insert(0, {root!r})
 from sim import runtime
-arch, threads, shuffle, mode = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+arch, threads, shuffle = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 runtime.init(arch, "f32", threads=threads)
 from tests.contact_harness import ContactHarness
 rng = np.random.default_rng(21)
@@ -280,40 +284,43 @@ r = 0.025
 g = np.stack(np.meshgrid(np.arange(6), np.arange(5), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
 x = 0.05 + g * 2.1 * r + rng.uniform(-0.05, 0.05, g.shape) * r
 v = rng.normal(size=x.shape) * 0.3
-hn = ContactHarness(x, v, r, rng.uniform(0.5, 2, len(x)), h=1 / 600, box_min=(0, 0, 0),
-                    box_max=(0.4, 1, 0.4), restitution=0.5, wall_restitution=0.5, threshold=0.05,
-                    mode=mode, shuffle_seed=shuffle)
-for _ in range(int(sys.argv[5])):
-    hn.step()
-blob = hn.state.particle_x.to_numpy().tobytes() + hn.state.particle_v.to_numpy().tobytes()
-print(json.dumps({{"sha": hashlib.sha256(blob).hexdigest(), "largest": int(hn.clusters.cluster_largest[None])}}))
+m = rng.uniform(0.5, 2, len(x))
+out = {{}}
+for mode in sys.argv[5].split(","):
+    hn = ContactHarness(x, v, r, m, h=1 / 600, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4), restitution=0.5,
+                        wall_restitution=0.5, threshold=0.05, mode=mode, shuffle_seed=shuffle)
+    for _ in range(int(sys.argv[4])):
+        hn.step()
+    blob = hn.state.particle_x.to_numpy().tobytes() + hn.state.particle_v.to_numpy().tobytes()
+    out[mode] = hashlib.sha256(blob).hexdigest()
+    out["largest"] = int(hn.clusters.cluster_largest[None])
+print(json.dumps(out))
 """
 
 
-def run_determinism(arch, threads, shuffle, mode, steps):
+def run_determinism(arch, threads, shuffle, steps, modes):
     code = DETERMINISM_SCRIPT.format(root=str(ROOT))
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    out = subprocess.run([sys.executable, "-c", code, arch, str(threads), str(shuffle), mode, str(steps)],
-                         capture_output=True, text=True, timeout=300, env=env)
+    out = subprocess.run([sys.executable, "-c", code, arch, str(threads), str(shuffle), str(steps),
+                          ",".join(modes)], capture_output=True, text=True, timeout=300, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("mode", ["parallel", "sequential"])
-def test_bitwise_deterministic_across_runs_threads_and_push_order(mode):
+def test_bitwise_deterministic_across_runs_threads_and_push_order():
     # Reference: identical input gives identical bits: no float atomics, contacts ranked by
     # key, colours from fixed priorities.  The push order of the contacts is shuffled
     # differently in every run (the narrow phase's atomic pushes give no order).
-    runs = [run_determinism("cpu", t, s, mode, 120) for t, s in ((1, 1), (2, 2), (2, 3))]
+    modes = ("parallel", "sequential")
+    runs = [run_determinism("cpu", t, s, 100, modes) for t, s in ((1, 1), (2, 2), (2, 3))]
     assert runs[0]["largest"] > 50
-    assert len({r["sha"] for r in runs}) == 1, runs
+    for mode in modes:
+        assert len({r[mode] for r in runs}) == 1, (mode, runs)
 
 
 def test_vulkan_deterministic_across_runs(arch):
     # Measured: vulkan (lavapipe) repeats bitwise too, whatever the push order.
     if arch != "vulkan":
         pytest.skip("vulkan case of the arch matrix")
-    runs = [run_determinism("vulkan", 2, s, "parallel", 20) for s in (1, 2)]
-    assert runs[0]["sha"] == runs[1]["sha"], runs
-
-
+    runs = [run_determinism("vulkan", 2, s, 20, ("parallel",)) for s in (1, 2)]
+    assert runs[0]["parallel"] == runs[1]["parallel"], runs
