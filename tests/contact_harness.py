@@ -28,7 +28,7 @@ def load_contacts(contacts, a, b, normal, gap, toi) -> None:
     cap = contacts.capacity
     assert m <= cap
     np_real = _np_real(contacts.real)
-    pad = lambda arr, shape, dt: np.concatenate([np.asarray(arr, dt).reshape((m,) + shape),  # noqa: E731
+    pad = lambda arr, shape, dt: np.concatenate([np.asarray(arr, dt).reshape((m,) + shape),
                                                  np.zeros((cap - m,) + shape, dt)])
     normal = np.asarray(normal, np.float64).reshape(m, 3)
     normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
@@ -229,6 +229,6 @@ class ContactHarness:
     def max_penetration(self):
         """Deepest overlap (pairs and walls) as a fraction of the radius, >= 0."""
         x = self.x()
-        a, b, _, gap, _ = speculative_contacts(x, np.zeros_like(x), self.radius, 0.0, self.box_min,
+        _, _, _, gap, _ = speculative_contacts(x, np.zeros_like(x), self.radius, 0.0, self.box_min,
                                                self.box_max, 0.0)
         return max(0.0, float(-gap.min() / self.radius.max())) if len(gap) else 0.0

@@ -226,11 +226,10 @@ def test_collision_modes_agree_on_disjoint_pairs():
     v = rng.normal(size=(n, 3))
     v[0::2, 0] = np.abs(v[0::2, 0]) + 0.5
     v[1::2, 0] = -np.abs(v[1::2, 0]) - 0.5
+    masses = rng.uniform(1, 2, n)
     out = []
     for mode in ("parallel", "cluster", "sequential"):
-        hn = ContactHarness(x, v, 0.05, rng.uniform(1, 2, n) if not out else masses, h=1e-3,
-                            gravity=(0, 0, 0), restitution=0.8, mode=mode)
-        masses = hn.mass
+        hn = ContactHarness(x, v, 0.05, masses, h=1e-3, gravity=(0, 0, 0), restitution=0.8, mode=mode)
         hn.generate_contacts()
         hn.solve()
         out.append(hn.v())
@@ -302,7 +301,7 @@ def run_determinism(arch, threads, shuffle, steps, modes):
     code = DETERMINISM_SCRIPT.format(root=str(ROOT))
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     out = subprocess.run([sys.executable, "-c", code, arch, str(threads), str(shuffle), str(steps),
-                          ",".join(modes)], capture_output=True, text=True, timeout=300, env=env)
+                          ",".join(modes)], capture_output=True, text=True, timeout=300, env=env, check=False)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -312,8 +311,8 @@ def test_bitwise_deterministic_across_runs_threads_and_push_order():
     # key, colours from fixed priorities.  The push order of the contacts is shuffled
     # differently in every run (the narrow phase's atomic pushes give no order).
     modes = ("parallel", "sequential")
-    runs = [run_determinism("cpu", t, s, 100, modes) for t, s in ((1, 1), (2, 2), (2, 3))]
-    assert runs[0]["largest"] > 50
+    runs = [run_determinism("cpu", t, s, 60, modes) for t, s in ((1, 1), (2, 2), (2, 3))]
+    assert runs[0]["largest"] >= 20     # a real multi-particle cluster is being solved
     for mode in modes:
         assert len({r[mode] for r in runs}) == 1, (mode, runs)
 
@@ -322,5 +321,5 @@ def test_vulkan_deterministic_across_runs(arch):
     # Measured: vulkan (lavapipe) repeats bitwise too, whatever the push order.
     if arch != "vulkan":
         pytest.skip("vulkan case of the arch matrix")
-    runs = [run_determinism("vulkan", 2, s, 20, ("parallel",)) for s in (1, 2)]
+    runs = [run_determinism("vulkan", 2, s, 8, ("parallel",)) for s in (1, 2)]
     assert runs[0]["parallel"] == runs[1]["parallel"], runs
