@@ -80,6 +80,7 @@ class ImpulseSolver:
         self.real = real
         self.contact_colour = ti.field(ti.i32, C)             # colour of contact k, (C,)
         self.contact_colour_next = ti.field(ti.i32, C)        # colour after this JP round, (C,)
+        self.contact_priority = ti.field(ti.u32, C)           # JP priority: hash of the key rank
         self.contact_impulse = ti.field(real, C)              # [N s] accumulated Eq. 11 impulse >= 0
         self.colour_size = ti.field(ti.i32, MAX_COLOURS)      # contacts per colour
         self.colour_start = ti.field(ti.i32, MAX_COLOURS + 1)  # offsets into colour_contact
@@ -112,17 +113,16 @@ class ImpulseSolver:
     @ti.func
     def _higher(self, clusters: ti.template(), q, k):
         """Jones-Plassmann priority order: hash of the key rank, ties by the rank."""
-        rq = clusters.contact_key_rank[q]
-        rk = clusters.contact_key_rank[k]
-        hq = _hash_u32(rq)
-        hk = _hash_u32(rk)
-        return (hq > hk) or (hq == hk and rq > rk)
+        hq = self.contact_priority[q]
+        hk = self.contact_priority[k]
+        return (hq > hk) or (hq == hk and clusters.contact_key_rank[q] > clusters.contact_key_rank[k])
 
     @ti.kernel
-    def _colour_reset(self, m: ti.i32):
+    def _colour_reset(self, clusters: ti.template(), m: ti.i32):
         for k in range(m):
             self.contact_colour[k] = -1
             self.contact_colour_next[k] = -1
+            self.contact_priority[k] = _hash_u32(clusters.contact_key_rank[k])
 
     @ti.kernel
     def _colour_round(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
@@ -167,7 +167,7 @@ class ImpulseSolver:
             self.contact_colour[k] = self.contact_colour_next[k]
 
     @ti.kernel
-    def _colour_group(self, m: ti.i32):
+    def _colour_group(self, clusters: ti.template(), m: ti.i32):
         for c in range(MAX_COLOURS):
             self.colour_size[c] = 0
         for k in range(m):
@@ -184,15 +184,20 @@ class ImpulseSolver:
                     used = c + 1
             self.colour_start[MAX_COLOURS] = run
             self.colour_count[None] = used
-        for k in range(m):
-            # Order inside a colour is free: its contacts share no particle.
-            slot = ti.atomic_add(self.colour_fill[self.contact_colour[k]], 1)
-            self.colour_contact[slot] = k
+        # Results do not depend on the order inside a colour (its contacts share no
+        # particle); (cluster, key) order keeps particle reads close in memory.  One serial
+        # pass: O(m), small next to the colouring rounds.
+        ti.loop_config(serialize=True)
+        for j in range(m):
+            k = clusters.contact_order[j]
+            c = self.contact_colour[k]
+            self.colour_contact[self.colour_fill[c]] = k
+            self.colour_fill[c] += 1
 
     def colour(self, contacts, clusters) -> int:
         """Colour the contact graph of the last ``clusters.build``; returns the colour count."""
         m = clusters.contact_stored
-        self._colour_reset(m)
+        self._colour_reset(clusters, m)
         self.colour_overflow[None] = 0
         rounds = 0
         while True:
@@ -203,7 +208,7 @@ class ImpulseSolver:
                 break
         if self.colour_overflow[None]:
             raise RuntimeError(f"contact graph needs more than {MAX_COLOURS} colours")
-        self._colour_group(m)
+        self._colour_group(clusters, m)
         self.colours = int(self.colour_count[None])
         self.colour_rounds = rounds
         self._coloured_build = (id(clusters), clusters.build_serial)
