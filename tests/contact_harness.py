@@ -28,7 +28,7 @@ def load_contacts(contacts, a, b, normal, gap, toi) -> None:
     cap = contacts.capacity
     assert m <= cap
     np_real = _np_real(contacts.real)
-    pad = lambda arr, shape, dt: np.concatenate([np.asarray(arr, dt).reshape((m,) + shape),  # noqa: E731
+    pad = lambda arr, shape, dt: np.concatenate([np.asarray(arr, dt).reshape((m,) + shape),
                                                  np.zeros((cap - m,) + shape, dt)])
     normal = np.asarray(normal, np.float64).reshape(m, 3)
     normal = normal / np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
@@ -129,7 +129,7 @@ class ContactHarness:
     def __init__(self, x, v, radius, mass, *, h, box_min=None, box_max=None, gravity=(0.0, -9.81, 0.0),
                  restitution=0.0, wall_restitution=0.0, iterations=8, contact_iterations=None,
                  threshold=0.0, max_push_speed=0.05, margin=None, mode="parallel",
-                 shuffle_seed=None, contact_capacity=None, deterministic=True, warm_start=1.0):
+                 shuffle_seed=None, contact_capacity=None, deterministic=True, warm_start=1.0, slop=None):
         from sim.runtime import current
 
         self.real = current().real
@@ -164,6 +164,7 @@ class ContactHarness:
         self.collider_restitution[0] = wall_restitution
         self.solver.forget()
         self.warm_start = float(warm_start)
+        self.slop = 0.005 * float(radius.max()) if slop is None else float(slop)
         self.peak_penetration = 0.0
         self.steps = 0
 
@@ -190,7 +191,7 @@ class ContactHarness:
                                      mode=self.mode)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.contact_iterations,
-                                   max_push_speed=self.max_push_speed, warm_start=self.warm_start,
+                                   max_push_speed=self.max_push_speed, warm_start=self.warm_start, slop=self.slop,
                                    mode=self.mode)
 
     def step(self):
@@ -228,6 +229,6 @@ class ContactHarness:
     def max_penetration(self):
         """Deepest overlap (pairs and walls) as a fraction of the radius, >= 0."""
         x = self.x()
-        a, b, _, gap, _ = speculative_contacts(x, np.zeros_like(x), self.radius, 0.0, self.box_min,
+        _, _, _, gap, _ = speculative_contacts(x, np.zeros_like(x), self.radius, 0.0, self.box_min,
                                                self.box_max, 0.0)
         return max(0.0, float(-gap.min() / self.radius.max())) if len(gap) else 0.0
