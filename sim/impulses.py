@@ -105,6 +105,8 @@ class ImpulseSolver:
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self._coloured_build = None
+        self.colouring_ok = True
+        self.colour_fallbacks = 0   # steps solved in cluster order because colours overflowed
         self.colours = 0
         self.colour_rounds = 0
         self.last_sweeps = 0
@@ -206,8 +208,15 @@ class ImpulseSolver:
             rounds += 1
             if self.uncoloured[None] == 0:
                 break
+        self._coloured_build = (id(clusters), clusters.build_serial)
         if self.colour_overflow[None]:
-            raise RuntimeError(f"contact graph needs more than {MAX_COLOURS} colours")
+            # a particle with more than MAX_COLOURS - 1 contacts (e.g. every pair of a gas moving
+            # many box widths per step is speculative): this step falls back to the cluster order
+            self.colouring_ok = False
+            self.colour_fallbacks += 1
+            self.colour_rounds = rounds
+            return -1
+        self.colouring_ok = True
         self._colour_group(clusters, m)
         self.colours = int(self.colour_count[None])
         self.colour_rounds = rounds
@@ -219,9 +228,12 @@ class ImpulseSolver:
         empty loops): the colours rounded up to a multiple of ``COLOUR_STEP``."""
         return max(COLOUR_STEP, -(-self.colours // COLOUR_STEP) * COLOUR_STEP)
 
-    def _ensure_coloured(self, contacts, clusters) -> None:
+    def _ensure_coloured(self, contacts, clusters) -> bool:
+        """Colour if this cluster build is not coloured yet; False when the colours overflowed
+        (the caller then solves in the "cluster" order, which needs no colours)."""
         if self._coloured_build != (id(clusters), clusters.build_serial):
             self.colour(contacts, clusters)
+        return self.colouring_ok
 
     # ================================================================ collision impulses
     @ti.func
@@ -338,8 +350,9 @@ class ImpulseSolver:
         self._set_parameters(h, restitution, threshold)
         self._impact_reset(state)
         sweeps = 0
+        if mode == "parallel" and not self._ensure_coloured(contacts, clusters):
+            mode = "cluster"
         if mode == "parallel":
-            self._ensure_coloured(contacts, clusters)
             for _ in range(int(iterations)):
                 self.hits[None] = 0
                 self._collide_sweep(self._sweep_colours(), state, model, contacts, rest)
@@ -565,8 +578,9 @@ class ImpulseSolver:
             self._warm_start_apply(state, model, contacts, clusters)
         else:
             self._contact_reset(m)
+        if mode == "parallel" and not self._ensure_coloured(contacts, clusters):
+            mode = "cluster"
         if mode == "parallel":
-            self._ensure_coloured(contacts, clusters)
             for _ in range(int(iterations)):
                 self._contact_sweep(self._sweep_colours(), state, model, contacts)
         else:

@@ -43,8 +43,9 @@ def test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step(e):
     speed = 50 * r / h                       # 50 radii per step
     cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=e, restitution_threshold=0.0,
                       domain_min=(-1.0, -1.0, -1.0), domain_max=(1.0, 1.0, 1.0))
-    # three particles heading at the -x, +y and -z walls from different offsets
-    x0 = np.array([[0.013, 0.0, 0.0], [0.0, 0.37, 0.0], [0.0, 0.0, -0.21]])
+    # three particles heading at the -x, +y and -z walls from different offsets, on lines
+    # 0.5 m apart so they never meet each other
+    x0 = np.array([[0.013, -0.5, 0.5], [0.5, 0.37, 0.0], [-0.5, 0.5, -0.21]])
     v0 = np.array([[-speed, 0, 0], [0, speed, 0], [0, 0, -speed]])
     w = _world(cfg, x0, v0, r=r)
     lo, hi = -1.0 + r, 1.0 - r
@@ -71,7 +72,9 @@ def test_no_escape_at_any_speed_with_gravity():
     runtime_for("cpu", "f32")
     rng = np.random.default_rng(3)
     n, r = 500, 0.02
-    cfg = WorldConfig(dt=1.0 / 60.0, restitution=0.9, domain_min=(0, 0, 0), domain_max=(1, 1, 1))
+    # the walls alone (stages.collisions = false): a gas this fast makes every pair speculative
+    cfg = WorldConfig(dt=1.0 / 60.0, restitution=0.9, domain_min=(0, 0, 0), domain_max=(1, 1, 1),
+                      stages={"collisions": False})
     x = rng.uniform(r, 1 - r, (n, 3))
     v = rng.normal(0, 1, (n, 3)) * 10.0 ** rng.uniform(0, 4, (n, 1))   # up to 10^4 m/s
     w = _world(cfg, x, v, r=r)
