@@ -355,6 +355,22 @@ class Grid:
             k = ti.atomic_add(self.cell_cursor[lvl, self.particle_cell[i]], 1)
             self.cell_entries[lvl, k] = i
 
+    @ti.kernel
+    def _sort_cells_kernel(self):
+        # the atomic scatter leaves each cell's entries in a run-dependent order: sort them
+        # by particle index (insertion sort, a cell holds a few particles) so that the pair
+        # visit order, hence the contact order, is a function of the particle order only
+        for lvl, c in ti.ndrange(2, self.slot_count):
+            if c < self.level_cell_total[lvl]:
+                s = self.cell_start[lvl, c]
+                for p in range(s + 1, s + self.cell_count[lvl, c]):
+                    v = self.cell_entries[lvl, p]
+                    q = p
+                    while q > s and self.cell_entries[lvl, ti.max(q - 1, 0)] > v:
+                        self.cell_entries[lvl, q] = self.cell_entries[lvl, q - 1]
+                        q -= 1
+                    self.cell_entries[lvl, q] = v
+
     # ------------------------------------------------------------------ launcher
     def build(self, state, model, h: float, margin: float = 0.0) -> None:
         """Rebuild the grid from positions at step start and the step's displacement h v."""
@@ -370,6 +386,7 @@ class Grid:
         self._block_scan_kernel()
         self._block_offset_kernel()
         self._scatter_kernel()
+        self._sort_cells_kernel()
 
     # ------------------------------------------------------------------ inspection (tests)
     def stats(self) -> dict:
@@ -383,44 +400,139 @@ class Grid:
         cap = int(pair_capacity or max(1024, 64 * self.capacity))
         col = getattr(self, "_collector", None)
         if col is None or col.capacity != cap:       # kept: a new collector recompiles
-            col = _PairCollector(cap)
+            col = _PairCollector(cap, self.capacity)
             self._collector = col
         col.collect(self, state.particle_x)
         return col.pairs()
 
 
 @ti.data_oriented
-class _PairCollector:
-    """Collects the pairs a grid visits (a test / tool helper, not a step stage)."""
+class OwnerScan:
+    """Slots for outputs written without atomics: count per owner, prefix sum, write.
+
+    An atomic counter inside the grid's nested cell/entry loops is miscompiled on Vulkan
+    (Taichi 1.7.4 SPIR-V on Mesa lavapipe, docs/detection.md 'Vulkan'), and it makes the
+    output order depend on thread timing on every arch.  Instead each output has an *owner*
+    (the thread that finds it, e.g. particle i) and two passes run the same code:
+
+    1. ``slot[o] = 0`` at the thread's start, then ``take(o)`` per output: a count per owner
+       (only owner o's thread touches ``slot[o]``: plain load and store, no atomic);
+    2. ``exclusive(...)``: parallel exclusive prefix sum of the counts (blocks of
+       ``SCAN_BLOCK``), so ``slot[o]`` = first output index of owner o; the grand total goes
+       to ``total[None]`` (it may exceed the output capacity: overflow is reported by it);
+    3. the second pass calls ``take(o)`` again and writes output ``k`` where ``k < capacity``.
+
+    The output order is owner order, then the owner's own (sequential) order: a function of
+    the inputs, identical across runs and thread counts.  Owners are ``[0, slots * count)``:
+    ``slots`` owner ranges of ``count[None]`` each (e.g. particle pairs, then colliders).
+    """
 
     def __init__(self, capacity: int):
+        self.capacity = int(capacity)                          # owners
+        self.slot = ti.field(ti.i32, self.capacity)            # count, then next index, (capacity,)
+        self.block_sum = ti.field(ti.i32, (self.capacity + SCAN_BLOCK - 1) // SCAN_BLOCK + 1)
+
+    @ti.func
+    def take(self, o):
+        """Next output index of owner o (pass 1: counts; pass 2: the index to write)."""
+        k = self.slot[o]
+        self.slot[o] = k + 1
+        return k
+
+    @ti.kernel
+    def _block_sums(self, count: ti.template(), slots: ti.template()):
+        n = slots * count[None]
+        for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
+            s = 0
+            for o in range(blk * SCAN_BLOCK, ti.min(n, (blk + 1) * SCAN_BLOCK)):
+                s += self.slot[o]
+            self.block_sum[blk] = s
+
+    @ti.kernel
+    def _scan_block_sums(self, count: ti.template(), slots: ti.template(), base: ti.i32,
+                         total: ti.template()):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            n = slots * count[None]
+            run = base
+            for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
+                s = self.block_sum[blk]
+                self.block_sum[blk] = run
+                run += s
+            total[None] = run
+
+    @ti.kernel
+    def _scan_blocks(self, count: ti.template(), slots: ti.template()):
+        n = slots * count[None]
+        for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
+            run = self.block_sum[blk]
+            for o in range(blk * SCAN_BLOCK, ti.min(n, (blk + 1) * SCAN_BLOCK)):
+                s = self.slot[o]
+                self.slot[o] = run
+                run += s
+
+    def exclusive(self, count, slots: int, total, base: int = 0) -> None:
+        """slot[o] <- base + sum(slot[:o]) over owners [0, slots * count[None]); total[None] <-
+        base + the sum.  ``count`` is a 0-d i32 field (read on the device: no host sync)."""
+        self._block_sums(count, slots)
+        self._scan_block_sums(count, slots, int(base), total)
+        self._scan_blocks(count, slots)
+
+
+@ti.data_oriented
+class _PairCollector:
+    """Collects the pairs a grid visits (a test / tool helper, not a step stage).
+
+    Count + scan + write (``OwnerScan``), no atomics: correct on Vulkan, pairs in owner order."""
+
+    def __init__(self, capacity: int, particle_capacity: int):
         self.capacity = int(capacity)
         self.pair_a = ti.field(ti.i32, self.capacity)
         self.pair_b = ti.field(ti.i32, self.capacity)
         self.pair_count = ti.field(ti.i32, ())
-
-    @ti.func
-    def visit(self, i, j):
-        k = ti.atomic_add(self.pair_count[None], 1)
-        if k < self.capacity:
-            self.pair_a[k] = ti.min(i, j)
-            self.pair_b[k] = ti.max(i, j)
+        self.owners = OwnerScan(particle_capacity)
+        self._count = _CollectPass(self, False)
+        self._write = _CollectPass(self, True)
 
     @ti.kernel
-    def _collect_kernel(self, grid: ti.template(), x: ti.template()):
+    def _collect_kernel(self, grid: ti.template(), x: ti.template(), visitor: ti.template()):
         for i in range(grid.particle_total[None]):
-            grid.for_each_candidate(i, x, self)
+            if ti.static(not visitor.write):
+                self.owners.slot[i] = 0
+            grid.for_each_candidate(i, x, visitor)
 
     def collect(self, grid, x) -> None:
-        self.pair_count[None] = 0
-        self._collect_kernel(grid, x)
+        self._collect_kernel(grid, x, self._count)
+        self.owners.exclusive(grid.particle_total, 1, self.pair_count)
+        self._collect_kernel(grid, x, self._write)
         if self.pair_count[None] > self.capacity:
             raise RuntimeError(f"pair buffer overflow: {self.pair_count[None]} > {self.capacity}")
 
     def pairs(self) -> np.ndarray:
-        m = int(self.pair_count[None])
-        p = np.stack([self.pair_a.to_numpy()[:m], self.pair_b.to_numpy()[:m]], 1)
-        return sort_pairs(p)
+        return sort_pairs(self.raw_pairs())
+
+    def raw_pairs(self) -> np.ndarray:
+        """The pairs in buffer order (owner order), (m, 2)."""
+        m = min(int(self.pair_count[None]), self.capacity)
+        return np.stack([self.pair_a.to_numpy()[:m], self.pair_b.to_numpy()[:m]], 1).astype(np.int64)
+
+
+@ti.data_oriented
+class _CollectPass:
+    """Visitor of one collector pass (write=False counts, write=True stores)."""
+
+    def __init__(self, collector, write: bool):
+        self.collector = collector
+        self.write = bool(write)
+
+    @ti.func
+    def visit(self, i, j):
+        col = self.collector
+        k = col.owners.take(i)
+        if ti.static(self.write):
+            if k < col.capacity:
+                col.pair_a[k] = ti.min(i, j)
+                col.pair_b[k] = ti.max(i, j)
 
 
 @ti.data_oriented
@@ -501,4 +613,4 @@ def cell_size_for(radius: float, speed: float, h: float, margin: float = 0.0) ->
     return 2.0 * (radius + h * speed + 0.5 * margin)
 
 
-__all__ = ["SCAN_BLOCK", "CellOrder", "Grid", "cell_size_for", "sort_pairs"]
+__all__ = ["SCAN_BLOCK", "CellOrder", "Grid", "OwnerScan", "cell_size_for", "sort_pairs"]

@@ -35,9 +35,18 @@ unordered pair once, a < b).  The paper finds sphere–sphere TOIs by conservati
 advancement; the closed form replaces it here.  Contacts are found only where the grid says
 the displacement-inflated spheres overlap, which is exact, not a pruning heuristic.
 
-Overflow: ``Contacts.push`` keeps counting past the capacity; the caller checks
-``contacts.overflowed()`` after ``detect`` and grows the buffer (a new ``Contacts``, e.g.
-``2 * contacts.pushed()``) and redoes the step.  Nothing is dropped silently.
+No atomics (``sim.broad_phase.OwnerScan``): each contact has an owner (the particle whose
+thread finds it); a counting pass, a prefix sum of the counts and a writing pass that runs the
+same tests and stores owner o's contacts at its offset.  An atomic counter inside the grid's
+nested loops is miscompiled on Vulkan/lavapipe (docs/detection.md 'Vulkan'), and this makes
+the buffer order deterministic: particle-particle contacts by owner, then particle-collider
+contacts by particle (identical across runs and thread counts).  The price is running the
+tests twice (docs/benchmarks.md).
+
+Overflow: ``contact_count`` is the number of contacts found even past the capacity (only
+the first ``capacity`` are stored); the caller checks ``contacts.overflowed()`` after
+``detect`` and grows the buffer (a new ``Contacts``, e.g. ``2 * contacts.pushed()``) and
+redoes the step.  Nothing is dropped silently.
 """
 import numpy as np
 import taichi as ti
@@ -58,17 +67,33 @@ def _unit(p, fallback):
     return n, dist
 
 
+@ti.func
+def _emit(contacts, owners, o, write: ti.template(), a, b, normal, gap, toi):
+    """One contact of owner o: pass 1 counts it, pass 2 stores it at its slot (no atomics)."""
+    k = owners.take(o)
+    if ti.static(write):
+        if k < contacts.capacity:            # past the capacity only the total rises (overflow)
+            contacts.contact_a[k] = a
+            contacts.contact_b[k] = b
+            contacts.contact_normal[k] = normal
+            contacts.contact_gap[k] = gap
+            contacts.contact_toi[k] = toi
+
+
 @ti.data_oriented
 class _PairVisitor:
-    """Speculative sphere–sphere contact test, called by the grid for each candidate pair."""
+    """Speculative sphere–sphere contact test, called by the grid for each candidate pair.
 
-    def __init__(self, state, model, contacts, narrow, mode: int):
+    ``write=False`` counts the contacts of owner i, ``write=True`` stores them (``OwnerScan``)."""
+
+    def __init__(self, state, model, contacts, narrow, mode: int, write: bool):
         self.x = state.particle_x
         self.v = state.particle_v
         self.radius = model.particle_radius
         self.contacts = contacts
         self.narrow = narrow
         self.mode = mode
+        self.write = bool(write)
 
     @ti.func
     def visit(self, i, j):
@@ -81,41 +106,45 @@ class _PairVisitor:
         n, dist = _unit(p, ti.Vector([0.0, 1.0, 0.0]))   # coincident centres: any unit normal
         gap = dist - R
         d = h * (self.v[a] - self.v[b])                   # relative displacement in the step
+        hit = False
+        normal = n
+        toi = gap * 0.0
         if ti.static(self.mode == _OFF):
             pe = p + d
             ne, dist_e = _unit(pe, n)
             if gap <= margin:
-                self.contacts.push(a, b, n, gap, 0.0)
+                hit = True
             elif dist_e - R <= margin:
-                self.contacts.push(a, b, ne, gap, 0.0)
+                hit = True
+                normal = ne                               # overlapping only at the step's end
         else:
             if gap + ti.min(0.0, d.dot(n)) <= margin:    # speculative test
-                toi = 0.0
+                hit = True
                 if gap > 0:                               # motion can close the gap: CCD
-                    toi = ccd.sphere_sphere_toi(p, d, R, gap)
-                    if toi > 1.0:
-                        toi = 1.0                         # speculative only: no touch this step
-                self.contacts.push(a, b, n, gap, toi)
+                    toi = ti.min(ccd.sphere_sphere_toi(p, d, R, gap), 1.0)   # 1: speculative only
             elif ti.static(self.mode == _ON):
                 toi = ccd.sphere_sphere_toi(p, d, R, gap)
-                if toi <= 1.0:
-                    self.contacts.push(a, b, n, gap, toi)
+                hit = toi <= 1.0
+        if hit:
+            _emit(self.contacts, self.narrow.owners, i, self.write, a, b, normal, gap, toi)
 
 
 @ti.kernel
 def _pair_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
     for i in range(grid.particle_total[None]):
+        if ti.static(not visitor.write):
+            visitor.narrow.owners.slot[i] = 0
         grid.for_each_candidate(i, x, visitor)
 
 
 @ti.func
-def _collider_contact(contacts, colliders, c, i, x, radius, n, gap, d, margin, tol, mode: ti.template(),
-                      is_wall: ti.template()):
+def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i, x, radius, n, gap, d,
+                      margin, tol, mode: ti.template(), is_wall: ti.template()):
     """Speculative particle–collider test for one (possibly wall) surface with normal n."""
     b = -(c + 1)
     if ti.static(mode == _OFF):
         if gap <= margin:
-            contacts.push(i, b, n, gap, 0.0)
+            _emit(contacts, owners, o, write, i, b, n, gap, 0.0)
         else:
             gap_e = gap + d.dot(n)
             ne = n
@@ -123,7 +152,7 @@ def _collider_contact(contacts, colliders, c, i, x, radius, n, gap, d, margin, t
                 phi_e, ne = colliders.distance(c, x + d)
                 gap_e = phi_e - radius
             if gap_e <= margin:
-                contacts.push(i, b, ne, gap, 0.0)
+                _emit(contacts, owners, o, write, i, b, ne, gap, 0.0)
     else:
         rate = d.dot(n)
         passes = gap + ti.min(0.0, rate) <= margin
@@ -137,19 +166,23 @@ def _collider_contact(contacts, colliders, c, i, x, radius, n, gap, d, margin, t
                 else:
                     toi = colliders.sphere_toi(c, x, radius, d, gap, tol)
             if passes:
-                contacts.push(i, b, n, gap, ti.min(toi, 1.0))
+                _emit(contacts, owners, o, write, i, b, n, gap, ti.min(toi, 1.0))
             elif toi <= 1.0:
-                contacts.push(i, b, n, gap, toi)
+                _emit(contacts, owners, o, write, i, b, n, gap, toi)
 
 
 @ti.kernel
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
-                     colliders: ti.template(), contacts: ti.template(), h: ti.f64, margin: ti.f64,
-                     mode: ti.template()):
+                     colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
+                     h: ti.f64, margin: ti.f64, mode: ti.template(), write: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
     eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
-    for i in range(count[None]):
+    n = count[None]
+    for i in range(n):
+        o = n + i                                        # owners [n, 2n): after all pair contacts
+        if ti.static(not write):
+            owners.slot[o] = 0
         xi = x[i]
         ri = radius[i]
         d = hh * v[i]
@@ -157,28 +190,46 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         for c in range(colliders.count):
             if colliders.collider_shape[c] == SHAPE_DOMAIN:
                 for w in ti.static(range(6)):
-                    phi, n = colliders.wall_distance(c, w, xi)
-                    _collider_contact(contacts, colliders, c, i, xi, ri, n, phi - ri, d, mm, tol, mode, True)
+                    phi, nw = colliders.wall_distance(c, w, xi)
+                    _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nw, phi - ri, d,
+                                      mm, tol, mode, True)
             else:
-                phi, n = colliders.distance(c, xi)
-                _collider_contact(contacts, colliders, c, i, xi, ri, n, phi - ri, d, mm, tol, mode, False)
+                phi, nc = colliders.distance(c, xi)
+                _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nc, phi - ri, d,
+                                  mm, tol, mode, False)
 
 
 @ti.data_oriented
 class NarrowPhase:
-    """Per-step scalars of the pair test (allocated once; one per World)."""
+    """Per-step scalars of the pair test and the contact slots (one per World).
 
-    def __init__(self, real):
+    Contacts are written without atomics (``sim.broad_phase.OwnerScan``): a counting pass,
+    a prefix sum, a writing pass.  Buffer order: particle-particle contacts by owner particle
+    (the one that finds the pair in the grid) in the grid's visit order, then particle-collider
+    contacts by particle, collider, wall — identical across runs, threads and archs for the
+    same particle order.  The slots are sized from the grid's capacity (``capacity`` here, or
+    on the first ``detect``) and allocated once.
+    """
+
+    def __init__(self, real, capacity: int | None = None):
         self.real = real
         self.step_h = ti.field(real, ())         # [s] step length of the last detect
         self.step_margin = ti.field(real, ())    # [m] contact margin of the last detect
+        self.owners = None                       # OwnerScan over 2 * capacity owners
         self._visitors = {}
+        if capacity is not None:
+            self._allocate(int(capacity))
 
-    def _visitor(self, state, model, contacts, mode: int):
-        key = (id(state), id(model), id(contacts), mode)
+    def _allocate(self, capacity: int) -> None:
+        from sim.broad_phase import OwnerScan
+        self.capacity = capacity
+        self.owners = OwnerScan(2 * capacity)    # pair owners [0, n), collider owners [n, 2n)
+
+    def _visitor(self, state, model, contacts, mode: int, write: bool):
+        key = (id(state), id(model), id(contacts), mode, write)
         vis = self._visitors.get(key)
         if vis is None:
-            vis = _PairVisitor(state, model, contacts, self, mode)
+            vis = _PairVisitor(state, model, contacts, self, mode, write)
             self._visitors[key] = vis
         return vis
 
@@ -187,19 +238,31 @@ class NarrowPhase:
         """Fill ``contacts`` with particle–particle and particle–collider contacts.
 
         ``grid`` must have been built this step from the same state (``grid.build(state,
-        model, h, margin)``).  ``colliders`` may be None.  Check ``contacts.overflowed()``.
+        model, h, margin)``).  ``colliders`` may be None.  Check ``contacts.overflowed()``:
+        ``contact_count`` is the number found, also when it exceeds the capacity (then only
+        the first ``capacity`` in buffer order are stored).  ``clear=False`` appends.
         """
         if ccd_mode not in CCD_MODES:
             raise ValueError(f"ccd must be one of {', '.join(CCD_MODES)} (got {ccd_mode!r})")
         mode = CCD_MODES[ccd_mode]
-        if clear:
-            contacts.clear()
+        if self.owners is None or self.capacity < grid.capacity:
+            self._allocate(grid.capacity)
+        base = 0 if clear else contacts.pushed()
         self.step_h[None] = h
         self.step_margin[None] = margin
-        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode))
-        if colliders is not None and colliders.count > 0:
-            _collider_kernel(state.particle_x, state.particle_v, model.particle_radius,
-                             state.particle_count, colliders, contacts, float(h), float(margin), mode)
+        with_colliders = colliders is not None and colliders.count > 0
+        args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
+                contacts, self.owners, float(h), float(margin), mode)
+        # pass 1: contacts per owner
+        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
+        if with_colliders:
+            _collider_kernel(*args, False)
+        # offsets; contact_count <- base + total (may exceed the capacity: overflow)
+        self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
+        # pass 2: the same tests, each contact written at its owner's next slot
+        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, True))
+        if with_colliders:
+            _collider_kernel(*args, True)
 
 
 def _default_narrow(grid) -> NarrowPhase:

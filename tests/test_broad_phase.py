@@ -157,15 +157,10 @@ def test_swap_nstack_2000_loses_a_contact():
     np.testing.assert_array_equal(pairs, [[0, 1], [0, 2]])
 
 
-VULKAN_ATOMIC_LOOP = ("Taichi 1.7.4 SPIR-V on lavapipe: a kernel with an atomic inside the nested "
-                      "cell/entry loops loses pushes or does not run (docs/detection.md, 'Vulkan')")
-
-
-def test_grid_on_arch(arch, request):
+def test_grid_on_arch(arch):
     # small f32 case on each arch; f32 rounding can flip pairs within ~8 eps of the
     # threshold, so the grid's set must lie between the strict and the loose reference.
-    if arch == "vulkan":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=VULKAN_ATOMIC_LOOP))
+    # (On vulkan this failed while the collector used an atomic counter in the grid loops.)
     rt = runtime_for(arch, "f32")
     from sim.broad_phase import Grid
     from sim.broad_phase import sort_pairs

@@ -135,11 +135,9 @@ def test_collider_contacts_match_reference():
     assert got == want
 
 
-def test_narrow_phase_on_arch(arch, request):
-    # the auto-mode pair set on each arch (f32: pairs within the rounding slack may flip)
-    if arch == "vulkan":
-        from tests.test_broad_phase import VULKAN_ATOMIC_LOOP
-        request.applymarker(pytest.mark.xfail(strict=True, reason=VULKAN_ATOMIC_LOOP))
+def test_narrow_phase_on_arch(arch):
+    # the auto-mode pair set on each arch (f32: pairs within the rounding slack may flip);
+    # on vulkan this lost contacts while Contacts.push (an atomic) ran inside the grid loops
     rt = runtime_for(arch, "f32")
     from sim.broad_phase import Grid
     from sim.contacts import Contacts
