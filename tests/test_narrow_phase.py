@@ -152,3 +152,96 @@ def test_narrow_phase_on_arch(arch):
     strict = set(map(tuple, brute_force_contact_pairs(x, r, v, H, MARGIN - slack)))
     loose = set(map(tuple, brute_force_contact_pairs(x, r, v, H, MARGIN + slack)))
     assert strict <= got <= loose and len(strict) > 10
+
+
+def test_collider_and_overflow_on_arch(arch):
+    # particle-collider contacts on each arch, f32 (the contact writes run without atomics,
+    # which is what makes them complete on vulkan).  Reference: plane y = -0.8 (n = +y),
+    # gap = y + 0.8 - r, contact iff gap + min(0, h v_y) <= margin; pairs from the numpy
+    # predicate.  f32 slack: 64 eps |x| (|x| <= 2) on the gap, as for the pairs.
+    rt = runtime_for(arch, "f32")
+    from sim.broad_phase import Grid
+    from sim.colliders import Colliders
+    from sim.contacts import Contacts
+    from sim.narrow_phase import contact_arrays, detect
+    from sim.reference_pairs import brute_force_contact_pairs
+    model, state, x, r, v = _gas(rt, n=300, seed=8)
+    x = state.particle_x.to_numpy().astype(np.float64)
+    v = state.particle_v.to_numpy().astype(np.float64)
+    col = Colliders([dict(shape="plane", point=[0, -0.8, 0], normal=[0, 1, 0])], rt.real)
+    grid = Grid(len(x), rt.real, hashed=True)
+    contacts = Contacts(10_000, rt.real)
+    grid.build(state, model, H, MARGIN)
+    detect(state, model, grid, col, contacts, H, "auto", MARGIN)
+    c = contact_arrays(contacts)
+    slack = 64 * rt.eps * 4.0
+    plane = x[:, 1] + 0.8 - r + np.minimum(0, H * v[:, 1])
+    got_c = {int(a) for a, b in zip(c["a"], c["b"]) if b == -1}
+    assert set(np.nonzero(plane <= MARGIN - slack)[0]) <= got_c <= set(np.nonzero(plane <= MARGIN + slack)[0])
+    got_p = {(int(a), int(b)) for a, b in zip(c["a"], c["b"]) if b >= 0}
+    strict = set(map(tuple, brute_force_contact_pairs(x, r, v, H, MARGIN - slack)))
+    loose = set(map(tuple, brute_force_contact_pairs(x, r, v, H, MARGIN + slack)))
+    assert strict <= got_p <= loose and len(strict) > 10 and len(got_c) > 10
+    # buffer layout: all particle-particle contacts first, then the collider ones by particle
+    first_collider = int(np.argmax(c["b"] < 0))
+    assert (c["b"][:first_collider] >= 0).all() and (c["b"][first_collider:] < 0).all()
+    assert (np.diff(c["a"][first_collider:]) > 0).all()
+    # overflow: the count is the number found, nothing is written past the capacity
+    total = contacts.pushed()
+    small = Contacts(8, rt.real)
+    detect(state, model, grid, col, small, H, "auto", MARGIN)
+    assert small.pushed() == total and small.overflowed() and small.count() == 8
+    np.testing.assert_array_equal(contact_arrays(small)["a"], c["a"][:8])   # the same first 8
+
+
+_ORDER_CHILD = r"""
+import hashlib, sys
+import numpy as np
+from sim import runtime
+rt = runtime.init("cpu", "f64", threads=int(sys.argv[1]))
+from sim.broad_phase import Grid
+from sim.colliders import Colliders
+from sim.contacts import Contacts
+from sim.model import Model, State
+from sim.narrow_phase import NarrowPhase, contact_arrays
+rng = np.random.default_rng(3)
+n = 6000
+x = rng.uniform(-1, 1, (n, 3)); v = rng.normal(0, 3, (n, 3)); r = np.where(rng.random(n) < 0.1, 0.06, 0.02)
+model, state = Model(n, rt.real), State(n, rt.real)
+model.load(r, np.ones(n)); state.load(x, v, n)
+walls = Colliders([dict(shape="domain", min=[-1] * 3, max=[1] * 3),
+                   dict(shape="sphere", center=[0, 0, 0], radius=0.3)], rt.real)
+digests = []
+for grid in (Grid(n, rt.real, (-1,) * 3, (1,) * 3, hashed=False), Grid(n, rt.real, hashed=True)):
+    narrow, contacts = NarrowPhase(rt.real), Contacts(100_000, rt.real)
+    for _ in range(2):
+        grid.build(state, model, 2e-3, 2e-3)
+        narrow.detect(state, model, grid, walls, contacts, 2e-3, "auto", 2e-3)
+        c = contact_arrays(contacts)
+        digests.append(hashlib.sha256(b"".join(np.ascontiguousarray(c[k]).tobytes()
+                                                for k in ("a", "b", "normal", "gap", "toi"))).hexdigest()
+                       + f":{len(c['a'])}")
+print(" ".join(digests))
+"""
+
+
+def test_contact_order_is_deterministic_across_runs_and_threads():
+    # Reference: the buffer is a function of the particle order only (owner order, then the
+    # grid's visit order over cells sorted by particle index; no atomics), so the bytes of
+    # (a, b, normal, gap, toi) are identical run to run and for 1 vs 2 threads (cpu, f64,
+    # dense and hashed grid, pairs + walls + a sphere collider).  Subprocesses: the thread
+    # count is fixed per ti.init.
+    import subprocess
+    import sys
+
+    from tests.conftest import ROOT
+    out = {}
+    for threads in (1, 2):
+        res = subprocess.run([sys.executable, "-c", _ORDER_CHILD, str(threads)], cwd=ROOT, text=True,
+                             capture_output=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+        assert res.returncode == 0, res.stderr[-2000:]
+        out[threads] = res.stdout.split()[-4:]
+    dense1, dense2, hashed1, hashed2 = out[1]
+    assert dense1 == dense2 and hashed1 == hashed2            # two runs, same process
+    assert int(dense1.split(":")[1]) > 1000
+    assert out[1] == out[2]                                   # 1 vs 2 threads
