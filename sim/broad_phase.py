@@ -359,10 +359,19 @@ class Grid:
     def _sort_cells_kernel(self):
         # the atomic scatter leaves each cell's entries in a run-dependent order: sort them
         # by particle index (insertion sort, a cell holds a few particles) so that the pair
-        # visit order, hence the contact order, is a function of the particle order only
-        for lvl, c in ti.ndrange(2, self.slot_count):
-            if c < self.level_cell_total[lvl]:
-                s = self.cell_start[lvl, c]
+        # visit order, hence the contact order, is a function of the particle order only.
+        # One thread per entry; the entry at its cell's start sorts the cell (loops over the
+        # particles, not over the far larger cell table)
+        n0 = self.level_count[0]
+        for e in range(self.particle_total[None]):
+            lvl = 0
+            k = e
+            if e >= n0:
+                lvl = 1
+                k = e - n0
+            s = self.cell_start[lvl, self.particle_cell[self.cell_entries[lvl, k]]]
+            if s == k:
+                c = self.particle_cell[self.cell_entries[lvl, k]]
                 for p in range(s + 1, s + self.cell_count[lvl, c]):
                     v = self.cell_entries[lvl, p]
                     q = p

@@ -55,6 +55,7 @@ from sim import ccd
 from sim.colliders import SHAPE_DOMAIN
 
 CCD_MODES = {"auto": 0, "on": 1, "off": 2}
+OWNER_LIST = 8   # partners kept per owner in pass 1 (owners with more scan the grid again)
 _AUTO, _ON, _OFF = 0, 1, 2
 
 
@@ -72,12 +73,7 @@ def _emit(contacts, owners, o, write: ti.template(), a, b, normal, gap, toi):
     """One contact of owner o: pass 1 counts it, pass 2 stores it at its slot (no atomics)."""
     k = owners.take(o)
     if ti.static(write):
-        if k < contacts.capacity:            # past the capacity only the total rises (overflow)
-            contacts.contact_a[k] = a
-            contacts.contact_b[k] = b
-            contacts.contact_normal[k] = normal
-            contacts.contact_gap[k] = gap
-            contacts.contact_toi[k] = toi
+        _store(contacts, k, a, b, normal, gap, toi)
 
 
 @ti.data_oriented
@@ -96,7 +92,8 @@ class _PairVisitor:
         self.write = bool(write)
 
     @ti.func
-    def visit(self, i, j):
+    def test(self, i, j):
+        """The pair test of (i, j): hit, a, b, normal, gap, toi (a < b)."""
         a = ti.min(i, j)
         b = ti.max(i, j)
         h = self.narrow.step_h[None]
@@ -125,16 +122,56 @@ class _PairVisitor:
             elif ti.static(self.mode == _ON):
                 toi = ccd.sphere_sphere_toi(p, d, R, gap)
                 hit = toi <= 1.0
+        return hit, a, b, normal, gap, toi
+
+    @ti.func
+    def visit(self, i, j):
+        hit, a, b, normal, gap, toi = self.test(i, j)
         if hit:
-            _emit(self.contacts, self.narrow.owners, i, self.write, a, b, normal, gap, toi)
+            narrow = self.narrow
+            k = narrow.owners.take(i)
+            if ti.static(not self.write):
+                if k < OWNER_LIST:                        # remember j: pass 2 needs no grid scan
+                    narrow.owner_list[i, k] = j
+            elif k < narrow.owner_end[i]:                 # never into the next owner's range
+                _store(self.contacts, k, a, b, normal, gap, toi)
+
+
+@ti.func
+def _store(contacts, k, a, b, normal, gap, toi):
+    if k < contacts.capacity:                # past the capacity only the total rises (overflow)
+        contacts.contact_a[k] = a
+        contacts.contact_b[k] = b
+        contacts.contact_normal[k] = normal
+        contacts.contact_gap[k] = gap
+        contacts.contact_toi[k] = toi
 
 
 @ti.kernel
-def _pair_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+def _pair_count_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+    # pass 1: count owner i's contacts, keep the first OWNER_LIST partners
+    narrow = visitor.narrow
     for i in range(grid.particle_total[None]):
-        if ti.static(not visitor.write):
-            visitor.narrow.owners.slot[i] = 0
+        narrow.owners.slot[i] = 0
         grid.for_each_candidate(i, x, visitor)
+        narrow.owner_end[i] = narrow.owners.slot[i]          # the count, until pass 2
+
+
+@ti.kernel
+def _pair_write_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+    # pass 2 (after the scan: slot[i] = first index of owner i): from the list, or for owners
+    # with more than OWNER_LIST contacts by scanning the grid again
+    narrow = visitor.narrow
+    for i in range(grid.particle_total[None]):
+        m = narrow.owner_end[i]
+        k0 = narrow.owners.slot[i]
+        if m <= OWNER_LIST:
+            for k in range(m):
+                _, a, b, normal, gap, toi = visitor.test(i, narrow.owner_list[i, k])
+                _store(visitor.contacts, k0 + k, a, b, normal, gap, toi)
+        else:
+            narrow.owner_end[i] = k0 + m
+            grid.for_each_candidate(i, x, visitor)
 
 
 @ti.func
@@ -224,6 +261,8 @@ class NarrowPhase:
         from sim.broad_phase import OwnerScan
         self.capacity = capacity
         self.owners = OwnerScan(2 * capacity)    # pair owners [0, n), collider owners [n, 2n)
+        self.owner_list = ti.field(ti.i32, (capacity, OWNER_LIST))   # pass-1 partners j of owner i
+        self.owner_end = ti.field(ti.i32, capacity)  # pass 1: count of owner i; pass 2: end index
 
     def _visitor(self, state, model, contacts, mode: int, write: bool):
         key = (id(state), id(model), id(contacts), mode, write)
@@ -254,13 +293,13 @@ class NarrowPhase:
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
                 contacts, self.owners, float(h), float(margin), mode)
         # pass 1: contacts per owner
-        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
+        _pair_count_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
         if with_colliders:
             _collider_kernel(*args, False)
         # offsets; contact_count <- base + total (may exceed the capacity: overflow)
         self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
         # pass 2: the same tests, each contact written at its owner's next slot
-        _pair_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, True))
+        _pair_write_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, True))
         if with_colliders:
             _collider_kernel(*args, True)
 

@@ -245,3 +245,30 @@ def test_contact_order_is_deterministic_across_runs_and_threads():
     assert dense1 == dense2 and hashed1 == hashed2            # two runs, same process
     assert int(dense1.split(":")[1]) > 1000
     assert out[1] == out[2]                                   # 1 vs 2 threads
+
+
+def test_crowded_owners_take_the_grid_path():
+    # pass 2 writes owners with <= OWNER_LIST contacts from the list kept in pass 1 and scans
+    # the grid again for the others; both paths must give the brute-force contact set
+    # (reference: the speculative predicate in the module docstring, numpy f64) with the
+    # same gap as the reference (|x| <= 1/6: 16 eps rounding, test_contacts_... tolerance).
+    rt = runtime_for("cpu", "f64")
+    from sim.broad_phase import Grid
+    from sim.contacts import Contacts
+    from sim.narrow_phase import OWNER_LIST, NarrowPhase, _pair_count_kernel, contact_arrays
+    from sim.reference_pairs import brute_force_contact_pairs
+    model, state, x, r, v = _gas(rt, seed=4)
+    x = x / 6.0                                         # crowded: many owners exceed the list
+    state.load(x, v, len(x))
+    grid, narrow, contacts = Grid(len(x), rt.real, hashed=True), NarrowPhase(rt.real), Contacts(50_000, rt.real)
+    grid.build(state, model, H, MARGIN)
+    narrow.detect(state, model, grid, None, contacts, H, "auto", MARGIN)
+    c = contact_arrays(contacts)
+    got = sorted(zip(c["a"].tolist(), c["b"].tolist()))
+    want = sorted(map(tuple, brute_force_contact_pairs(x, r, v, H, MARGIN).tolist()))
+    assert got == want and len(got) == contacts.pushed()
+    gap_ref = np.linalg.norm(x[c["a"]] - x[c["b"]], axis=1) - r[c["a"]] - r[c["b"]]
+    np.testing.assert_allclose(c["gap"], gap_ref, rtol=0, atol=16 * rt.eps)
+    _pair_count_kernel(grid, state.particle_x, narrow._visitor(state, model, contacts, 0, False))
+    owned = narrow.owner_end.to_numpy()[: len(x)]
+    assert (owned > OWNER_LIST).sum() > 50 and (0 < owned).sum() > 100 and owned.sum() == len(got)
