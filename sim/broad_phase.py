@@ -35,8 +35,11 @@ cells are told apart by re-deriving each entry's cell coordinates.
 
 Counting sort per level: atomic counts per cell, a parallel blocked prefix sum (block sums in
 parallel, a short serial scan over the ``cells / 1024`` block totals, offsets added in
-parallel) into ``cell_start``, then an atomic scatter into ``cell_entries``.  The order of
-particles inside a cell varies from run to run (atomics); the pair *set* does not.
+parallel) into ``cell_start``, then an atomic scatter into ``cell_entries`` and a sort of each
+cell's entries by particle index, so the entry order (and the pair visit order) is the same
+in every run and for every thread count.  (Atomics in single, non-nested loops are correct on
+Vulkan/lavapipe; outputs found inside the nested cell loops are written through
+``OwnerScan``, never through an atomic counter.)
 
 The paper has no grid: its §5 tests all n(n-1)/2 pairs (kept in ``sim.reference_pairs``).
 """
