@@ -206,7 +206,8 @@ class Grid:
         one of its two particles (which one depends on the levels; callers sort a, b).
         ``x`` must be the positions the grid was built from.  The loops are runtime loops
         (not unrolled) so the visitor is inlined once: unrolling 2 x 27 copies of a narrow
-        phase test makes LLVM compile for minutes.
+        phase test makes LLVM compile for minutes.  The visitor must not use atomics: on
+        Vulkan/lavapipe an atomic in these nested loops drops iterations (use ``OwnerScan``).
         """
         li = self.particle_level[i]
         for lvl in ti.static(range(2)):

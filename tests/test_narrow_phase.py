@@ -9,7 +9,6 @@ Tolerances: gap and n are a few roundings of coordinates of size S: 16 eps S; th
 test_ccd (k eps (S / |d| + 1)).
 """
 import numpy as np
-import pytest
 
 from tests.conftest import runtime_for
 
@@ -231,6 +230,7 @@ def test_contact_order_is_deterministic_across_runs_and_threads():
     # (a, b, normal, gap, toi) are identical run to run and for 1 vs 2 threads (cpu, f64,
     # dense and hashed grid, pairs + walls + a sphere collider).  Subprocesses: the thread
     # count is fixed per ti.init.
+    import os
     import subprocess
     import sys
 
@@ -238,7 +238,8 @@ def test_contact_order_is_deterministic_across_runs_and_threads():
     out = {}
     for threads in (1, 2):
         res = subprocess.run([sys.executable, "-c", _ORDER_CHILD, str(threads)], cwd=ROOT, text=True,
-                             capture_output=True, timeout=300, env={**__import__("os").environ, "PYTHONPATH": str(ROOT)})
+                             capture_output=True, timeout=300, check=False,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert res.returncode == 0, res.stderr[-2000:]
         out[threads] = res.stdout.split()[-4:]
     dense1, dense2, hashed1, hashed2 = out[1]
