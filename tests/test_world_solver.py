@@ -1,0 +1,81 @@
+"""The whole pipeline (detection, clusters, impulses) through World and the CLI.
+
+References: Newton's cradle (momentum and energy of equal masses with e = 1: the impulse
+travels down the chain and the last ball leaves with the first ball's speed), conservation of
+linear momentum without external impulses, resting-contact settling, and bitwise determinism.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from app.builder import build_world
+from app.scene import load_scene
+from tests.conftest import ROOT, SCENES, runtime_for
+from tests.test_cli import sandbox
+
+
+def _world_from(scene_path, precision=None, **overrides):
+    scene = load_scene(scene_path)
+    runtime_for("cpu", precision or scene.meta.precision)
+    world, _ = build_world(scene)
+    return scene, world
+
+
+def test_newtons_cradle_scene():
+    # Reference: five equal touching balls, e = 1, no gravity: the struck chain passes the
+    # impulse ball to ball, so the last ball leaves with v0 and the others keep ~0.
+    scene, w = _world_from(SCENES / "cradle.toml")
+    v0 = 1.0
+    for _ in range(40):                      # 40 steps of 1/240 s: 4 cm of travel, well inside the box
+        w.step()
+    v = w.arrays()["v"]
+    assert v[4, 0] >= 0.95 * v0
+    assert np.all(np.abs(v[:4, 0]) <= 0.05 * v0)
+    # momentum (m v) is conserved exactly by Eq. 9 (equal and opposite impulses)
+    assert abs(v[:, 0].sum() - v0) <= 1e-12
+
+
+@pytest.mark.parametrize("precision,rtol", [("f64", 1e-12), ("f32", 1e-6)])
+def test_momentum_conserved_by_particle_collisions(precision, rtol):
+    # Reference: Eq. 9 applies equal and opposite impulses, so without gravity and before any
+    # particle reaches a wall the total momentum sum_i m_i v_i is unchanged.  Tolerance: the
+    # rounding of each impulse (a few eps of |m v|) summed over the collisions.
+    rt = runtime_for("cpu", precision)
+    from sim.world import World, WorldConfig
+    rng = np.random.default_rng(11)
+    n, r = 400, 0.02
+    # a dense ball of particles colliding in the middle of a big box
+    x = rng.normal(0.0, 0.08, (n, 3))
+    v = rng.normal(0.0, 0.5, (n, 3))
+    m = rng.uniform(0.5, 2.0, n)
+    cfg = WorldConfig(dt=1 / 240, gravity=(0.0, 0.0, 0.0), restitution=0.7, domain_min=(-5, -5, -5),
+                      domain_max=(5, 5, 5), stages={"contact_impulses": True})
+    w = World(cfg, x, v, np.full(n, r), m)
+    p0 = (m[:, None] * v).sum(axis=0)
+    scale = np.abs(m[:, None] * v).sum()
+    for _ in range(60):
+        w.step()
+    a = w.arrays()
+    assert w.contact_max > n                   # they did collide, a lot
+    p = (a["m"][:, None] * a["v"]).sum(axis=0)
+    assert np.all(np.abs(p - p0) <= rtol * scale), (p - p0) / scale
+
+
+def _run(tmp_path, name, *extra):
+    out = tmp_path / name
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 6, "--out", out, "--no-png", *extra)
+    assert p.returncode == 0, p.stderr
+    return np.load(out / "state.npz"), json.loads((out / "run.json").read_text())
+
+
+def test_deterministic_across_runs_and_thread_counts(tmp_path):
+    # Reference: deterministic mode (default on cpu) sorts contacts by key and never lets a
+    # float atomic's commit order reach the state, so the bytes of state.npz repeat exactly.
+    a, doc = _run(tmp_path, "a", "--arch", "cpu", "--threads", "2")
+    b, _ = _run(tmp_path, "b", "--arch", "cpu", "--threads", "2")
+    c, _ = _run(tmp_path, "c", "--arch", "cpu", "--threads", "1")
+    assert doc["contacts"]["contacts_max"] > 0
+    for k in ("x", "v", "m", "r"):
+        assert a[k].tobytes() == b[k].tobytes(), k
+        assert a[k].tobytes() == c[k].tobytes(), k
