@@ -146,6 +146,9 @@ class Renderer:
         self.hull_plane = ti.Vector.field(4, ti.f32, (MAX_COLLIDERS, MAX_HULL_PLANES))
         self.collider_count = 0
         self.collider_count_f = ti.field(ti.i32, ())
+        self.has_domain_f = ti.field(ti.i32, ())
+        self.domain_lo_f = ti.Vector.field(3, ti.f32, ())
+        self.domain_hi_f = ti.Vector.field(3, ti.f32, ())
         self.background = tuple(float(c) for c in background)
         self.has_domain = 0
         self.domain_lo = (0.0, 0.0, 0.0)
@@ -157,6 +160,9 @@ class Renderer:
         if domain_min is not None:
             self.has_domain = 1
             self.domain_lo, self.domain_hi = tuple(map(float, domain_min)), tuple(map(float, domain_max))
+            self.has_domain_f[None] = 1
+            self.domain_lo_f[None] = self.domain_lo
+            self.domain_hi_f[None] = self.domain_hi
         colliders = list(colliders)[:MAX_COLLIDERS]
         kinds = np.zeros(MAX_COLLIDERS, np.int32)
         params = np.zeros((MAX_COLLIDERS, 16), np.float32)
@@ -377,8 +383,16 @@ class Renderer:
                     t = t_near
                     n = nn
             if t > 0 and (best_t < 0 or t < best_t):
-                best_t = t
-                best_n = n
+                # colliders are drawn clipped to the domain (a plane is infinite)
+                q = o + t * d
+                inside = True
+                if self.has_domain_f[None] == 1:
+                    for a in ti.static(range(3)):
+                        if q[a] < self.domain_lo_f[None][a] - 1e-4 or q[a] > self.domain_hi_f[None][a] + 1e-4:
+                            inside = False
+                if inside:
+                    best_t = t
+                    best_n = n
         return best_t, best_n
 
     @ti.kernel
