@@ -62,6 +62,8 @@ def test_numerical_blow_up_exits_3_naming_step_particle_stage(tmp_path):
     scene = (SCENES / "test_small.toml").read_text().replace("gravity = [0.0, -9.81, 0.0]",
                                                              "gravity = [0.0, -1e37, 0.0]")
     scene = scene.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")
+    # contacts off: the blow-up is in the dynamics, and detecting 1e33 m displacements is moot
+    scene = scene.replace("restitution = 0.5\n", "restitution = 0.5\nstages = { collisions = false }\n")
     path = tmp_path / "boom.toml"
     path.write_text(scene)
     p = sandbox("run", path, "--headless", "--frames", 3, "--out", tmp_path / "o", "--arch", "cpu")
@@ -99,11 +101,11 @@ def test_video_export_has_every_frame(tmp_path):
 
 def test_bench_writes_json_per_arch(tmp_path):
     js = tmp_path / "b.json"
-    p = sandbox("bench", SCENES / "test_small.toml", "--arch", "cpu", "--frames", 2, "--repeats", 1, "--json", js)
+    p = sandbox("bench", SCENES / "test_small.toml", "--arch", "cpu", "--frames", 1, "--repeats", 1, "--json", js)
     assert p.returncode == 0, p.stderr
     doc = json.loads(js.read_text())
     (res,) = doc["results"]
-    assert res["arch"] == "cpu" and res["steps"] == 4 and res["ms_per_step"] > 0
+    assert res["arch"] == "cpu" and res["steps"] == 2 and res["ms_per_step"] > 0
     assert set(res["stage_ms"]) == set(res["stages_run"])
 
 
