@@ -22,7 +22,16 @@ class InitialState:
     fourier_seconds: float = 0.0
 
 
-def world_config(scene: Scene, deterministic: bool):
+def solver_mode(scene: Scene, arch: str) -> str:
+    """``physics.solver = "auto"``: the coloured parallel Gauss-Seidel on GPU arches; on the
+    CPU the paper's cluster order, which measured faster there and converges better per sweep
+    (docs/solver.md, docs/benchmarks.md)."""
+    if scene.physics.solver != "auto":
+        return scene.physics.solver
+    return "cluster" if arch == "cpu" else "parallel"
+
+
+def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
     from sim.world import WorldConfig
     p = scene.physics
     d = scene.domain
@@ -42,6 +51,7 @@ def world_config(scene: Scene, deterministic: bool):
         colliders=tuple(c.as_dict() for c in scene.colliders),
         stages=dict(p.stages),
         audio=bool(scene.audio_files),
+        solver_mode=solver_mode(scene, arch),
     )
 
 
@@ -99,5 +109,5 @@ def build_world(scene: Scene, deterministic: bool | None = None):
     if deterministic is not None:
         det = deterministic
     init = initial_state(scene)
-    world = World(world_config(scene, det), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
+    world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
     return world, init

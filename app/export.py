@@ -178,6 +178,8 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "stage_first_call_s": dict(world.stage_first_call_s),
         "stages": world.plan_report(),
         "stages_run": [s.name for s in world.plan if s.enabled],
+        "solver_mode": world.cfg.solver_mode,
+        "solver_colour_fallbacks": getattr(getattr(world, "solver", None), "colour_fallbacks", 0),
         "clusters": world.cluster_report(),
         "contacts": world.contact_report(),
         "health": {k: v for k, v in final.items() if k not in ("frame", "time")},

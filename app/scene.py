@@ -58,6 +58,7 @@ class Physics:
     max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
     deterministic: bool | None = None     # None: on for cpu
+    solver: str = "auto"                  # auto | parallel | cluster | sequential (sim.impulses)
     stages: dict = field(default_factory=dict)   # explicit on/off per stage
 
 
@@ -295,7 +296,7 @@ def _meta(ctx: _Ctx, t) -> SceneMeta:
 
 def _physics(ctx: _Ctx, t) -> Physics:
     r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
-                                    "ccd", "max_push_speed", "contact_margin", "deterministic", "stages"))
+                                    "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -313,6 +314,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         max_push_speed=r.number("max_push_speed", d.max_push_speed),
         contact_margin=r.number("contact_margin", d.contact_margin, ge=0),
         deterministic=det,
+        solver=r.string("solver", d.solver, ("auto", "parallel", "cluster", "sequential")),
         stages=stages,
     )
 
