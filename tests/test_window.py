@@ -50,11 +50,14 @@ def test_window_opens_takes_screenshot_and_closes_on_escape(xvfb, tmp_path):
         time.sleep(1.0)
         subprocess.run(["xdotool", "windowactivate", "--sync", win], env=env, timeout=30)
         shot = tmp_path / "test_small_shot_000.png"
-        for _ in range(50):
+        # the first frame compiles the pipeline (a minute with a cold kernel cache): keep asking
+        deadline = time.monotonic() + 240
+        while not shot.exists() and time.monotonic() < deadline and viewer.poll() is None:
             subprocess.run(["xdotool", "key", "--window", win, "s"], env=env, timeout=30)
-            time.sleep(0.2)
-            if shot.exists():
-                break
+            for _ in range(10):
+                time.sleep(0.2)
+                if shot.exists():
+                    break
         assert shot.exists(), "the s key did not save a screenshot"
         subprocess.run(["xdotool", "key", "--window", win, "Escape"], env=env, timeout=30)
         assert viewer.wait(timeout=60) == 0, viewer.stderr.read()
