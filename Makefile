@@ -19,10 +19,10 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/sandbox run $(DEMO_SCENE) --headless --frames $(DEMO_FRAMES) --out out/$(basename $(notdir $(DEMO_SCENE))) --video out/$(basename $(notdir $(DEMO_SCENE))).mp4
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2
 
 test-slow: $(VENV)/.installed
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -n 2 -m slow
 
 bench: $(VENV)/.installed
 	$(VENV)/bin/sandbox bench scenes/drop.toml --arch cpu,vulkan --frames 30 --json out/bench_drop.json

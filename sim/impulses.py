@@ -49,7 +49,7 @@ import numpy as np
 import taichi as ti
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
-COLOUR_STEP = 4      # sweep kernels are compiled for colour counts rounded up to a multiple of this
+COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 16, 32, 64)
 MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
 
@@ -224,9 +224,11 @@ class ImpulseSolver:
         return self.colours
 
     def _sweep_colours(self) -> int:
-        """Colour count the sweep kernels unroll (compiled once per value; empty colours are
-        empty loops): the colours rounded up to a multiple of ``COLOUR_STEP``."""
-        return max(COLOUR_STEP, -(-self.colours // COLOUR_STEP) * COLOUR_STEP)
+        """Colour count the sweep kernels unroll (one compiled variant per value; empty
+        colours are empty loops): the next power of two >= max(COLOUR_STEP, colours), so a
+        run compiles at most four variants (8, 16, 32, 64) however its colour count moves."""
+        c = max(COLOUR_STEP, self.colours)
+        return min(MAX_COLOURS, 1 << (c - 1).bit_length())
 
     def _ensure_coloured(self, contacts, clusters) -> bool:
         """Colour if this cluster build is not coloured yet; False when the colours overflowed

@@ -8,6 +8,8 @@ Reference (numpy float64, ``sim.reference_pairs`` / ``sim.ccd``):
 Tolerances: gap and n are a few roundings of coordinates of size S: 16 eps S; the TOI as in
 test_ccd (k eps (S / |d| + 1)).
 """
+import pytest
+
 import numpy as np
 
 from tests.conftest import runtime_for
@@ -224,6 +226,7 @@ print(" ".join(digests))
 """
 
 
+@pytest.mark.slow  # the default suite checks determinism end to end: tests/test_world_solver.py
 def test_contact_order_is_deterministic_across_runs_and_threads():
     # Reference: the buffer is a function of the particle order only (owner order, then the
     # grid's visit order over cells sorted by particle index; no atomics), so the bytes of

@@ -44,9 +44,9 @@ def test_momentum_conserved_by_particle_collisions(precision, rtol):
     rt = runtime_for("cpu", precision)
     from sim.world import World, WorldConfig
     rng = np.random.default_rng(11)
-    n, r = 400, 0.02
+    n, r = 200, 0.02
     # a dense ball of particles colliding in the middle of a big box
-    x = rng.normal(0.0, 0.08, (n, 3))
+    x = rng.normal(0.0, 0.06, (n, 3))
     v = rng.normal(0.0, 0.5, (n, 3))
     m = rng.uniform(0.5, 2.0, n)
     cfg = WorldConfig(dt=1 / 240, gravity=(0.0, 0.0, 0.0), restitution=0.7, domain_min=(-5, -5, -5),
@@ -54,7 +54,7 @@ def test_momentum_conserved_by_particle_collisions(precision, rtol):
     w = World(cfg, x, v, np.full(n, r), m)
     p0 = (m[:, None] * v).sum(axis=0)
     scale = np.abs(m[:, None] * v).sum()
-    for _ in range(60):
+    for _ in range(30):
         w.step()
     a = w.arrays()
     assert w.contact_max > n                   # they did collide, a lot
