@@ -88,8 +88,9 @@ def initial_state(scene: Scene) -> InitialState:
 
 
 def _audio_group(scene: Scene, g) -> dict:
-    from .audio import AudioError, load_audio
     from sim.params import audio_particles
+
+    from .audio import AudioError, load_audio
     try:
         samples, rate = load_audio(g.audio.file, min_samples=g.audio.frame_size)
     except AudioError as e:

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import soundfile
-from tests.conftest import ROOT
 
 from app.audio import AudioError, load_audio
+from tests.conftest import ROOT
 
 ASSETS = ROOT / "assets"
 

@@ -162,8 +162,7 @@ def test_grid_on_arch(arch):
     # threshold, so the grid's set must lie between the strict and the loose reference.
     # (On vulkan this failed while the collector used an atomic counter in the grid loops.)
     rt = runtime_for(arch, "f32")
-    from sim.broad_phase import Grid
-    from sim.broad_phase import sort_pairs
+    from sim.broad_phase import Grid, sort_pairs
     from sim.reference_pairs import brute_force_candidate_pairs
     rng = np.random.default_rng(11)
     n = 200

@@ -4,7 +4,6 @@ import pytest
 
 from sim.dynamics import free_fall_reference
 from sim.world import World, WorldConfig
-
 from tests.conftest import runtime_for
 
 
@@ -38,7 +37,7 @@ def test_free_fall_matches_exact_discrete_solution(precision):
 def test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step(e):
     # Reference: Newton's restitution at the wall, v_n' = -e v_n, resolved at the time of
     # impact inside the step, so the particle never leaves [min + r, max - r].
-    rt = runtime_for("cpu", "f64")
+    runtime_for("cpu", "f64")
     r, h = 0.01, 1.0 / 100.0
     speed = 50 * r / h                       # 50 radii per step
     cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=e, restitution_threshold=0.0,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from tests.conftest import ROOT, runtime_for
 
 ISSUE_BOUND = {"f64": 1e-12, "f32": 1e-5}

@@ -8,9 +8,8 @@ Reference (numpy float64, ``sim.reference_pairs`` / ``sim.ccd``):
 Tolerances: gap and n are a few roundings of coordinates of size S: 16 eps S; the TOI as in
 test_ccd (k eps (S / |d| + 1)).
 """
-import pytest
-
 import numpy as np
+import pytest
 
 from tests.conftest import runtime_for
 

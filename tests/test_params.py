@@ -6,9 +6,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import tomllib
-from tests.conftest import ROOT, runtime_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from tests.conftest import ROOT, runtime_for
 
 
 def make_spec(**kw):

@@ -11,7 +11,6 @@ import pytest
 
 from app.cli import main
 from app.scene import SceneError, load_scene, parse_scene
-
 from tests.conftest import ROOT, SCENES
 
 GOOD = """

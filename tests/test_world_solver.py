@@ -11,7 +11,7 @@ import pytest
 
 from app.builder import build_world
 from app.scene import load_scene
-from tests.conftest import ROOT, SCENES, runtime_for
+from tests.conftest import SCENES, runtime_for
 from tests.test_cli import sandbox
 
 
@@ -41,7 +41,7 @@ def test_momentum_conserved_by_particle_collisions(precision, rtol):
     # Reference: Eq. 9 applies equal and opposite impulses, so without gravity and before any
     # particle reaches a wall the total momentum sum_i m_i v_i is unchanged.  Tolerance: the
     # rounding of each impulse (a few eps of |m v|) summed over the collisions.
-    rt = runtime_for("cpu", precision)
+    runtime_for("cpu", precision)
     from sim.world import World, WorldConfig
     rng = np.random.default_rng(11)
     n, r = 200, 0.02
