@@ -38,10 +38,15 @@ def write_json(path: Path, doc: dict) -> None:
 class VideoWriter:
     """Streams frames to ffmpeg (imageio-ffmpeg's bundled binary), optionally muxing audio."""
 
-    def __init__(self, path: Path, width: int, height: int, fps: float, audio: Path | None):
+    def __init__(self, path: Path, width: int, height: int, fps: float, audio: Path | None,
+                 frames: int | None = None):
         import imageio_ffmpeg
         self.path = path
-        params = ["-shortest"] if audio is not None else None
+        # The video sets the length: a longer track is cut at the last frame (-t), a shorter one
+        # leaves silence after it.  (-shortest would close ffmpeg's input early: broken pipe.)
+        params = None
+        if audio is not None and frames:
+            params = ["-t", f"{(frames + 0.5) / fps:.6f}"]
         self._gen = imageio_ffmpeg.write_frames(
             str(path), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p", quality=7,
             macro_block_size=1, audio_path=str(audio) if audio else None,
@@ -91,7 +96,8 @@ def run_headless(session: Session, frames: int, out_dir: Path | None, video: Pat
         video.parent.mkdir(parents=True, exist_ok=True)
         mux = audio if audio is not None else bool(scene.audio_files)
         track = scene.audio_files[0] if (mux and scene.audio_files) else None
-        writer = VideoWriter(video, session.renderer.width, session.renderer.height, scene.meta.fps, track)
+        writer = VideoWriter(video, session.renderer.width, session.renderer.height, scene.meta.fps, track,
+                             frames=frames)
     series = []
     first_frame_s = None
     bar = _Progress(frames, scene.meta.name, progress)

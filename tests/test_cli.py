@@ -139,3 +139,24 @@ def test_bad_audio_file_exits_2_naming_the_file(tmp_path):
     line = p.stderr.strip().splitlines()[-1]
     assert line.startswith("s.toml: particles[0].file:") and "noise.wav" in line, line
     assert not (tmp_path / "o").exists()
+
+
+def test_audio_shorter_than_the_video_is_muxed_whole(tmp_path):
+    # Reference: the video sets the length; a shorter track leaves silence after it (the
+    # demo's 4 s drum loop under a 5 s video once broke ffmpeg's pipe with -shortest).
+    import soundfile as sf
+    rate = 44100
+    t = np.arange(int(0.1 * rate)) / rate
+    sf.write(tmp_path / "blip.wav", 0.5 * np.sin(2 * np.pi * 440 * t), rate)
+    scene = (SCENES / "test_audio.toml").read_text().replace("../assets/chord.wav", "blip.wav")
+    (tmp_path / "s.toml").write_text(scene)
+    video = tmp_path / "v.mp4"
+    p = sandbox("run", tmp_path / "s.toml", "--headless", "--frames", 9, "--out", tmp_path / "o", "--arch", "cpu",
+                "--video", video, "--no-png")
+    assert p.returncode == 0, p.stderr
+    streams = _streams(video)
+    assert any("Audio:" in s for s in streams), streams
+    import imageio_ffmpeg
+    reader = imageio_ffmpeg.read_frames(str(video))
+    next(reader)
+    assert sum(1 for _ in reader) == 9
