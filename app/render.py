@@ -257,25 +257,12 @@ class Renderer:
         return x0, x1, y0, y1
 
     @ti.kernel
-    def _splat_depth(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
-                     fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
-                     up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32):
-        for i in range(state.particle_count[None]):
-            c = ti.cast(state.particle_x[i], ti.f32)
-            r = ti.cast(model.particle_radius[i], ti.f32)
-            x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
-            for px in range(x0, x1 + 1):
-                for py in range(y0, y1 + 1):
-                    d = self._pixel_ray(px, py, eye, fwd, right, up, tan_half, aspect)
-                    t = _ray_sphere(eye, d, c, r)
-                    if t > 0:
-                        q = ti.cast(ti.min(t / far, 1.0) * DEPTH_SCALE, ti.i32)
-                        ti.atomic_min(self.depth[px, py], q)
-
-    @ti.kernel
-    def _claim(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+    def _splat(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
-               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32):
+               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32,
+               claim: ti.template()):
+        """Pass 1 (claim=False): nearest quantised depth per pixel.  Pass 2 (claim=True): the
+        particles at that depth claim the pixel (largest index wins, the same every run)."""
         for i in range(state.particle_count[None]):
             c = ti.cast(state.particle_x[i], ti.f32)
             r = ti.cast(model.particle_radius[i], ti.f32)
@@ -286,8 +273,11 @@ class Renderer:
                     t = _ray_sphere(eye, d, c, r)
                     if t > 0:
                         q = ti.cast(ti.min(t / far, 1.0) * DEPTH_SCALE, ti.i32)
-                        if q == self.depth[px, py]:
-                            ti.atomic_max(self.pixel_owner[px, py], i)
+                        if ti.static(claim):
+                            if q == self.depth[px, py]:
+                                ti.atomic_max(self.pixel_owner[px, py], i)
+                        else:
+                            ti.atomic_min(self.depth[px, py], q)
 
     @ti.func
     def _ray_colliders(self, o, d):
@@ -468,8 +458,8 @@ class Renderer:
         far = 2.0 * (float(np.linalg.norm(np.subtract(eye, target))) + scene_radius) + 1e-6
         args = (tuple(map(float, eye)), tuple(fwd), tuple(right), tuple(up), tan_half, aspect)
         self._clear()
-        self._splat_depth(state, model, *args, far)
-        self._claim(state, model, *args, far)
+        self._splat(state, model, *args, far, False)
+        self._splat(state, model, *args, far, True)
         self._shade(state, *args, model, self.background, self.domain_lo, self.domain_hi, bool(self.has_domain),
                     self.collider_count > 0)
 

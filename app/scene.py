@@ -427,14 +427,20 @@ _PARTICLE_KEYS = {
 }
 
 
-def _particles(ctx, entries, base: Path, seed: int) -> tuple:
+def _tables(ctx, entries, name: str):
+    """(index, key path, table) for each entry of an array of tables ``[[name]]``."""
     if not isinstance(entries, list):
-        ctx.fail("particles", "must be an array of tables ([[particles]])")
-    groups = []
+        ctx.fail(name, f"must be an array of tables ([[{name}]])")
     for i, t in enumerate(entries):
-        path = f"particles[{i}]"
+        path = f"{name}[{i}]"
         if not isinstance(t, dict):
             ctx.fail(path, "must be a table")
+        yield i, path, t
+
+
+def _particles(ctx, entries, base: Path, seed: int) -> tuple:
+    groups = []
+    for i, path, t in _tables(ctx, entries, "particles"):
         kind = t.get("kind", _MISSING)
         if kind is _MISSING:
             ctx.fail(f"{path}.kind", "missing required key (one of 'list', 'block', 'audio')")
@@ -460,13 +466,8 @@ _COLLIDER_KEYS = {
 
 
 def _colliders(ctx, entries) -> tuple:
-    if not isinstance(entries, list):
-        ctx.fail("colliders", "must be an array of tables ([[colliders]])")
     out = []
-    for i, t in enumerate(entries):
-        path = f"colliders[{i}]"
-        if not isinstance(t, dict):
-            ctx.fail(path, "must be a table")
+    for i, path, t in _tables(ctx, entries, "colliders"):
         shape = t.get("shape", _MISSING)
         if shape not in _COLLIDER_KEYS:
             ctx.fail(f"{path}.shape", f"must be one of {', '.join(repr(s) for s in _COLLIDER_KEYS)} (got "
