@@ -267,10 +267,17 @@ class ImpulseSolver:
             if b >= 0:
                 state.particle_v[b] = vb - (j * wb) * n
             # The particle bounces from the impact point, not from where it would have gone.
+            # Only for a contact whose gap closes under the step-start velocities (toi < 1).
+            # A speculative contact (toi 1) closes only because the solve changed the
+            # velocities (the ball below stopped): the particle then moves with its solved
+            # velocity, which the contact solver keeps clear of its neighbours (recording
+            # toi 1 moved it the whole step at its pre-impulse velocity: measured 15 % r
+            # overlaps in a falling column, tests/test_shock.py).
             toi = contacts.contact_toi[k]
-            state.particle_impact_toi[a] = ti.min(state.particle_impact_toi[a], toi)
-            if b >= 0:
-                state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
+            if toi < 1.0:
+                state.particle_impact_toi[a] = ti.min(state.particle_impact_toi[a], toi)
+                if b >= 0:
+                    state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
             hit = 1
         return hit
 
@@ -561,7 +568,7 @@ class ImpulseSolver:
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
-                       push_iterations=None, mode: str = "parallel") -> None:
+                       push_iterations=None, mode: str = "parallel", shock=None) -> None:
         """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps,
         then the push-out of penetrations on positions (``push_iterations`` sweeps, default
         ``iterations``; ``max_push_speed`` [m/s] caps it; penetrations up to ``slop`` [m] stay).  Writes ``particle_v`` and, where
@@ -569,6 +576,10 @@ class ImpulseSolver:
 
         ``warm_start``: fraction of last step's accumulated impulse each matching contact
         starts from (0 = cold start).  Call ``forget()`` when the particles are reloaded.
+
+        ``shock``: ``sim.shock.ShockPass`` bound to this step (``World``: under gravity): its
+        ``velocities`` run after the velocity sweeps (after the impulses are kept for the warm
+        start), before the push-out.
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
@@ -589,6 +600,7 @@ class ImpulseSolver:
             launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
             launch(state, model, contacts, clusters, int(iterations))
         self._warm_start_store(contacts, clusters, n, m)
+        self.shock_changed = shock.velocities(state, model, contacts, clusters) if shock is not None else 0
         push_iterations = int(iterations if push_iterations is None else push_iterations)
         if max_push_speed > 0 and push_iterations > 0:
             self._push_reset(state, m)

@@ -4,7 +4,15 @@ For every candidate pair from the grid (``sim.broad_phase``) and every particle�
 pair, with step length ``h``, positions ``x`` and velocities ``v`` at step start:
 
     gap = |x_a - x_b| - r_a - r_b,   n = (x_a - x_b) / |x_a - x_b|   (b -> a)
-    contact  <=>  gap + h min(0, (v_a - v_b) . n) <= margin                 (speculative test)
+    contact  <=>  gap + h min(0, (v_a - v_b) . n) - f h (|v_a| + |v_b|) <= margin   (speculative test)
+
+with the *reach* factor f (``detect(reach=f)``; 0 by default, 1 in the World).  With f = 0
+the test keeps pairs whose motion at step start can close the gap.  The solver changes the
+velocities, though: a block falling rigidly onto the floor has zero relative velocity
+between its layers, the bottom layer stops, and the next one would crash into it unseen
+(measured: 18 % r per layer per step, a 24-layer block crushed to 1.9 r overlaps).  With
+f = 1 every pair that the step's speeds could bring into touch is a (speculative) contact,
+so the solver can keep it apart.
 
 The test is conservative: |p + t d| >= (p + t d) . n = |p| + t d . n, so two spheres that
 touch at some t in [0, 1] pass it (for convex colliders by the convexity of phi, see
@@ -98,6 +106,7 @@ class _PairVisitor:
         b = ti.max(i, j)
         h = self.narrow.step_h[None]
         margin = self.narrow.step_margin[None]
+        reach = self.narrow.step_reach[None] * h * (self.v[a].norm() + self.v[b].norm())
         p = self.x[a] - self.x[b]
         R = self.radius[a] + self.radius[b]
         n, dist = _unit(p, ti.Vector([0.0, 1.0, 0.0]))   # coincident centres: any unit normal
@@ -115,7 +124,7 @@ class _PairVisitor:
                 hit = True
                 normal = ne                               # overlapping only at the step's end
         else:
-            if gap + ti.min(0.0, d.dot(n)) <= margin:    # speculative test
+            if gap + ti.min(0.0, d.dot(n)) - reach <= margin:    # speculative test
                 hit = True
                 if gap > 0:                               # motion can close the gap: CCD
                     toi = ti.min(ccd.sphere_sphere_toi(p, d, R, gap), 1.0)   # 1: speculative only
@@ -176,7 +185,7 @@ def _pair_write_kernel(grid: ti.template(), x: ti.template(), visitor: ti.templa
 
 @ti.func
 def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i, x, radius, n, gap, d,
-                      margin, tol, mode: ti.template(), is_wall: ti.template()):
+                      margin, reach, tol, mode: ti.template(), is_wall: ti.template()):
     """Speculative particle–collider test for one (possibly wall) surface with normal n."""
     b = -(c + 1)
     if ti.static(mode == _OFF):
@@ -192,7 +201,7 @@ def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i
                 _emit(contacts, owners, o, write, i, b, ne, gap, 0.0)
     else:
         rate = d.dot(n)
-        passes = gap + ti.min(0.0, rate) <= margin
+        passes = gap + ti.min(0.0, rate) - reach <= margin
         if passes or ti.static(mode == _ON):
             toi = 0.0
             if gap > 0:
@@ -211,9 +220,10 @@ def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i
 @ti.kernel
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
-                     h: ti.f64, margin: ti.f64, mode: ti.template(), write: ti.template()):
+                     h: ti.f64, margin: ti.f64, reach_factor: ti.f64, mode: ti.template(), write: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
+    rf = ti.cast(reach_factor, colliders.real)
     eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
     n = count[None]
     for i in range(n):
@@ -223,17 +233,18 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         xi = x[i]
         ri = radius[i]
         d = hh * v[i]
+        reach = rf * d.norm()
         tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
         for c in range(colliders.count):
             if colliders.collider_shape[c] == SHAPE_DOMAIN:
                 for w in ti.static(range(6)):
                     phi, nw = colliders.wall_distance(c, w, xi)
                     _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nw, phi - ri, d,
-                                      mm, tol, mode, True)
+                                      mm, reach, tol, mode, True)
             else:
                 phi, nc = colliders.distance(c, xi)
                 _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nc, phi - ri, d,
-                                  mm, tol, mode, False)
+                                  mm, reach, tol, mode, False)
 
 
 @ti.data_oriented
@@ -252,6 +263,7 @@ class NarrowPhase:
         self.real = real
         self.step_h = ti.field(real, ())         # [s] step length of the last detect
         self.step_margin = ti.field(real, ())    # [m] contact margin of the last detect
+        self.step_reach = ti.field(real, ())     # [-] reach factor of the last detect
         self.owners = None                       # OwnerScan over 2 * capacity owners
         self._visitors = {}
         if capacity is not None:
@@ -273,7 +285,7 @@ class NarrowPhase:
         return vis
 
     def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
-               margin: float = 0.0, clear: bool = True) -> None:
+               margin: float = 0.0, clear: bool = True, reach: float = 0.0) -> None:
         """Fill ``contacts`` with particle–particle and particle–collider contacts.
 
         ``grid`` must have been built this step from the same state (``grid.build(state,
@@ -289,9 +301,10 @@ class NarrowPhase:
         base = 0 if clear else contacts.pushed()
         self.step_h[None] = h
         self.step_margin[None] = margin
+        self.step_reach[None] = reach
         with_colliders = colliders is not None and colliders.count > 0
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
-                contacts, self.owners, float(h), float(margin), mode)
+                contacts, self.owners, float(h), float(margin), float(reach), mode)
         # pass 1: contacts per owner
         _pair_count_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
         if with_colliders:

@@ -39,7 +39,8 @@ class WorldConfig:
     restitution_threshold: float = -1.0         # [m/s]; <0: auto = 2 |g| h (+ tiny floor)
     solver_iterations: int = 8
     ccd: str = "auto"                           # auto | on | off
-    max_push_speed: float = -1.0                # [m/s]; <0: auto
+    max_push_speed: float = -1.0                # [m/s]; <0: auto (0.01 r_min / h)
+    contact_slop: float = -1.0                  # [m] penetration left alone; <0: auto (0.005 r_min)
     contact_margin: float = 0.0                 # [m]
     deterministic: bool = True
     domain_min: tuple | None = None             # [m]
@@ -51,6 +52,8 @@ class WorldConfig:
     speed_limit: float = 1e6                    # [m/s] beyond this a step is a blow-up
     solver_mode: str = "parallel"               # parallel | cluster | sequential (sim.impulses.MODES)
     contact_capacity: int = 0                   # initial contact buffer; 0: auto (grows on overflow)
+    speculative_reach: float = 1.0              # [-] f of the narrow phase's speculative test
+    shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
 
     @property
     def has_domain(self) -> bool:
@@ -124,6 +127,16 @@ def _copy_xv(src_x: ti.template(), src_v: ti.template(), dst_x: ti.template(), d
     for i in range(n):
         dst_x[i] = src_x[i]
         dst_v[i] = src_v[i]
+
+
+class _BoundShock:
+    """The World's ShockPass with this step's h, up and band width filled in."""
+
+    def __init__(self, shock, **kw):
+        self.shock, self.kw = shock, kw
+
+    def velocities(self, *args):
+        return self.shock.velocities(*args, **self.kw)
 
 
 class World:
@@ -202,8 +215,18 @@ class World:
         self.narrow = NarrowPhase(real)
         self.penetration_out = ti.field(ti.f64, 3)
         r_min = float(radius.min())
-        self.max_push_speed = cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.05 * r_min / self.h
+        # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
+        # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
+        self.max_push_speed = cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * r_min / self.h
+        self.slop = cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * r_min
         self._allocate_contacts(cfg.contact_capacity or max(1024, 8 * n))
+        self.shock = None
+        g = np.asarray(cfg.gravity, np.float64)
+        if cfg.shock_propagation and "contact_impulses" in self.enabled and np.linalg.norm(g) > 0:
+            from .shock import ShockPass
+            self.shock = ShockPass(n, real, serial=self.runtime.arch == "cpu")
+            self.up = tuple(-g / np.linalg.norm(g))
+            self.band_width = 0.25 * r_min
 
     def _allocate_contacts(self, capacity: int) -> None:
         from .clusters import Clusters
@@ -235,14 +258,14 @@ class World:
 
     def _stage_narrow_phase(self):
         self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
-                           self.cfg.ccd, self.margin)
+                           self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach)
         pushed = self.contacts.pushed()
         if pushed > self.contacts.capacity:
             # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
             self.contact_grows += 1
             self._allocate_contacts(2 * pushed)
             self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
-                               self.cfg.ccd, self.margin)
+                               self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach)
             pushed = self.contacts.pushed()
             if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
@@ -265,9 +288,12 @@ class World:
             threshold=self.threshold, mode=self.cfg.solver_mode)
 
     def _stage_contact_impulses(self):
+        shock = None
+        if self.shock is not None:
+            shock = _BoundShock(self.shock, h=self.h, up=self.up, band_width=self.band_width)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
-                                   mode=self.cfg.solver_mode)
+                                   slop=self.slop, mode=self.cfg.solver_mode, shock=shock)
 
     def _stage_integrate_positions(self):
         if self.cfg.has_domain:

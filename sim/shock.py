@@ -1,0 +1,176 @@
+"""Shock propagation for resting contact under gravity: the last pass of the contact stage.
+
+Why.  Projected Gauss-Seidel (warm-started, ``sim.impulses``) removes the high-frequency
+part of a pile's velocity error quickly but its lowest mode -- the whole pile sinking into
+its floor -- only over ~L^2 sweeps for L layers.  Measured on ``scenes/pile.toml``
+(22,736 particles, ~20 layers): after 16 sweeps every particle still sinks at ~0.3 g h a
+step, the position push-out lifts it back, and the pile jitters for ever (kinetic energy
+flat at ~1e-2 of its peak, particles wandering 0.1 r per 80 steps); 64 sweeps only halve it.
+
+What.  Guendelman et al. (2003)'s shock propagation, made parallel and exact for spheres.
+After the Gauss-Seidel sweeps, particles are processed from the bottom up; each particle
+is projected onto its *support* constraints with the supporting bodies held fixed
+(infinite mass):
+
+    (v_p - v_s) . n_sp >= -max(gap, 0) / h     for every support s of p
+
+where n_sp points from s to p (the velocity constraint of the contact solver).  A support
+is a static collider, or a particle whose centre is at least ``w`` lower along ``up``
+(World: ``w`` = r_min / 4, a touching equal sphere within ~83 degrees of vertical; with
+w = r_min half the contacts of a random pile, at 60-90 degrees, were left out).  A support's
+upward velocity is not passed on (only its sinking is): an over-pushed particle must not
+lift the whole column above it (measured: with it passed on, the top layers were thrown up).  The
+small projection of one particle (its few supports) is a local Gauss-Seidel of
+``LOCAL_SWEEPS`` sweeps; it only ever pushes p away from a support (never pulls).
+
+Parallel and deterministic.  Heights are cut into bands of width ``w``: a support of p is
+lower by >= w, so it lies in a strictly lower band.  Bands run one after another; inside a
+band every particle reads only final velocities of lower bands and writes only its own,
+so the particles of a band run in parallel, without atomics, and the result does not depend
+on the order inside a band or on the thread count.  Bands are found by a counting sort.
+
+It is not momentum-conserving (the support does not feel the reaction): it is applied only
+to resting contact under gravity (the contact stage), after the impulses that do conserve
+momentum; the Gauss-Seidel impulses, not this pass, are stored for the warm start.
+"""
+
+import taichi as ti
+
+MAX_BANDS = 1 << 14      # heights above the lowest particle + MAX_BANDS * w are not shocked
+LOCAL_SWEEPS = 4         # Gauss-Seidel sweeps of one particle's support projection
+
+
+@ti.data_oriented
+class ShockPass:
+    """Band sort + bottom-up support projection (see the module docstring)."""
+
+    def __init__(self, particle_capacity: int, real, serial: bool = True):
+        P = int(particle_capacity)
+        self.real = real
+        self.serial = bool(serial)     # one serialized kernel (cpu) or a launch per band (GPU)
+        self.particle_band = ti.field(ti.i32, P)            # band of particle i, -1: not shocked
+        self.band_start = ti.field(ti.i32, MAX_BANDS + 1)   # first position of band b in band_order
+        self.band_fill = ti.field(ti.i32, MAX_BANDS)        # scatter cursor, then count
+        self.band_order = ti.field(ti.i32, P)               # particles grouped by band
+        self.band_low = ti.field(ti.i32, ())                # lowest band index (before offset)
+        self.band_count = ti.field(ti.i32, ())              # bands in use
+        self.parameter = ti.field(real, 5)                  # h, w, up (3)
+        self.changed = ti.field(ti.i32, ())                 # particles the last pass moved
+
+    @ti.func
+    def _height(self, x):
+        return x.dot(ti.Vector([self.parameter[2], self.parameter[3], self.parameter[4]]))
+
+    @ti.kernel
+    def _band_low(self, state: ti.template()):
+        self.band_low[None] = 2147483647
+        for i in range(state.particle_count[None]):
+            ti.atomic_min(self.band_low[None], ti.cast(ti.floor(self._height(state.particle_x[i]) / self.parameter[1]),
+                                                       ti.i32))
+
+    @ti.kernel
+    def _band_count(self, state: ti.template()):
+        for b in range(MAX_BANDS):
+            self.band_fill[b] = 0
+        for i in range(state.particle_count[None]):
+            b = ti.cast(ti.floor(self._height(state.particle_x[i]) / self.parameter[1]), ti.i32) - self.band_low[None]
+            if b >= MAX_BANDS:
+                b = -1
+            self.particle_band[i] = b
+            if b >= 0:
+                ti.atomic_add(self.band_fill[b], 1)
+
+    @ti.kernel
+    def _band_scan(self):
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            run = 0
+            top = 0
+            for b in range(MAX_BANDS):
+                c = self.band_fill[b]
+                self.band_start[b] = run
+                self.band_fill[b] = run
+                run += c
+                if c > 0:
+                    top = b + 1
+            self.band_start[MAX_BANDS] = run
+            self.band_count[None] = top
+
+    @ti.kernel
+    def _band_scatter(self, state: ti.template()):
+        for i in range(state.particle_count[None]):
+            b = self.particle_band[i]
+            if b >= 0:
+                self.band_order[ti.atomic_add(self.band_fill[b], 1)] = i
+
+    @ti.func
+    def _project(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(), i):
+        """Project v_i onto its support constraints, supports held fixed; writes v_i only."""
+        if model.particle_inv_mass[i] > 0:
+            h = self.parameter[0]
+            w = self.parameter[1]
+            yi = self._height(state.particle_x[i])
+            up = ti.Vector([self.parameter[2], self.parameter[3], self.parameter[4]])
+            v = state.particle_v[i]
+            v0 = v
+            lo = clusters.particle_contact_start[i]
+            hi = clusters.particle_contact_start[i + 1]
+            for _ in range(LOCAL_SWEEPS):
+                for j in range(lo, hi):
+                    k = clusters.particle_contact_list[j]
+                    a = contacts.contact_a[k]
+                    b = contacts.contact_b[k]
+                    n = contacts.contact_normal[k]      # b -> a
+                    other = b if a == i else a
+                    if a != i:
+                        n = -n                          # now: other -> i
+                    support = other < 0                 # static collider (only as b)
+                    vs = ti.Vector.zero(self.real, 3)
+                    if other >= 0:
+                        support = yi - self._height(state.particle_x[other]) >= w
+                        vs = state.particle_v[other]
+                        # a support never lifts: only its sinking is passed on (an
+                        # over-pushed particle must not lift the whole column above it)
+                        vs -= ti.max(vs.dot(up), 0.0) * up
+                    if support:
+                        target = -ti.max(contacts.contact_gap[k], 0.0) / h
+                        vn = (v - vs).dot(n)
+                        if vn < target:
+                            v += (target - vn) * n
+            if (v - v0).norm_sqr() > 0:
+                state.particle_v[i] = v
+                ti.atomic_add(self.changed[None], 1)
+
+    @ti.kernel
+    def _solve_serial(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template()):
+        ti.loop_config(serialize=True)
+        for j in range(self.band_start[self.band_count[None]]):
+            self._project(state, model, contacts, clusters, self.band_order[j])
+
+    @ti.kernel
+    def _solve_band(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                    lo: ti.i32, hi: ti.i32):
+        for j in range(lo, hi):
+            self._project(state, model, contacts, clusters, self.band_order[j])
+
+    def velocities(self, state, model, contacts, clusters, *, h: float, up, band_width: float) -> int:
+        """Sort the particles into bands and project their velocities onto their supports,
+        bottom band first; returns how many particles it changed."""
+        p = self.parameter
+        p[0] = h
+        p[1] = band_width
+        for d in range(3):
+            p[2 + d] = float(up[d])
+        self.changed[None] = 0
+        self._band_low(state)
+        self._band_count(state)
+        self._band_scan()
+        self._band_scatter(state)
+        if self.serial:
+            self._solve_serial(state, model, contacts, clusters)
+        else:
+            starts = self.band_start.to_numpy()[: int(self.band_count[None]) + 1]
+            for b in range(len(starts) - 1):
+                if starts[b + 1] > starts[b]:
+                    self._solve_band(state, model, contacts, clusters, int(starts[b]), int(starts[b + 1]))
+        return int(self.changed[None])
