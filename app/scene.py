@@ -362,6 +362,26 @@ def _particles_list(ctx, r: _Reader, i: int) -> ParticleGroup:
 MAX_BLOCK_PARTICLES = 50_000_000
 
 
+def _close_packed(lo, hi, spacing: float) -> np.ndarray:
+    """Face-centred cubic (ABC-stacked close-packed) points with nearest-neighbour distance
+    ``spacing`` inside [lo, hi]: triangular layers in x-z, stacked along y every
+    spacing sqrt(2/3), each layer shifted by (spacing/2, spacing/(2 sqrt 3)) from the last."""
+    s = spacing
+    dz, dy = s * math.sqrt(3.0) / 2.0, s * math.sqrt(2.0 / 3.0)
+    ny = int(math.floor((hi[1] - lo[1]) / dy + 1e-9)) + 1
+    nz = int(math.floor((hi[2] - lo[2]) / dz + 1e-9)) + 1
+    points = []
+    for k in range(ny):
+        sx, sz = (k % 3) * 0.5 * s, (k % 3) * s / (2.0 * math.sqrt(3.0))
+        for j in range(nz):
+            z = lo[2] + sz + j * dz
+            x0 = lo[0] + (sx + 0.5 * s * (j % 2)) % s
+            xs = np.arange(x0, hi[0] + 1e-9 * s, s)
+            if z <= hi[2] + 1e-9 * s and xs.size:
+                points.append(np.column_stack([xs, np.full(xs.size, lo[1] + k * dy), np.full(xs.size, z)]))
+    return np.concatenate(points) if points else np.zeros((0, 3))
+
+
 def _particles_block(ctx, r: _Reader, i: int, seed: int) -> ParticleGroup:
     lo, hi = r.vec3("min"), r.vec3("max")
     spacing = r.number("spacing", gt=0)
@@ -376,9 +396,16 @@ def _particles_block(ctx, r: _Reader, i: int, seed: int) -> ParticleGroup:
     n = counts[0] * counts[1] * counts[2]
     if n > MAX_BLOCK_PARTICLES:
         ctx.fail(r.key("spacing"), f"gives {n} particles, more than {MAX_BLOCK_PARTICLES}")
-    axes = [lo[ax] + spacing * np.arange(counts[ax]) for ax in range(3)]
-    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
-    x = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    lattice = r.string("lattice", "cubic", choices=("cubic", "hexagonal"))
+    if lattice == "cubic":
+        axes = [lo[ax] + spacing * np.arange(counts[ax]) for ax in range(3)]
+        gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+        x = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    else:
+        x = _close_packed(lo, hi, spacing)
+        n = x.shape[0]
+        if n > MAX_BLOCK_PARTICLES:
+            ctx.fail(r.key("spacing"), f"gives {n} particles, more than {MAX_BLOCK_PARTICLES}")
     if jitter > 0:
         rng = np.random.default_rng([seed, i])
         x = x + rng.uniform(-jitter, jitter, x.shape) * spacing
@@ -421,7 +448,7 @@ def _particles_audio(ctx, r: _Reader, i: int, base: Path) -> ParticleGroup:
 
 _PARTICLE_KEYS = {
     "list": ("kind", "positions", "velocities", "radius", "radii", "mass", "masses"),
-    "block": ("kind", "min", "max", "spacing", "jitter", "radius", "density", "velocity"),
+    "block": ("kind", "min", "max", "spacing", "jitter", "radius", "density", "velocity", "lattice"),
     "audio": ("kind", "file", "count", "frame_size", "hop", "window", "mapping", "emit", "radius",
               "position_min", "position_max", "velocity_min", "velocity_max", "mass_min", "mass_max"),
 }

@@ -55,6 +55,28 @@ density = 1000.0
     np.testing.assert_allclose(g.masses, 1000.0 * 4.0 / 3.0 * np.pi * 0.05 ** 3)
 
 
+def test_hexagonal_block_is_close_packed(tmp_path):
+    # Reference: face-centred cubic packing with nearest-neighbour distance d: every interior
+    # point has 12 neighbours at exactly d, none closer, and the number density is sqrt(2)/d^3.
+    from scipy.spatial import cKDTree
+    text = GOOD.split("[[particles]]")[0] + """
+[[particles]]
+kind = "block"
+min = [0.05, 0.05, 0.05]
+max = [0.95, 0.95, 0.95]
+spacing = 0.05
+radius = 0.02
+lattice = "hexagonal"
+"""
+    x = parse_scene(text, tmp_path / "h.toml").particles[0].positions
+    assert np.all(x >= 0.05 - 1e-12) and np.all(x <= 0.95 + 1e-12)
+    d, _ = cKDTree(x).query(x, 13)
+    assert d[:, 1].min() >= 0.05 * (1 - 1e-9)
+    interior = np.all((x > 0.2) & (x < 0.8), axis=1)
+    np.testing.assert_allclose(d[interior, 1:13], 0.05, rtol=1e-9)
+    assert abs(len(x) / (0.9 ** 3 * np.sqrt(2) / 0.05 ** 3) - 1) < 0.15   # edges lose a few
+
+
 def test_shipped_scenes_validate():
     for path in sorted(SCENES.glob("*.toml")):
         load_scene(path)  # raises on any problem
