@@ -79,3 +79,31 @@ def test_deterministic_across_runs_and_thread_counts(tmp_path):
     for k in ("x", "v", "m", "r"):
         assert a[k].tobytes() == b[k].tobytes(), k
         assert a[k].tobytes() == c[k].tobytes(), k
+
+
+@pytest.mark.slow
+def test_pile_settles():
+    # Reference: a resting stack has zero kinetic energy and no overlap; after the landing
+    # (peak KE ~ M g 6 cm) inelastic contact must dissipate it and the resting-contact solver
+    # must hold 24 layers without jitter (energy injected by push-out or warm start) or
+    # explosion.  Bounds (measured, docs/solver.md "Pile"): from 1 s on, KE stays below
+    # 2e-4 of peak at every step, with a median below 1e-4; overlaps: mean below 0.5 % r
+    # (the slop is 0.5 % r), the deepest contact below 5 % r.
+    scene, w = _world_from(SCENES / "pile.toml")
+    assert w.state.count() >= 20_000
+    ke, pen_max, pen_mean = [], [], []
+    for _ in range(720):
+        w.step()
+        ke.append(w.health()["kinetic_energy"])
+        c = w.contact_report()
+        pen_max.append(c["penetration_max"])
+        pen_mean.append(c["penetration_mean"])
+    ke = np.array(ke)
+    peak = ke.max()
+    assert peak > 100.0                            # it did fall: M g h ~ 700 kg * 9.81 * 0.06
+    late = slice(240, None)
+    assert ke[late].max() <= 2e-4 * peak, ke[late].max() / peak
+    assert np.median(ke[late]) <= 1e-4 * peak
+    assert max(pen_mean[240:]) <= 0.005
+    assert max(pen_max[240:]) <= 0.05
+    assert np.all(np.isfinite(w.arrays()["x"]))
