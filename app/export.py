@@ -187,6 +187,7 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "solver_mode": world.cfg.solver_mode,
         "solver_colour_fallbacks": getattr(getattr(world, "solver", None), "colour_fallbacks", 0),
         "clusters": world.cluster_report(),
+        "cluster_events": world.cluster_events,
         "contacts": world.contact_report(),
         "health": {k: v for k, v in final.items() if k not in ("frame", "time")},
         "health_series": series,

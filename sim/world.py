@@ -175,6 +175,9 @@ class World:
         self.stage_seconds = {s: 0.0 for s in PIPELINE if s in self.enabled}   # excluding first calls
         self.stage_counts = {s: 0 for s in self.stage_seconds}
         self.stage_first_call_s = {}   # first call of each stage: kernel compile / cache load
+        # the paper's "cluster events" (Fig. 2), one entry per step (columns of equal length)
+        self.cluster_events = {"step": [], "cluster_count": [], "cluster_largest": [],
+                               "cluster_size_histogram_log2": []}
         self.max_radius = float(np.max(radius))
         self._init_detection(n, np.asarray(radius, np.float64))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
@@ -321,6 +324,13 @@ class World:
                 self.stage_first_call_s[name] = dt
             if check:
                 self._check(name)
+        if "clusters" in self.enabled:
+            st = self.clusters.statistics()
+            ev = self.cluster_events
+            ev["step"].append(self.step_index)
+            ev["cluster_count"].append(st["cluster_count"])
+            ev["cluster_largest"].append(st["cluster_largest"])
+            ev["cluster_size_histogram_log2"].append(st["cluster_size_histogram_log2"])
         self.step_index += 1
         self.time = self.step_index * self.h
 
@@ -357,6 +367,9 @@ class World:
         self.state.particle_count[None] = count
         self.step_index = step
         self.time = step * self.h
+        keep = int(np.searchsorted(self.cluster_events["step"], step))   # replayed steps log again
+        for column in self.cluster_events.values():
+            del column[keep:]
 
     # ------------------------------------------------------------------ reporting
 

@@ -46,6 +46,11 @@ def test_run_writes_frames_run_json_and_state(tmp_path):
     assert "emission" not in doc["stages_run"]          # nothing is emitted later: stage skipped
     assert doc["health"]["nonfinite_count"] == 0 and doc["health"]["outside_domain"] == 0
     assert all(v >= 0 for v in doc["stage_ms"].values())
+    # the paper's cluster events, one entry per step: every particle is in exactly one cluster
+    ev = doc["cluster_events"]
+    assert ev["step"] == list(range(doc["steps"]))
+    for count, largest, hist in zip(ev["cluster_count"], ev["cluster_largest"], ev["cluster_size_histogram_log2"]):
+        assert 1 <= largest and count >= 1 and sum(hist) == count
 
 
 def test_frames_change_over_time(tmp_path):
