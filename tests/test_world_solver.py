@@ -107,3 +107,33 @@ def test_pile_settles():
     assert max(pen_mean[240:]) <= 0.005
     assert max(pen_max[240:]) <= 0.05
     assert np.all(np.isfinite(w.arrays()["x"]))
+
+
+@pytest.mark.slow
+def test_elastic_gas_keeps_its_energy():
+    # Reference: with e = 1 every Eq. 9-10 impulse is an elastic exchange, which keeps the
+    # pair's kinetic energy exactly, and the walls reflect with e = 1: sum m v^2 / 2 is
+    # constant up to rounding.  Issue 4's bound: within 1 % over 10,000 steps (measured
+    # drift in f32: ~3e-8 over 2,000 steps).  5,000 particles, no gravity (no contact stage).
+    runtime_for("cpu", "f32")
+    from sim.world import World, WorldConfig
+    rng = np.random.default_rng(7)
+    n, r, side = 5000, 0.01, 1.0
+    g = int(np.ceil(n ** (1 / 3)))
+    cell = side / g
+    idx = np.array(np.unravel_index(np.arange(n), (g, g, g))).T
+    x = (idx + 0.5) * cell + rng.uniform(-0.2, 0.2, (n, 3)) * cell
+    v = rng.normal(0.0, 0.5, (n, 3))
+    cfg = WorldConfig(dt=1 / 240, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
+                      domain_max=(side, side, side))
+    w = World(cfg, x, v, np.full(n, r), np.full(n, 0.004))
+    assert "contact_impulses" not in w.enabled
+    e0 = w.health()["kinetic_energy"]
+    worst, contacts = 0.0, 0
+    for k in range(10_000):
+        w.step()
+        contacts += w.contact_last
+        if k % 250 == 249:
+            worst = max(worst, abs(w.health()["kinetic_energy"] / e0 - 1.0))
+    assert contacts > 1_000_000                # ~700 contacts a step: a colliding gas
+    assert worst <= 0.01, worst
