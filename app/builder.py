@@ -52,6 +52,9 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         stages=dict(p.stages),
         audio=bool(scene.audio_files),
         solver_mode=solver_mode(scene, arch),
+        speculative_reach=p.speculative_reach,
+        shock_propagation=p.shock_propagation,
+        contact_slop=p.contact_slop,
     )
 
 

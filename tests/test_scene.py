@@ -96,6 +96,8 @@ BAD = [
     (("[domain]", "[physics]\ngravty = [0, -9.8, 0]\n[domain]"), "physics.gravty"),
     (("[domain]", "[physics]\ngravity = [0, -9.8]\n[domain]"), "physics.gravity"),
     (("[domain]", "[physics]\nccd = \"sometimes\"\n[domain]"), "physics.ccd"),
+    (("[domain]", "[physics]\nspeculative_reach = 2.0\n[domain]"), "physics.speculative_reach"),
+    (("[domain]", "[physics]\nshock_propagation = 1\n[domain]"), "physics.shock_propagation"),
     (("[0.5, 0.5, 0.5]", "[1.5, 0.5, 0.5]"), "particles[0].positions[0]"),
     (("max = [1, 1, 1]", "max = [1, -1, 1]"), "domain.max"),
     (('kind = "list"', 'kind = "cloud"'), "particles[0].kind"),
