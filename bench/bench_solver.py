@@ -97,7 +97,7 @@ def child(args):  # noqa: C901 - three benchmark tables, each timed inline
         return res
 
     out["pile"] = pile_case(args.pile, ("parallel", "cluster", "sequential"))
-    out["linearity"] = [pile_case(n, ("parallel",))["parallel"] for n in args.sizes]
+    out["linearity"] = [pile_case(n, tuple(args.linearity_modes)) for n in args.sizes]
 
     # The paper's scene: 600 particles, 200 frames.
     rng = np.random.default_rng(1)
@@ -174,6 +174,8 @@ def main():
     p.add_argument("--pile", type=int, default=16000)
     p.add_argument("--sizes", type=int, nargs="*", default=[2000, 4000, 8000, 16000])
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--linearity-modes", nargs="*", default=["parallel", "cluster"],
+                   help="solver modes of the linearity table")
     p.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
     p.add_argument("--json", type=Path)
     p.add_argument("--convergence", action="store_true", help="only the convergence table")
@@ -187,7 +189,8 @@ def main():
     results = {}
     for threads in (1, 2):
         cmd = [sys.executable, __file__, "--child", "--threads", str(threads), "--precision", args.precision,
-               "--pile", str(args.pile), "--repeats", str(args.repeats), "--sizes", *map(str, args.sizes)]
+               "--pile", str(args.pile), "--repeats", str(args.repeats), "--sizes", *map(str, args.sizes),
+               "--linearity-modes", *args.linearity_modes]
         env = dict(os.environ, PYTHONPATH=str(ROOT))
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
         if r.returncode:
@@ -220,12 +223,16 @@ def report(results):
     print(f"\nparallel, 2 threads vs 1: {total(one, 'parallel') / total(two, 'parallel'):.2f}x; "
           f"parallel 2 threads vs sequential: {total(one, 'sequential') / total(two, 'parallel'):.2f}x; "
           f"cluster mode 2 threads vs 1: {total(one, 'cluster') / total(two, 'cluster'):.2f}x\n")
-    print("## linearity (parallel, 2 threads)\n")
-    print("| particles | contacts | solver ms (collisions + contacts) | us per contact |")
-    print("|---|---|---|---|")
-    for c in two["linearity"]:
-        t = c["collision_s"] + c["contact_s"]
-        print(f"| {c['particles']} | {c['contacts']} | {1e3 * t:.2f} | {1e6 * t / c['contacts']:.3f} |")
+    for mode in two["linearity"][0]:
+        print(f"## linearity ({mode}, 1 and 2 threads)\n")
+        print("| particles | contacts | solver ms, 1 thread | 2 threads | us per contact (2 threads) |")
+        print("|---|---|---|---|---|")
+        for c1, c2 in zip(one["linearity"], two["linearity"]):
+            t1 = c1[mode]["collision_s"] + c1[mode]["contact_s"]
+            t2 = c2[mode]["collision_s"] + c2[mode]["contact_s"]
+            print(f"| {c2[mode]['particles']} | {c2[mode]['contacts']} | {1e3 * t1:.2f} | {1e3 * t2:.2f} | "
+                  f"{1e6 * t2 / c2[mode]['contacts']:.3f} |")
+        print()
     print("\n## paper's scene: 600 particles, 200 frames (s, summed; 2 threads)\n")
     print("| stage | sequential | parallel | paper sequential | paper parallel |")
     print("|---|---|---|---|---|")
