@@ -577,9 +577,10 @@ class ImpulseSolver:
         ``warm_start``: fraction of last step's accumulated impulse each matching contact
         starts from (0 = cold start).  Call ``forget()`` when the particles are reloaded.
 
-        ``shock``: ``sim.shock.ShockPass`` bound to this step (``World``: under gravity): its
-        ``velocities`` run after the velocity sweeps (after the impulses are kept for the warm
-        start), before the push-out.
+        ``shock``: ``shock(state, model, contacts, clusters)``, run after the velocity sweeps
+        (after the impulses are kept for the warm start), before the push-out; the World
+        passes ``sim.shock.ShockPass.velocities`` with this step's h, up and band width
+        (under gravity).
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
@@ -600,7 +601,7 @@ class ImpulseSolver:
             launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
             launch(state, model, contacts, clusters, int(iterations))
         self._warm_start_store(contacts, clusters, n, m)
-        self.shock_changed = shock.velocities(state, model, contacts, clusters) if shock is not None else 0
+        self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0
         push_iterations = int(iterations if push_iterations is None else push_iterations)
         if max_push_speed > 0 and push_iterations > 0:
             self._push_reset(state, m)

@@ -10,6 +10,7 @@ The plan is derived from the configuration: a stage the scene does not need is n
 compiled nor run, and ``plan`` records why each stage is on or off.
 """
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -127,16 +128,6 @@ def _copy_xv(src_x: ti.template(), src_v: ti.template(), dst_x: ti.template(), d
     for i in range(n):
         dst_x[i] = src_x[i]
         dst_v[i] = src_v[i]
-
-
-class _BoundShock:
-    """The World's ShockPass with this step's h, up and band width filled in."""
-
-    def __init__(self, shock, **kw):
-        self.shock, self.kw = shock, kw
-
-    def velocities(self, *args):
-        return self.shock.velocities(*args, **self.kw)
 
 
 class World:
@@ -293,7 +284,7 @@ class World:
     def _stage_contact_impulses(self):
         shock = None
         if self.shock is not None:
-            shock = _BoundShock(self.shock, h=self.h, up=self.up, band_width=self.band_width)
+            shock = functools.partial(self.shock.velocities, h=self.h, up=self.up, band_width=self.band_width)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
                                    slop=self.slop, mode=self.cfg.solver_mode, shock=shock)

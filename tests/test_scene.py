@@ -39,17 +39,14 @@ def test_good_scene_defaults_and_units(tmp_path):
     np.testing.assert_array_equal(g.radii, [0.05, 0.05])
 
 
+def _block(tmp_path, keys: str):
+    """GOOD with its particles replaced by one block with these keys."""
+    text = GOOD.split("[[particles]]")[0] + '\n[[particles]]\nkind = "block"\n' + keys
+    return parse_scene(text, tmp_path / "b.toml").particles[0]
+
+
 def test_block_expands_to_a_lattice(tmp_path):
-    text = GOOD.split("[[particles]]")[0] + """
-[[particles]]
-kind = "block"
-min = [0.1, 0.1, 0.1]
-max = [0.3, 0.5, 0.3]
-spacing = 0.1
-density = 1000.0
-"""
-    s = parse_scene(text, tmp_path / "b.toml")
-    g = s.particles[0]
+    g = _block(tmp_path, "min = [0.1, 0.1, 0.1]\nmax = [0.3, 0.5, 0.3]\nspacing = 0.1\ndensity = 1000.0\n")
     assert g.count == 3 * 5 * 3
     # mass = density * 4/3 pi r^3 with the default radius spacing / 2
     np.testing.assert_allclose(g.masses, 1000.0 * 4.0 / 3.0 * np.pi * 0.05 ** 3)
@@ -59,16 +56,8 @@ def test_hexagonal_block_is_close_packed(tmp_path):
     # Reference: face-centred cubic packing with nearest-neighbour distance d: every interior
     # point has 12 neighbours at exactly d, none closer, and the number density is sqrt(2)/d^3.
     from scipy.spatial import cKDTree
-    text = GOOD.split("[[particles]]")[0] + """
-[[particles]]
-kind = "block"
-min = [0.05, 0.05, 0.05]
-max = [0.95, 0.95, 0.95]
-spacing = 0.05
-radius = 0.02
-lattice = "hexagonal"
-"""
-    x = parse_scene(text, tmp_path / "h.toml").particles[0].positions
+    x = _block(tmp_path, "min = [0.05, 0.05, 0.05]\nmax = [0.95, 0.95, 0.95]\nspacing = 0.05\nradius = 0.02\n"
+                         'lattice = "hexagonal"\n').positions
     assert np.all(x >= 0.05 - 1e-12) and np.all(x <= 0.95 + 1e-12)
     d, _ = cKDTree(x).query(x, 13)
     assert d[:, 1].min() >= 0.05 * (1 - 1e-9)
