@@ -71,13 +71,13 @@ def _run(tmp_path, name, *extra):
 
 def test_deterministic_across_runs_and_thread_counts(tmp_path):
     # Reference: deterministic mode (default on cpu) sorts contacts by key and never lets a
-    # float atomic's commit order reach the state, so the bytes of state.npz repeat exactly.
+    # float atomic's commit order reach the state, so the bytes of state.npz repeat exactly:
+    # two separate runs (processes), at 2 threads and at 1.  (More runs, with the contact
+    # push order shuffled: tests/test_impulses.py, slow.)
     a, doc = _run(tmp_path, "a", "--arch", "cpu", "--threads", "2")
-    b, _ = _run(tmp_path, "b", "--arch", "cpu", "--threads", "2")
     c, _ = _run(tmp_path, "c", "--arch", "cpu", "--threads", "1")
     assert doc["contacts"]["contacts_max"] > 0
     for k in ("x", "v", "m", "r"):
-        assert a[k].tobytes() == b[k].tobytes(), k
         assert a[k].tobytes() == c[k].tobytes(), k
 
 
