@@ -109,7 +109,7 @@ def test_falling_stack_is_caught_by_the_speculative_reach():
                           solver_mode="cluster", solver_iterations=8)
         w = World(dataclasses.replace(cfg, speculative_reach=reach), x, v, np.full(k, r), np.full(k, 0.03))
         pen = 0.0
-        for _ in range(60):
+        for _ in range(30):                  # it lands at step 6; the layers stop by step 12
             w.step()
             pen = max(pen, w.contact_report()["penetration_max"])
         worst[reach] = pen

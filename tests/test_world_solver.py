@@ -36,7 +36,7 @@ def test_newtons_cradle_scene():
     assert abs(v[:, 0].sum() - v0) <= 1e-12
 
 
-@pytest.mark.parametrize("precision,rtol", [("f64", 1e-12), ("f32", 1e-6)])
+@pytest.mark.parametrize("precision,rtol", [pytest.param("f64", 1e-12, marks=pytest.mark.slow), ("f32", 1e-6)])
 def test_momentum_conserved_by_particle_collisions(precision, rtol):
     # Reference: Eq. 9 applies equal and opposite impulses, so without gravity and before any
     # particle reaches a wall the total momentum sum_i m_i v_i is unchanged.  Tolerance: the
