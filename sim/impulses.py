@@ -301,13 +301,6 @@ class ImpulseSolver:
                 if self._collide(state, model, contacts, collider_restitution, self.colour_contact[j]):
                     self.hits[None] = 1
 
-    @ti.kernel
-    def _collide_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                        collider_restitution: ti.template(), c: ti.i32):
-        for j in range(self.colour_start[c], self.colour_start[c + 1]):
-            if self._collide(state, model, contacts, collider_restitution, self.colour_contact[j]):
-                self.hits[None] = 1
-
     @ti.func
     def _collide_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
                          clusters: ti.template(), collider_restitution: ti.template(), c, iterations):
@@ -458,11 +451,6 @@ class ImpulseSolver:
             for j in range(self.colour_start[c], self.colour_start[c + 1]):
                 self._push(state, model, contacts, self.colour_contact[j])
 
-    @ti.kernel
-    def _push_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
-        for j in range(self.colour_start[c], self.colour_start[c + 1]):
-            self._push(state, model, contacts, self.colour_contact[j])
-
     @ti.func
     def _push_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(), c,
                       iterations):
@@ -538,11 +526,6 @@ class ImpulseSolver:
         for c in ti.static(range(colours)):
             for j in range(self.colour_start[c], self.colour_start[c + 1]):
                 self._contact(state, model, contacts, self.colour_contact[j])
-
-    @ti.kernel
-    def _contact_colour(self, state: ti.template(), model: ti.template(), contacts: ti.template(), c: ti.i32):
-        for j in range(self.colour_start[c], self.colour_start[c + 1]):
-            self._contact(state, model, contacts, self.colour_contact[j])
 
     @ti.func
     def _contact_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
