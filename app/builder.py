@@ -53,6 +53,7 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         audio=bool(scene.audio_files),
         solver_mode=solver_mode(scene, arch),
         speculative_reach=p.speculative_reach,
+        speculative_shell=p.speculative_shell,
         shock_propagation=p.shock_propagation,
         contact_slop=p.contact_slop,
     )

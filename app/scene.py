@@ -59,7 +59,8 @@ class Physics:
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
     deterministic: bool | None = None     # None: on for cpu
     solver: str = "auto"                  # auto | parallel | cluster | sequential (sim.impulses)
-    speculative_reach: float = 1.0        # [-] f: pairs within f h (|v_a| + |v_b|) are contacts
+    speculative_reach: float = 1.0        # [-] f: near a collider, pairs within f h (s_a + s_b) are contacts
+    speculative_shell: float = 0.5        # [-] pairs with a gap under shell * r_min are contacts (first shell)
     shock_propagation: bool = True        # bottom-up support pass after the contact sweeps (sim.shock)
     contact_slop: float = -1.0            # [m] overlap left alone by the push-out; <0: auto (0.5 % r)
     stages: dict = field(default_factory=dict)   # explicit on/off per stage
@@ -300,7 +301,8 @@ def _meta(ctx: _Ctx, t) -> SceneMeta:
 def _physics(ctx: _Ctx, t) -> Physics:
     r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
                                     "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages",
-                                    "speculative_reach", "shock_propagation", "contact_slop"))
+                                    "speculative_reach", "speculative_shell", "shock_propagation",
+                                    "contact_slop"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -320,6 +322,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         deterministic=det,
         solver=r.string("solver", d.solver, ("auto", "parallel", "cluster", "sequential")),
         speculative_reach=r.number("speculative_reach", d.speculative_reach, ge=0, le=1),
+        speculative_shell=r.number("speculative_shell", d.speculative_shell, ge=0, le=1),
         shock_propagation=r.boolean("shock_propagation", d.shock_propagation),
         contact_slop=r.number("contact_slop", d.contact_slop),
         stages=stages,

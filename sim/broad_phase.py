@@ -1,14 +1,24 @@
 """Broad phase: a two-level uniform grid rebuilt every step by counting sort.
 
-Each particle gets an *extent* ``e_i = r_i + h |v_i| + margin / 2``: the radius plus the
-distance it moves in the step (the paper's displacement-based pruning, §5, made exact) plus
-half the contact margin.  A pair can become a contact in the step only if
+Each particle gets an *extent* ``e_i = r_i + h |v_i - c| + margin / 2 + rho_i``: the radius,
+the distance it moves in the step *relative to a frame velocity c*, half the contact margin
+and the narrow phase's speculative extent ``rho_i`` (``build(reach=...)``, default 0).  A pair
+can become a contact in the step only if
 
     |x_i - x_j| <= e_i + e_j                                                 (candidate test)
 
-because the surfaces close by at most ``h |v_i - v_j| <= h |v_i| + h |v_j|``.  The grid
-reports every pair that passes this test, exactly once, and no other (tests compare with
-the brute-force references in ``sim.reference_pairs``).
+because the surfaces close by at most ``h |v_i - v_j| <= h |v_i - c| + h |v_j - c|`` for any
+c, and the narrow phase's reach of the pair is at most ``rho_i + rho_j``.  The grid reports
+every pair that passes this test, exactly once, and no other (tests compare with the
+brute-force references in ``sim.reference_pairs``).
+
+Frame (Galilean invariance of the cost).  The paper's displacement pruning (§5) uses the
+absolute displacement ``h |v_i|`` (c = 0): a block translating at 5 m/s then gets cells sized
+for 5 m/s although nothing in it moves relative to anything else.  Each build takes the
+cheaper of two frames, measured on the device: c = 0 (the colliders' frame) and c = the
+mid-range of the velocities per axis, ``(min v + max v) / 2``; it keeps the one with the
+smaller sum of relative speeds.  The choice changes which pairs are *candidates*, never which
+are contacts (the narrow phase's test is exact), so results do not depend on it.
 
 Levels (mixed radii stay exact and bounded in memory).  The cell size of level 0 is
 ``c0 = 2 min(e_max, split_ratio * e_min)`` (never below ``cell_size_hint``); particles with
@@ -101,6 +111,11 @@ class Grid:
         self.extent_max = ti.field(real, ())                # [m]
         self.extent_min = ti.field(real, ())                # [m]
         self.particle_total = ti.field(ti.i32, ())          # particles in the last build
+        self.velocity_lo = ti.field(real, 3)                # [m/s] per-axis velocity range
+        self.velocity_hi = ti.field(real, 3)
+        self.frame_sum = ti.field(real, 2)                  # [m/s] sum |v| (c = 0), sum |v - mid|
+        self.frame_velocity = ti.Vector.field(3, real, ())  # [m/s] c of the last build
+        self.no_reach = ti.field(real, n)                   # zero speculative extent (build default)
 
     # ------------------------------------------------------------------ cell maths (funcs)
     @ti.func
@@ -236,11 +251,27 @@ class Grid:
     # ------------------------------------------------------------------ build kernels
     @ti.kernel
     def _extent_kernel(self, x: ti.template(), v: ti.template(), radius: ti.template(),
-                       count: ti.template(), h: ti.f64, margin: ti.f64):
+                       count: ti.template(), reach: ti.template(), h: ti.f64, margin: ti.f64):
         hh = ti.cast(h, self.real)
         half_margin = ti.cast(0.5 * margin, self.real)
-        for i in range(count[None]):
-            e = radius[i] + hh * v[i].norm() + half_margin
+        n = count[None]
+        for i in range(n):                       # velocity range (min / max: exact in any order)
+            for d in ti.static(range(3)):
+                ti.atomic_min(self.velocity_lo[d], v[i][d])
+                ti.atomic_max(self.velocity_hi[d], v[i][d])
+        for i in range(n):                       # cost of each frame: sum of relative speeds
+            mid = 0.5 * ti.Vector([self.velocity_lo[0] + self.velocity_hi[0], self.velocity_lo[1] + self.velocity_hi[1],
+                                   self.velocity_lo[2] + self.velocity_hi[2]])
+            ti.atomic_add(self.frame_sum[0], v[i].norm())
+            ti.atomic_add(self.frame_sum[1], (v[i] - mid).norm())
+        for _ in range(1):
+            c = ti.Vector.zero(self.real, 3)
+            if self.frame_sum[1] < self.frame_sum[0]:
+                c = 0.5 * ti.Vector([self.velocity_lo[0] + self.velocity_hi[0], self.velocity_lo[1] + self.velocity_hi[1],
+                                     self.velocity_lo[2] + self.velocity_hi[2]])
+            self.frame_velocity[None] = c
+        for i in range(n):
+            e = radius[i] + hh * (v[i] - self.frame_velocity[None]).norm() + half_margin + reach[i]
             self.particle_extent[i] = e
             ti.atomic_max(self.extent_max[None], e)
             ti.atomic_min(self.extent_min[None], e)
@@ -248,7 +279,13 @@ class Grid:
     @ti.kernel
     def _reset_kernel(self, count: ti.template()):
         self.extent_max[None] = 0.0
-        self.extent_min[None] = 3.0e38 if ti.static(self.real == ti.f32) else 1.0e300
+        big = 3.0e38 if ti.static(self.real == ti.f32) else 1.0e300
+        self.extent_min[None] = big
+        for d in ti.static(range(3)):
+            self.velocity_lo[d] = big
+            self.velocity_hi[d] = -big
+        for f in ti.static(range(2)):
+            self.frame_sum[f] = 0.0
         self.particle_total[None] = count[None]
         for lvl in ti.static(range(2)):
             self.level_count[lvl] = 0
@@ -385,11 +422,13 @@ class Grid:
                     self.cell_entries[lvl, q] = v
 
     # ------------------------------------------------------------------ launcher
-    def build(self, state, model, h: float, margin: float = 0.0) -> None:
-        """Rebuild the grid from positions at step start and the step's displacement h v."""
+    def build(self, state, model, h: float, margin: float = 0.0, reach=None) -> None:
+        """Rebuild the grid from positions at step start and the step's relative displacement
+        h (v - c); ``reach``: a per-particle field of extra extent (the narrow phase's
+        ``particle_reach``), or None for none."""
         self._reset_kernel(state.particle_count)
         self._extent_kernel(state.particle_x, state.particle_v, model.particle_radius,
-                            state.particle_count, float(h), float(margin))
+                            state.particle_count, self.no_reach if reach is None else reach, float(h), float(margin))
         self._plan_kernel(self.cell_size_min)
         self._classify_kernel()
         self._table_kernel()

@@ -4,15 +4,42 @@ For every candidate pair from the grid (``sim.broad_phase``) and every particle�
 pair, with step length ``h``, positions ``x`` and velocities ``v`` at step start:
 
     gap = |x_a - x_b| - r_a - r_b,   n = (x_a - x_b) / |x_a - x_b|   (b -> a)
-    contact  <=>  gap + h min(0, (v_a - v_b) . n) - f h (|v_a| + |v_b|) <= margin   (speculative test)
+    contact  <=>  gap + h min(0, (v_a - v_b) . n) - reach_ab <= margin     (speculative test)
+    reach_ab = max(shell min(r_a, r_b), f h (|S_a . n| + |S_b . n|))
 
-with the *reach* factor f (``detect(reach=f)``; 0 by default, 1 in the World).  With f = 0
-the test keeps pairs whose motion at step start can close the gap.  The solver changes the
-velocities, though: a block falling rigidly onto the floor has zero relative velocity
-between its layers, the bottom layer stops, and the next one would crash into it unseen
-(measured: 18 % r per layer per step, a 24-layer block crushed to 1.9 r overlaps).  With
-f = 1 every pair that the step's speeds could bring into touch is a (speculative) contact,
-so the solver can keep it apart.
+Galilean invariant: the test reads relative velocities and geometry only, except through
+``S_i``, the velocity with which particle i approaches a static collider it is near (below).
+
+*Why a reach at all.*  The solver changes velocities: a block falling rigidly onto the floor
+has no relative velocity between its layers, the bottom layer stops, and the next one would
+crash into it unseen (measured: 18 % r per layer per step, a 24-layer block crushed to 1.9 r
+overlaps).  Two terms catch such pairs, each bounded by geometry, neither growing with the
+scene's absolute speed:
+
+* the **first shell**, ``shell min(r_a, r_b)`` (World: ``physics.speculative_shell`` = 0.5):
+  a pair closer than half a radius is a (speculative) contact whatever the speeds.  In a
+  dense packing that is exactly the touching neighbours (cubic lattice at 2.06 r: 6, next at
+  2.91 r; FCC: 12, next at 2.83 r), and a pair farther apart has a particle between them
+  that carries the push.  The velocity constraint of a speculative contact only lets its gap
+  close by the step's end, so a stopped layer stops the one above it in the same solve.
+* the **collider approach**, ``f h (|S_a . n| + |S_b . n|)`` (``physics.speculative_reach`` =
+  f): ``S_i = -s n_c`` for the static collider c (domain walls included) that particle i
+  approaches fastest, ``s = max(0, -v_i . n_c)``, among those whose surface is within
+  ``2 r_i + SPECULATIVE_DEPTH h s`` of it; else 0.  Only a static collider can stop a particle
+  whose neighbours all move with it; the frictionless collider changes its velocity along
+  n_c only, so a pair's gap can close by ``h |S . n|``: lateral neighbours get no reach, only
+  those lined up along the approach.  A stop propagates
+  through sparse layers (gaps over the shell) by at most ``h s / (shell r)`` layers of pitch
+  <= 2.5 r in one step, i.e. ``5 h s``: ``SPECULATIVE_DEPTH`` = 6 covers it with one step's
+  approach on top.  Far from every collider s = 0: a block in free fall or translating at any
+  speed has the contacts of the same block at rest (bench/bench_galilean.py).
+  Particle–collider contacts get the first shell only: the collider is static, so the
+  closing test ``gap + h min(0, v . n)`` already covers the particle's own approach.
+
+Before this (up to main 2c2b21c) the reach was ``f h (|v_a| + |v_b|)``: every pair the
+*absolute* speeds could sweep was a contact, so the contact count grew with the cube of the
+scene's speed (a block translating at 5 m/s had 13.6x the contacts of the same block at
+rest, docs/benchmarks.md).
 
 The test is conservative: |p + t d| >= (p + t d) . n = |p| + t d . n, so two spheres that
 touch at some t in [0, 1] pass it (for convex colliders by the convexity of phi, see
@@ -64,6 +91,7 @@ from sim.colliders import SHAPE_DOMAIN
 
 CCD_MODES = {"auto": 0, "on": 1, "off": 2}
 OWNER_LIST = 8   # partners kept per owner in pass 1 (owners with more scan the grid again)
+SPECULATIVE_DEPTH = 6.0   # [-] collider approach: colliders within 2 r + DEPTH h s count (docstring)
 _AUTO, _ON, _OFF = 0, 1, 2
 
 
@@ -106,10 +134,13 @@ class _PairVisitor:
         b = ti.max(i, j)
         h = self.narrow.step_h[None]
         margin = self.narrow.step_margin[None]
-        reach = self.narrow.step_reach[None] * h * (self.v[a].norm() + self.v[b].norm())
         p = self.x[a] - self.x[b]
         R = self.radius[a] + self.radius[b]
         n, dist = _unit(p, ti.Vector([0.0, 1.0, 0.0]))   # coincident centres: any unit normal
+        sa = self.narrow.particle_approach[a]
+        sb = self.narrow.particle_approach[b]
+        reach = ti.max(self.narrow.step_shell[None] * ti.min(self.radius[a], self.radius[b]),
+                       self.narrow.step_reach[None] * h * (ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))))
         gap = dist - R
         d = h * (self.v[a] - self.v[b])                   # relative displacement in the step
         hit = False
@@ -217,13 +248,47 @@ def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i
                 _emit(contacts, owners, o, write, i, b, n, gap, toi)
 
 
+@ti.func
+def _approach_one(S, rate, n, gap, radius, h):
+    """Fold one surface (normal n, approached at ``rate``) into the approach velocity S."""
+    out = S
+    if rate > 0 and gap <= 2.0 * radius + SPECULATIVE_DEPTH * h * rate and rate * rate > S.norm_sqr():
+        out = -rate * n
+    return out
+
+
+@ti.kernel
+def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
+                     colliders: ti.template(), approach: ti.template(), extent: ti.template(),
+                     h: ti.f64, reach_factor: ti.f64, shell: ti.f64, with_colliders: ti.template()):
+    """S_i (approach velocity towards a near static collider) and the grid's extra extent
+    ``shell r_i / 2 + f h |S_i|`` (so that e_a + e_b covers reach_ab, sim.broad_phase)."""
+    for i in range(count[None]):
+        xi = x[i]
+        vi = v[i]
+        ri = radius[i]
+        hh = ti.cast(h, extent.dtype)
+        S = vi * 0.0
+        if ti.static(with_colliders):
+            for c in range(colliders.count):
+                if colliders.collider_shape[c] == SHAPE_DOMAIN:
+                    for w in ti.static(range(6)):
+                        phi, nw = colliders.wall_distance(c, w, xi)
+                        S = _approach_one(S, -vi.dot(nw), nw, phi - ri, ri, hh)
+                else:
+                    phi, nc = colliders.distance(c, xi)
+                    S = _approach_one(S, -vi.dot(nc), nc, phi - ri, ri, hh)
+        approach[i] = S
+        extent[i] = ti.cast(0.5 * shell, extent.dtype) * ri + ti.cast(reach_factor, extent.dtype) * hh * S.norm()
+
+
 @ti.kernel
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
-                     h: ti.f64, margin: ti.f64, reach_factor: ti.f64, mode: ti.template(), write: ti.template()):
+                     h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), write: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
-    rf = ti.cast(reach_factor, colliders.real)
+    sh = ti.cast(shell, colliders.real)
     eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
     n = count[None]
     for i in range(n):
@@ -233,7 +298,7 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         xi = x[i]
         ri = radius[i]
         d = hh * v[i]
-        reach = rf * d.norm()
+        reach = sh * ri                                  # first shell (module docstring)
         tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
         for c in range(colliders.count):
             if colliders.collider_shape[c] == SHAPE_DOMAIN:
@@ -263,7 +328,8 @@ class NarrowPhase:
         self.real = real
         self.step_h = ti.field(real, ())         # [s] step length of the last detect
         self.step_margin = ti.field(real, ())    # [m] contact margin of the last detect
-        self.step_reach = ti.field(real, ())     # [-] reach factor of the last detect
+        self.step_reach = ti.field(real, ())     # [-] reach factor f of the last detect
+        self.step_shell = ti.field(real, ())     # [-] first-shell factor of the last detect
         self.owners = None                       # OwnerScan over 2 * capacity owners
         self._visitors = {}
         if capacity is not None:
@@ -275,6 +341,8 @@ class NarrowPhase:
         self.owners = OwnerScan(2 * capacity)    # pair owners [0, n), collider owners [n, 2n)
         self.owner_list = ti.field(ti.i32, (capacity, OWNER_LIST))   # pass-1 partners j of owner i
         self.owner_end = ti.field(ti.i32, capacity)  # pass 1: count of owner i; pass 2: end index
+        self.particle_approach = ti.Vector.field(3, self.real, capacity)   # [m/s] S_i (module docstring)
+        self.particle_reach = ti.field(self.real, capacity)      # [m] extra grid extent shell r/2 + f h s
 
     def _visitor(self, state, model, contacts, mode: int, write: bool):
         key = (id(state), id(model), id(contacts), mode, write)
@@ -284,12 +352,24 @@ class NarrowPhase:
             self._visitors[key] = vis
         return vis
 
+    def prepare(self, state, model, colliders, h: float, reach: float = 0.0, shell: float = 0.0) -> None:
+        """Before ``grid.build``: each particle's collider approach s_i and the grid's extra
+        extent ``particle_reach`` (pass it as ``grid.build(..., reach=narrow.particle_reach)``).
+        Needed when ``detect`` is called with ``reach > 0`` or ``shell > 0``."""
+        if self.owners is None or self.capacity < state.capacity:
+            self._allocate(state.capacity)
+        with_colliders = colliders is not None and colliders.count > 0
+        _approach_kernel(state.particle_x, state.particle_v, model.particle_radius, state.particle_count,
+                         colliders if with_colliders else self, self.particle_approach, self.particle_reach,
+                         float(h), float(reach), float(shell), with_colliders)
+
     def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
-               margin: float = 0.0, clear: bool = True, reach: float = 0.0) -> None:
+               margin: float = 0.0, clear: bool = True, reach: float = 0.0, shell: float = 0.0) -> None:
         """Fill ``contacts`` with particle–particle and particle–collider contacts.
 
         ``grid`` must have been built this step from the same state (``grid.build(state,
-        model, h, margin)``).  ``colliders`` may be None.  Check ``contacts.overflowed()``:
+        model, h, margin)``; with ``reach`` or ``shell`` > 0, after ``prepare`` and with
+        ``reach=self.particle_reach``: module docstring).  ``colliders`` may be None.  Check ``contacts.overflowed()``:
         ``contact_count`` is the number found, also when it exceeds the capacity (then only
         the first ``capacity`` in buffer order are stored).  ``clear=False`` appends.
         """
@@ -302,9 +382,10 @@ class NarrowPhase:
         self.step_h[None] = h
         self.step_margin[None] = margin
         self.step_reach[None] = reach
+        self.step_shell[None] = shell
         with_colliders = colliders is not None and colliders.count > 0
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
-                contacts, self.owners, float(h), float(margin), float(reach), mode)
+                contacts, self.owners, float(h), float(margin), float(shell), mode)
         # pass 1: contacts per owner
         _pair_count_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
         if with_colliders:

@@ -29,9 +29,14 @@ band every particle reads only final velocities of lower bands and writes only i
 so the particles of a band run in parallel, without atomics, and the result does not depend
 on the order inside a band or on the thread count.  Bands are found by a counting sort.
 
-It is not momentum-conserving (the support does not feel the reaction): it is applied only
-to resting contact under gravity (the contact stage), after the impulses that do conserve
-momentum; the Gauss-Seidel impulses, not this pass, are stored for the warm start.
+Only grounded clusters.  The support does not feel the reaction, so the pass does not conserve
+momentum between the particles it touches.  That is right only where the reaction ends in
+static geometry: it runs on the particles of clusters that touch a static collider (a wall,
+the floor), whose supports are held, through the chain below them, by that collider.  A
+cluster in mid-air (two blocks meeting, a gas) is left to the impulses, which conserve
+momentum exactly (measured before this rule: 0.36 % horizontal momentum drift in 0.65 s in a
+mid-air collision of two blocks).  It runs after the Gauss-Seidel sweeps, under gravity only;
+the Gauss-Seidel impulses, not this pass, are stored for the warm start.
 """
 
 import taichi as ti
@@ -56,6 +61,7 @@ class ShockPass:
         self.band_count = ti.field(ti.i32, ())              # bands in use
         self.parameter = ti.field(real, 5)                  # h, w, up (3)
         self.changed = ti.field(ti.i32, ())                 # particles the last pass moved
+        self.label_grounded = ti.field(ti.i32, P)           # 1: cluster label touches a static collider
 
     @ti.func
     def _height(self, x):
@@ -103,10 +109,18 @@ class ShockPass:
             if b >= 0:
                 self.band_order[ti.atomic_add(self.band_fill[b], 1)] = i
 
+    @ti.kernel
+    def _ground(self, state: ti.template(), contacts: ti.template(), clusters: ti.template(), m: ti.i32):
+        for i in range(state.particle_count[None]):
+            self.label_grounded[i] = 0
+        for k in range(m):            # every writer stores the same 1: no race on the value
+            if contacts.contact_b[k] < 0:
+                self.label_grounded[clusters.particle_cluster[contacts.contact_a[k]]] = 1
+
     @ti.func
     def _project(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(), i):
         """Project v_i onto its support constraints, supports held fixed; writes v_i only."""
-        if model.particle_inv_mass[i] > 0:
+        if model.particle_inv_mass[i] > 0 and self.label_grounded[clusters.particle_cluster[i]] == 1:
             h = self.parameter[0]
             w = self.parameter[1]
             yi = self._height(state.particle_x[i])
@@ -162,6 +176,7 @@ class ShockPass:
         for d in range(3):
             p[2 + d] = float(up[d])
         self.changed[None] = 0
+        self._ground(state, contacts, clusters, clusters.contact_stored)
         self._band_low(state)
         self._band_count(state)
         self._band_scan()

@@ -53,7 +53,8 @@ class WorldConfig:
     speed_limit: float = 1e6                    # [m/s] beyond this a step is a blow-up
     solver_mode: str = "parallel"               # parallel | cluster | sequential (sim.impulses.MODES)
     contact_capacity: int = 0                   # initial contact buffer; 0: auto (grows on overflow)
-    speculative_reach: float = 1.0              # [-] f of the narrow phase's speculative test
+    speculative_reach: float = 1.0              # [-] f: collider-approach reach (sim.narrow_phase)
+    speculative_shell: float = 0.5              # [-] pairs closer than shell * r_min are contacts
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
 
     @property
@@ -206,7 +207,7 @@ class World:
         r_max = float(radius.max())
         self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
         self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=2.0 * r_max + self.margin)
-        self.narrow = NarrowPhase(real)
+        self.narrow = NarrowPhase(real, n)
         self.penetration_out = ti.field(ti.f64, 3)
         r_min = float(radius.min())
         # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
@@ -248,18 +249,24 @@ class World:
         dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
 
     def _stage_broad_phase(self):
-        self.grid.build(self.state, self.model, self.h, self.margin)
+        cfg = self.cfg
+        self.narrow.prepare(self.state, self.model, self.colliders, self.h, cfg.speculative_reach,
+                            cfg.speculative_shell)
+        self.grid.build(self.state, self.model, self.h, self.margin, reach=self.narrow.particle_reach)
+
+    def _detect(self):
+        self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
+                           self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach,
+                           shell=self.cfg.speculative_shell)
 
     def _stage_narrow_phase(self):
-        self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
-                           self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach)
+        self._detect()
         pushed = self.contacts.pushed()
         if pushed > self.contacts.capacity:
             # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
             self.contact_grows += 1
             self._allocate_contacts(2 * pushed)
-            self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
-                               self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach)
+            self._detect()
             pushed = self.contacts.pushed()
             if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")

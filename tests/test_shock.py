@@ -8,6 +8,9 @@ final velocities held fixed, by ``LOCAL_SWEEPS`` Gauss-Seidel sweeps over its in
         vs = v_s - max(v_s . up, 0) up                (a support passes on sinking only)
         if (v_i - vs) . n_si < t = -max(gap, 0)/h:  v_i += (t - (v_i - vs) . n_si) n_si
 
+Only particles of *grounded* clusters are projected: clusters with a contact against a static
+collider (the pass holds supports fixed, which only static geometry justifies).
+
 Any order by height is a valid order for the banded parallel pass (a support is >= w lower,
 so in a lower band), so the two agree to rounding (f64: the same operations in the same
 order per particle: identical).
@@ -36,11 +39,12 @@ def _settling_world(n=400, seed=5):
     return w
 
 
-def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, h, up, w, sweeps):
+def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, label, h, up, w, sweeps):
     v = v.copy()
     height = x @ up
+    grounded = set(label[a[b < 0]].tolist())
     for i in np.argsort(height, kind="stable"):
-        if inv_mass[i] <= 0:
+        if inv_mass[i] <= 0 or label[i] not in grounded:
             continue
         vi = v[i].copy()
         for _ in range(sweeps):
@@ -78,7 +82,7 @@ def test_shock_pass_matches_sequential_reference(serial):
     args = dict(x=w.state.particle_x.to_numpy()[:n], v=v, a=c.contact_a.to_numpy()[:m], b=c.contact_b.to_numpy()[:m],
                 nrm=c.contact_normal.to_numpy()[:m], gap=c.contact_gap.to_numpy()[:m],
                 start=cl.particle_contact_start.to_numpy()[:n + 1], lst=cl.particle_contact_list.to_numpy(),
-                inv_mass=w.model.particle_inv_mass.to_numpy()[:n])
+                inv_mass=w.model.particle_inv_mass.to_numpy()[:n], label=cl.particle_cluster.to_numpy()[:n])
     up, bw = np.array([0.0, 1.0, 0.0]), 0.25 * 0.02
     shock = ShockPass(w.capacity, w.runtime.real, serial=serial)
     changed = shock.velocities(w.state, w.model, c, cl, h=w.h, up=up, band_width=bw)
@@ -90,11 +94,15 @@ def test_shock_pass_matches_sequential_reference(serial):
 
 def test_falling_stack_is_caught_by_the_speculative_reach():
     # Reference: a column of 8 balls with gaps of 5 % r falls rigidly (no relative velocity)
-    # at 1 m/s onto the floor, 23 % r a step.  With reach f = 1 (World default) every gap the
-    # step's speeds can close is a contact and the shock pass stops the column layer by
-    # layer (measured: worst overlap 3.5 % r, from the time-of-impact split of the position
-    # update).  With f = 0 the layers go unseen until the one below has stopped, then crash
-    # into it by ~(23 - 5) % r a step.
+    # at 1 m/s onto the floor, 23 % r a step.  The layers have no relative velocity, so the
+    # closing test alone sees each gap only once the ball below has stopped, and the ball
+    # then crashes into it by ~(23 - 5) % r a step.  Either speculative term catches it
+    # (sim/narrow_phase.py): the first shell (World default 0.5 r: gaps of 5 % r are
+    # contacts whatever the speeds) or the collider approach (f = 1: near the floor, pairs
+    # lined up along the approach within f h |S . n|); with the shell the shock pass stops
+    # the column layer by layer (measured: worst overlap 3.5 % r, from the time-of-impact
+    # split of the position update).  Bound 6 % r: a quarter of the 23 % r a step it would
+    # crash by, above the measured 3.5 %.
     runtime_for("cpu", "f64")
     import dataclasses
 
@@ -104,14 +112,16 @@ def test_falling_stack_is_caught_by_the_speculative_reach():
     x = np.column_stack([np.zeros(k), y, np.zeros(k)])
     v = np.tile([0.0, -1.0, 0.0], (k, 1))
     worst = {}
-    for reach in (1.0, 0.0):
+    for reach, shell in ((1.0, 0.5), (0.0, 0.5), (0.0, 0.0)):
         cfg = WorldConfig(dt=1 / 240, restitution=0.0, domain_min=(-0.1, 0.0, -0.1), domain_max=(0.1, 1.0, 0.1),
                           solver_mode="cluster", solver_iterations=8)
-        w = World(dataclasses.replace(cfg, speculative_reach=reach), x, v, np.full(k, r), np.full(k, 0.03))
+        w = World(dataclasses.replace(cfg, speculative_reach=reach, speculative_shell=shell), x, v, np.full(k, r),
+                  np.full(k, 0.03))
         pen = 0.0
         for _ in range(30):                  # it lands at step 6; the layers stop by step 12
             w.step()
             pen = max(pen, w.contact_report()["penetration_max"])
-        worst[reach] = pen
-    assert worst[1.0] <= 0.06, worst
-    assert worst[0.0] >= 0.15, worst
+        worst[(reach, shell)] = pen
+    assert worst[(1.0, 0.5)] <= 0.06, worst
+    assert worst[(0.0, 0.5)] <= 0.06, worst
+    assert worst[(0.0, 0.0)] >= 0.15, worst
