@@ -99,8 +99,19 @@ def test_taichi_brute_force_matches_numpy():
     np.testing.assert_array_equal(sort_pairs(bf.pairs()), sort_pairs(brute_force_contact_pairs(x, r, v, H, MARGIN)))
 
 
-def test_cell_size_follows_displacement_each_step():
-    # level-0 cell = 2 (r + h |v| + margin/2) for uniform radius and speed (recomputed per build)
+def _frame_reference(v):
+    """The grid's frame (module docstring): c = 0 or the per-axis mid-range of v, whichever
+    gives the smaller sum of |v - c|."""
+    mid = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    return mid if np.linalg.norm(v - mid, axis=1).sum() < np.linalg.norm(v, axis=1).sum() else np.zeros(3)
+
+
+@pytest.mark.parametrize("drift", [(0.0, 0.0, 0.0), (40.0, -3.0, 7.0)])
+def test_cell_size_follows_relative_displacement_each_step(drift):
+    # level-0 cell = 2 (r + h max|v - c| + margin/2) for uniform radius and relative speed
+    # (recomputed per build), c the grid's frame velocity (_frame_reference).  A uniform drift
+    # of the whole set leaves the cell size as it is (Galilean invariance of the cost):
+    # reference cell_size_for(r, speed, h, margin), up to the rounding of v - c.
     rt = runtime_for("cpu", "f64")
     from sim.broad_phase import Grid, cell_size_for
     n = 64
@@ -109,11 +120,17 @@ def test_cell_size_follows_displacement_each_step():
     dirs = rng.normal(size=(n, 3)); dirs /= np.linalg.norm(dirs, axis=1)[:, None]
     grid = Grid(n, rt.real, hashed=True)
     for speed in (0.0, 5.0, 50.0):
-        model, state = _load(rt, x, np.full(n, 0.01), dirs * speed)
+        v = dirs * speed + np.asarray(drift)
+        model, state = _load(rt, x, np.full(n, 0.01), v)
         grid.build(state, model, H, MARGIN)
-        want = cell_size_for(0.01, speed, H, MARGIN)
+        c = _frame_reference(v)
+        want = cell_size_for(0.01, float(np.linalg.norm(v - c, axis=1).max()), H, MARGIN)
         assert grid.stats()["cell_size"][0] == pytest.approx(want, rel=1e-12)
         assert grid.stats()["level_count"] == [n, 0]
+        if drift != (0.0, 0.0, 0.0):   # the drift is far faster than the spread: the mid-range frame
+            u = dirs * speed
+            rel = float(np.linalg.norm(u - 0.5 * (u.min(axis=0) + u.max(axis=0)), axis=1).max())
+            assert grid.stats()["cell_size"][0] == pytest.approx(cell_size_for(0.01, rel, H, MARGIN), rel=1e-9)
 
 
 def test_prefix_sum_over_many_blocks():
