@@ -47,6 +47,8 @@ The paper has no grid: its §5 tests all n(n-1)/2 pairs (kept in ``sim.reference
 import numpy as np
 import taichi as ti
 
+from .scan import Counts, PrefixScan
+
 SCAN_BLOCK = 1024  # cells per block of the parallel prefix sum
 
 def _next_pow2(n: int) -> int:
@@ -93,7 +95,8 @@ class Grid:
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
         self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
         self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
-        self.block_sum = ti.field(ti.i32, (2, self.block_count))  # prefix-sum block totals
+        self.cell_scan = PrefixScan(s, rows=2, block=SCAN_BLOCK)   # cell_count -> cell_start
+        self._cell_counts = Counts(self.cell_count, self.cell_start, self.cell_cursor)
         self.level_cell_size = ti.field(real, 2)            # [m] c0, c1
         self.level_dims = ti.Vector.field(3, ti.i32, 2)     # dense cells per axis
         self.level_cell_total = ti.field(ti.i32, 2)         # cells in use per level (<= slot_count)
@@ -323,34 +326,10 @@ class Grid:
             ti.atomic_add(self.cell_count[lvl, cid], 1)
 
     @ti.kernel
-    def _block_sum_kernel(self):
-        for lvl, b in ti.ndrange(2, self.block_count):
-            total = self.level_cell_total[lvl]
-            s = 0
-            for k in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, total)):
-                s += self.cell_count[lvl, k]
-            self.block_sum[lvl, b] = s
-
-    @ti.kernel
-    def _block_scan_kernel(self):
-        # serial over the block totals only (slot_count / 1024 of them): exclusive scan
-        for lvl in range(2):
-            nb = (self.level_cell_total[lvl] + SCAN_BLOCK - 1) // SCAN_BLOCK
-            run = 0
-            for b in range(nb):
-                s = self.block_sum[lvl, b]
-                self.block_sum[lvl, b] = run
-                run += s
-
-    @ti.kernel
-    def _block_offset_kernel(self):
-        for lvl, b in ti.ndrange(2, self.block_count):
-            total = self.level_cell_total[lvl]
-            run = self.block_sum[lvl, b]
-            for k in range(b * SCAN_BLOCK, ti.min((b + 1) * SCAN_BLOCK, total)):
-                self.cell_start[lvl, k] = run
-                self.cell_cursor[lvl, k] = run
-                run += self.cell_count[lvl, k]
+    def _cell_start_kernel(self):
+        # cell_start (and the scatter cursor) = exclusive prefix sum of cell_count, per level
+        for lvl in ti.static(range(2)):
+            self.cell_scan.exclusive_in_kernel(self._cell_counts, lvl, self.level_cell_total[lvl], 0)
 
     @ti.kernel
     def _scatter_kernel(self):
@@ -395,9 +374,7 @@ class Grid:
         self._table_kernel()
         self._clear_kernel()
         self._count_kernel(state.particle_x)
-        self._block_sum_kernel()
-        self._block_scan_kernel()
-        self._block_offset_kernel()
+        self._cell_start_kernel()
         self._scatter_kernel()
         self._sort_cells_kernel()
 
@@ -443,7 +420,8 @@ class OwnerScan:
     def __init__(self, capacity: int):
         self.capacity = int(capacity)                          # owners
         self.slot = ti.field(ti.i32, self.capacity)            # count, then next index, (capacity,)
-        self.block_sum = ti.field(ti.i32, (self.capacity + SCAN_BLOCK - 1) // SCAN_BLOCK + 1)
+        self.scan = PrefixScan(self.capacity, block=SCAN_BLOCK)
+        self._slots = Counts(self.slot)
 
     @ti.func
     def take(self, o):
@@ -453,43 +431,15 @@ class OwnerScan:
         return k
 
     @ti.kernel
-    def _block_sums(self, count: ti.template(), slots: ti.template()):
+    def _exclusive(self, count: ti.template(), slots: ti.template(), base: ti.i32, total: ti.template()):
         n = slots * count[None]
-        for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
-            s = 0
-            for o in range(blk * SCAN_BLOCK, ti.min(n, (blk + 1) * SCAN_BLOCK)):
-                s += self.slot[o]
-            self.block_sum[blk] = s
-
-    @ti.kernel
-    def _scan_block_sums(self, count: ti.template(), slots: ti.template(), base: ti.i32,
-                         total: ti.template()):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            n = slots * count[None]
-            run = base
-            for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
-                s = self.block_sum[blk]
-                self.block_sum[blk] = run
-                run += s
-            total[None] = run
-
-    @ti.kernel
-    def _scan_blocks(self, count: ti.template(), slots: ti.template()):
-        n = slots * count[None]
-        for blk in range((n + SCAN_BLOCK - 1) // SCAN_BLOCK):
-            run = self.block_sum[blk]
-            for o in range(blk * SCAN_BLOCK, ti.min(n, (blk + 1) * SCAN_BLOCK)):
-                s = self.slot[o]
-                self.slot[o] = run
-                run += s
+        self.scan.exclusive_in_kernel(self._slots, 0, n, base)
+        total[None] = self.scan.total[0]
 
     def exclusive(self, count, slots: int, total, base: int = 0) -> None:
         """slot[o] <- base + sum(slot[:o]) over owners [0, slots * count[None]); total[None] <-
         base + the sum.  ``count`` is a 0-d i32 field (read on the device: no host sync)."""
-        self._block_sums(count, slots)
-        self._scan_block_sums(count, slots, int(base), total)
-        self._scan_blocks(count, slots)
+        self._exclusive(count, slots, int(base), total)
 
 
 @ti.data_oriented

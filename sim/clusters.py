@@ -33,6 +33,8 @@ Every field is allocated once in the constructor, sized from the capacities.
 import numpy as np
 import taichi as ti
 
+from .scan import PrefixScan
+
 BLOCK = 256          # elements per block of the parallel scan and the radix sort
 RADIX_BITS = 8       # digit width of the radix sort
 RADIX = 1 << RADIX_BITS
@@ -41,49 +43,6 @@ HISTOGRAM_BINS = 32  # log2 size bins: bin i holds clusters of 2**i .. 2**(i+1) 
 
 def _blocks(n: int) -> int:
     return max(1, (n + BLOCK - 1) // BLOCK)
-
-
-@ti.data_oriented
-class PrefixScan:
-    """Exclusive prefix sum of an i32 field, in place, parallel over blocks of ``BLOCK``.
-
-    Three loops in one kernel: per-block sums (parallel), a serial scan of the block sums
-    (a few thousand at most), the per-block scan with its offset (parallel).  Integer sums, so the
-    result does not depend on the thread count.  ``total[None]`` holds the sum afterwards.
-    """
-
-    def __init__(self, capacity: int):
-        self.capacity = int(capacity)
-        self.block_sum = ti.field(ti.i32, _blocks(self.capacity) + 1)  # (blocks,)
-        self.total = ti.field(ti.i32, ())
-
-    @ti.kernel
-    def _exclusive(self, data: ti.template(), n: ti.i32):
-        # Three parallel loops in one launch; a kernel's top-level loops run one after another.
-        for blk in range((n + BLOCK - 1) // BLOCK):
-            s = 0
-            for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
-                s += data[i]
-            self.block_sum[blk] = s
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            run = 0
-            for blk in range((n + BLOCK - 1) // BLOCK):
-                s = self.block_sum[blk]
-                self.block_sum[blk] = run
-                run += s
-            self.total[None] = run
-        for blk in range((n + BLOCK - 1) // BLOCK):
-            run = self.block_sum[blk]
-            for i in range(blk * BLOCK, ti.min(n, (blk + 1) * BLOCK)):
-                s = data[i]
-                data[i] = run
-                run += s
-
-    def exclusive(self, data, n: int) -> None:
-        """data[i] <- sum(data[:i]) for i < n; total[None] <- sum(data[:n])."""
-        assert n <= self.capacity
-        self._exclusive(data, n)
 
 
 @ti.data_oriented
@@ -134,7 +93,7 @@ class Clusters:
         self.cluster_largest = ti.field(ti.i32, ())
         self.cluster_size_histogram = ti.field(ti.i32, HISTOGRAM_BINS)
         self.changed = ti.field(ti.i32, ())
-        self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1))
+        self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1), block=BLOCK)
         self.radix_passes = max(1, ((max(P - 1, 1)).bit_length() + RADIX_BITS - 1) // RADIX_BITS)
         self.hook_rounds = 0        # rounds the last build needed (for tests and statistics)
         self.contact_stored = 0     # m of the last build
@@ -295,8 +254,8 @@ class Clusters:
             if j == 0 or key[j] != key[j - 1]:
                 self.cluster_start[c] = j
                 self.cluster_root[c] = key[j]
-        self.cluster_count[None] = self.scan.total[None]
-        self.cluster_start[self.scan.total[None]] = m
+        self.cluster_count[None] = self.scan.total[0]
+        self.cluster_start[self.scan.total[0]] = m
 
     @ti.kernel
     def _cluster_statistics(self, n: ti.i32):

@@ -36,6 +36,8 @@ momentum; the Gauss-Seidel impulses, not this pass, are stored for the warm star
 
 import taichi as ti
 
+from .scan import Counts, PrefixScan
+
 MAX_BANDS = 1 << 14      # heights above the lowest particle + MAX_BANDS * w are not shocked
 LOCAL_SWEEPS = 4         # Gauss-Seidel sweeps of one particle's support projection
 
@@ -56,6 +58,8 @@ class ShockPass:
         self.band_count = ti.field(ti.i32, ())              # bands in use
         self.parameter = ti.field(real, 5)                  # h, w, up (3)
         self.changed = ti.field(ti.i32, ())                 # particles the last pass moved
+        self.scan = PrefixScan(MAX_BANDS)
+        self._band_counts = Counts(self.band_fill, self.band_start, self.band_fill)
 
     @ti.func
     def _height(self, x):
@@ -82,19 +86,10 @@ class ShockPass:
 
     @ti.kernel
     def _band_scan(self):
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            run = 0
-            top = 0
-            for b in range(MAX_BANDS):
-                c = self.band_fill[b]
-                self.band_start[b] = run
-                self.band_fill[b] = run
-                run += c
-                if c > 0:
-                    top = b + 1
-            self.band_start[MAX_BANDS] = run
-            self.band_count[None] = top
+        # band_start = band_fill = exclusive prefix sum of the band counts (sim.scan)
+        self.scan.exclusive_in_kernel(self._band_counts, 0, MAX_BANDS, 0)
+        self.band_start[MAX_BANDS] = self.scan.total[0]
+        self.band_count[None] = self.scan.used[0]
 
     @ti.kernel
     def _band_scatter(self, state: ti.template()):
