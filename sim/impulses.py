@@ -43,15 +43,37 @@ pile.  Here the contact impulse is a projected Gauss-Seidel on the velocity cons
 with the accumulated normal impulse of each contact clamped to stay >= 0 (contacts push,
 never pull).  With the cap, a penetration of depth d is removed in d / (h max_push_speed)
 steps, and the push-out adds at most ``m max_push_speed**2 / 2`` of kinetic energy.
+
+Layout.  One job per class, one Gauss-Seidel kernel family for all of them:
+
+* ``ContactColouring``: the Jones-Plassmann colouring and the contacts grouped by colour;
+* ``CollisionImpulses`` (Eq. 9-10), ``ContactImpulses`` (Eq. 11 + warm start) and
+  ``PushOut`` (split-impulse push-out): each an *operation*, a ``@ti.func apply(...)`` on
+  one contact plus its own fields and parameters;
+* ``GaussSeidel``: one kernel per sweep order (``sweep_colours``: a sweep colour by colour;
+  ``sweep_clusters``: every cluster's contacts in key order, clusters in parallel or one
+  after another), which takes the operation as a compile-time argument (``ti.template()``);
+* ``ImpulseSolver``: the facade the World calls (``solve_collisions``, ``solve_contacts``).
+
+Host reads.  The step keeps its counters on the device: the collision sweeps in colour
+order are all launched (at most ``iterations``), and a sweep after one that applied no
+impulse does nothing (a device flag); the colouring runs ``COLOUR_ROUND_BATCH`` rounds per
+host check, a round after the last one being a no-op.  A solve reads the sweep count once,
+and the colouring one status vector per batch.
 """
 
 import numpy as np
 import taichi as ti
 
+from .scan import Counts, PrefixScan
+
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
 COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 16, 32, 64)
+COLOUR_ROUND_BATCH = 4  # Jones-Plassmann rounds launched per host check of "all coloured"
 MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
+# ContactColouring.status entries (one vector: one host read per check)
+_DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
 
 @ti.func
@@ -66,52 +88,32 @@ def _hash_u32(x):
     return h
 
 
+# ==================================================================== colouring
 @ti.data_oriented
-class ImpulseSolver:
-    """Collision (Eq. 9-10) and contact (Eq. 11) impulses; colouring; sequential reference.
+class ContactColouring:
+    """Deterministic Jones-Plassmann colouring of the contact graph (contacts adjacent when
+    they share a particle), and the contacts grouped by colour for the sweeps:
+    colour c owns ``colour_contact[colour_start[c] : colour_start[c + 1]]``."""
 
-    All fields are allocated here, sized from the capacities.  Call, once per substep after
-    ``Clusters.build``: ``solve_collisions(...)`` then ``solve_contacts(...)``.
-    """
-
-    def __init__(self, particle_capacity: int, contact_capacity: int, real):
-        self.particle_capacity = int(particle_capacity)
-        C = self.contact_capacity = int(contact_capacity)
-        self.real = real
+    def __init__(self, contact_capacity: int):
+        C = int(contact_capacity)
         self.contact_colour = ti.field(ti.i32, C)             # colour of contact k, (C,)
         self.contact_colour_next = ti.field(ti.i32, C)        # colour after this JP round, (C,)
         self.contact_priority = ti.field(ti.u32, C)           # JP priority: hash of the key rank
-        self.contact_impulse = ti.field(real, C)              # [N s] accumulated Eq. 11 impulse >= 0
         self.colour_size = ti.field(ti.i32, MAX_COLOURS)      # contacts per colour
         self.colour_start = ti.field(ti.i32, MAX_COLOURS + 1)  # offsets into colour_contact
         self.colour_fill = ti.field(ti.i32, MAX_COLOURS)       # write cursor
         self.colour_contact = ti.field(ti.i32, C)             # contacts grouped by colour, (C,)
-        self.colour_count = ti.field(ti.i32, ())
-        self.uncoloured = ti.field(ti.i32, ())
-        self.colour_overflow = ti.field(ti.i32, ())
-        self.hits = ti.field(ti.i32, ())                      # collision impulses in a sweep
-        self.sweeps_max = ti.field(ti.i32, ())                # most sweeps any cluster needed
-        # Warm start: last step's accumulated contact impulses by key rank, matched by key.
-        P = self.particle_capacity
-        self.previous_key_start = ti.field(ti.i32, P + 1)      # last step's particle_key_start
-        self.previous_b = ti.field(ti.i32, C)                  # contact_b by last key rank
-        self.previous_normal = ti.Vector.field(3, real, C)     # contact_normal by last key rank
-        self.previous_impulse = ti.field(real, C)              # [N s] by last key rank
-        self.previous_count = 0                                # particles of the last step (0: none)
-        self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
-        self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
-        # [h, restitution, threshold, max_push_speed, warm_start, slop]; a field: kernels compile once.
-        self.parameter = ti.field(real, 6)
-        self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
-        self._np_real = np.float64 if real == ti.f64 else np.float32
+        self.uncoloured = ti.field(ti.i32, ())                # 1: a contact is left after this round
+        self.status = ti.field(ti.i32, 4)                     # done, rounds, overflow, colours used
+        self.scan = PrefixScan(MAX_COLOURS)
+        self._colour_counts = Counts(self.colour_size, self.colour_start, self.colour_fill)
         self._coloured_build = None
         self.colouring_ok = True
         self.colour_fallbacks = 0   # steps solved in cluster order because colours overflowed
         self.colours = 0
         self.colour_rounds = 0
-        self.last_sweeps = 0
 
-    # ================================================================ colouring
     @ti.func
     def _higher(self, clusters: ti.template(), q, k):
         """Jones-Plassmann priority order: hash of the key rank, ties by the rank."""
@@ -121,6 +123,8 @@ class ImpulseSolver:
 
     @ti.kernel
     def _colour_reset(self, clusters: ti.template(), m: ti.i32):
+        for s in range(4):
+            self.status[s] = 0
         for k in range(m):
             self.contact_colour[k] = -1
             self.contact_colour_next[k] = -1
@@ -128,7 +132,12 @@ class ImpulseSolver:
 
     @ti.kernel
     def _colour_round(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
-        for k in range(m):
+        # One round; a no-op once a round has coloured the last contacts (status done).
+        end = 0
+        if self.status[_DONE] == 0:
+            end = m
+            self.uncoloured[None] = 0
+        for k in range(end):
             if self.contact_colour[k] < 0:
                 is_max = 1
                 used_low = ti.u32(0)
@@ -160,32 +169,30 @@ class ImpulseSolver:
                             if used == 0:
                                 colour = c
                     if colour < 0:
-                        self.colour_overflow[None] = 1
+                        self.status[_OVERFLOW] = 1
                         colour = MAX_COLOURS - 1
                     self.contact_colour_next[k] = colour
                 else:
                     self.uncoloured[None] = 1
-        for k in range(m):  # commit the round (a second parallel loop: after the first)
-            self.contact_colour[k] = self.contact_colour_next[k]
+        for k in range(end):  # commit the round (a second parallel loop: after the first)
+            c = self.contact_colour_next[k]
+            if self.contact_colour[k] < 0 and c >= 0:   # newly coloured: colours in use
+                ti.atomic_max(self.status[_COLOURS], c + 1)
+            self.contact_colour[k] = c
+        if self.status[_DONE] == 0:
+            self.status[_ROUNDS] += 1
+            if self.uncoloured[None] == 0:
+                self.status[_DONE] = 1
 
     @ti.kernel
     def _colour_group(self, clusters: ti.template(), m: ti.i32):
+        # Counting sort of the contacts by colour: count, scan (sim.scan), scatter.
         for c in range(MAX_COLOURS):
             self.colour_size[c] = 0
         for k in range(m):
             ti.atomic_add(self.colour_size[self.contact_colour[k]], 1)
-        ti.loop_config(serialize=True)
-        for _ in range(1):
-            run = 0
-            used = 0
-            for c in range(MAX_COLOURS):
-                self.colour_start[c] = run
-                self.colour_fill[c] = run
-                run += self.colour_size[c]
-                if self.colour_size[c] > 0:
-                    used = c + 1
-            self.colour_start[MAX_COLOURS] = run
-            self.colour_count[None] = used
+        self.scan.exclusive_in_kernel(self._colour_counts, 0, MAX_COLOURS, 0)
+        self.colour_start[MAX_COLOURS] = self.scan.total[0]
         # Results do not depend on the order inside a colour (its contacts share no
         # particle); (cluster, key) order keeps particle reads close in memory.  One serial
         # pass: O(m), small next to the colouring rounds.
@@ -197,50 +204,146 @@ class ImpulseSolver:
             self.colour_fill[c] += 1
 
     def colour(self, contacts, clusters) -> int:
-        """Colour the contact graph of the last ``clusters.build``; returns the colour count."""
+        """Colour the contact graph of the last ``clusters.build``; returns the colour count
+        (-1 when the colours overflowed: the caller then solves in cluster order)."""
         m = clusters.contact_stored
         self._colour_reset(clusters, m)
-        self.colour_overflow[None] = 0
-        rounds = 0
         while True:
-            self.uncoloured[None] = 0
-            self._colour_round(contacts, clusters, m)
-            rounds += 1
-            if self.uncoloured[None] == 0:
+            for _ in range(COLOUR_ROUND_BATCH):
+                self._colour_round(contacts, clusters, m)
+            done, rounds, overflow, used = (int(s) for s in self.status.to_numpy())   # host read
+            if done:
                 break
         self._coloured_build = (id(clusters), clusters.build_serial)
-        if self.colour_overflow[None]:
+        self.colour_rounds = rounds
+        if overflow:
             # a particle with more than MAX_COLOURS - 1 contacts (e.g. every pair of a gas moving
             # many box widths per step is speculative): this step falls back to the cluster order
             self.colouring_ok = False
             self.colour_fallbacks += 1
-            self.colour_rounds = rounds
             return -1
         self.colouring_ok = True
         self._colour_group(clusters, m)
-        self.colours = int(self.colour_count[None])
-        self.colour_rounds = rounds
-        self._coloured_build = (id(clusters), clusters.build_serial)
+        self.colours = used
         return self.colours
 
-    def _sweep_colours(self) -> int:
+    def sweep_colours(self) -> int:
         """Colour count the sweep kernels unroll (one compiled variant per value; empty
         colours are empty loops): the next power of two >= max(COLOUR_STEP, colours), so a
         run compiles at most four variants (8, 16, 32, 64) however its colour count moves."""
         c = max(COLOUR_STEP, self.colours)
         return min(MAX_COLOURS, 1 << (c - 1).bit_length())
 
-    def _ensure_coloured(self, contacts, clusters) -> bool:
+    def ensure(self, contacts, clusters) -> bool:
         """Colour if this cluster build is not coloured yet; False when the colours overflowed
         (the caller then solves in the "cluster" order, which needs no colours)."""
         if self._coloured_build != (id(clusters), clusters.build_serial):
             self.colour(contacts, clusters)
         return self.colouring_ok
 
-    # ================================================================ collision impulses
+
+# ==================================================================== Gauss-Seidel sweeps
+@ti.data_oriented
+class GaussSeidel:
+    """The sweep kernels, one per order, each taking the operation as a template.
+
+    An operation ``op`` provides ``@ti.func apply(state, model, contacts, extra, k)`` (one
+    update of contact k; returns 1 when it changed something that counts as a hit, else 0)
+    and ``until_settled`` (a Python bool): True stops a cluster's sweeps after a sweep with
+    no hit, and, in colour order, makes every sweep after such a sweep a no-op (device flags
+    ``op.settled``, ``op.hits``, ``op.sweep_count``; ``op.sweeps_max`` in cluster order).
+    ``extra``: a field the operation reads (the collider restitution), or any field.
+    """
+
+    def __init__(self, colouring: ContactColouring):
+        self.colouring = colouring
+
+    @ti.kernel
+    def sweep_colours(self, op: ti.template(), colours: ti.template(), state: ti.template(),
+                      model: ti.template(), contacts: ti.template(), extra: ti.template()):
+        # One Gauss-Seidel sweep: one parallel loop per colour (unrolled), in colour order.
+        active = 1
+        if ti.static(op.until_settled):
+            active = 1 - op.settled[None]
+            if active == 1:
+                op.hits[None] = 0
+        for c in ti.static(range(colours)):
+            lo = self.colouring.colour_start[c]
+            hi = self.colouring.colour_start[c + 1]
+            if active == 0:
+                hi = lo
+            for j in range(lo, hi):
+                hit = op.apply(state, model, contacts, extra, self.colouring.colour_contact[j])
+                if ti.static(op.until_settled):
+                    if hit:
+                        op.hits[None] = 1
+        if ti.static(op.until_settled):
+            if active == 1:
+                op.sweep_count[None] += 1
+                if op.hits[None] == 0:
+                    op.settled[None] = 1
+
     @ti.func
-    def _collide(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                 collider_restitution: ti.template(), k):
+    def _cluster(self, op: ti.template(), state: ti.template(), model: ti.template(),
+                 contacts: ti.template(), clusters: ti.template(), extra: ti.template(), c, iterations):
+        """``iterations`` sweeps over cluster c's contacts in key order (fewer if settled)."""
+        lo = clusters.cluster_start[c]
+        hi = lo + clusters.cluster_contact_count[c]
+        sweeps = 0
+        for _ in range(iterations):
+            hits = 0
+            for j in range(lo, hi):
+                hits += op.apply(state, model, contacts, extra, clusters.contact_order[j])
+            sweeps += 1
+            if ti.static(op.until_settled):
+                if hits == 0:
+                    break
+        if ti.static(op.until_settled):
+            ti.atomic_max(op.sweeps_max[None], sweeps)
+
+    @ti.kernel
+    def sweep_clusters(self, op: ti.template(), serial: ti.template(), state: ti.template(),
+                       model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                       extra: ti.template(), iterations: ti.i32):
+        # serial: the paper's sequential reference (clusters one after another, one thread);
+        # else the paper's parallel algorithm (clusters in parallel).
+        ti.loop_config(serialize=serial)
+        for c in range(clusters.cluster_count[None]):
+            self._cluster(op, state, model, contacts, clusters, extra, c, iterations)
+
+    def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra) -> None:
+        """``iterations`` sweeps of ``op`` in the order of ``mode`` (colours: coloured first)."""
+        if mode == "parallel":
+            colours = self.colouring.sweep_colours()
+            for _ in range(int(iterations)):
+                self.sweep_colours(op, colours, state, model, contacts, extra)
+        else:
+            self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
+                                int(iterations))
+
+
+# ==================================================================== collision impulses
+@ti.data_oriented
+class CollisionImpulses:
+    """Eq. 9-10 restitution impulses, swept until no contact approaches; impact times."""
+
+    until_settled = True
+
+    def __init__(self, real):
+        self.real = real
+        self._np_real = np.float64 if real == ti.f64 else np.float32
+        self.parameter = ti.field(real, 3)        # h, restitution, threshold (a field: compiled once)
+        self.hits = ti.field(ti.i32, ())          # 1: the current colour-order sweep applied an impulse
+        self.settled = ti.field(ti.i32, ())       # 1: a colour-order sweep applied none (the rest skip)
+        self.sweep_count = ti.field(ti.i32, ())   # colour-order sweeps run
+        self.sweeps_max = ti.field(ti.i32, ())    # most sweeps any cluster needed (cluster order)
+
+    def set_parameters(self, h, restitution, threshold) -> None:
+        self.parameter.from_numpy(np.array([h, restitution, threshold], self._np_real))
+
+    @ti.func
+    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+              collider_restitution: ti.template(), k):
         """One Eq. 9-10 impulse on contact k if it approaches and closes within the step."""
         h = self.parameter[0]
         threshold = self.parameter[2]
@@ -282,97 +385,49 @@ class ImpulseSolver:
         return hit
 
     @ti.kernel
-    def _impact_reset(self, state: ti.template()):
+    def begin(self, state: ti.template()):
+        """Impact times to the sentinel; sweep counters and flags to zero."""
+        self.settled[None] = 0
+        self.sweep_count[None] = 0
+        self.sweeps_max[None] = 0
         for i in range(state.particle_count[None]):
             state.particle_impact_toi[i] = _NOT_HIT
 
     @ti.kernel
-    def _impact_finish(self, state: ti.template()):
+    def finish(self, state: ti.template()):
+        """Particles that no restitution impulse hit: impact time 0 (no split of the step)."""
         for i in range(state.particle_count[None]):
             if state.particle_impact_toi[i] > 1.0:
                 state.particle_impact_toi[i] = 0.0
 
-    @ti.kernel
-    def _collide_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template(),
-                       collider_restitution: ti.template()):
-        # One Gauss-Seidel sweep: one parallel loop per colour (unrolled), in colour order.
-        for c in ti.static(range(colours)):
-            for j in range(self.colour_start[c], self.colour_start[c + 1]):
-                if self._collide(state, model, contacts, collider_restitution, self.colour_contact[j]):
-                    self.hits[None] = 1
+
+# ==================================================================== contact impulses
+@ti.data_oriented
+class ContactImpulses:
+    """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
+
+    until_settled = False
+
+    def __init__(self, particle_capacity: int, contact_capacity: int, real):
+        P, C = int(particle_capacity), int(contact_capacity)
+        self.real = real
+        self._np_real = np.float64 if real == ti.f64 else np.float32
+        self.parameter = ti.field(real, 2)                     # h, warm_start
+        self.contact_impulse = ti.field(real, C)               # [N s] accumulated Eq. 11 impulse >= 0
+        # Warm start: last step's accumulated contact impulses by key rank, matched by key.
+        self.previous_key_start = ti.field(ti.i32, P + 1)      # last step's particle_key_start
+        self.previous_b = ti.field(ti.i32, C)                  # contact_b by last key rank
+        self.previous_normal = ti.Vector.field(3, real, C)     # contact_normal by last key rank
+        self.previous_impulse = ti.field(real, C)              # [N s] by last key rank
+        self.previous_particles = ti.field(ti.i32, ())         # particles of the last stored step
+        self.has_previous = False                              # host: a step was stored since forget()
+
+    def set_parameters(self, h, warm_start) -> None:
+        self.parameter.from_numpy(np.array([h, warm_start], self._np_real))
 
     @ti.func
-    def _collide_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                         clusters: ti.template(), collider_restitution: ti.template(), c, iterations):
-        lo = clusters.cluster_start[c]
-        hi = lo + clusters.cluster_contact_count[c]
-        sweeps = 0
-        for _ in range(iterations):
-            hits = 0
-            for j in range(lo, hi):
-                hits += self._collide(state, model, contacts, collider_restitution,
-                                      clusters.contact_order[j])
-            sweeps += 1
-            if hits == 0:
-                break
-        ti.atomic_max(self.sweeps_max[None], sweeps)
-
-    @ti.kernel
-    def _collide_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                            clusters: ti.template(), collider_restitution: ti.template(),
-                            iterations: ti.i32):
-        ti.loop_config(serialize=True)
-        for c in range(clusters.cluster_count[None]):
-            self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
-
-    @ti.kernel
-    def _collide_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                          clusters: ti.template(), collider_restitution: ti.template(),
-                          iterations: ti.i32):
-        for c in range(clusters.cluster_count[None]):
-            self._collide_cluster(state, model, contacts, clusters, collider_restitution, c, iterations)
-
-    def _set_parameters(self, h, restitution=0.0, threshold=0.0, max_push_speed=0.0, warm_start=0.0,
-                        slop=0.0):
-        self.parameter.from_numpy(np.array([h, restitution, threshold, max_push_speed, warm_start, slop],
-                                           self._np_real))
-
-    def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
-                         h: float, iterations: int = 8, restitution: float = 0.0,
-                         threshold: float = 0.0, mode: str = "parallel") -> int:
-        """Collision impulses (Eq. 9-10) on the contacts of the last ``clusters.build``.
-
-        Sweeps until no contact approaches, at most ``iterations``; returns the sweeps used
-        (the most any cluster needed in the cluster modes).  Writes ``particle_v`` and
-        ``particle_impact_toi``.  ``collider_restitution``: a real field, e per collider.
-        """
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
-        rest = self.no_collider_restitution if collider_restitution is None else collider_restitution
-        self._set_parameters(h, restitution, threshold)
-        self._impact_reset(state)
-        sweeps = 0
-        if mode == "parallel" and not self._ensure_coloured(contacts, clusters):
-            mode = "cluster"
-        if mode == "parallel":
-            for _ in range(int(iterations)):
-                self.hits[None] = 0
-                self._collide_sweep(self._sweep_colours(), state, model, contacts, rest)
-                sweeps += 1
-                if self.hits[None] == 0:
-                    break
-        else:
-            self.sweeps_max[None] = 0
-            launch = self._collide_sequential if mode == "sequential" else self._collide_clusters
-            launch(state, model, contacts, clusters, rest, int(iterations))
-            sweeps = int(self.sweeps_max[None])
-        self._impact_finish(state)
-        self.last_sweeps = sweeps
-        return sweeps
-
-    # ================================================================ contact impulses
-    @ti.func
-    def _contact(self, state: ti.template(), model: ti.template(), contacts: ti.template(), k):
+    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+              extra: ti.template(), k):
         """One projected Gauss-Seidel update of contact k's accumulated impulse (Eq. 11)."""
         h = self.parameter[0]
         a = contacts.contact_a[k]
@@ -388,7 +443,7 @@ class ImpulseSolver:
             vb = state.particle_v[b]
         if wa + wb > 0:
             # v_ab.n >= -gap/h: a gap may close by the step's end, no more; a penetration
-            # may not deepen (target 0).  Push-out is done on positions (``_push``), so it
+            # may not deepen (target 0).  Push-out is done on positions (``PushOut``), so it
             # adds no kinetic energy and does not feed back through the warm start.
             target = -ti.max(gap, 0.0) / h
             vn = (va - vb).dot(n)
@@ -399,9 +454,80 @@ class ImpulseSolver:
             state.particle_v[a] = va + (dj * wa) * n
             if b >= 0:
                 state.particle_v[b] = vb - (dj * wb) * n
+        return 0
+
+    @ti.kernel
+    def cold_start(self, m: ti.i32):
+        for k in range(m):
+            self.contact_impulse[k] = 0.0
+
+    @ti.kernel
+    def warm_start_match(self, contacts: ti.template(), m: ti.i32):
+        previous_particles = self.previous_particles[None]
+        for k in range(m):
+            # The same contact last step: same (a, b) and, for a collider, a normal within
+            # ~18 degrees (a particle can touch collider 0 on several walls).  First match in
+            # last step's key order: deterministic.  (No particles last step: a cold start.)
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            n = contacts.contact_normal[k]
+            found = ti.cast(0.0, self.real)
+            if a < previous_particles:
+                for r in range(self.previous_key_start[a], self.previous_key_start[a + 1]):
+                    if found == 0.0 and self.previous_b[r] == b and self.previous_normal[r].dot(n) > 0.95:
+                        found = self.previous_impulse[r]
+            self.contact_impulse[k] = self.parameter[1] * found
+
+    @ti.kernel
+    def warm_start_apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                         clusters: ti.template()):
+        end = 0
+        if self.previous_particles[None] > 0:   # none last step: cold start, nothing to apply
+            end = state.particle_count[None]
+        for i in range(end):
+            # Gather over i's incident contacts in key order: a fixed float summation order.
+            dv = ti.Vector.zero(self.real, 3)
+            for j in range(clusters.particle_contact_start[i], clusters.particle_contact_start[i + 1]):
+                k = clusters.particle_contact_list[j]
+                side = 1.0 if contacts.contact_a[k] == i else -1.0
+                dv += side * self.contact_impulse[k] * contacts.contact_normal[k]
+            state.particle_v[i] += model.particle_inv_mass[i] * dv
+
+    @ti.kernel
+    def warm_start_store(self, state: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                         m: ti.i32):
+        n = state.particle_count[None]
+        self.previous_particles[None] = n
+        for k in range(m):
+            r = clusters.contact_key_rank[k]
+            self.previous_b[r] = contacts.contact_b[k]
+            self.previous_normal[r] = contacts.contact_normal[k]
+            self.previous_impulse[r] = self.contact_impulse[k]
+        for i in range(n + 1):
+            self.previous_key_start[i] = clusters.particle_key_start[i]
+
+
+# ==================================================================== push-out
+@ti.data_oriented
+class PushOut:
+    """Split-impulse push-out of penetrations on positions (velocities untouched)."""
+
+    until_settled = False
+
+    def __init__(self, particle_capacity: int, contact_capacity: int, real):
+        P, C = int(particle_capacity), int(contact_capacity)
+        self.real = real
+        self._np_real = np.float64 if real == ti.f64 else np.float32
+        self.parameter = ti.field(real, 3)                     # h, max_push_speed, slop
+        self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
+        self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
+
+    def set_parameters(self, h, max_push_speed, slop) -> None:
+        self.parameter.from_numpy(np.array([h, max_push_speed, slop], self._np_real))
 
     @ti.func
-    def _push(self, state: ti.template(), model: ti.template(), contacts: ti.template(), k):
+    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+              extra: ti.template(), k):
         """Split-impulse push-out: one PGS update on displacements (positions only).
 
         With the end-of-step gap the velocities predict, ``p = gap + h v_ab.n``:
@@ -428,7 +554,7 @@ class ImpulseSolver:
             vb = state.particle_v[b]
         if wa + wb > 0:
             predicted = contacts.contact_gap[k] + h * (va - vb).dot(n)
-            target = ti.min(-(predicted + self.parameter[5]), h * self.parameter[3])
+            target = ti.min(-(predicted + self.parameter[2]), h * self.parameter[1])
             old = self.contact_push[k]
             new = ti.max(old + (target - (da - db).dot(n)) / (wa + wb), 0.0)
             dj = new - old
@@ -437,117 +563,90 @@ class ImpulseSolver:
                 self.particle_push[a] = da + (dj * wa) * n
                 if b >= 0:
                     self.particle_push[b] = db - (dj * wb) * n
+        return 0
 
     @ti.kernel
-    def _push_reset(self, state: ti.template(), m: ti.i32):
+    def begin(self, state: ti.template(), m: ti.i32):
         for i in range(state.particle_count[None]):
             self.particle_push[i] = ti.Vector.zero(self.real, 3)
         for k in range(m):
             self.contact_push[k] = 0.0
 
     @ti.kernel
-    def _push_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template()):
-        for c in ti.static(range(colours)):
-            for j in range(self.colour_start[c], self.colour_start[c + 1]):
-                self._push(state, model, contacts, self.colour_contact[j])
-
-    @ti.func
-    def _push_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(), c,
-                      iterations):
-        lo = clusters.cluster_start[c]
-        hi = lo + clusters.cluster_contact_count[c]
-        for _ in range(iterations):
-            for j in range(lo, hi):
-                self._push(state, model, contacts, clusters.contact_order[j])
-
-    @ti.kernel
-    def _push_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
-                         iterations: ti.i32):
-        ti.loop_config(serialize=True)
-        for c in range(clusters.cluster_count[None]):
-            self._push_cluster(state, model, contacts, clusters, c, iterations)
-
-    @ti.kernel
-    def _push_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
-                       iterations: ti.i32):
-        for c in range(clusters.cluster_count[None]):
-            self._push_cluster(state, model, contacts, clusters, c, iterations)
-
-    @ti.kernel
-    def _push_apply(self, state: ti.template()):
+    def finish(self, state: ti.template()):
         for i in range(state.particle_count[None]):
             state.particle_x[i] += self.particle_push[i]
 
-    @ti.kernel
-    def _contact_reset(self, m: ti.i32):
-        for k in range(m):
-            self.contact_impulse[k] = 0.0
 
-    @ti.kernel
-    def _warm_start_match(self, contacts: ti.template(), previous_particles: ti.i32, m: ti.i32):
-        for k in range(m):
-            # The same contact last step: same (a, b) and, for a collider, a normal within
-            # ~18 degrees (a particle can touch collider 0 on several walls).  First match in
-            # last step's key order: deterministic.
-            a = contacts.contact_a[k]
-            b = contacts.contact_b[k]
-            n = contacts.contact_normal[k]
-            found = ti.cast(0.0, self.real)
-            if a < previous_particles:
-                for r in range(self.previous_key_start[a], self.previous_key_start[a + 1]):
-                    if found == 0.0 and self.previous_b[r] == b and self.previous_normal[r].dot(n) > 0.95:
-                        found = self.previous_impulse[r]
-            self.contact_impulse[k] = self.parameter[4] * found
+# ==================================================================== facade
+@ti.data_oriented
+class ImpulseSolver:
+    """Collision (Eq. 9-10) and contact (Eq. 11) impulses; colouring; sequential reference.
 
-    @ti.kernel
-    def _warm_start_apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                          clusters: ti.template()):
-        for i in range(state.particle_count[None]):
-            # Gather over i's incident contacts in key order: a fixed float summation order.
-            dv = ti.Vector.zero(self.real, 3)
-            for j in range(clusters.particle_contact_start[i], clusters.particle_contact_start[i + 1]):
-                k = clusters.particle_contact_list[j]
-                side = 1.0 if contacts.contact_a[k] == i else -1.0
-                dv += side * self.contact_impulse[k] * contacts.contact_normal[k]
-            state.particle_v[i] += model.particle_inv_mass[i] * dv
+    All fields are allocated here (in the job classes), sized from the capacities.  Call,
+    once per substep after ``Clusters.build``: ``solve_collisions(...)`` then
+    ``solve_contacts(...)``.
+    """
 
-    @ti.kernel
-    def _warm_start_store(self, contacts: ti.template(), clusters: ti.template(), n: ti.i32, m: ti.i32):
-        for k in range(m):
-            r = clusters.contact_key_rank[k]
-            self.previous_b[r] = contacts.contact_b[k]
-            self.previous_normal[r] = contacts.contact_normal[k]
-            self.previous_impulse[r] = self.contact_impulse[k]
-        for i in range(n + 1):
-            self.previous_key_start[i] = clusters.particle_key_start[i]
+    def __init__(self, particle_capacity: int, contact_capacity: int, real):
+        self.particle_capacity = int(particle_capacity)
+        self.contact_capacity = int(contact_capacity)
+        self.real = real
+        self.colouring = ContactColouring(self.contact_capacity)
+        self.sweeps = GaussSeidel(self.colouring)
+        self.collisions = CollisionImpulses(real)
+        self.contacts = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
+        self.push = PushOut(self.particle_capacity, self.contact_capacity, real)
+        self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
+        self.contact_impulse = self.contacts.contact_impulse  # [N s] accumulated Eq. 11 impulse
+        self.last_sweeps = 0
+        self.shock_changed = 0
 
-    @ti.kernel
-    def _contact_sweep(self, colours: ti.template(), state: ti.template(), model: ti.template(), contacts: ti.template()):
-        for c in ti.static(range(colours)):
-            for j in range(self.colour_start[c], self.colour_start[c + 1]):
-                self._contact(state, model, contacts, self.colour_contact[j])
+    # ---------------------------------------------------------------- colouring (delegated)
+    def colour(self, contacts, clusters) -> int:
+        """Colour the contact graph of the last ``clusters.build``; returns the colour count."""
+        return self.colouring.colour(contacts, clusters)
 
-    @ti.func
-    def _contact_cluster(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                         clusters: ti.template(), c, iterations):
-        lo = clusters.cluster_start[c]
-        hi = lo + clusters.cluster_contact_count[c]
-        for _ in range(iterations):
-            for j in range(lo, hi):
-                self._contact(state, model, contacts, clusters.contact_order[j])
+    colouring_ok = property(lambda self: self.colouring.colouring_ok)
+    colour_fallbacks = property(lambda self: self.colouring.colour_fallbacks)
+    colours = property(lambda self: self.colouring.colours)
+    colour_rounds = property(lambda self: self.colouring.colour_rounds)
 
-    @ti.kernel
-    def _contact_sequential(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                            clusters: ti.template(), iterations: ti.i32):
-        ti.loop_config(serialize=True)
-        for c in range(clusters.cluster_count[None]):
-            self._contact_cluster(state, model, contacts, clusters, c, iterations)
+    @property
+    def previous_count(self) -> int:
+        """Particles of the last stored step (0: none; reads the device, not for a hot path)."""
+        return int(self.contacts.previous_particles[None]) if self.contacts.has_previous else 0
 
-    @ti.kernel
-    def _contact_clusters(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                          clusters: ti.template(), iterations: ti.i32):
-        for c in range(clusters.cluster_count[None]):
-            self._contact_cluster(state, model, contacts, clusters, c, iterations)
+    def _order(self, mode, contacts, clusters) -> str:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
+        if mode == "parallel" and not self.colouring.ensure(contacts, clusters):
+            mode = "cluster"
+        return mode
+
+    # ---------------------------------------------------------------- solves
+    def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
+                         h: float, iterations: int = 8, restitution: float = 0.0,
+                         threshold: float = 0.0, mode: str = "parallel") -> int:
+        """Collision impulses (Eq. 9-10) on the contacts of the last ``clusters.build``.
+
+        Sweeps until no contact approaches, at most ``iterations``; returns the sweeps used
+        (the most any cluster needed in the cluster modes).  Writes ``particle_v`` and
+        ``particle_impact_toi``.  ``collider_restitution``: a real field, e per collider.
+        """
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
+        rest = self.no_collider_restitution if collider_restitution is None else collider_restitution
+        op = self.collisions
+        op.set_parameters(h, restitution, threshold)
+        op.begin(state)
+        mode = self._order(mode, contacts, clusters)
+        self.sweeps.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
+        counter = op.sweep_count if mode == "parallel" else op.sweeps_max
+        sweeps = int(counter[None])                                   # host read: the return value
+        op.finish(state)
+        self.last_sweeps = sweeps
+        return sweeps
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
@@ -568,35 +667,26 @@ class ImpulseSolver:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         m = clusters.contact_stored
-        n = state.count()
-        self._set_parameters(h, max_push_speed=max_push_speed, warm_start=warm_start, slop=slop)
-        if warm_start > 0 and self.previous_count > 0:
-            self._warm_start_match(contacts, self.previous_count, m)
-            self._warm_start_apply(state, model, contacts, clusters)
+        op = self.contacts
+        op.set_parameters(h, warm_start)
+        if warm_start > 0 and op.has_previous:
+            op.warm_start_match(contacts, m)
+            op.warm_start_apply(state, model, contacts, clusters)
         else:
-            self._contact_reset(m)
-        if mode == "parallel" and not self._ensure_coloured(contacts, clusters):
-            mode = "cluster"
-        if mode == "parallel":
-            for _ in range(int(iterations)):
-                self._contact_sweep(self._sweep_colours(), state, model, contacts)
-        else:
-            launch = self._contact_sequential if mode == "sequential" else self._contact_clusters
-            launch(state, model, contacts, clusters, int(iterations))
-        self._warm_start_store(contacts, clusters, n, m)
+            op.cold_start(m)
+        mode = self._order(mode, contacts, clusters)
+        dummy = self.no_collider_restitution
+        self.sweeps.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
+        op.warm_start_store(state, contacts, clusters, m)
+        op.has_previous = True
         self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0
         push_iterations = int(iterations if push_iterations is None else push_iterations)
         if max_push_speed > 0 and push_iterations > 0:
-            self._push_reset(state, m)
-            if mode == "parallel":
-                for _ in range(push_iterations):
-                    self._push_sweep(self._sweep_colours(), state, model, contacts)
-            else:
-                launch = self._push_sequential if mode == "sequential" else self._push_clusters
-                launch(state, model, contacts, clusters, push_iterations)
-            self._push_apply(state)
-        self.previous_count = n
+            self.push.set_parameters(h, max_push_speed, slop)
+            self.push.begin(state, m)
+            self.sweeps.sweep(self.push, mode, push_iterations, state, model, contacts, clusters, dummy)
+            self.push.finish(state)
 
     def forget(self) -> None:
         """Drop the warm-start impulses (new scene, reloaded or reordered particles)."""
-        self.previous_count = 0
+        self.contacts.has_previous = False
