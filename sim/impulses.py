@@ -57,9 +57,10 @@ Layout.  One job per class, one Gauss-Seidel kernel family for all of them:
 
 Host reads.  The step keeps its counters on the device: the collision sweeps in colour
 order are all launched (at most ``iterations``), and a sweep after one that applied no
-impulse does nothing (a device flag); the colouring runs ``COLOUR_ROUND_BATCH`` rounds per
-host check, a round after the last one being a no-op.  A solve reads the sweep count once,
-and the colouring one status vector per batch.
+impulse does nothing (a device flag); the colouring launches its rounds in batches (as many
+as the last colouring needed, then ``COLOUR_ROUND_BATCH``, doubling), a round after the last
+one being a no-op.  A solve reads the sweep count once, and the colouring one status vector
+per batch (usually one).
 """
 
 import numpy as np
@@ -69,7 +70,7 @@ from .scan import Counts, PrefixScan
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
 COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 16, 32, 64)
-COLOUR_ROUND_BATCH = 4  # Jones-Plassmann rounds launched per host check of "all coloured"
+COLOUR_ROUND_BATCH = 4  # Jones-Plassmann rounds per host check of "all coloured" (then doubling)
 MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
 # ContactColouring.status entries (one vector: one host read per check)
@@ -208,12 +209,18 @@ class ContactColouring:
         (-1 when the colours overflowed: the caller then solves in cluster order)."""
         m = clusters.contact_stored
         self._colour_reset(clusters, m)
+        # Rounds are launched in batches, one host read of the status per batch.  The first
+        # batch is as long as the last colouring (the contact set changes little from step to
+        # step: usually one read), then COLOUR_ROUND_BATCH, doubling (reads ~ log rounds).
+        batch = max(COLOUR_ROUND_BATCH, self.colour_rounds)
+        following = COLOUR_ROUND_BATCH
         while True:
-            for _ in range(COLOUR_ROUND_BATCH):
+            for _ in range(batch):
                 self._colour_round(contacts, clusters, m)
             done, rounds, overflow, used = (int(s) for s in self.status.to_numpy())   # host read
             if done:
                 break
+            batch, following = following, 2 * following
         self._coloured_build = (id(clusters), clusters.build_serial)
         self.colour_rounds = rounds
         if overflow:
@@ -593,12 +600,12 @@ class ImpulseSolver:
         self.contact_capacity = int(contact_capacity)
         self.real = real
         self.colouring = ContactColouring(self.contact_capacity)
-        self.sweeps = GaussSeidel(self.colouring)
-        self.collisions = CollisionImpulses(real)
-        self.contacts = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
-        self.push = PushOut(self.particle_capacity, self.contact_capacity, real)
+        self.gauss_seidel = GaussSeidel(self.colouring)
+        self.collision_impulses = CollisionImpulses(real)
+        self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
+        self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
-        self.contact_impulse = self.contacts.contact_impulse  # [N s] accumulated Eq. 11 impulse
+        self.contact_impulse = self.contact_impulses.contact_impulse  # [N s] accumulated Eq. 11 impulse
         self.last_sweeps = 0
         self.shock_changed = 0
 
@@ -615,7 +622,7 @@ class ImpulseSolver:
     @property
     def previous_count(self) -> int:
         """Particles of the last stored step (0: none; reads the device, not for a hot path)."""
-        return int(self.contacts.previous_particles[None]) if self.contacts.has_previous else 0
+        return int(self.contact_impulses.previous_particles[None]) if self.contact_impulses.has_previous else 0
 
     def _order(self, mode, contacts, clusters) -> str:
         if mode not in MODES:
@@ -637,11 +644,11 @@ class ImpulseSolver:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         rest = self.no_collider_restitution if collider_restitution is None else collider_restitution
-        op = self.collisions
+        op = self.collision_impulses
         op.set_parameters(h, restitution, threshold)
         op.begin(state)
         mode = self._order(mode, contacts, clusters)
-        self.sweeps.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
+        self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
         sweeps = int(counter[None])                                   # host read: the return value
         op.finish(state)
@@ -667,7 +674,7 @@ class ImpulseSolver:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         m = clusters.contact_stored
-        op = self.contacts
+        op = self.contact_impulses
         op.set_parameters(h, warm_start)
         if warm_start > 0 and op.has_previous:
             op.warm_start_match(contacts, m)
@@ -676,17 +683,17 @@ class ImpulseSolver:
             op.cold_start(m)
         mode = self._order(mode, contacts, clusters)
         dummy = self.no_collider_restitution
-        self.sweeps.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
+        self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
         op.warm_start_store(state, contacts, clusters, m)
         op.has_previous = True
         self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0
         push_iterations = int(iterations if push_iterations is None else push_iterations)
         if max_push_speed > 0 and push_iterations > 0:
-            self.push.set_parameters(h, max_push_speed, slop)
-            self.push.begin(state, m)
-            self.sweeps.sweep(self.push, mode, push_iterations, state, model, contacts, clusters, dummy)
-            self.push.finish(state)
+            self.push_out.set_parameters(h, max_push_speed, slop)
+            self.push_out.begin(state, m)
+            self.gauss_seidel.sweep(self.push_out, mode, push_iterations, state, model, contacts, clusters, dummy)
+            self.push_out.finish(state)
 
     def forget(self) -> None:
         """Drop the warm-start impulses (new scene, reloaded or reordered particles)."""
-        self.contacts.has_previous = False
+        self.contact_impulses.has_previous = False
