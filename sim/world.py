@@ -81,7 +81,7 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
     g = float(np.linalg.norm(cfg.gravity))
     want_collisions = cfg.stages.get("collisions", particle_count > 1 or bool(cfg.colliders))
     plan = [
-        Stage("emission", emits, "particles enter over time" if emits else "all particles start at t = 0"),
+        Stage("emission", emits, "particles enter over time, where there is room" if emits else "all particles start at t = 0"),
         Stage("integrate_velocities", True, "Eq. 3: gravity" if g > 0 else "Eq. 3 (no gravity: v unchanged)"),
     ]
     det = want_collisions and _have_detection()
@@ -240,9 +240,12 @@ class World:
     # ------------------------------------------------------------------ stages
 
     def _stage_emission(self):
-        live = int(np.searchsorted(self.emit_time, self.time + 0.5 * self.h, side="right"))
-        if live != self.state.count():
-            self.state.particle_count[None] = live
+        # due particles enter where there is room, else wait (sim.emission); app.builder
+        # attaches an emitter with the scene's nozzles, a bare World gets spawn points only
+        if getattr(self, "emitter", None) is None:
+            from .emission import Emitter
+            self.emitter = Emitter.for_world(self)
+        self.emitter.release(self.state, self.model, self.time, self.h, self.step_index)
 
     def _stage_integrate_velocities(self):
         dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
