@@ -10,6 +10,8 @@ import numpy as np
 
 from .scene import Scene, SceneError
 
+PITCH_SPREAD = 0.05    # [-] of the slab width: how far a held-back spectral particle may move in pitch
+
 
 @dataclass
 class InitialState:
@@ -20,6 +22,9 @@ class InitialState:
     emit_time: np.ndarray  # [s] (n,), non-decreasing
     tag: np.ndarray        # [-] (n,) colour key (audio: bin frequency in Hz)
     fourier_seconds: float = 0.0
+    nozzle_lo: np.ndarray | None = None   # [m] (n, 3) where emission may jitter a particle to find room
+    nozzle_hi: np.ndarray | None = None   # [m] (n, 3); = x for particles without a nozzle
+    streamed: np.ndarray | None = None    # (n,) bool: from an emit = "stream" group
 
 
 def solver_mode(scene: Scene, arch: str) -> str:
@@ -62,7 +67,7 @@ def initial_state(scene: Scene) -> InitialState:
     """Concatenate every particle group (audio groups run the Fourier stage here; a Taichi
     runtime must already be initialised) and order particles by emission time."""
     import time
-    xs, vs, rs, ms, ts, tags = [], [], [], [], [], []
+    xs, vs, rs, ms, ts, tags, los, his, streamed = [], [], [], [], [], [], [], [], []
     fourier_s = 0.0
     for g in scene.particles:
         if g.audio is not None:
@@ -76,6 +81,10 @@ def initial_state(scene: Scene) -> InitialState:
             rs.append(np.full(n, g.audio.radius))
             ts.append(out["emit_time"])
             tags.append(out["tag"])
+            lo, hi = _nozzle(g.audio, out["x"])
+            los.append(lo)
+            his.append(hi)
+            streamed.append(np.full(n, g.audio.emit == "stream"))
         else:
             n = g.count
             xs.append(g.positions)
@@ -84,10 +93,29 @@ def initial_state(scene: Scene) -> InitialState:
             ms.append(g.masses)
             ts.append(np.zeros(n))
             tags.append(np.full(n, float(g.index)))
+            los.append(g.positions)
+            his.append(g.positions)
+            streamed.append(np.zeros(n, bool))
     t = np.concatenate(ts)
     order = np.argsort(t, kind="stable")
     cat = lambda parts: np.concatenate(parts)[order]  # noqa: E731
-    return InitialState(cat(xs), cat(vs), cat(rs), cat(ms), t[order], cat(tags), fourier_s)
+    return InitialState(cat(xs), cat(vs), cat(rs), cat(ms), t[order], cat(tags), fourier_s,
+                        cat(los), cat(his), cat(streamed))
+
+
+def _nozzle(spec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box an audio particle may be emitted in when its spawn point is taken: the spawn
+    slab position_min..position_max, except that with mapping = "spectral" axis 0 is pitch,
+    so there it stays within PITCH_SPREAD of the slab's width of its own point (the fountain's
+    kick drum draws ~600 particles in one bin within 4 steps; a column of +-2 r passes ~20 a
+    step, one of +-5 % of the slab ~80)."""
+    lo = np.broadcast_to(np.asarray(spec.position_min, np.float64), x.shape).copy()
+    hi = np.broadcast_to(np.asarray(spec.position_max, np.float64), x.shape).copy()
+    if spec.mapping == "spectral":
+        spread = PITCH_SPREAD * (spec.position_max[0] - spec.position_min[0])
+        lo[:, 0] = np.maximum(lo[:, 0], x[:, 0] - spread)
+        hi[:, 0] = np.minimum(hi[:, 0], x[:, 0] + spread)
+    return lo, hi
 
 
 def _audio_group(scene: Scene, g) -> dict:
@@ -114,4 +142,11 @@ def build_world(scene: Scene, deterministic: bool | None = None):
         det = deterministic
     init = initial_state(scene)
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
+    if "emission" in world.enabled:
+        # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
+        # spawn slab, and its first frame (live at t = 0) is released with the same check
+        from sim.emission import Emitter
+        first_streamed = np.flatnonzero(init.streamed)
+        world.emitter = Emitter.for_world(world, init.nozzle_lo, init.nozzle_hi,
+                                          recheck_from=int(first_streamed[0]) if first_streamed.size else None)
     return world, init
