@@ -147,6 +147,8 @@ def _frame_health(session: Session) -> dict:
     h["frame"] = session.frame_index
     h["time"] = session.world.time
     h["live_particles"] = session.world.state.count()
+    emitter = getattr(session.world, "emitter", None)
+    h["emission_waiting"] = emitter.waiting_count() if emitter is not None else 0   # due, held back for room
     h.update(session.world.contact_report())
     return h
 
