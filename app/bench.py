@@ -26,6 +26,7 @@ def bench_one(scene_path: str, arch: str, frames: int, repeats: int, precision, 
     compile_s = None
     for rep in range(repeats + 1):
         s = Session(scene, arch=arch, precision=precision, threads=threads, render=False)
+        s.world.profile = True          # per-stage times: sync after every stage
         import time
         t0 = time.perf_counter()
         s.advance_frame()

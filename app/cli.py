@@ -47,6 +47,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--video", type=Path, default=None, help="also write an MP4 (with the scene's audio)")
     r.add_argument("--no-png", action="store_true", help="skip the PNG frames")
     r.add_argument("--width", type=int, default=None)
+    r.add_argument("--profile", action="store_true",
+                   help="sync after every stage so per-stage times are exact on cuda/vulkan (slower)")
     r.add_argument("--height", type=int, default=None)
 
     b = sub.add_parser("bench", help="time each stage per arch")
@@ -147,6 +149,7 @@ def _run(args) -> int:
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
                       width=args.width, height=args.height,
                       render=(not args.no_png and scene.output.png) or video is not None)
+    session.world.profile = bool(getattr(args, "profile", False))
     doc = run_headless(session, frames, out, video, png=not args.no_png and scene.output.png,
                        started=_STARTED, audio=scene.output.audio)
     print(f"{scene.path.name}: {doc['frames']} frames, {doc['steps']} steps of {doc['particle_count']} particles "

@@ -183,6 +183,7 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "time_to_first_frame_s": first_frame_s,
         "ms_per_step": 1e3 * sim_s / max(1, steps),
         "stage_ms": world.stage_ms(),
+        "stage_ms_synced": bool(world.profile or world.runtime.arch == "cpu"),
         "stage_first_call_s": dict(world.stage_first_call_s),
         "stages": world.plan_report(),
         "stages_run": [s.name for s in world.plan if s.enabled],

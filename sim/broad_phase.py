@@ -543,9 +543,11 @@ class CellOrder:
 
     Measured (docs/benchmarks.md): a pile in random (emission) order runs the detection
     1.8x (100k) to 7.9x (1M) slower than the same pile sorted by cell (cache misses).
-    The World applies it *between* steps (before the broad phase, every few steps; the order
-    from the last grid build is good enough for locality), permuting **every** per-particle
-    field of Model and State together over the live range [0, particle_count):
+    The World does not apply it yet (it needs a particle-id map so that state.npz, run.json,
+    renders and the warm start keep the scene's identities).  A caller applies it *between*
+    steps (before the broad phase; the order from the last grid build is good enough for
+    locality), permuting **every** per-particle field of Model and State together over the
+    live range [0, particle_count):
     ``order.apply(grid, [model.particle_radius, model.particle_mass, ...,
     state.particle_x, state.particle_v, ...])``.  Indices held elsewhere (contacts, clusters)
     are invalid after it; emitted-but-not-live particles (>= count) are untouched.

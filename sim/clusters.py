@@ -111,7 +111,7 @@ class Clusters:
         self.particle_key_start[n] = 0
 
     @ti.func
-    def _hook_loop(self, contacts: ti.template(), m):
+    def _hook_loop(self, contacts: ti.template(), m, round_):
         for k in range(m):
             b = contacts.contact_b[k]
             if b >= 0:  # static-collider contacts never merge clusters
@@ -119,12 +119,11 @@ class Clusters:
                 lb = self.particle_cluster[b]
                 if la != lb:
                     ti.atomic_min(self.particle_cluster[ti.max(la, lb)], ti.min(la, lb))
-                    self.changed[None] = 1
+                    self.changed[None] = round_ + 1      # every writer stores the same value
 
     @ti.kernel
-    def _hook_and_jump(self, contacts: ti.template(), m: ti.i32, n: ti.i32):
-        self.changed[None] = 0
-        self._hook_loop(contacts, m)
+    def _hook_and_jump(self, contacts: ti.template(), m: ti.i32, n: ti.i32, round_: ti.i32):
+        self._hook_loop(contacts, m, round_)
         self._jump_loop(n)
 
     @ti.func
@@ -278,25 +277,40 @@ class Clusters:
             ti.atomic_max(self.cluster_largest[None], size)
 
     # ---------------------------------------------------------------- launcher
-    def build(self, contacts, particle_count: int) -> None:
-        """Components, key order and cluster grouping of ``contacts`` over ``[0, particle_count)``."""
+    def build(self, contacts, particle_count: int, stored: int | None = None) -> None:
+        """Components, key order and cluster grouping of ``contacts`` over ``[0, particle_count)``.
+
+        ``stored``: the caller's count of stored contacts when it has read it already (the
+        World, after its overflow check), which saves two host reads."""
         n = int(particle_count)
-        m = contacts.count()
-        if contacts.overflowed():
-            raise RuntimeError(f"contact buffer overflowed ({contacts.pushed()} > {contacts.capacity}); "
-                               "grow it and redo the step")
+        if stored is None:
+            m = contacts.count()
+            if contacts.overflowed():
+                raise RuntimeError(f"contact buffer overflowed ({contacts.pushed()} > {contacts.capacity}); "
+                                   "grow it and redo the step")
+        else:
+            m = int(stored)
         assert n <= self.particle_capacity and m <= self.contact_capacity
         self.contact_stored = m
         self.build_serial += 1
         self._reset(n)
-        # Components: hook and jump until a hook round changes nothing.
+        # Components: hook and jump until a hook round changes nothing.  Rounds are launched
+        # in batches as long as the last build needed (the contact graph changes little from
+        # step to step), and the flag is read once per batch: a round after the fixed point
+        # changes nothing, so the extra rounds of a batch only cost their launch and pass.
+        # ``changed`` holds 1 + the last round that hooked anything.
         rounds = 0
+        batch = max(1, self.hook_rounds)
+        self.changed[None] = 0
         while True:
-            self._hook_and_jump(contacts, m, n)
-            rounds += 1
-            if self.changed[None] == 0:
+            for _ in range(batch):
+                self._hook_and_jump(contacts, m, n, rounds)
+                rounds += 1
+            last = int(self.changed[None])   # one host read per batch
+            if last < rounds:                # round ``rounds - 1`` hooked nothing: fixed point
                 break
-        self.hook_rounds = rounds
+            batch = 1
+        self.hook_rounds = last + 1          # rounds needed: the hooking ones and one to confirm
         # Incidence lists (counting sort by particle) and the key order.
         self._count_incidence(contacts, m)
         self.scan.exclusive(self.particle_contact_start, n + 1)

@@ -11,9 +11,10 @@ Convention (all stages rely on it):
 * ``contact_toi[k]`` is the fraction of the step, in ``[0, 1]``, at which the surfaces first
   touch under the step's velocities (0 when already touching or penetrating).
 
-Pushing past the capacity never writes out of bounds: the count keeps rising, so
-``overflowed()`` reports it and the caller grows the buffer (a new ``Contacts``) and redoes
-the step.  Contacts are never dropped silently.
+The narrow phase writes contacts without atomics (count, scan, write: sim/narrow_phase.py);
+past the capacity it never writes out of bounds, but ``contact_count`` still says how many it
+found, so ``overflowed()`` reports it and the caller grows the buffer (a new ``Contacts``) and
+redoes the step.  Contacts are never dropped silently.
 """
 
 import taichi as ti
@@ -29,24 +30,10 @@ class Contacts:
         self.contact_normal = ti.Vector.field(3, real, self.capacity)  # unit, b -> a, (capacity, 3)
         self.contact_gap = ti.field(real, self.capacity)              # [m] signed, <0 penetration
         self.contact_toi = ti.field(real, self.capacity)              # [-] fraction of step in [0,1]
-        self.contact_count = ti.field(ti.i32, ())                     # contacts pushed this step
-
-    @ti.func
-    def push(self, a, b, normal, gap, toi):
-        """Append one contact; past the capacity only the count rises (overflow)."""
-        k = ti.atomic_add(self.contact_count[None], 1)
-        if k < self.capacity:
-            self.contact_a[k] = a
-            self.contact_b[k] = b
-            self.contact_normal[k] = normal
-            self.contact_gap[k] = gap
-            self.contact_toi[k] = toi
-
-    def clear(self) -> None:
-        self.contact_count[None] = 0
+        self.contact_count = ti.field(ti.i32, ())                     # contacts found this step
 
     def pushed(self) -> int:
-        """Contacts pushed since the last clear (may exceed capacity)."""
+        """Contacts found by the last detection (may exceed the capacity)."""
         return int(self.contact_count[None])
 
     def count(self) -> int:

@@ -22,7 +22,8 @@ class HealthProbe:
 
     @ti.kernel
     def _reduce(self, state: ti.template(), model: ti.template(), g: ti.types.vector(3, ti.f64),
-                lo: ti.types.vector(3, ti.f64), hi: ti.types.vector(3, ti.f64), has_domain: ti.i32):
+                lo: ti.types.vector(3, ti.f64), hi: ti.types.vector(3, ti.f64), has_domain: ti.i32,
+                slack: ti.f64):
         for i in range(state.particle_count[None]):
             m = ti.cast(model.particle_mass[i], ti.f64)
             x = ti.cast(state.particle_x[i], ti.f64)
@@ -40,7 +41,6 @@ class HealthProbe:
                 ti.atomic_max(self.max_speed[None], v.norm())
                 if has_domain:
                     r = ti.cast(model.particle_radius[i], ti.f64)
-                    slack = 1e-6 * (1.0 + r)
                     out = False
                     for k in ti.static(range(3)):
                         if x[k] < lo[k] + r - slack or x[k] > hi[k] - r + slack:
@@ -48,13 +48,16 @@ class HealthProbe:
                     if out:
                         ti.atomic_add(self.outside[None], 1)
 
-    def measure(self, state, model, gravity, domain_min, domain_max) -> dict:
+    def measure(self, state, model, gravity, domain_min, domain_max, slack: float = 0.0) -> dict:
+        """Figures of the live particles.  ``outside_domain`` counts particles whose surface
+        is beyond a wall by more than ``slack`` [m] (the World passes its contact slop: a
+        resting particle sits up to the slop inside the floor by design)."""
         for f in (self.kinetic, self.potential, self.nonfinite, self.outside, self.max_speed):
             f[None] = 0
         self.momentum[None] = [0.0, 0.0, 0.0]
         has = domain_min is not None
         self._reduce(state, model, gravity, domain_min if has else (0.0, 0.0, 0.0),
-                     domain_max if has else (0.0, 0.0, 0.0), int(has))
+                     domain_max if has else (0.0, 0.0, 0.0), int(has), float(slack))
         ke, pe = float(self.kinetic[None]), float(self.potential[None])
         return {
             "kinetic_energy": ke,

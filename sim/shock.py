@@ -162,9 +162,9 @@ class ShockPass:
         for j in range(lo, hi):
             self._project(state, model, contacts, clusters, self.band_order[j])
 
-    def velocities(self, state, model, contacts, clusters, *, h: float, up, band_width: float) -> int:
+    def velocities(self, state, model, contacts, clusters, *, h: float, up, band_width: float) -> None:
         """Sort the particles into bands and project their velocities onto their supports,
-        bottom band first; returns how many particles it changed."""
+        bottom band first (``changed_count()`` says how many it changed)."""
         p = self.parameter
         p[0] = h
         p[1] = band_width
@@ -183,4 +183,7 @@ class ShockPass:
             for b in range(len(starts) - 1):
                 if starts[b + 1] > starts[b]:
                     self._solve_band(state, model, contacts, clusters, int(starts[b]), int(starts[b + 1]))
+
+    def changed_count(self) -> int:
+        """Particles the last pass moved (a host read: for tests and reports, not the step)."""
         return int(self.changed[None])

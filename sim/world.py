@@ -20,7 +20,10 @@ import taichi as ti
 from . import dynamics
 from .health import HealthProbe
 from .model import Model, State
+from .clusters import HISTOGRAM_BINS
 from .runtime import current
+
+LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
 
 
 class NumericalError(RuntimeError):
@@ -85,32 +88,32 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
         Stage("emission", emits, "particles enter over time, where there is room" if emits else "all particles start at t = 0"),
         Stage("integrate_velocities", True, "Eq. 3: gravity" if g > 0 else "Eq. 3 (no gravity: v unchanged)"),
     ]
-    det = want_collisions and _have_detection()
-    why_det = ("not built in this version" if want_collisions and not det
-               else "pairs can touch" if det else "single particle and no colliders, or stages.collisions = false")
+    det = bool(want_collisions)
+    why_det = "pairs can touch" if det else "single particle and no colliders, or stages.collisions = false"
     plan += [
         Stage("broad_phase", det, why_det),
         Stage("narrow_phase", det, why_det),
         Stage("clusters", det and cfg.stages.get("clusters", True), why_det),
         Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True), why_det),
-        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", g > 0),
-              why_det if not det else ("resting contact under gravity" if g > 0 else "no gravity: no resting contact")),
+        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", True),
+              why_det if not det else
+              ("Eq. 11 non-penetration + push-out; resting contact under gravity (shock pass on grounded clusters)"
+               if g > 0 else "Eq. 11 non-penetration of speculative contacts + push-out (no gravity: no shock pass)")),
         Stage("integrate_positions", True,
               "Eq. 4 with domain walls at time of impact" if cfg.has_domain else "Eq. 4 (unbounded)"),
     ]
     return plan
 
 
-def _have_detection() -> bool:
-    return True
-
-
 @ti.kernel
-def _penetration(contacts: ti.template(), model: ti.template(), m: ti.i32, out: ti.template()):
-    """Penetration at the start of the step (= end of the previous one) over the contacts:
-    out[0] = max depth / radius, out[1] = sum of depth / radius, out[2] = overlapping contacts.
+def _penetration(contacts: ti.template(), model: ti.template(), step: ti.template(), frame: ti.template()):
+    """Penetration at the start of the step (= end of the previous one) over the stored
+    contacts, on the device: step[0] = max depth / radius, step[1] = sum of depth / radius,
+    step[2] = overlapping contacts; ``frame`` accumulates the same since the last report.
     Radius: the smaller of the pair's (the particle's for a collider contact)."""
-    for k in range(m):
+    for d in ti.static(range(3)):
+        step[d] = 0.0
+    for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
         gap = contacts.contact_gap[k]
         if gap < 0:
             a = contacts.contact_a[k]
@@ -119,9 +122,21 @@ def _penetration(contacts: ti.template(), model: ti.template(), m: ti.i32, out: 
             if b >= 0:
                 r = ti.min(r, model.particle_radius[b])
             frac = ti.cast(-gap / r, ti.f64)
-            ti.atomic_max(out[0], frac)
-            ti.atomic_add(out[1], frac)
-            ti.atomic_add(out[2], 1.0)
+            ti.atomic_max(step[0], frac)
+            ti.atomic_add(step[1], frac)
+            ti.atomic_add(step[2], 1.0)
+            ti.atomic_max(frame[0], frac)
+            ti.atomic_add(frame[1], frac)
+            ti.atomic_add(frame[2], 1.0)
+
+
+@ti.kernel
+def _log_clusters(clusters: ti.template(), log: ti.template(), row: ti.i32):
+    """Row ``row`` of the device-side cluster event log: count, largest, log2 size histogram."""
+    log[row, 0] = clusters.cluster_count[None]
+    log[row, 1] = clusters.cluster_largest[None]
+    for b in range(HISTOGRAM_BINS):
+        log[row, 2 + b] = clusters.cluster_size_histogram[b]
 
 
 @ti.kernel
@@ -170,6 +185,9 @@ class World:
         # the paper's "cluster events" (Fig. 2), one entry per step (columns of equal length)
         self.cluster_events = {"step": [], "cluster_count": [], "cluster_largest": [],
                                "cluster_size_histogram_log2": []}
+        self._log_rows = 0          # rows of cluster_log not yet copied to cluster_events
+        self._log_steps = []
+        self.profile = False        # sync after every stage (sandbox bench, run --profile)
         self.max_radius = float(np.max(radius))
         self._init_detection(n, np.asarray(radius, np.float64))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
@@ -186,8 +204,6 @@ class World:
         self.colliders = None
         self.contact_max = 0
         self.contact_grows = 0
-        self.penetration = {"penetration_max": 0.0, "penetration_mean": 0.0, "overlapping_contacts": 0}
-        self._frame_penetration_max = 0.0
         if "broad_phase" not in self.enabled:
             return
         from .broad_phase import Grid
@@ -208,7 +224,9 @@ class World:
         self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
         self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=2.0 * r_max + self.margin)
         self.narrow = NarrowPhase(real, n)
-        self.penetration_out = ti.field(ti.f64, 3)
+        self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step
+        self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
+        self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 2 + HISTOGRAM_BINS))
         r_min = float(radius.min())
         # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
         # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
@@ -275,14 +293,10 @@ class World:
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
         self.contact_max = max(self.contact_max, pushed)
         self.contact_last = pushed
-        out = self.penetration_out
-        out.fill(0)
-        _penetration(self.contacts, self.model, pushed, out)
-        self._frame_penetration = out.to_numpy()
-        self._frame_penetration_max = max(self._frame_penetration_max, float(self._frame_penetration[0]))
+        _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
 
     def _stage_clusters(self):
-        self.clusters.build(self.contacts, self.state.count())
+        self.clusters.build(self.contacts, self.state.count(), stored=min(self.contact_last, self.contacts.capacity))
 
     def _stage_collision_impulses(self):
         rest = self.colliders.collider_restitution if self.colliders is not None else None
@@ -310,13 +324,20 @@ class World:
 
     def step(self, check: bool = False) -> None:
         """One step of length h.  With ``check`` every stage is followed by a finiteness
-        check, so a failure names its stage (used to replay a failed frame)."""
+        check, so a failure names its stage (used to replay a failed frame).
+
+        The step launches its kernels without waiting for them; with ``profile`` it syncs
+        after every stage so the per-stage times are the stages' own (``sandbox bench``,
+        ``run --profile``).  The cpu backend runs a kernel to its end when launched, so its
+        stage times are real either way; on cuda / vulkan an unsynced stage time is its
+        launch time only (``stage_ms_synced`` in run.json says which)."""
         for name in PIPELINE:
             if name not in self.enabled:
                 continue
             t0 = time.perf_counter()
             getattr(self, "_stage_" + name)()
-            ti.sync()
+            if self.profile:
+                ti.sync()
             dt = time.perf_counter() - t0
             if name in self.stage_first_call_s:
                 self.stage_seconds[name] += dt
@@ -326,14 +347,30 @@ class World:
             if check:
                 self._check(name)
         if "clusters" in self.enabled:
-            st = self.clusters.statistics()
-            ev = self.cluster_events
-            ev["step"].append(self.step_index)
-            ev["cluster_count"].append(st["cluster_count"])
-            ev["cluster_largest"].append(st["cluster_largest"])
-            ev["cluster_size_histogram_log2"].append(st["cluster_size_histogram_log2"])
+            _log_clusters(self.clusters, self.cluster_log, self._log_rows)
+            self._log_steps.append(self.step_index)
+            self._log_rows += 1
+            if self._log_rows == LOG_ROWS:
+                self.flush_events()
         self.step_index += 1
         self.time = self.step_index * self.h
+
+    def flush_events(self) -> None:
+        """Copy the device-side cluster events of the steps since the last copy to
+        ``cluster_events`` (one host read; ``advance`` calls it once per frame)."""
+        if not self._log_rows:
+            return
+        rows = self.cluster_log.to_numpy()[: self._log_rows]
+        ev = self.cluster_events
+        for step, row in zip(self._log_steps, rows):
+            hist = row[2:]
+            nz = np.nonzero(hist)[0]
+            ev["step"].append(int(step))
+            ev["cluster_count"].append(int(row[0]))
+            ev["cluster_largest"].append(int(row[1]))
+            ev["cluster_size_histogram_log2"].append([int(c) for c in hist[: int(nz[-1]) + 1]] if len(nz) else [])
+        self._log_rows = 0
+        self._log_steps = []
 
     def _check(self, stage: str) -> None:
         bad = self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit)
@@ -350,6 +387,7 @@ class World:
         snap = self.snapshot()
         for _ in range(steps):
             self.step()
+        self.flush_events()
         if self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit) >= 0:
             self.restore(snap)
             for _ in range(steps):
@@ -358,6 +396,7 @@ class World:
 
     def snapshot(self):
         """Keep x and v on the device (preallocated backup fields) plus the counters."""
+        self.flush_events()
         _copy_xv(self.state.particle_x, self.state.particle_v, self._backup_x, self._backup_v,
                  self.state.particle_count[None])
         return (self.state.count(), self.step_index)
@@ -368,6 +407,7 @@ class World:
         self.state.particle_count[None] = count
         self.step_index = step
         self.time = step * self.h
+        self._log_rows, self._log_steps = 0, []                            # pending rows: replayed
         keep = int(np.searchsorted(self.cluster_events["step"], step))   # replayed steps log again
         for column in self.cluster_events.values():
             del column[keep:]
@@ -375,8 +415,19 @@ class World:
     # ------------------------------------------------------------------ reporting
 
     def health(self) -> dict:
+        """Health figures now (sim.health), plus the change of linear momentum since the last
+        call (``momentum_change``) and the axes that gravity does not act along
+        (``momentum_free_axes``): along those, only walls and colliders change the momentum, so
+        a frame without collider contact must keep it to rounding."""
         lo = self.cfg.domain_min
-        return self.health_probe.measure(self.state, self.model, self.gravity, lo, self.cfg.domain_max)
+        slack = getattr(self, "slop", 0.0) + 1e-6 * self.max_radius
+        doc = self.health_probe.measure(self.state, self.model, self.gravity, lo, self.cfg.domain_max, slack)
+        p = np.asarray(doc["linear_momentum"])
+        last = getattr(self, "_last_momentum", None)
+        doc["momentum_change"] = [0.0, 0.0, 0.0] if last is None else (p - last).tolist()
+        doc["momentum_free_axes"] = [k for k in range(3) if self.gravity[k] == 0.0]
+        self._last_momentum = p
+        return doc
 
     def stage_ms(self) -> dict:
         """Mean milliseconds per step for each stage that ran (first calls, which compile,
@@ -390,19 +441,22 @@ class World:
 
     def contact_report(self) -> dict:
         """Contacts of the latest step and penetration (depth / radius) at its start, i.e. at
-        the end of the step before; ``penetration_frame_max``: the largest since the last call."""
+        the end of the step before; ``penetration_frame_max`` / ``_mean``: the deepest and the
+        mean over every step since the last call (two host reads)."""
         if self.contacts is None:
             return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
                     "contact_grows": 0, "penetration_max": 0.0, "penetration_mean": 0.0,
-                    "penetration_frame_max": 0.0, "overlapping_contacts": 0}
-        p = getattr(self, "_frame_penetration", np.zeros(3))
+                    "penetration_frame_max": 0.0, "penetration_frame_mean": 0.0, "overlapping_contacts": 0}
+        p = self.penetration_step.to_numpy()
+        f = self.penetration_frame.to_numpy()
+        self.penetration_frame.fill(0)
         doc = {"contacts": int(getattr(self, "contact_last", 0)), "contacts_max": int(self.contact_max),
                "contact_capacity": self.contacts.capacity,
                "contact_overflow": False,          # overflow grows the buffer and redoes detection
                "contact_grows": self.contact_grows,
                "penetration_max": float(p[0]), "penetration_mean": float(p[1] / p[2]) if p[2] > 0 else 0.0,
-               "penetration_frame_max": self._frame_penetration_max, "overlapping_contacts": int(p[2])}
-        self._frame_penetration_max = 0.0
+               "penetration_frame_max": float(f[0]), "penetration_frame_mean": float(f[1] / f[2]) if f[2] > 0 else 0.0,
+               "overlapping_contacts": int(p[2])}
         return doc
 
     def cluster_report(self) -> dict:

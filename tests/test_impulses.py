@@ -308,7 +308,7 @@ def run_determinism(arch, threads, shuffle, steps, modes):
 
 @pytest.mark.slow  # the default suite checks determinism end to end: tests/test_world_solver.py
 def test_bitwise_deterministic_across_runs_threads_and_push_order():
-    # Reference: identical input gives identical bits: no float atomics, contacts ranked by
+    # Reference: identical input gives identical bits: no float atomics on the state, contacts ranked by
     # key, colours from fixed priorities.  The push order of the contacts is shuffled
     # differently in every run (the narrow phase's atomic pushes give no order).
     modes = ("parallel", "sequential")

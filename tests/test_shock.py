@@ -85,7 +85,8 @@ def test_shock_pass_matches_sequential_reference(serial):
                 inv_mass=w.model.particle_inv_mass.to_numpy()[:n], label=cl.particle_cluster.to_numpy()[:n])
     up, bw = np.array([0.0, 1.0, 0.0]), 0.25 * 0.02
     shock = ShockPass(w.capacity, w.runtime.real, serial=serial)
-    changed = shock.velocities(w.state, w.model, c, cl, h=w.h, up=up, band_width=bw)
+    shock.velocities(w.state, w.model, c, cl, h=w.h, up=up, band_width=bw)
+    changed = shock.changed_count()
     got = w.state.particle_v.to_numpy()[:n]
     want = _reference(**args, h=w.h, up=up, w=bw, sweeps=LOCAL_SWEEPS)
     assert changed > n // 10                                   # the perturbation gave it work
