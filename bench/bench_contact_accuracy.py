@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+ITERATIONS = 8
+
 
 def build(case, precision):
     from sim import runtime
@@ -43,7 +45,7 @@ def build(case, precision):
         v = np.concatenate([np.tile([3.0, 0, 0], (len(a), 1)), np.tile([-3.0, 0, 0], (len(a), 1))])
         m = np.concatenate([np.full(len(a), 4e-3), np.full(len(a), 1e-3)])     # density ratio 4
         cfg = WorldConfig(dt=1 / 240, restitution=0.2, domain_min=(-3, -20, -3), domain_max=(3, 4, 3),
-                          solver_mode="cluster")
+                          solver_mode="cluster", solver_iterations=ITERATIONS)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "block":
         r = 0.01
@@ -60,6 +62,8 @@ def main(argv):
     case = argv[0]
     steps = int(argv[1]) if len(argv) > 1 and not argv[1].startswith("--") else 600
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
+    global ITERATIONS
+    ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else ITERATIONS
     w = build(case, precision)
     a0 = w.arrays()
     ke0 = 0.5 * np.sum(a0["m"] * np.sum(a0["v"] ** 2, axis=1))

@@ -336,9 +336,10 @@ class CollisionImpulses:
 
     until_settled = True
 
-    def __init__(self, real):
+    def __init__(self, real, particle_capacity: int):
         self.real = real
         self._np_real = np.float64 if real == ti.f64 else np.float32
+        self.label_toi = ti.field(real, int(particle_capacity))   # earliest impact of each cluster label
         self.parameter = ti.field(real, 3)        # h, restitution, threshold (a field: compiled once)
         self.hits = ti.field(ti.i32, ())          # 1: the current colour-order sweep applied an impulse
         self.settled = ti.field(ti.i32, ())       # 1: a colour-order sweep applied none (the rest skip)
@@ -401,11 +402,31 @@ class CollisionImpulses:
             state.particle_impact_toi[i] = _NOT_HIT
 
     @ti.kernel
-    def finish(self, state: ti.template()):
-        """Particles that no restitution impulse hit: impact time 0 (no split of the step)."""
-        for i in range(state.particle_count[None]):
+    def finish(self, state: ti.template(), clusters: ti.template()):
+        """Impact times for the position update: every particle a restitution impulse hit
+        takes the earliest impact of its cluster; the others 0 (no split of the step).
+
+        Why the cluster's earliest: the split ``x + h (s v_impact + (1 - s) v)`` lets a
+        particle fly on at its pre-impulse velocity until s.  In a cluster the impulses travel
+        through touching particles, so a particle whose own closing contact lies at s = 0.88
+        (two blocks meeting: the second layer of one block and the first of the other) was
+        flown into its own front layer, stopped at s = 0.04 (measured 1.3 r overlaps).  With
+        one s per cluster the cluster moves rigidly (its pre-impulse motion) until its first
+        impact, then with the solved velocities, which the solver keeps apart.  An isolated
+        pair is its own cluster: its binary time of impact is kept exactly.
+        Float atomic_min is exact in any order: deterministic."""
+        n = state.particle_count[None]
+        for i in range(n):
+            self.label_toi[i] = _NOT_HIT
+        for i in range(n):
+            s = state.particle_impact_toi[i]
+            if s <= 1.0:
+                ti.atomic_min(self.label_toi[clusters.particle_cluster[i]], s)
+        for i in range(n):
             if state.particle_impact_toi[i] > 1.0:
                 state.particle_impact_toi[i] = 0.0
+            else:
+                state.particle_impact_toi[i] = self.label_toi[clusters.particle_cluster[i]]
 
 
 # ==================================================================== contact impulses
@@ -601,7 +622,7 @@ class ImpulseSolver:
         self.real = real
         self.colouring = ContactColouring(self.contact_capacity)
         self.gauss_seidel = GaussSeidel(self.colouring)
-        self.collision_impulses = CollisionImpulses(real)
+        self.collision_impulses = CollisionImpulses(real, self.particle_capacity)
         self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
         self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
@@ -651,7 +672,7 @@ class ImpulseSolver:
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
         sweeps = int(counter[None])                                   # host read: the return value
-        op.finish(state)
+        op.finish(state, clusters)
         self.last_sweeps = sweeps
         return sweeps
 
