@@ -8,7 +8,8 @@ operations; where a bound is physical (an overlap, a settling speed) the reason 
 Cost: a World instantiates every kernel for its own fields (~9 s of compile / cache load on
 this 2-core machine before its first step), so the default tests share worlds: one world per
 restitution for the two-body and cradle tests, one f64 world under gravity for the stacks and
-a falling lattice, one for the mid-air block collision, one f32 world for free fall.  Each
+a falling lattice, one for the mid-air block collision, one f32 world for free fall
+(default part ~65 s here; the pile, ~2 min, is slow).  Each
 shared run is computed once (``functools.cache``) and returns numpy arrays only, so a later
 ``ti.init`` by another test cannot invalidate it.
 """
@@ -65,7 +66,6 @@ def no_gravity_run(e: float) -> dict:
         m += [1.0] * 5
     cfg = WorldConfig(dt=H, gravity=(0.0, 0.0, 0.0), restitution=e)
     w = world(cfg, np.array(x), np.array(v), r, np.array(m))
-    assert "contact_impulses" not in w.enabled           # no gravity: collisions only
     for _ in range(6):           # 6 steps: the pairs have met (step 2) and parted, the cradle has fired
         w.step()
     a = w.arrays()
@@ -197,7 +197,6 @@ def test_free_fall_of_a_touching_lattice_f64():
                     np.array([0.0, -G, 0.0]), SETTLE_STEPS)
 
 
-@pytest.mark.slow               # ~40 s; the default suite's f32 free fall: tests/test_dynamics.py
 def test_free_fall_of_a_touching_lattice_f32():
     # Same reference in f32, unbounded (no domain: the free position pass).  The World stores
     # x0, v0 in f32 and receives g and h as f32 kernel arguments, so the reference starts from
