@@ -1,6 +1,6 @@
 """Galilean invariance of a step: the same block at rest and translating (docs/benchmarks.md).
 
-    PYTHONPATH=. python bench/bench_galilean.py SCENE_AT_REST SCENE_MOVING FRAMES [--threads T]
+    PYTHONPATH=. [SANDBOX_PRECISION=f64] python bench/bench_galilean.py SCENE_AT_REST SCENE_MOVING FRAMES [--threads T]
 
 Runs both scenes (each in its own process, cpu) for FRAMES frames through the World users run
 and prints, per scene: mean contacts per particle over the steps, ms per step (stage sum, first
@@ -10,6 +10,7 @@ simulated time) against the resting block's, over the smallest radius.  Walls ar
 that the moving block never reaches them.
 """
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -25,7 +26,7 @@ def one(scene_path: str, frames: int, threads: int, state_out: str) -> dict:
     from app.scene import load_scene
     from sim import runtime
     scene = load_scene(scene_path)
-    runtime.init("cpu", scene.meta.precision, threads=threads or None)
+    runtime.init("cpu", os.environ.get("SANDBOX_PRECISION") or scene.meta.precision, threads=threads or None)
     w, init = build_world(scene)
     contacts = []
     w.advance(scene.meta.substeps)              # first frame compiles: excluded from timings

@@ -32,21 +32,11 @@ The reference is ``release_reference`` (numpy, the same rule in plain loops).
 import numpy as np
 import taichi as ti
 
+from .hashing import hash_u32
+
 TRIALS_WITH_NOZZLE = 32         # spawn point + 31 jittered points inside the nozzle box
 BATCH_MIN = 16                  # candidates examined per step: the schedule's busiest step,
 BATCH_MAX = 128                 # within these bounds (the cost is batch * trials * nearby live)
-
-
-@ti.func
-def hash_u32(x):
-    """lowbias32 (C. Wellons): an integer hash with good avalanche, the same on every arch."""
-    h = x
-    h ^= h >> ti.u32(16)
-    h *= ti.u32(0x7FEB352D)
-    h ^= h >> ti.u32(15)
-    h *= ti.u32(0x846CA68B)
-    h ^= h >> ti.u32(16)
-    return h
 
 
 @ti.func

@@ -66,6 +66,7 @@ per batch (usually one).
 import numpy as np
 import taichi as ti
 
+from .hashing import hash_u32
 from .scan import Counts, PrefixScan
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
@@ -75,18 +76,6 @@ MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
 # ContactColouring.status entries (one vector: one host read per check)
 _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
-
-
-@ti.func
-def _hash_u32(x):
-    """lowbias32 integer hash: fixed, arch-independent priorities for the colouring."""
-    h = ti.cast(x, ti.u32)
-    h ^= h >> ti.u32(16)
-    h *= ti.u32(0x7FEB352D)
-    h ^= h >> ti.u32(15)
-    h *= ti.u32(0x846CA68B)
-    h ^= h >> ti.u32(16)
-    return h
 
 
 # ==================================================================== colouring
@@ -129,7 +118,7 @@ class ContactColouring:
         for k in range(m):
             self.contact_colour[k] = -1
             self.contact_colour_next[k] = -1
-            self.contact_priority[k] = _hash_u32(clusters.contact_key_rank[k])
+            self.contact_priority[k] = hash_u32(clusters.contact_key_rank[k])
 
     @ti.kernel
     def _colour_round(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
