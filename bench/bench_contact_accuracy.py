@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 ITERATIONS = 8
+CONTACT_STAGE = True       # --no-contact-stage: the gas without Eq. 11 / push-out
 
 
 def build(case, precision):
@@ -32,7 +33,8 @@ def build(case, precision):
         v /= np.linalg.norm(v, axis=1, keepdims=True)
         v -= v.mean(axis=0)
         cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
-                          domain_max=(0.6, 0.6, 0.6), domain_restitution=1.0, solver_mode="cluster")
+                          domain_max=(0.6, 0.6, 0.6), domain_restitution=1.0, solver_mode="cluster",
+                          stages={"contact_impulses": CONTACT_STAGE})
         m = np.full(len(x), 1e-3)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "midair":
@@ -62,7 +64,8 @@ def main(argv):
     case = argv[0]
     steps = int(argv[1]) if len(argv) > 1 and not argv[1].startswith("--") else 600
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
-    global ITERATIONS
+    global ITERATIONS, CONTACT_STAGE
+    CONTACT_STAGE = "--no-contact-stage" not in argv
     ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else ITERATIONS
     w = build(case, precision)
     a0 = w.arrays()

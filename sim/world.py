@@ -95,10 +95,15 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
         Stage("narrow_phase", det, why_det),
         Stage("clusters", det and cfg.stages.get("clusters", True), why_det),
         Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True), why_det),
-        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", True),
+        # Without gravity the stage stays off by default: measured on an elastic gas (e = 1,
+        # f64, bench/bench_contact_accuracy.py gas 300) it halves the mean overlap (0.15 ->
+        # 0.08 r) but loses 0.24 % of the kinetic energy in 300 steps (off: 4e-16), and the
+        # deepest overlap stays ~1 r either way (docs/benchmarks.md).  stages.contact_impulses
+        # = true turns it on.
+        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", g > 0),
               why_det if not det else
-              ("Eq. 11 non-penetration + push-out; resting contact under gravity (shock pass on grounded clusters)"
-               if g > 0 else "Eq. 11 non-penetration of speculative contacts + push-out (no gravity: no shock pass)")),
+              ("Eq. 11 non-penetration + push-out; resting contact (shock pass on grounded clusters)"
+               if g > 0 else "no gravity: no resting contact (stages.contact_impulses turns Eq. 11 + push-out on)")),
         Stage("integrate_positions", True,
               "Eq. 4 with domain walls at time of impact" if cfg.has_domain else "Eq. 4 (unbounded)"),
     ]
