@@ -262,17 +262,16 @@ class Grid:
             for d in ti.static(range(3)):
                 ti.atomic_min(self.velocity_lo[d], v[i][d])
                 ti.atomic_max(self.velocity_hi[d], v[i][d])
+        for _ in range(1):                       # candidate frame: the per-axis mid-range
+            self.frame_velocity[None] = 0.5 * ti.Vector([self.velocity_lo[0] + self.velocity_hi[0],
+                                                         self.velocity_lo[1] + self.velocity_hi[1],
+                                                         self.velocity_lo[2] + self.velocity_hi[2]])
         for i in range(n):                       # cost of each frame: sum of relative speeds
-            mid = 0.5 * ti.Vector([self.velocity_lo[0] + self.velocity_hi[0], self.velocity_lo[1] + self.velocity_hi[1],
-                                   self.velocity_lo[2] + self.velocity_hi[2]])
             ti.atomic_add(self.frame_sum[0], v[i].norm())
-            ti.atomic_add(self.frame_sum[1], (v[i] - mid).norm())
-        for _ in range(1):
-            c = ti.Vector.zero(self.real, 3)
-            if self.frame_sum[1] < self.frame_sum[0]:
-                c = 0.5 * ti.Vector([self.velocity_lo[0] + self.velocity_hi[0], self.velocity_lo[1] + self.velocity_hi[1],
-                                     self.velocity_lo[2] + self.velocity_hi[2]])
-            self.frame_velocity[None] = c
+            ti.atomic_add(self.frame_sum[1], (v[i] - self.frame_velocity[None]).norm())
+        for _ in range(1):                       # keep the mid-range only where it is cheaper
+            if self.frame_sum[1] >= self.frame_sum[0]:
+                self.frame_velocity[None] = ti.Vector.zero(self.real, 3)
         for i in range(n):
             e = radius[i] + hh * (v[i] - self.frame_velocity[None]).norm() + half_margin + reach[i]
             self.particle_extent[i] = e

@@ -41,6 +41,12 @@ RADIX = 1 << RADIX_BITS
 HISTOGRAM_BINS = 32  # log2 size bins: bin i holds clusters of 2**i .. 2**(i+1) - 1 particles
 
 
+def histogram_list(hist) -> list:
+    """A log2 size histogram as a list of ints without its trailing empty bins (run.json)."""
+    nz = np.nonzero(hist)[0]
+    return [int(c) for c in hist[: int(nz[-1]) + 1]] if len(nz) else []
+
+
 def _blocks(n: int) -> int:
     return max(1, (n + BLOCK - 1) // BLOCK)
 
@@ -338,9 +344,8 @@ class Clusters:
     # ---------------------------------------------------------------- host views
     def statistics(self) -> dict:
         """The paper's "cluster events" for ``run.json``: count, largest, log2 size histogram."""
-        hist = self.cluster_size_histogram.to_numpy()
-        last = int(np.max(np.nonzero(hist)[0])) + 1 if hist.any() else 0
+        hist = histogram_list(self.cluster_size_histogram.to_numpy())
         return {"cluster_count": int(self.cluster_count[None]),
                 "cluster_largest": int(self.cluster_largest[None]),
-                "cluster_size_histogram_log2": [int(x) for x in hist[:last]],
+                "cluster_size_histogram_log2": hist,
                 "hook_rounds": int(self.hook_rounds)}

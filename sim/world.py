@@ -20,7 +20,7 @@ import taichi as ti
 from . import dynamics
 from .health import HealthProbe
 from .model import Model, State
-from .clusters import HISTOGRAM_BINS
+from .clusters import HISTOGRAM_BINS, histogram_list
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
@@ -368,12 +368,10 @@ class World:
         rows = self.cluster_log.to_numpy()[: self._log_rows]
         ev = self.cluster_events
         for step, row in zip(self._log_steps, rows):
-            hist = row[2:]
-            nz = np.nonzero(hist)[0]
             ev["step"].append(int(step))
             ev["cluster_count"].append(int(row[0]))
             ev["cluster_largest"].append(int(row[1]))
-            ev["cluster_size_histogram_log2"].append([int(c) for c in hist[: int(nz[-1]) + 1]] if len(nz) else [])
+            ev["cluster_size_histogram_log2"].append(histogram_list(row[2:]))
         self._log_rows = 0
         self._log_steps = []
 
