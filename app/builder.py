@@ -24,7 +24,8 @@ class InitialState:
     fourier_seconds: float = 0.0
     nozzle_lo: np.ndarray | None = None   # [m] (n, 3) where emission may jitter a particle to find room
     nozzle_hi: np.ndarray | None = None   # [m] (n, 3); = x for particles without a nozzle
-    streamed: np.ndarray | None = None    # (n,) bool: from an emit = "stream" group
+    streamed: np.ndarray | None = None    # (n,) bool: from an emit = "stream" group or an emitter
+    features: dict | None = None          # the sound's features per channel (sim.features), if computed
 
 
 def solver_mode(scene: Scene, arch: str) -> str:
@@ -64,16 +65,52 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
     )
 
 
-def initial_state(scene: Scene) -> InitialState:
+def feature_config(analysis):
+    """sim.features.FeatureConfig from the scene's ``[audio]`` table."""
+    from sim.features import FeatureConfig
+    kw = dict(frame_size=analysis.frame_size, hop=analysis.hop, bands=analysis.bands, fmin=analysis.fmin,
+              fmax=analysis.fmax, band_edges=analysis.band_edges, attack=analysis.attack, decay=analysis.decay,
+              refractory=analysis.refractory)
+    if analysis.onset_threshold is not None:
+        kw["onset_threshold"] = analysis.onset_threshold
+    return FeatureConfig(**kw)
+
+
+def scene_features(scene: Scene) -> dict | None:
+    """The sound's features per channel ("mix", "left", "right"; sim.features), or None when
+    nothing in the scene reads them.  A Taichi runtime must be initialised."""
+    if not scene.needs_features:
+        return None
+    from sim.features import analyze_channels
+
+    from .audio import AudioError, load_audio_channels
+    a = scene.audio
+    try:
+        data, rate = load_audio_channels(a.file, min_samples=a.frame_size)
+    except AudioError as e:
+        raise SceneError(f"{scene.path.name}: audio.file: {e}") from None
+    try:
+        return analyze_channels(data, rate, feature_config(a))
+    except ValueError as e:
+        raise SceneError(f"{scene.path.name}: audio: {e}") from None
+
+
+def initial_state(scene: Scene, features: dict | None = None) -> InitialState:
     """Concatenate every particle group (audio groups run the Fourier stage here; a Taichi
-    runtime must already be initialised) and order particles by emission time."""
+    runtime must already be initialised) and every emitter's schedule, and order particles by
+    emission time.  ``features``: ``scene_features(scene)`` (computed here when None and the
+    scene needs them)."""
     import time
     xs, vs, rs, ms, ts, tags, los, his, streamed = [], [], [], [], [], [], [], [], []
     fourier_s = 0.0
+    if features is None and scene.needs_features:
+        t0 = time.perf_counter()
+        features = scene_features(scene)
+        fourier_s += time.perf_counter() - t0
     for g in scene.particles:
         if g.audio is not None:
             t0 = time.perf_counter()
-            out = _audio_group(scene, g)
+            out = _audio_group(scene, g, features)
             fourier_s += time.perf_counter() - t0
             n = out["x"].shape[0]
             xs.append(out["x"])
@@ -97,11 +134,28 @@ def initial_state(scene: Scene) -> InitialState:
             los.append(g.positions)
             his.append(g.positions)
             streamed.append(np.zeros(n, bool))
+    if scene.emitters:
+        from .bindings import BindingSet
+        from .emitters import offline_particles
+        bindings = BindingSet(scene.bindings, features, scene.meta.fps)
+        for e in offline_particles(scene, features, bindings, scene.meta.fps, scene.meta.seed):
+            xs.append(e["x"])
+            vs.append(e["v"])
+            rs.append(e["r"])
+            ms.append(e["m"])
+            ts.append(e["t"])
+            tags.append(e["tag"])
+            los.append(e["lo"])
+            his.append(e["hi"])
+            streamed.append(np.ones(e["t"].size, bool))    # t = 0 ones too go through the room check
     t = np.concatenate(ts)
+    if t.size == 0:
+        raise SceneError(f"{scene.path.name}: emitters: no particle is ever emitted (no onsets or beats in the "
+                         "sound, or every rate and burst is 0)")
     order = np.argsort(t, kind="stable")
     cat = lambda parts: np.concatenate(parts)[order]  # noqa: E731
     return InitialState(cat(xs), cat(vs), cat(rs), cat(ms), t[order], cat(tags), fourier_s,
-                        cat(los), cat(his), cat(streamed))
+                        cat(los), cat(his), cat(streamed), features)
 
 
 def _nozzle(spec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -119,7 +173,7 @@ def _nozzle(spec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _audio_group(scene: Scene, g) -> dict:
+def _audio_group(scene: Scene, g, features: dict | None = None) -> dict:
     from sim.params import audio_particles
 
     from .audio import AudioError, load_audio
@@ -127,10 +181,39 @@ def _audio_group(scene: Scene, g) -> dict:
         samples, rate = load_audio(g.audio.file, min_samples=g.audio.frame_size)
     except AudioError as e:
         raise SceneError(f"{scene.path.name}: particles[{g.index}].file: {e}") from None
+    weight = frame_time = None
+    if g.audio.emit in ("onset", "beat"):
+        weight, frame_time = _trigger_frames(scene, g, features, samples.size, rate)
     try:
-        return audio_particles(samples, rate, g.audio, seed=scene.meta.seed + 7919 * g.index)
+        return audio_particles(samples, rate, g.audio, seed=scene.meta.seed + 7919 * g.index,
+                               frame_weight=weight, frame_time=frame_time)
     except ValueError as e:  # e.g. a silent clip, a frame larger than the clip
         raise SceneError(f"{scene.path.name}: particles[{g.index}]: {e}") from None
+
+
+def _trigger_frames(scene: Scene, g, features: dict, n_samples: int, rate: int):
+    """emit = "onset" | "beat" for an audio group: each trigger (the mix's onsets, or the
+    beats) gets the spectrum frame of the group's framing that holds it, weighted by the
+    onset's strength (1 for beats); the particles are drawn from those frames (a burst per
+    trigger, its size following the strength) and emitted at the trigger's time."""
+    from sim import fourier
+    f = features["mix"]
+    if g.audio.emit == "onset":
+        times, strength = np.asarray(f.onsets, np.float64), np.asarray(f.onset_strengths, np.float64)
+    else:
+        times = np.asarray(f.beats, np.float64)
+        strength = np.ones_like(times)
+    frames = fourier.frame_count(n_samples, g.audio.frame_size, g.audio.hop)
+    if times.size == 0:
+        raise SceneError(f"{scene.path.name}: particles[{g.index}].emit: the sound has no "
+                         f"{'onsets' if g.audio.emit == 'onset' else 'beats'} to emit at")
+    # frame whose window starts at the trigger (its attack is inside the window)
+    index = np.clip(np.floor(times * rate / g.audio.hop).astype(np.int64), 0, frames - 1)
+    weight = np.zeros(frames)
+    frame_time = np.full(frames, np.inf)
+    np.add.at(weight, index, np.maximum(strength, 1e-6))
+    frame_time[index] = times                       # two triggers in one frame: the later time
+    return weight, frame_time
 
 
 def build_world(scene: Scene, deterministic: bool | None = None):

@@ -18,6 +18,7 @@ import numpy as np
 import taichi as ti
 
 MAX_COLLIDERS = 64
+MAX_PALETTE = 128       # colours of color_by = "emitter" (particle groups + emitters)
 DEPTH_SCALE = float(2 ** 30)
 
 # collider kinds in the render table
@@ -141,6 +142,7 @@ class Renderer:
         self.depth = ti.field(ti.i32, (self.width, self.height))             # quantised ray t
         self.pixel_owner = ti.field(ti.i32, (self.width, self.height))       # particle index or -1
         self.particle_color = ti.Vector.field(3, ti.f32, self.capacity)
+        self.palette = ti.Vector.field(3, ti.f32, MAX_PALETTE)   # color_by = "emitter" (app.emitters)
         self.collider_kind = ti.field(ti.i32, MAX_COLLIDERS)
         self.collider_param = ti.Vector.field(16, ti.f32, MAX_COLLIDERS)
         self.hull_plane = ti.Vector.field(4, ti.f32, (MAX_COLLIDERS, MAX_HULL_PLANES))
@@ -211,6 +213,25 @@ class Renderer:
                 s = model.particle_tag[i]
             self.particle_color[i] = _colormap((s - lo) / ti.max(hi - lo, 1e-12))
 
+    def set_palette(self, colors) -> None:
+        """Linear RGB per palette index (app.emitters.palette); rows beyond MAX_PALETTE wrap."""
+        table = np.zeros((MAX_PALETTE, 3), np.float32)
+        colors = np.asarray(colors, np.float32).reshape(-1, 3)
+        for i in range(MAX_PALETTE):
+            table[i] = colors[i % len(colors)] if len(colors) else 1.0
+        self.palette.from_numpy(table)
+
+    @ti.kernel
+    def _color_palette(self, state: ti.template(), model: ti.template()):
+        """tag = palette index + (1 - brightness) / 2  (app.emitters): colour times brightness,
+        with a floor so a dark particle still reads as its emitter's hue."""
+        for i in range(state.particle_count[None]):
+            tag = model.particle_tag[i]
+            k = ti.cast(ti.floor(tag), ti.i32)
+            brightness = 1.0 - 2.0 * (tag - ti.cast(k, ti.f32))
+            k = ti.min(ti.max(k, 0), MAX_PALETTE - 1)
+            self.particle_color[i] = self.palette[k] * (0.2 + 0.8 * ti.min(ti.max(brightness, 0.0), 1.0))
+
     @ti.kernel
     def _color_label(self, state: ti.template(), label: ti.template()):
         for i in range(state.particle_count[None]):
@@ -219,6 +240,9 @@ class Renderer:
     def color(self, state, model, color_by: str, scale: tuple[float, float], labels=None) -> None:
         if color_by == "cluster" and labels is not None:
             self._color_label(state, labels)
+            return
+        if color_by == "emitter":
+            self._color_palette(state, model)
             return
         mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
         self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))

@@ -100,7 +100,7 @@ class AudioSpec:
     hop: int = 512
     window: str = "hann"
     mapping: str = "spectral"             # paper | spectral
-    emit: str = "start"                   # start | stream
+    emit: str = "start"                   # start | stream | onset | beat
     radius: float = 0.02
     position_min: Vec3 = (-1.0, 0.0, -1.0)
     position_max: Vec3 = (1.0, 1.0, 1.0)
@@ -108,6 +108,81 @@ class AudioSpec:
     velocity_max: Vec3 = (1.0, 3.0, 1.0)
     mass_min: float = 0.5
     mass_max: float = 2.0
+
+
+# features a binding or an emitter trigger may read (sim.features.Features.value); "band:K",
+# "band_raw:K" and "band_onset:K" take a band index K < audio.bands
+FEATURES = ("rms", "centroid", "flux", "onset", "beat", "beat_phase")
+BAND_FEATURES = ("band", "band_raw", "band_onset")
+CHANNELS = ("mix", "left", "right")
+EMITTER_PARAMETERS = ("rate", "speed", "spread", "burst", "brightness")   # "<emitter>.<parameter>"
+PHYSICS_TARGETS = ("physics.gravity", "physics.gravity.x", "physics.gravity.y", "physics.gravity.z",
+                   "physics.restitution")
+NOZZLES = ("point", "disc", "box")
+EMITTER_MODES = ("start", "stream", "onset", "beat")
+
+
+@dataclass(frozen=True)
+class AudioAnalysis:
+    """``[audio]``: the scene's sound and how it is analysed (sim.features).  Without the
+    table, the first audio particle group's file and framing are used."""
+    file: Path
+    frame_size: int = 1024
+    hop: int = 512
+    bands: int = 8                        # log-spaced bands between fmin and fmax
+    band_edges: tuple | None = None       # [Hz] explicit edges (bands + 1, increasing); overrides the above
+    fmin: float = 30.0                    # [Hz]
+    fmax: float | None = None             # [Hz] None: min(16 kHz, Nyquist)
+    attack: float = 0.01                  # [s] band smoothing time constant when rising
+    decay: float = 0.2                    # [s] ... when falling
+    onset_threshold: float | None = None  # None: sim.features' default
+    refractory: float = 0.1               # [s] least time between two onsets of one column
+
+    @property
+    def band_count(self) -> int:
+        return len(self.band_edges) - 1 if self.band_edges else self.bands
+
+
+@dataclass(frozen=True)
+class EmitterSpec:
+    """``[[emitters]]``: a nozzle that releases particles over time (app.emitters schedules
+    them, sim.emission releases each only where there is room)."""
+    name: str
+    index: int
+    emit: str = "stream"                  # start | stream | onset | beat
+    trigger: str = "onset"                # emit = "onset": "onset" (the mix) or "band:K"
+    channel: str = "mix"                  # which channel's onsets / beats trigger it
+    nozzle: str = "disc"                  # point | disc | box
+    position: Vec3 = (0.0, 0.0, 0.0)      # [m] nozzle centre
+    size: Vec3 = (0.1, 0.1, 0.1)          # [m] disc: size[0] is its radius; box: half extents
+    direction: Vec3 = (0.0, 1.0, 0.0)     # [-] unit after loading; the disc's normal
+    spread: float = 10.0                  # [deg] half-angle of the cone of directions
+    speed: float = 3.0                    # [m/s]
+    rate: float = 100.0                   # [1/s] particles per second (emit = "stream")
+    burst: float = 50.0                   # particles per burst of strength 1 (onset, beat); start: all at once
+    count: int = 2000                     # most particles it ever releases (allocated up front)
+    start: float = 0.0                    # [s]
+    stop: float | None = None             # [s] None: the run's end
+    radius: float = 0.02                  # [m]
+    density: float = 1000.0               # [kg/m^3]
+    color: Vec3 = (1.0, 1.0, 1.0)         # linear RGB in [0, 1] (render.color_by = "emitter")
+
+    @property
+    def mass(self) -> float:
+        return self.density * 4.0 / 3.0 * math.pi * self.radius ** 3
+
+
+@dataclass(frozen=True)
+class Binding:
+    """``[[bindings]]``: parameter(t) = offset + scale * smooth(feature(t)), per frame."""
+    index: int
+    feature: str
+    target: str
+    scale: float = 1.0
+    offset: float = 0.0
+    smoothing: float = 0.0                # [s] one-pole time constant over frames; 0: none
+    channel: str = "mix"
+    normalize: bool = True                # feature / its peak over the sound (live: peak so far)
 
 
 @dataclass(frozen=True)
@@ -142,7 +217,7 @@ class Render:
     width: int = 640
     height: int = 480
     camera: Camera = Camera()
-    color_by: str = "speed"               # speed | cluster | mass | frequency
+    color_by: str = "speed"               # speed | cluster | mass | frequency | emitter
     background: Vec3 = (0.08, 0.09, 0.11)
 
 
@@ -164,14 +239,26 @@ class Scene:
     colliders: tuple
     render: Render
     output: Output
+    audio: AudioAnalysis | None = None    # the sound features are computed from (None: no features)
+    emitters: tuple = ()
+    bindings: tuple = ()
 
     @property
     def particle_count(self) -> int:
-        return sum(g.count for g in self.particles)
+        return sum(g.count for g in self.particles) + sum(e.count for e in self.emitters)
 
     @property
     def audio_files(self) -> list[Path]:
-        return [g.audio.file for g in self.particles if g.audio is not None]
+        files = [g.audio.file for g in self.particles if g.audio is not None]
+        if self.audio is not None and self.audio.file not in files:
+            files.insert(0, self.audio.file)
+        return files
+
+    @property
+    def needs_features(self) -> bool:
+        """Onset/beat emission or a binding: the sound's features are computed at build."""
+        return bool(self.bindings) or any(e.emit in ("onset", "beat") for e in self.emitters) or \
+            any(g.audio is not None and g.audio.emit in ("onset", "beat") for g in self.particles)
 
 
 # ---------------------------------------------------------------------------- validation helpers
@@ -438,7 +525,7 @@ def _particles_audio(ctx, r: _Reader, i: int, base: Path) -> ParticleGroup:
         hop=hop,
         window=r.string("window", d.window, ("hann", "rect")),
         mapping=r.string("mapping", d.mapping, ("paper", "spectral")),
-        emit=r.string("emit", d.emit, ("start", "stream")),
+        emit=r.string("emit", d.emit, ("start", "stream", "onset", "beat")),
         radius=r.number("radius", d.radius, gt=0),
         position_min=r.vec3("position_min", d.position_min),
         position_max=r.vec3("position_max", d.position_max),
@@ -561,7 +648,7 @@ def _render(ctx, t) -> Render:
         width=r.number("width", d.width, ge=16, le=8192, integer=True),
         height=r.number("height", d.height, ge=16, le=8192, integer=True),
         camera=cam,
-        color_by=r.string("color_by", d.color_by, ("speed", "cluster", "mass", "frequency")),
+        color_by=r.string("color_by", d.color_by, ("speed", "cluster", "mass", "frequency", "emitter")),
         background=bg,
     )
 
@@ -603,9 +690,164 @@ def _check_inside(ctx, domain: Domain, groups) -> None:
                      f"the domain {list(domain.min)}..{list(domain.max)}")
 
 
+# ---------------------------------------------------------------------------- sound: features, emitters, bindings
+
+def _audio(ctx, t, base: Path) -> AudioAnalysis:
+    r = _Reader(ctx, t, "audio", ("file", "frame_size", "hop", "bands", "band_edges", "fmin", "fmax", "attack",
+                                  "decay", "onset_threshold", "refractory"))
+    d = AudioAnalysis(file=Path())
+    fname = r.string("file")
+    path = (base / fname).resolve()
+    if not path.is_file():
+        ctx.fail("audio.file", f"no such audio file '{fname}'")
+    edges = None
+    if r.has("band_edges"):
+        e = r.array("band_edges", ())
+        if e.size < 2 or np.any(np.diff(e) <= 0) or e[0] < 0:
+            ctx.fail("audio.band_edges", f"must be >= 2 increasing frequencies >= 0 Hz (got {e.tolist()})")
+        edges = tuple(float(c) for c in e)
+    fmin = r.number("fmin", d.fmin, gt=0)
+    fmax = r.number("fmax", None, gt=0) if r.has("fmax") else None
+    if fmax is not None and fmax <= fmin:
+        ctx.fail("audio.fmax", f"must be > audio.fmin (got {fmin} and {fmax})")
+    return AudioAnalysis(
+        file=path,
+        frame_size=r.number("frame_size", d.frame_size, ge=16, le=65536, integer=True),
+        hop=r.number("hop", d.hop, ge=1, le=65536, integer=True),
+        bands=r.number("bands", d.bands, ge=1, le=64, integer=True),
+        band_edges=edges, fmin=fmin, fmax=fmax,
+        attack=r.number("attack", d.attack, ge=0, le=60),
+        decay=r.number("decay", d.decay, ge=0, le=60),
+        onset_threshold=r.number("onset_threshold", None, ge=0) if r.has("onset_threshold") else None,
+        refractory=r.number("refractory", d.refractory, ge=0, le=60),
+    )
+
+
+def _audio_from_groups(groups) -> AudioAnalysis | None:
+    for g in groups:
+        if g.audio is not None:
+            return AudioAnalysis(file=g.audio.file, frame_size=g.audio.frame_size, hop=g.audio.hop)
+    return None
+
+
+def _emitters(ctx, entries) -> tuple:
+    out, names = [], set()
+    for i, path, t in _tables(ctx, entries, "emitters"):
+        r = _Reader(ctx, t, path, ("name", "emit", "trigger", "channel", "nozzle", "position", "size", "direction",
+                                   "spread", "speed", "rate", "burst", "count", "start", "stop", "radius", "density",
+                                   "color"))
+        d = EmitterSpec(name="", index=i)
+        name = r.string("name")
+        if not name.isidentifier():
+            ctx.fail(r.key("name"), f"must be a name of letters, digits and _ (got {name!r}): bindings say '<name>.rate'")
+        if name in names or name == "physics":
+            ctx.fail(r.key("name"), f"{name!r} is already used")
+        names.add(name)
+        size = r.raw("size", d.size)
+        if isinstance(size, (int, float)) and not isinstance(size, bool):
+            size = [float(size)] * 3
+            r.table = dict(r.table, size=size)
+        size = r.vec3("size", d.size)
+        if min(size) < 0:
+            ctx.fail(r.key("size"), f"must be >= 0 (got {list(size)})")
+        direction = np.asarray(r.vec3("direction", d.direction))
+        norm = float(np.linalg.norm(direction))
+        if norm < 1e-12:
+            ctx.fail(r.key("direction"), "must not be zero")
+        start = r.number("start", d.start, ge=0)
+        stop = r.number("stop", None, ge=0) if r.has("stop") else None
+        if stop is not None and stop < start:
+            ctx.fail(r.key("stop"), f"must be >= start (got {start} and {stop})")
+        color = r.vec3("color", d.color)
+        if any(not 0 <= c <= 1 for c in color):
+            ctx.fail(r.key("color"), f"components must lie in [0, 1] (got {list(color)})")
+        out.append(EmitterSpec(
+            name=name, index=i,
+            emit=r.string("emit", d.emit, EMITTER_MODES),
+            trigger=r.string("trigger", d.trigger),
+            channel=r.string("channel", d.channel, CHANNELS),
+            nozzle=r.string("nozzle", d.nozzle, NOZZLES),
+            position=r.vec3("position"), size=size,
+            direction=tuple(float(c) for c in direction / norm),
+            spread=r.number("spread", d.spread, ge=0, le=180),
+            speed=r.number("speed", d.speed, ge=0, le=1e4),
+            rate=r.number("rate", d.rate, ge=0, le=1e7),
+            burst=r.number("burst", d.burst, ge=0, le=1e7),
+            count=r.number("count", d.count, ge=1, le=MAX_BLOCK_PARTICLES, integer=True),
+            start=start, stop=stop,
+            radius=r.number("radius", d.radius, gt=0),
+            density=r.number("density", d.density, gt=0),
+            color=color,
+        ))
+    return tuple(out)
+
+
+def _check_emitters_inside(ctx, domain: Domain, emitters) -> None:
+    lo, hi = np.asarray(domain.min), np.asarray(domain.max)
+    for e in emitters:
+        p = np.asarray(e.position)
+        reach = e.radius + (0.0 if e.nozzle == "point" else (e.size[0] if e.nozzle == "disc" else np.asarray(e.size)))
+        if np.any(p - reach < lo) or np.any(p + reach > hi):
+            ctx.fail(f"emitters[{e.index}].position", f"nozzle at {list(e.position)} (size {list(e.size)}, radius "
+                     f"{e.radius:g}) is not inside the domain {list(domain.min)}..{list(domain.max)}")
+
+
+def _bindings(ctx, entries, emitters) -> tuple:
+    out = []
+    names = {e.name for e in emitters}
+    for i, path, t in _tables(ctx, entries, "bindings"):
+        r = _Reader(ctx, t, path, ("feature", "target", "scale", "offset", "smoothing", "channel", "normalize"))
+        target = r.string("target")
+        if target not in PHYSICS_TARGETS:
+            head, _, tail = target.partition(".")
+            if head not in names or tail not in EMITTER_PARAMETERS:
+                known = ", ".join(PHYSICS_TARGETS + tuple(f"{n}.{p}" for n in sorted(names) for p in EMITTER_PARAMETERS))
+                ctx.fail(r.key("target"), f"unknown target {target!r} (known: {known})")
+        out.append(Binding(index=i, feature=r.string("feature"), target=target,
+                           scale=r.number("scale", 1.0), offset=r.number("offset", 0.0),
+                           smoothing=r.number("smoothing", 0.0, ge=0, le=60),
+                           channel=r.string("channel", "mix", CHANNELS),
+                           normalize=r.boolean("normalize", True)))
+    return tuple(out)
+
+
+def feature_problem(name: str, bands: int) -> str | None:
+    """Why ``name`` is not a feature a binding or trigger can read (None: it is)."""
+    if name in FEATURES:
+        return None
+    head, sep, tail = name.partition(":")
+    if sep and head in BAND_FEATURES:
+        if tail.isdigit() and int(tail) < bands:
+            return None
+        return f"band index must be 0 .. {bands - 1} (audio.bands = {bands}; got {tail!r})"
+    return (f"unknown feature {name!r} (known: {', '.join(FEATURES)}, "
+            f"{', '.join(b + ':K' for b in BAND_FEATURES)})")
+
+
+def _check_features(ctx, scene: Scene) -> None:
+    if not scene.needs_features:
+        return
+    if scene.audio is None:
+        what = (f"bindings[{scene.bindings[0].index}]" if scene.bindings else
+                next(f"emitters[{e.index}].emit" for e in scene.emitters if e.emit in ("onset", "beat")))
+        ctx.fail("audio", f"missing: {what} needs the scene's sound ([audio] file = ...)")
+    bands = scene.audio.band_count
+    for b in scene.bindings:
+        problem = feature_problem(b.feature, bands)
+        if problem:
+            ctx.fail(f"bindings[{b.index}].feature", problem)
+    for e in scene.emitters:
+        if e.emit == "onset" and e.trigger != "onset":
+            head, _, tail = e.trigger.partition(":")
+            if head != "band" or feature_problem(e.trigger, bands):
+                ctx.fail(f"emitters[{e.index}].trigger", f"must be 'onset' or 'band:K' with K < {bands} "
+                         f"(got {e.trigger!r})")
+
+
 # ---------------------------------------------------------------------------- entry points
 
-TOP_KEYS = ("scene", "physics", "domain", "particles", "colliders", "render", "output")
+TOP_KEYS = ("scene", "physics", "domain", "particles", "colliders", "render", "output", "audio", "emitters",
+            "bindings")
 
 
 def parse_scene(text: str, path: Path) -> Scene:
@@ -620,17 +862,24 @@ def parse_scene(text: str, path: Path) -> Scene:
     meta = _meta(ctx, top.raw("scene", {}))
     physics = _physics(ctx, top.raw("physics", {}))
     domain = _domain(ctx, top.raw("domain")) if top.has("domain") else None
-    if not top.has("particles"):
-        ctx.fail("particles", "missing: a scene needs at least one [[particles]] entry")
-    groups = _particles(ctx, top.raw("particles"), base, meta.seed)
-    if not groups:
-        ctx.fail("particles", "is empty: a scene needs at least one [[particles]] entry")
+    if not top.has("particles") and not top.has("emitters"):
+        ctx.fail("particles", "missing: a scene needs at least one [[particles]] or [[emitters]] entry")
+    groups = _particles(ctx, top.raw("particles", []), base, meta.seed)
+    emitters = _emitters(ctx, top.raw("emitters", []))
+    if not groups and not emitters:
+        ctx.fail("particles", "is empty: a scene needs at least one [[particles]] or [[emitters]] entry")
     colliders = _colliders(ctx, top.raw("colliders", []))
     if domain is not None:
         _check_inside(ctx, domain, groups)
-    return Scene(path=path, meta=meta, physics=physics, domain=domain, particles=groups,
-                 colliders=colliders, render=_render(ctx, top.raw("render", {})),
-                 output=_output(ctx, top.raw("output", {}), base))
+        _check_emitters_inside(ctx, domain, emitters)
+    audio = _audio(ctx, top.raw("audio"), base) if top.has("audio") else _audio_from_groups(groups)
+    bindings = _bindings(ctx, top.raw("bindings", []), emitters)
+    scene = Scene(path=path, meta=meta, physics=physics, domain=domain, particles=groups,
+                  colliders=colliders, render=_render(ctx, top.raw("render", {})),
+                  output=_output(ctx, top.raw("output", {}), base), audio=audio, emitters=emitters,
+                  bindings=bindings)
+    _check_features(ctx, scene)
+    return scene
 
 
 def load_scene(path: str | Path) -> Scene:

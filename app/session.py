@@ -39,6 +39,10 @@ class Session:
             target = target if target is not None else d_target
         self.camera = (tuple(eye), tuple(target), tuple(cam.up), cam.fov)
         self._color_scale = self._initial_color_scale()
+        if self.renderer is not None and r.color_by == "emitter":
+            from .emitters import palette
+            self.renderer.set_palette(palette(scene))
+        self._physics_series = self._bound_physics()
         lo = self.world.cfg.domain_min
         pts = self.initial.x if lo is None else np.array([lo, self.world.cfg.domain_max])
         self.scene_radius = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) + 1.0
@@ -60,11 +64,31 @@ class Session:
         v0 = float(np.linalg.norm(init.v, axis=1).max())
         return 0.0, max(v0, float(np.sqrt(2 * g * max(height, 0.0))), 1e-6)
 
+    def _bound_physics(self) -> dict:
+        """Per-frame series of the bound physics targets (app.bindings), empty without any."""
+        from .bindings import PHYSICS_TARGETS, BindingSet
+        from .emitters import schedule_frames
+        scene = self.scene
+        if not any(b.target in PHYSICS_TARGETS for b in scene.bindings):
+            return {}
+        features = self.initial.features
+        frames = schedule_frames(scene, features, scene.meta.fps)
+        bindings = BindingSet(scene.bindings, features, scene.meta.fps)
+        return {t: bindings.series(t, frames) for t in bindings.targets if t in PHYSICS_TARGETS}
+
+    def physics_at(self, frame: int) -> dict:
+        """Gravity and restitution the bindings give frame ``frame`` (after the sound: its last value)."""
+        from .bindings import physics_parameters
+        values = {t: float(v[min(frame, v.size - 1)]) for t, v in self._physics_series.items()}
+        return physics_parameters(self.scene, values)
+
     @property
     def substeps(self) -> int:
         return self.scene.meta.substeps
 
     def advance_frame(self) -> None:
+        if self._physics_series:
+            self.world.set_parameters(**self.physics_at(self.frame_index))
         self.world.advance(self.substeps)
         self.frame_index += 1
 

@@ -34,7 +34,9 @@ and their reasons are in docs/fourier.md; in short, for ``mapping = "paper"``:
   v      = R(s, VMin, VMax) per axis;  mass = R(1 − pitch, MassMin, MassMax) (low notes heavy)
 
 Emission: ``"start"`` — every particle at t = 0 (the paper); ``"stream"`` — frame f's
-particles at t = f·hop/sample_rate, so a fountain plays the music in time.
+particles at t = f·hop/sample_rate, so a fountain plays the music in time; ``"onset"`` /
+``"beat"`` — a burst per trigger (app.builder picks the frames: ``frame_weight`` gives each
+trigger's frame its strength's share of the particles, ``frame_time`` the trigger's time).
 """
 # no `from __future__ import annotations`: Taichi reads kernel annotations at definition
 
@@ -46,11 +48,11 @@ import taichi as ti
 from sim import fourier, runtime
 
 MAPPINGS = ("paper", "spectral")
-EMITS = ("start", "stream")
+EMITS = ("start", "stream", "onset", "beat")
 SPECTRAL_DYNAMIC_RANGE_DB = 60.0     # magnitudes this far below the loudest bin get VMin
 LN10 = math.log(10.0)
 _MAPPING_ID = {"paper": 0, "spectral": 1}
-_EMIT_ID = {"start": 0, "stream": 1}
+_EMIT_ID = {"start": 0, "stream": 1, "onset": 1, "beat": 1}   # onset/beat: times replaced after
 
 
 # --------------------------------------------------------------------------------------
@@ -192,7 +194,7 @@ def map_particles_reference(mapping: str, emit: str, frame, bin_index, rf, rf_la
         x[:, 1:] = R(unit[:, 1:], ranges[0, 1:], ranges[1, 1:])
         v[:] = R(speed[:, None], ranges[2], ranges[3])
         m = R(1.0 - pitch, mass_min, mass_max)
-    emit_time = frame * frame_seconds if emit == "stream" else np.zeros(k.size)
+    emit_time = frame * frame_seconds if emit != "start" else np.zeros(k.size)   # onset/beat: replaced after
     return {"x": x, "v": v, "m": m, "emit_time": emit_time, "tag": k * bin_hz}
 
 
@@ -242,10 +244,16 @@ def check_spec(spec) -> None:
             raise ValueError(f"{name} must be a positive number (got {getattr(spec, name)!r})")
 
 
-def audio_particles(samples: np.ndarray, sample_rate: int, spec, seed: int) -> dict:
+def audio_particles(samples: np.ndarray, sample_rate: int, spec, seed: int,
+                    frame_weight: np.ndarray | None = None, frame_time: np.ndarray | None = None) -> dict:
     """Initial particle states from audio: keys x (n,3), v (n,3), m (n,), emit_time (n,)
     non-decreasing, tag (n,) bin frequency [Hz]; float64; n = spec.count; deterministic for
-    ``seed``.  A Taichi runtime must be initialised (the transform and mapping run in it)."""
+    ``seed``.  A Taichi runtime must be initialised (the transform and mapping run in it).
+
+    ``frame_weight`` (frames,): the share of the particles each frame gets (emit = "onset" /
+    "beat": the trigger's strength on its frame, 0 elsewhere) instead of its energy's share;
+    bins within a frame are still drawn by energy.  ``frame_time`` (frames,): the emission time
+    of each weighted frame's particles (the trigger's time)."""
     check_spec(spec)
     samples = np.asarray(samples, np.float64).reshape(-1)
     if samples.size == 0 or not np.all(np.isfinite(samples)):
@@ -254,7 +262,16 @@ def audio_particles(samples: np.ndarray, sample_rate: int, spec, seed: int) -> d
     magnitude = fourier.spectrogram(samples, frame_size, hop, getattr(spec, "window", "hann"))
     rng = np.random.default_rng(seed)
     count = int(spec.count)
-    frame, bin_index = select_bins(magnitude, count, rng)
+    drawn = magnitude
+    if frame_weight is not None:
+        w = np.asarray(frame_weight, np.float64).reshape(-1)
+        if w.size != magnitude.shape[0]:
+            raise ValueError(f"frame_weight has {w.size} entries for {magnitude.shape[0]} frames")
+        scaled = magnitude / max(float(magnitude.max()), 1e-300)
+        energy = np.sum(scaled * scaled, axis=1)
+        gain = np.where((w > 0) & (energy > 0), np.sqrt(w / np.where(energy > 0, energy, 1.0)), 0.0)
+        drawn = scaled * gain[:, None]            # frame f's energy is now w_f: its share of the draws
+    frame, bin_index = select_bins(drawn, count, rng)
     rf = magnitude[frame, bin_index]
     rf_max = float(magnitude.max())
     rf_last = np.concatenate([[rf_max], rf[:-1]])      # LastRF; the first particle compares with RFMax
@@ -263,4 +280,7 @@ def audio_particles(samples: np.ndarray, sample_rate: int, spec, seed: int) -> d
                        _vector3(spec, "velocity_min"), _vector3(spec, "velocity_max")])
     scalars = np.array([float(spec.mass_min), float(spec.mass_max), rf_max,
                         float(sample_rate) / frame_size, hop / float(sample_rate), frame_size / 2.0])
-    return map_particles(spec.mapping, spec.emit, frame, bin_index, rf, rf_last, unit, ranges, scalars)
+    out = map_particles(spec.mapping, spec.emit, frame, bin_index, rf, rf_last, unit, ranges, scalars)
+    if frame_time is not None:
+        out["emit_time"] = np.asarray(frame_time, np.float64)[frame]
+    return out

@@ -179,6 +179,7 @@ class World:
         self.enabled = {s.name for s in self.plan if s.enabled}
         self.h = float(cfg.dt)
         self.gravity = tuple(float(c) for c in cfg.gravity)
+        self.restitution = float(cfg.restitution)       # particle-particle; set_parameters changes both
         self.threshold = cfg.auto_threshold()
         e_wall = cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution
         self.wall_restitution = float(e_wall)
@@ -307,7 +308,7 @@ class World:
         rest = self.colliders.collider_restitution if self.colliders is not None else None
         self.collision_sweeps = self.solver.solve_collisions(
             self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
-            iterations=self.cfg.solver_iterations, restitution=self.cfg.restitution,
+            iterations=self.cfg.solver_iterations, restitution=self.restitution,
             threshold=self.threshold, mode=self.cfg.solver_mode)
 
     def _stage_contact_impulses(self):
@@ -324,6 +325,25 @@ class World:
                                              self.wall_restitution, self.threshold, self.h)
         else:
             dynamics.integrate_positions_free(self.state, self.h)
+
+    def set_parameters(self, gravity=None, restitution=None) -> None:
+        """Change gravity [m/s^2] and the particle restitution between steps (bindings, live
+        controls): both are kernel arguments, so nothing recompiles.  The stage plan, the
+        restitution threshold and the walls' restitution keep the values the world was built
+        with; the shock pass follows gravity's direction while gravity is not zero."""
+        if gravity is not None:
+            g = tuple(float(c) for c in gravity)
+            if len(g) != 3 or not all(np.isfinite(g)):
+                raise ValueError(f"gravity must be 3 finite numbers (got {gravity!r})")
+            self.gravity = g
+            norm = float(np.linalg.norm(g))
+            if getattr(self, "shock", None) is not None and norm > 0:
+                self.up = tuple(-np.asarray(g) / norm)
+        if restitution is not None:
+            e = float(restitution)
+            if not 0.0 <= e <= 1.0:
+                raise ValueError(f"restitution must lie in [0, 1] (got {restitution!r})")
+            self.restitution = e
 
     # ------------------------------------------------------------------ stepping
 
