@@ -95,15 +95,16 @@ def scene_features(scene: Scene) -> dict | None:
         raise SceneError(f"{scene.path.name}: audio: {e}") from None
 
 
-def initial_state(scene: Scene, features: dict | None = None) -> InitialState:
+def initial_state(scene: Scene, features: dict | None = None, live: bool = False) -> InitialState:
     """Concatenate every particle group (audio groups run the Fourier stage here; a Taichi
     runtime must already be initialised) and every emitter's schedule, and order particles by
     emission time.  ``features``: ``scene_features(scene)`` (computed here when None and the
-    scene needs them)."""
+    scene needs them).  ``live``: the emitters' particles are not scheduled here but kept as
+    ``count`` free slots per emitter at t = inf, filled frame by frame (app.live)."""
     import time
     xs, vs, rs, ms, ts, tags, los, his, streamed = [], [], [], [], [], [], [], [], []
     fourier_s = 0.0
-    if features is None and scene.needs_features:
+    if features is None and scene.needs_features and not live:
         t0 = time.perf_counter()
         features = scene_features(scene)
         fourier_s += time.perf_counter() - t0
@@ -134,7 +135,19 @@ def initial_state(scene: Scene, features: dict | None = None) -> InitialState:
             los.append(g.positions)
             his.append(g.positions)
             streamed.append(np.zeros(n, bool))
-    if scene.emitters:
+    if scene.emitters and live:
+        from .emitters import live_slots
+        slots = live_slots(scene)
+        xs.append(slots["x"])
+        vs.append(slots["v"])
+        rs.append(slots["r"])
+        ms.append(slots["m"])
+        ts.append(slots["t"])
+        tags.append(slots["tag"])
+        los.append(slots["lo"])
+        his.append(slots["hi"])
+        streamed.append(np.ones(slots["t"].size, bool))
+    elif scene.emitters:
         from .bindings import BindingSet
         from .emitters import offline_particles
         bindings = BindingSet(scene.bindings, features, scene.meta.fps)
@@ -216,15 +229,16 @@ def _trigger_frames(scene: Scene, g, features: dict, n_samples: int, rate: int):
     return weight, frame_time
 
 
-def build_world(scene: Scene, deterministic: bool | None = None):
-    """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial)."""
+def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False):
+    """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
+    ``live``: emitters get free slots that app.live fills as the sound arrives."""
     from sim.runtime import current
     from sim.world import World
     rt = current()
     det = scene.physics.deterministic if scene.physics.deterministic is not None else (rt.arch == "cpu")
     if deterministic is not None:
         det = deterministic
-    init = initial_state(scene)
+    init = initial_state(scene, live=live)
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
     if "emission" in world.enabled:
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
@@ -233,4 +247,5 @@ def build_world(scene: Scene, deterministic: bool | None = None):
         first_streamed = np.flatnonzero(init.streamed)
         world.emitter = Emitter.for_world(world, init.nozzle_lo, init.nozzle_hi,
                                           recheck_from=int(first_streamed[0]) if first_streamed.size else None)
+        world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init

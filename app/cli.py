@@ -56,6 +56,17 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--json", type=Path, default=None, help="write the timings here")
     b.add_argument("--repeats", type=int, default=3, help="repeats per arch (median reported)")
 
+    lv = sub.add_parser("live", help="drive a scene's emitters and bindings from live sound")
+    common(lv)
+    lv.add_argument("--input", type=Path, default=None,
+                    help="play this audio file as the live input (default: the input device, via sounddevice)")
+    lv.add_argument("--fast", action="store_true", help="with --input: do not wait for real time")
+    lv.add_argument("--headless", action="store_true", help="no window: write frames to --out")
+    lv.add_argument("--out", type=Path, default=None, help="output directory when headless")
+    lv.add_argument("--video", type=Path, default=None, help="also write an MP4 when headless")
+    lv.add_argument("--width", type=int, default=None)
+    lv.add_argument("--height", type=int, default=None)
+
     v = sub.add_parser("validate", help="check a scene file only")
     v.add_argument("scene", type=Path)
     return p
@@ -78,7 +89,7 @@ def _positive(name: str, value: int | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] not in ("run", "bench", "validate", "-h", "--help") and not argv[0].startswith("-"):
+    if argv and argv[0] not in ("run", "bench", "validate", "live", "-h", "--help") and not argv[0].startswith("-"):
         argv = ["view"] + argv
     try:
         if argv and argv[0] == "view":
@@ -87,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             _parser().print_help()
             return EXIT_INPUT
-        return {"run": _run, "bench": _bench, "validate": _validate}[args.command](args)
+        return {"run": _run, "bench": _bench, "validate": _validate, "live": _live}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt:
@@ -96,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
         from sim.runtime import ArchUnavailable
         from sim.world import NumericalError
 
+        from .live import LiveError
         from .scene import SceneError
-        if isinstance(e, SceneError):
+        if isinstance(e, (SceneError, LiveError)):
             return _fail(str(e), EXIT_INPUT)
         if isinstance(e, ArchUnavailable):
             return _fail(f"sandbox: --arch: {e}", EXIT_INPUT)
@@ -194,6 +206,46 @@ def _view_scene(scene, args) -> int:
     from .viewer import run_viewer
     return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
                       frames=args.frames)
+
+
+def _live(args) -> int:
+    """Live input -> the scene's emitters and bindings (app.live): a window where one can
+    open, else (or with --headless) frames into --out."""
+    _check_arch(args.arch)
+    _positive("--frames", args.frames)
+    _positive("--width", args.width)
+    _positive("--height", args.height)
+    from .live import DeviceSource, FileSource, LiveDriver, LiveError, check_live_scene
+    scene = _load(args.scene)
+    check_live_scene(scene)
+    if args.fast and args.input is None:
+        raise UsageError("sandbox: --fast: only with --input FILE (a device arrives in real time)")
+    headless = args.headless or _display_reason() is not None
+    out = _resolve_out(args, scene) if headless else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise UsageError(f"sandbox: --out: {out} exists and is not a directory")
+    source = FileSource(args.input, realtime=not args.fast) if args.input is not None else DeviceSource()
+    from .session import Session
+    session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
+                      width=args.width, height=args.height, live=True)
+    try:
+        session.live = LiveDriver(session, source)
+    except LiveError:
+        source.close()
+        raise
+    try:
+        if not headless:
+            from .viewer import run_viewer
+            return run_viewer(scene, frames=args.frames, session=session)
+        from .export import run_headless
+        frames = args.frames or scene.meta.frames
+        doc = run_headless(session, frames, out, args.video, png=True, started=_STARTED, audio=False)
+        lat = session.live.latencies()
+        worst = f", burst latency <= {1000 * lat.max():.0f} ms" if lat.size else ""
+        print(f"{scene.path.name}: live, {doc['frames']} frames, {doc['live_particles']} particles{worst} -> {out}")
+        return EXIT_OK
+    finally:
+        session.live.close()
 
 
 def _bench(args) -> int:

@@ -35,6 +35,18 @@ def schedule_frames(scene, features: dict | None, fps: float) -> int:
     return max(k, 1)
 
 
+def live_triggers(spec, events, t0: float, t1: float, sample_rate: float):
+    """Live: the onsets (``sim.features.OnsetEvent``) decided this frame that fire ``spec``,
+    at the instant they were decided (inside the frame [t0, t1)): (times, strengths, events)."""
+    if spec.emit != "onset":
+        return np.zeros(0), np.zeros(0), []
+    column = 0 if spec.trigger == "onset" else 1 + int(spec.trigger.split(":")[1])
+    chosen = [e for e in events if e.column == column]
+    t = np.array([e.decided_at / sample_rate for e in chosen], np.float64)
+    t = np.clip(t, t0, np.nextafter(t1, -np.inf))
+    return t, np.array([e.strength for e in chosen], np.float64), chosen
+
+
 def triggers(spec, features: dict | None) -> tuple[np.ndarray, np.ndarray]:
     """(times [s], strengths in [0, 1]) that fire ``spec`` (empty for start / stream)."""
     if spec.emit not in ("onset", "beat") or not features:
@@ -60,10 +72,11 @@ def parameter_series(spec, bindings, frames: int) -> dict:
 
 
 def particles_for(spec, times: np.ndarray, params: dict, fps: float, palette_index: int,
-                  rng: np.random.Generator) -> dict:
-    """Particles of ``spec`` emitted at ``times`` with the parameters of their frames."""
+                  rng: np.random.Generator, frame_offset: int = 0) -> dict:
+    """Particles of ``spec`` emitted at ``times`` with the parameters of their frames
+    (``params[p][k - frame_offset]`` for frame k; live passes this frame's only)."""
     n = times.size
-    k = np.clip(np.floor(times * fps).astype(np.int64), 0, len(params["speed"]) - 1)
+    k = np.clip(np.floor(times * fps).astype(np.int64) - frame_offset, 0, len(params["speed"]) - 1)
     speed = np.maximum(params["speed"][k], 0.0)
     spread = np.clip(params["spread"][k], 0.0, 180.0)
     brightness = np.clip(params["brightness"][k], 0.0, 1.0)
@@ -103,3 +116,17 @@ def palette(scene) -> np.ndarray:
     rows = [base[i % len(base)] for i in range(len(scene.particles))]
     rows += [np.asarray(e.color, np.float64) for e in scene.emitters]
     return np.asarray(rows, np.float64).reshape(-1, 3)
+
+
+def live_slots(scene) -> dict:
+    """Free slots for live emission: each emitter's ``count`` particles parked at its nozzle
+    at t = inf (never due) with its radius, mass and colour; app.live overwrites them."""
+    parts = []
+    for spec in scene.emitters:
+        n = spec.count
+        lo, hi = nozzle_box(spec.nozzle, spec.position, spec.size, spec.direction, spec.radius)
+        parts.append({"x": np.tile(np.asarray(spec.position, np.float64), (n, 1)), "v": np.zeros((n, 3)),
+                      "r": np.full(n, spec.radius), "m": np.full(n, spec.mass), "t": np.full(n, np.inf),
+                      "tag": np.full(n, float(len(scene.particles) + spec.index)),
+                      "lo": np.tile(lo, (n, 1)), "hi": np.tile(hi, (n, 1))})
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

@@ -111,9 +111,9 @@ class AudioSpec:
 
 
 # features a binding or an emitter trigger may read (sim.features.Features.value); "band:K",
-# "band_raw:K" and "band_onset:K" take a band index K < audio.bands
+# "band_raw:K", "band_onset:K" and "band_flux:K" take a band index K < the band count
 FEATURES = ("rms", "centroid", "flux", "onset", "beat", "beat_phase")
-BAND_FEATURES = ("band", "band_raw", "band_onset")
+BAND_FEATURES = ("band", "band_raw", "band_onset", "band_flux")
 CHANNELS = ("mix", "left", "right")
 EMITTER_PARAMETERS = ("rate", "speed", "spread", "burst", "brightness")   # "<emitter>.<parameter>"
 PHYSICS_TARGETS = ("physics.gravity", "physics.gravity.x", "physics.gravity.y", "physics.gravity.z",
@@ -783,11 +783,11 @@ def _emitters(ctx, entries) -> tuple:
 
 
 def _check_emitters_inside(ctx, domain: Domain, emitters) -> None:
+    from sim.nozzles import nozzle_box
     lo, hi = np.asarray(domain.min), np.asarray(domain.max)
     for e in emitters:
-        p = np.asarray(e.position)
-        reach = e.radius + (0.0 if e.nozzle == "point" else (e.size[0] if e.nozzle == "disc" else np.asarray(e.size)))
-        if np.any(p - reach < lo) or np.any(p + reach > hi):
+        n_lo, n_hi = nozzle_box(e.nozzle, e.position, e.size, e.direction, 0.0)
+        if np.any(n_lo - e.radius < lo) or np.any(n_hi + e.radius > hi):
             ctx.fail(f"emitters[{e.index}].position", f"nozzle at {list(e.position)} (size {list(e.size)}, radius "
                      f"{e.radius:g}) is not inside the domain {list(domain.min)}..{list(domain.max)}")
 

@@ -17,12 +17,13 @@ from .scene import Scene
 class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
-                 width: int | None = None, height: int | None = None):
+                 width: int | None = None, height: int | None = None, live: bool = False):
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
         self.runtime = runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads)
-        self.world, self.initial = build_world(scene, deterministic=deterministic)
+        self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
+        self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
         self.renderer = None
@@ -69,7 +70,7 @@ class Session:
         from .bindings import PHYSICS_TARGETS, BindingSet
         from .emitters import schedule_frames
         scene = self.scene
-        if not any(b.target in PHYSICS_TARGETS for b in scene.bindings):
+        if self.initial.features is None or not any(b.target in PHYSICS_TARGETS for b in scene.bindings):
             return {}
         features = self.initial.features
         frames = schedule_frames(scene, features, scene.meta.fps)
@@ -87,10 +88,14 @@ class Session:
         return self.scene.meta.substeps
 
     def advance_frame(self) -> None:
-        if self._physics_series:
+        if self.live is not None:
+            self.live.before_frame(self)      # sound so far -> bindings, emitters (app.live)
+        elif self._physics_series:
             self.world.set_parameters(**self.physics_at(self.frame_index))
         self.world.advance(self.substeps)
         self.frame_index += 1
+        if self.live is not None:
+            self.live.after_frame(self)
 
     def draw(self) -> np.ndarray:
         """Render the current state; returns (height, width, 3) uint8."""

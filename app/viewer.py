@@ -22,11 +22,12 @@ def vulkan_available() -> bool:
         return False
 
 
-def run_viewer(scene, arch=None, precision=None, threads=None, frames=None) -> int:
+def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None) -> int:
     import taichi as ti
 
     from .session import Session
-    session = Session(scene, arch=arch, precision=precision, threads=threads)
+    if session is None:       # ``session``: one already built (sandbox live attaches its driver first)
+        session = Session(scene, arch=arch, precision=precision, threads=threads)
     r = session.renderer
     window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", (r.width, r.height), vsync=True)
     canvas = window.get_canvas()

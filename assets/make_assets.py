@@ -8,6 +8,10 @@
   stereo (right channel at half level): a pitch that rises linearly in log-frequency.
 * ``drums.ogg``  — a 120 bpm drum loop (kick on 1 and 3, snare on 2 and 4, eighth-note
   hi-hats), 4 s, 44.1 kHz stereo Vorbis: the fountain scene's music.
+* ``drumloop.ogg`` — a 2-bar, 112 bpm groove played twice (8.6 s, 44.1 kHz stereo Vorbis):
+  kicks on 1, the "and" of 2 and 3 (and a pickup on the "and" of 4 in bar 2), snares on 2
+  and 4 panned a little left, sixteenth-note hats with accents panned right and an open hat
+  on the last "and": the demo's music (its kicks, snares and hats fire separate emitters).
 * ``tune.mp3``   — an A-minor arpeggio over a bass note, 3 s, 44.1 kHz mono MP3 (libsndfile
   >= 1.1 writes and reads MP3).
 
@@ -67,6 +71,47 @@ def drums(sample_rate: int = 44100, seconds: float = 4.0, bpm: float = 120.0) ->
     return np.stack([out, out], axis=1)
 
 
+def drumloop(sample_rate: int = 44100, bpm: float = 112.0, repeats: int = 2) -> np.ndarray:
+    rng = np.random.default_rng(11)
+    sixteenth = 60.0 / bpm / 4.0
+    bars = 2
+    n = int(sample_rate * (repeats * bars * 16 * sixteenth + 0.6))
+    left, right = np.zeros(n), np.zeros(n)
+
+    def add(step: int, hit: np.ndarray, pan: float = 0.0) -> None:   # pan -1 left .. +1 right
+        at = int(round(step * sixteenth * sample_rate))
+        end = min(n, at + hit.size)
+        left[at:end] += hit[:end - at] * np.sqrt(0.5 * (1 - pan))
+        right[at:end] += hit[:end - at] * np.sqrt(0.5 * (1 + pan))
+
+    tk = np.arange(int(0.4 * sample_rate)) / sample_rate
+    kick = np.sin(2 * np.pi * (48 * tk + 90 * (1 - np.exp(-tk * 35)) / 35)) * np.exp(-tk * 8)
+    ts = np.arange(int(0.25 * sample_rate)) / sample_rate
+    body = np.sin(2 * np.pi * 185 * ts) * np.exp(-ts * 30)
+    noise = rng.standard_normal(ts.size)
+    noise = noise - np.convolve(noise, np.ones(8) / 8, mode="same")         # remove the lows
+    snare = (0.55 * body + 0.5 * noise * np.exp(-ts * 16))
+    def hat(seconds: float, decay: float) -> np.ndarray:
+        th = np.arange(int(seconds * sample_rate)) / sample_rate
+        w = rng.standard_normal(th.size + 2)
+        return (w[2:] - 2 * w[1:-1] + w[:-2]) * 0.12 * np.exp(-th * decay)  # second difference: > ~7 kHz
+    kicks = [0, 6, 8, 16, 22, 24, 30]
+    snares = [4, 12, 20, 28]
+    for r in range(repeats):
+        base = r * bars * 16
+        for s in kicks:
+            add(base + s, 0.95 * kick)
+        for s in snares:
+            add(base + s, 0.75 * snare, -0.25)
+        for s in range(bars * 16):
+            if s == 30:
+                add(base + s, 1.3 * hat(0.3, 9), 0.5)                   # open hat
+            elif s != 31:
+                add(base + s, (1.0 if s % 4 == 2 else 0.55) * hat(0.06, 70), 0.5)
+    out = np.stack([left, right], axis=1)
+    return 0.9 * out / np.max(np.abs(out))
+
+
 def tune(sample_rate: int = 44100, seconds: float = 3.0) -> np.ndarray:
     t = np.arange(int(sample_rate * seconds)) / sample_rate
     notes = [220.00, 261.63, 329.63, 440.00, 329.63, 261.63]          # A3 C4 E4 A4 E4 C4
@@ -83,8 +128,9 @@ def main() -> None:
     soundfile.write(HERE / "chord.wav", chord(), 22050, subtype="PCM_16")
     soundfile.write(HERE / "chirp.flac", chirp(), 22050, subtype="PCM_16")
     soundfile.write(HERE / "drums.ogg", drums(), 44100, format="OGG", subtype="VORBIS")
+    soundfile.write(HERE / "drumloop.ogg", drumloop(), 44100, format="OGG", subtype="VORBIS")
     soundfile.write(HERE / "tune.mp3", tune(), 44100, format="MP3", subtype="MPEG_LAYER_III")
-    for name in ("chord.wav", "chirp.flac", "drums.ogg", "tune.mp3"):
+    for name in ("chord.wav", "chirp.flac", "drums.ogg", "drumloop.ogg", "tune.mp3"):
         print(f"{name:12s} {(HERE / name).stat().st_size / 1024:7.1f} KiB")
 
 

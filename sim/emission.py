@@ -103,8 +103,12 @@ class Emitter:
                    world.state.particle_x.to_numpy(), radius, tol, box_lo, box_hi, recheck_from, h=world.h)
 
     def max_due_per_step(self, h: float) -> int:
-        """Most particles the schedule makes due in one step of length h."""
-        steps = int(np.ceil(self.emit_time[-1] / h)) + 2
+        """Most particles the schedule makes due in one step of length h (slots kept for live
+        emission, at t = inf, are not counted)."""
+        finite = self.emit_time[np.isfinite(self.emit_time)]
+        if finite.size == 0:
+            return BATCH_MAX
+        steps = int(np.ceil(finite[-1] / h)) + 2
         due = np.searchsorted(self.emit_time, (np.arange(steps) + 0.5) * h, side="right")
         return int(np.max(np.diff(due, prepend=0)))
 
@@ -117,6 +121,48 @@ class Emitter:
         if step_index == 0 and self.recheck_from < self.initial:
             state.particle_count[None] = min(self.recheck_from, self.initial)
         self._release(state, model, self.due(time, h), self.batch, self.trials, self.tolerance, self.r_max)
+
+    def schedule(self, state, model, start: int, particles: dict) -> None:
+        """Live emission: give slots ``start .. start + n`` (kept at t = inf until now) their
+        particles — spawn point ``x``, velocity ``v``, radius ``r``, mass ``m``, colour ``tag``,
+        time ``t`` (non-decreasing, not before the slot before them), nozzle box ``lo``/``hi``.
+        One kernel launch per frame; nothing is read back."""
+        t = np.asarray(particles["t"], np.float64)
+        n = t.size
+        if n == 0:
+            return
+        if start < 0 or start + n > self.capacity:
+            raise ValueError(f"live emission needs slots {start}..{start + n} of {self.capacity}")
+        if np.any(np.diff(t) < 0) or (start > 0 and t[0] < self.emit_time[start - 1]):
+            raise ValueError("live emission times must not decrease")
+        np_real = np.float64 if state.real == ti.f64 else np.float32
+        arr = lambda key, shape: np.ascontiguousarray(np.asarray(particles[key], np.float64).reshape(shape), np_real)  # noqa: E731
+        m = np.asarray(particles["m"], np.float64)
+        inv = np.where(m > 0, 1.0 / np.where(m > 0, m, 1.0), 0.0)
+        self.emit_time[start:start + n] = t
+        self._schedule(state, model, start, arr("x", (n, 3)), arr("v", (n, 3)), arr("r", (n,)),
+                       np.ascontiguousarray(m, np_real), np.ascontiguousarray(inv, np_real),
+                       np.ascontiguousarray(particles["tag"], np.float32), np.ascontiguousarray(t, np_real),
+                       arr("lo", (n, 3)), arr("hi", (n, 3)))
+
+    @ti.kernel
+    def _schedule(self, state: ti.template(), model: ti.template(), start: ti.i32, x: ti.types.ndarray(ndim=2),
+                  v: ti.types.ndarray(ndim=2), r: ti.types.ndarray(ndim=1), m: ti.types.ndarray(ndim=1),
+                  inv: ti.types.ndarray(ndim=1), tag: ti.types.ndarray(ndim=1), t: ti.types.ndarray(ndim=1),
+                  lo: ti.types.ndarray(ndim=2), hi: ti.types.ndarray(ndim=2)):
+        for q in range(t.shape[0]):
+            j = start + q
+            for k in ti.static(range(3)):
+                self.spawn_x[j][k] = x[q, k]
+                self.box_lo[j][k] = ti.min(lo[q, k], x[q, k])
+                self.box_hi[j][k] = ti.max(hi[q, k], x[q, k])
+                state.particle_x[j][k] = x[q, k]
+                state.particle_v[j][k] = v[q, k]
+            model.particle_radius[j] = r[q]
+            model.particle_mass[j] = m[q]
+            model.particle_inv_mass[j] = inv[q]
+            model.particle_tag[j] = tag[q]
+            model.particle_emit_time[j] = t[q]
 
     def waiting_count(self) -> int:
         """Particles due but held back at the end of the latest step (one host read)."""
