@@ -1,0 +1,1090 @@
+"""Audio features per hop — RMS, centroid, spectral flux, bands, onsets, tempo, beats — as Taichi
+kernels on the STFT magnitudes that ``sim.fourier`` already keeps on the device.
+
+Framing is the STFT's (sim/fourier.py): frame f covers samples [f·hop, f·hop + N), windowed,
+the last frame zero-padded; frames F = 1 + ceil(max(0, n − N)/hop).  A frame's **time** is its
+centre, t_f = (f·hop + N/2)/sr: a click at t first shows (as flux) in the frame whose window
+weight jumps most, whose centre lies within ±N/4 of t (hop = N/2, Hann), so a click at t is
+reported at t ± N/(4 sr) (±5.8 ms at 44.1 kHz, N = 1024).
+
+Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = k·sr/N):
+
+* ``rms``        sqrt(Σ_t s²[f·hop + t] / N): the frame's raw (un-windowed) samples, zeros past the end.
+* ``centroid``   Σ_k f_k |X_fk| / Σ_k |X_fk|  [Hz]; 0 for a silent frame.
+* compression    a_fk = |X_fk|·2/Σw (a sinusoid's amplitude: 1 for a full-scale sine on a bin),
+                 c_fk = log(1 + γ a_fk), γ = ``compression`` (default 100; γ = 0: c = a, linear).
+                 Log compression makes a quiet hat's onset count beside a loud kick's (and makes
+                 flux independent of the overall gain to first order).
+* ``flux``       Σ_k max(0, c_fk − c_(f−1)k), frame −1 = zeros.  ``onset_strength`` = flux.
+* ``band_onset`` (F, B) the same sum over the bins of band b only (kick / snare / hat apart).
+* ``band_energy`` (F, B) (2 / (N Σ_t w_t²)) · Σ_{k∈b} |X_fk|² over the bins whose centre f_k lies in
+                 [edge_b, edge_b+1).  The scale makes it the band's mean-square power (Parseval,
+                 bins 0 < k < N/2): a full-scale sine inside a band gives 0.5 (= its rms²), white
+                 noise of variance σ² gives σ² × the band's share of 0 … sr/2.  Bands: B log-spaced
+                 edges fmin·(fmax/fmin)^(b/B) (defaults 8, 30 Hz … min(16 kHz, sr/2)), or explicit
+                 ``band_edges`` [Hz].
+* ``band_smooth`` (F, B) y_f = y_(f−1) + a (x_f − y_(f−1)), a = 1 − exp(−hop/(sr τ)), τ = ``attack``
+                 while x rises above y, ``decay`` while it falls (defaults 0.01 s, 0.2 s); y_−1 = 0.
+                 One thread per band, serial over frames.
+* onsets         peak picking, one thread per column (column 0 = the mix's flux, column 1 + b = band
+                 b's flux), serial over frames.  Frame d is an onset when its value x_d
+                 - is > 0 and the maximum over [d − pre_max, d + post_max],
+                 - is ≥ the column's floor n_c · log(1 + γ 10^(onset_floor/20)) (n_c bins; default
+                   −65 dBFS: a rise from silence to that sinusoid level in every bin).  Without it a
+                   relative threshold fires on leakage before a band's first loud event, and
+                   on hiss once the scale has decayed in a long quiet passage,
+                 - is ≥ mean over [d − pre_avg, d + post_avg] + δ_d, δ_d = ``onset_threshold`` · p_d,
+                 - comes ≥ ``refractory`` s after the column's previous onset,
+                 windows clipped to the frames that exist.  The column's scale p_d is a *causal
+                 decaying maximum*, p_f = max(x_f, ρ p_(f−1)), ρ = exp(−hop/(sr · peak_memory))
+                 (default memory 3 s): robust to a loud intro or a quiet outro (a global max or
+                 median would not be), known live without looking ahead, and exact (max and one
+                 product per frame), so the offline and the live path decide alike.  An onset's
+                 strength is x_d / p_d ∈ (0, 1].  The look-ahead L = max(post_max, post_avg) ≤ 2
+                 hops, so a live onset is decided when frame d + L is complete: at most
+                 2 hops + one frame after the event.
+
+Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
+
+* ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the mean-removed envelope over the
+  lags of ``tempo_min`` … ``tempo_max`` BPM, weighted by a mild log-Gaussian prior
+  W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²) centred on 120 BPM (1.4 octaves wide, Ellis 2007): where
+  the envelope fits two tempi an octave apart equally well (a click track fits ℓ and 2ℓ), the one
+  nearer 120 BPM wins; below that it barely moves the peak.  The best lag is refined by a
+  parabola through its neighbours, then by the least-squares period of the tracked beats when that
+  is within 10 % of it.
+* ``track_beats``: Ellis' dynamic programme ("Beat tracking by dynamic programming", JNMR 2007):
+  C(f) = o(f) + max_{f − 2P ≤ j ≤ f − P/2} [C(j) − α log²((f − j)/P)], α = 100, o the envelope over
+  its std smoothed by a Gaussian of std P/32; backtrack from the last strong local maximum of C,
+  weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy.
+* ``beat_phase``: (t − b_i)/(b_(i+1) − b_i) between consecutive beats, extrapolated with the period
+  before the first and after the last beat, in [0, 1).
+
+Two paths run the *same* kernels: ``analyze`` (one launch per kernel over every frame of a clip)
+and ``FeatureStream`` (the live path: blocks of complete hops as samples arrive).  Per-frame
+arithmetic and the order of every serial loop are the same, and the state that crosses a block
+(previous compressed row, smoothing state, the onset columns' rings, scale and last onset) lives
+in fields, so a file fed chunk by chunk gives bitwise the same rows and onsets as ``analyze``.
+The STFT layout is fixed per arch for both paths ("frame" on cpu, "stage" on GPUs).
+No kernel uses float atomics or float64 unless the runtime's precision is f64, so every kernel
+runs on cpu, cuda and vulkan.  ``features_reference`` is the plain numpy version of every kernel
+feature (tests compare the two).
+"""
+# no `from __future__ import annotations`: Taichi reads kernel annotations at definition
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import taichi as ti
+
+from sim import fourier, runtime
+
+VALUE_NAMES = ("rms", "centroid", "flux", "onset", "beat", "beat_phase",
+               "band:K", "band_raw:K", "band_onset:K", "band_flux:K")
+TEMPO_PRIOR_BPM = 120.0          # centre of the tempo prior
+TEMPO_PRIOR_OCTAVES = 1.4        # its width (std of log2 tempo), Ellis 2007
+BEAT_TIGHTNESS = 100.0           # α of the DP: how strongly beats keep the period
+LIVE_TEMPO_WINDOW = 8.0          # [s] envelope the live tempo looks at
+LIVE_TEMPO_EVERY = 1.0           # [s] how often the live tempo is re-estimated
+NO_ONSET = -(1 << 30)            # "no previous onset" frame index
+ENVELOPE_SMOOTHING = np.exp(-0.5 * np.arange(-3, 4) ** 2)   # σ = 1 frame, before the autocorrelation
+
+
+# --------------------------------------------------------------------------------------
+# configuration and the host-side plan derived from it
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """How features are computed; times in seconds, frequencies in Hz, windows in hops."""
+    frame_size: int = 1024                # N: STFT frame [samples]
+    hop: int = 512                        # [samples] between frames
+    window: str = "hann"                  # "hann" | "rect"
+    bands: int = 8                        # B log-spaced bands (ignored when band_edges is given)
+    fmin: float = 30.0                    # [Hz] lowest band edge
+    fmax: float | None = None             # [Hz] highest band edge; None: min(16 kHz, sr/2)
+    band_edges: tuple | None = None       # [Hz] explicit increasing edges (B + 1), override the above
+    attack: float = 0.01                  # [s] band_smooth time constant while rising
+    decay: float = 0.2                    # [s] band_smooth time constant while falling
+    onset_threshold: float = 0.1          # δ = threshold × the column's decaying maximum
+    refractory: float = 0.1               # [s] minimum time between onsets of one column
+    tempo_min: float = 60.0               # [BPM]
+    tempo_max: float = 200.0              # [BPM]
+    compression: float = 100.0            # γ of c = log(1 + γ a); 0: flux on linear amplitude
+    pre_max: int = 3                      # [hops] onset must be the max over [d − pre_max, d + post_max]
+    post_max: int = 2                     # [hops] look-ahead of the max, ≤ 2
+    pre_avg: int = 10                     # [hops] and ≥ mean over [d − pre_avg, d + post_avg] + δ
+    post_avg: int = 2                     # [hops] look-ahead of the mean, ≤ 2
+    peak_memory: float = 3.0              # [s] time constant of the decaying maximum that scales δ
+    onset_floor: float = -65.0            # [dBFS] onsets rise at least as much as every bin of the column
+                                          # going from silence to a sinusoid of this amplitude
+
+    def __post_init__(self):
+        if self.band_edges is not None and not isinstance(self.band_edges, tuple):
+            try:
+                object.__setattr__(self, "band_edges", tuple(float(e) for e in self.band_edges))
+            except (TypeError, ValueError):
+                raise ValueError(f"band_edges must be a list of frequencies in Hz (got {self.band_edges!r})") from None
+
+    def validate(self, sample_rate: float | None = None) -> "FeatureConfig":
+        """Raise ValueError naming the field for a value the features cannot use; returns self."""
+        def need(ok: bool, name: str, what: str):
+            if not ok:
+                raise ValueError(f"{name} must be {what} (got {getattr(self, name)!r})")
+
+        def integer(name: str, lo: int, hi: int | None = None):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo and (hi is None or v <= hi)
+            need(ok, name, f"an integer >= {lo}" + (f" and <= {hi}" if hi is not None else ""))
+
+        def positive(name: str, allow_zero: bool = False):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) and math.isfinite(v)
+            need(ok and (v >= 0 if allow_zero else v > 0), name, "a finite number " + (">= 0" if allow_zero else "> 0"))
+
+        integer("frame_size", 2)
+        integer("hop", 1)
+        need(self.window in fourier.WINDOWS, "window", f"one of {', '.join(fourier.WINDOWS)}")
+        integer("bands", 1)
+        positive("fmin")
+        if self.fmax is not None:
+            positive("fmax")
+            need(self.fmax > self.fmin, "fmax", f"> fmin = {self.fmin}")
+        if self.band_edges is not None:
+            e = np.asarray(self.band_edges, np.float64)
+            need(e.ndim == 1 and e.size >= 2 and np.all(np.isfinite(e)) and np.all(e >= 0) and np.all(np.diff(e) > 0),
+                 "band_edges", "at least two increasing frequencies >= 0 in Hz")
+        positive("attack")
+        positive("decay")
+        positive("onset_threshold", allow_zero=True)
+        positive("refractory", allow_zero=True)
+        positive("tempo_min")
+        positive("tempo_max")
+        need(self.tempo_max > self.tempo_min, "tempo_max", f"> tempo_min = {self.tempo_min}")
+        positive("compression", allow_zero=True)
+        integer("pre_max", 0)
+        integer("post_max", 0, 2)
+        integer("pre_avg", 0)
+        integer("post_avg", 0, 2)
+        positive("peak_memory")
+        need(isinstance(self.onset_floor, (int, float, np.integer, np.floating)) and not isinstance(self.onset_floor, bool)
+             and not math.isnan(self.onset_floor) and self.onset_floor < math.inf, "onset_floor",
+             "a level in dBFS (a number; -inf: no floor)")
+        if sample_rate is not None:
+            if not (isinstance(sample_rate, (int, float, np.integer, np.floating)) and math.isfinite(sample_rate)
+                    and sample_rate > 0):
+                raise ValueError(f"sample_rate must be a number > 0 (got {sample_rate!r})")
+            nyquist = 0.5 * float(sample_rate)
+            if self.band_edges is None:
+                if self.fmax is not None and self.fmax > nyquist:
+                    raise ValueError(f"fmax must be <= sample_rate/2 = {nyquist:g} Hz (got {self.fmax!r})")
+                if self.fmin >= (nyquist if self.fmax is None else self.fmax) or self.fmin >= nyquist:
+                    raise ValueError(f"fmin must be < fmax and < sample_rate/2 = {nyquist:g} Hz (got {self.fmin!r})")
+        return self
+
+    def edges(self, sample_rate: float) -> np.ndarray:
+        """Band edges [Hz], (B + 1,) float64."""
+        if self.band_edges is not None:
+            return np.asarray(self.band_edges, np.float64)
+        fmax = min(16000.0, 0.5 * float(sample_rate)) if self.fmax is None else float(self.fmax)
+        return self.fmin * (fmax / self.fmin) ** (np.arange(self.bands + 1) / self.bands)
+
+
+@dataclass(frozen=True)
+class FeaturePlan:
+    """Everything the kernels need from (config, sample rate), computed once on the host in float64."""
+    config: FeatureConfig
+    sample_rate: float
+    band_edges: np.ndarray = field(repr=False)       # [Hz] (B + 1,)
+    column_lo: np.ndarray = field(repr=False)        # first bin of column c (0: all bins), (B + 1,)
+    column_hi: np.ndarray = field(repr=False)        # one past its last bin, (B + 1,)
+    amplitude_scale: float                           # 2/Σw: |X| → sinusoid amplitude
+    energy_scale: float                              # 2/(N Σw²): Σ|X|² → mean-square power
+    attack_coef: float                               # a = 1 − exp(−hop/(sr·attack))
+    decay_coef: float                                # a = 1 − exp(−hop/(sr·decay))
+    peak_decay: float                                # ρ = exp(−hop/(sr·peak_memory))
+    refractory_frames: int                           # ceil(refractory·sr/hop)
+    floor_per_bin: float                             # c of a sinusoid at onset_floor dBFS: log(1 + γ 10^(dB/20))
+    lookahead: int                                   # L = max(post_max, post_avg)
+    history: int                                     # P = max(pre_max, pre_avg)
+
+    @staticmethod
+    def build(config: FeatureConfig, sample_rate: float) -> "FeaturePlan":
+        config.validate(sample_rate)
+        n, hop, sr = config.frame_size, config.hop, float(sample_rate)
+        edges = config.edges(sr)
+        freqs = fourier.bin_frequencies(n, sr)
+        # bins whose centre lies in [edge_b, edge_b+1): a contiguous run [lo_b, hi_b)
+        idx = np.searchsorted(freqs, edges, side="left")
+        lo = np.r_[0, idx[:-1]].astype(np.int32)
+        hi = np.r_[freqs.size, idx[1:]].astype(np.int32)
+        w = fourier.window_values(config.window, n)
+        coef = (lambda tau: 1.0 - math.exp(-hop / (sr * tau)))
+        return FeaturePlan(
+            config=config, sample_rate=sr, band_edges=edges, column_lo=lo, column_hi=hi,
+            amplitude_scale=2.0 / float(w.sum()), energy_scale=2.0 / (n * float((w * w).sum())),
+            attack_coef=coef(config.attack), decay_coef=coef(config.decay),
+            peak_decay=math.exp(-hop / (sr * config.peak_memory)),
+            refractory_frames=int(math.ceil(config.refractory * sr / hop - 1e-9)),
+            floor_per_bin=(math.log1p(config.compression * 10.0 ** (config.onset_floor / 20.0)) if config.compression > 0
+                           else 10.0 ** (config.onset_floor / 20.0)),
+            lookahead=max(config.post_max, config.post_avg), history=max(config.pre_max, config.pre_avg))
+
+    @property
+    def bands(self) -> int:
+        return self.band_edges.size - 1
+
+    @property
+    def frame_rate(self) -> float:
+        """Frames per second, sr/hop."""
+        return self.sample_rate / self.config.hop
+
+    def frame_times(self, frames: np.ndarray | int) -> np.ndarray:
+        """Frame centres [s]: (f·hop + N/2)/sr."""
+        f = np.arange(frames) if np.isscalar(frames) else np.asarray(frames)
+        return (f * self.config.hop + 0.5 * self.config.frame_size) / self.sample_rate
+
+    def key(self) -> tuple:
+        return (self.config, self.sample_rate)
+
+
+def stft_layout() -> str:
+    """The STFT layout both paths use (fixed so they run the same FFT code): "frame" on cpu, else "stage"."""
+    return "frame" if runtime.current().arch == "cpu" else "stage"
+
+
+# --------------------------------------------------------------------------------------
+# kernels
+# --------------------------------------------------------------------------------------
+
+@ti.data_oriented
+class FeatureKernels:
+    """Feature fields for blocks of up to ``capacity`` frames, allocated once, and their kernels.
+
+    ``run(magnitude, samples, frames, frame_base, valid_samples, final)`` computes the features of
+    frames 0 … frames−1 of ``magnitude`` (a FourierTransform's ``bin_magnitude``) and advances the
+    onset columns; the state that links one block to the next stays in fields (``reset()`` zeroes it).
+    Columns: 0 = the mix (all bins), 1 + b = band b.
+    """
+
+    def __init__(self, capacity: int, plan: FeaturePlan, real=None):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1 (got {capacity})")
+        cfg = plan.config
+        self.plan = plan
+        self.real = runtime.current().real if real is None else real
+        self.np_real = np.float64 if self.real == ti.f64 else np.float32
+        self.capacity = int(capacity)
+        self.frame_size, self.hop = cfg.frame_size, cfg.hop
+        self.bins = cfg.frame_size // 2 + 1
+        self.bands = plan.bands
+        self.columns = self.bands + 1
+        self.lookahead, self.history = plan.lookahead, plan.history
+        self.ring = plan.lookahead + plan.history + 1          # frames an onset decision can see
+        self.events = self.capacity + self.lookahead + 1       # decisions per run, bound
+        # compile-time constants (rounded once to the working precision inside the kernels)
+        self.gamma = float(cfg.compression)
+        self.amplitude_scale, self.energy_scale = plan.amplitude_scale, plan.energy_scale
+        self.attack_coef, self.decay_coef, self.peak_decay = plan.attack_coef, plan.decay_coef, plan.peak_decay
+        self.threshold = float(cfg.onset_threshold)
+        self.refractory_frames = int(plan.refractory_frames)
+        self.floor_per_bin = float(plan.floor_per_bin)
+        self.pre_max, self.post_max, self.pre_avg, self.post_avg = cfg.pre_max, cfg.post_max, cfg.pre_avg, cfg.post_avg
+        K, C, B = self.capacity, self.columns, self.bands
+        # one row of outputs per frame of a block, (K, width): read back with one copy
+        self.row_rms, self.row_centroid = 0, 1                   # [-], [Hz]
+        self.row_energy = 2                                      # C entries: mean-square power, column c
+        self.row_flux = 2 + C                                    # C entries: Σ max(0, Δc), column c
+        self.row_smooth = 2 + 2 * C                              # B entries: band_smooth
+        self.row_width = 2 + 2 * C + B
+        self.frame_row = ti.field(self.real, (K, self.row_width))          # (K, 2 + 2C + B)
+        self.column_bins = ti.field(ti.i32, (C, 2))                        # [first bin, one past last], (C, 2)
+        self.compressed = ti.field(self.real, (K, self.bins))              # c_fk = log(1 + γ a_fk), (K, bins)
+        # state carried from block to block
+        self.previous_compressed = ti.field(self.real, self.bins)          # c of the last frame so far, (bins,)
+        self.smooth_state = ti.field(self.real, B)                         # y of the last frame, (B,)
+        self.peak_state = ti.field(self.real, C)                           # decaying max p, (C,)
+        self.last_onset = ti.field(ti.i32, C)                              # frame of the last onset, (C,)
+        self.ring_value = ti.field(self.real, (C, self.ring))              # x_f at f mod ring, (C, ring)
+        self.ring_peak = ti.field(self.real, (C, self.ring))               # p_f at f mod ring, (C, ring)
+        # onsets decided in a run: [frame, frame whose arrival decided it (−1: final flush)], strength x/p
+        self.event_count = ti.field(ti.i32, C)                             # (C,)
+        self.event_frame = ti.field(ti.i32, (C, self.events, 2))           # (C, E, 2)
+        self.event_strength = ti.field(self.real, (C, self.events))        # (C, E)
+        self.bin_hz = plan.sample_rate / cfg.frame_size                    # [Hz] f_k = k · bin_hz
+        self.column_bins.from_numpy(np.stack([plan.column_lo, plan.column_hi], axis=1).astype(np.int32))
+        self.reset()
+
+    # ---- math --------------------------------------------------------------------------
+
+    @ti.func
+    def compress(self, magnitude):
+        """c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a)."""
+        a = magnitude * ti.cast(self.amplitude_scale, self.real)
+        result = a
+        if ti.static(self.gamma > 0):
+            result = ti.log(1.0 + ti.cast(self.gamma, self.real) * a)
+        return result
+
+    @ti.func
+    def decide(self, c, d, last, count, decided_at):
+        """Onset test of frame d of column c with frames ≤ ``last`` known (window clipped to [0, last])."""
+        x = self.ring_value[c, d % self.ring]
+        floor = ti.cast(self.column_bins[c, 1] - self.column_bins[c, 0], self.real) * ti.cast(self.floor_per_bin, self.real)
+        is_peak = x > 0 and x >= floor
+        for j in range(ti.max(0, d - self.pre_max), ti.min(last, d + self.post_max) + 1):
+            if self.ring_value[c, j % self.ring] > x:
+                is_peak = False
+        total = ti.cast(0.0, self.real)
+        lo = ti.max(0, d - self.pre_avg)
+        hi = ti.min(last, d + self.post_avg)
+        for j in range(lo, hi + 1):
+            total += self.ring_value[c, j % self.ring]
+        mean = total / ti.cast(hi - lo + 1, self.real)
+        peak = self.ring_peak[c, d % self.ring]
+        delta = ti.cast(self.threshold, self.real) * peak
+        if is_peak and x >= mean + delta and d - self.last_onset[c] >= self.refractory_frames:
+            self.last_onset[c] = d
+            self.event_frame[c, count, 0] = d
+            self.event_frame[c, count, 1] = decided_at
+            self.event_strength[c, count] = x / peak
+            count += 1
+        return count
+
+    # ---- kernels (one top-level parallel loop each) ------------------------------------
+
+    @ti.kernel
+    def compress_kernel(self, magnitude: ti.template(), frames: ti.i32):
+        """c_fk = log(1 + γ|X_fk|·2/Σw) for the block's frames."""
+        for g, k in ti.ndrange(frames, self.bins):
+            self.compressed[g, k] = self.compress(magnitude[g, k])
+
+    @ti.kernel
+    def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
+        """rms of the raw samples and the spectral centroid, one thread per frame."""
+        for g in range(frames):
+            square = ti.cast(0.0, self.real)
+            for t in range(self.frame_size):
+                j = g * self.hop + t
+                if j < valid:
+                    square += samples[j] * samples[j]
+            self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
+            weighted = ti.cast(0.0, self.real)
+            total = ti.cast(0.0, self.real)
+            for k in range(self.bins):
+                m = magnitude[g, k]
+                weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
+                total += m
+            centroid = ti.cast(0.0, self.real)
+            if total > 0:
+                centroid = weighted / total
+            self.frame_row[g, self.row_centroid] = centroid
+
+    @ti.kernel
+    def column_kernel(self, magnitude: ti.template(), frames: ti.i32):
+        """Per (frame, column): energy (2/(NΣw²))·Σ|X|² and flux Σ max(0, c_fk − c_(f−1)k) over its bins."""
+        for g, c in ti.ndrange(frames, self.columns):
+            energy = ti.cast(0.0, self.real)
+            flux = ti.cast(0.0, self.real)
+            for k in range(self.column_bins[c, 0], self.column_bins[c, 1]):
+                m = magnitude[g, k]
+                energy += m * m
+                previous = self.previous_compressed[k]
+                if g > 0:
+                    previous = self.compressed[g - 1, k]
+                flux += ti.max(self.compressed[g, k] - previous, 0.0)
+            self.frame_row[g, self.row_energy + c] = energy * ti.cast(self.energy_scale, self.real)
+            self.frame_row[g, self.row_flux + c] = flux
+
+    @ti.kernel
+    def carry_kernel(self, last: ti.i32):
+        """Keep the block's last compressed row for the next block's flux."""
+        for k in range(self.bins):
+            self.previous_compressed[k] = self.compressed[last, k]
+
+    @ti.kernel
+    def smooth_kernel(self, frames: ti.i32):
+        """Attack/decay follower of each band's energy: one thread per band, serial over frames."""
+        for b in range(self.bands):
+            y = self.smooth_state[b]
+            for g in range(frames):
+                x = self.frame_row[g, self.row_energy + 1 + b]
+                a = ti.cast(self.decay_coef, self.real)
+                if x > y:
+                    a = ti.cast(self.attack_coef, self.real)
+                y = y + a * (x - y)
+                self.frame_row[g, self.row_smooth + b] = y
+            self.smooth_state[b] = y
+
+    @ti.kernel
+    def pick_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+        """Onsets of each column: one thread per column, serial over frames.  Frame f enters the ring
+        (with its decaying max p_f = max(x_f, ρ p_(f−1))); frame f − L is then decided; ``final``
+        decides the last L frames with their windows clipped to the end."""
+        for c in range(self.columns):
+            count = 0
+            peak = self.peak_state[c]
+            for g in range(frames):
+                f = frame_base + g
+                x = self.frame_row[g, self.row_flux + c]
+                peak = ti.max(x, ti.cast(self.peak_decay, self.real) * peak)
+                self.ring_value[c, f % self.ring] = x
+                self.ring_peak[c, f % self.ring] = peak
+                d = f - self.lookahead
+                if d >= 0:
+                    count = self.decide(c, d, f, count, f)
+            self.peak_state[c] = peak
+            if final != 0:
+                total = frame_base + frames
+                for d in range(ti.max(0, total - self.lookahead), total):
+                    count = self.decide(c, d, total - 1, count, -1)
+            self.event_count[c] = count
+
+    @ti.kernel
+    def reset_kernel(self):
+        """Zero the state that links blocks: per column (rings, scale, last onset), then per bin."""
+        for c in range(self.columns):
+            self.peak_state[c] = 0.0
+            self.last_onset[c] = NO_ONSET
+            self.event_count[c] = 0
+            if c < self.bands:
+                self.smooth_state[c] = 0.0
+            for j in range(self.ring):
+                self.ring_value[c, j] = 0.0
+                self.ring_peak[c, j] = 0.0
+        for k in range(self.bins):
+            self.previous_compressed[k] = 0.0
+
+    # ---- launchers ---------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Zero the state that links blocks (a new clip or stream starts)."""
+        self.reset_kernel()
+
+    def run(self, magnitude, samples, frames: int, frame_base: int, valid_samples: int, final: bool) -> None:
+        """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g)."""
+        if not 0 <= frames <= self.capacity:
+            raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
+        self.compress_kernel(magnitude, frames)
+        self.frame_kernel(magnitude, samples, frames, valid_samples)
+        self.column_kernel(magnitude, frames)
+        if frames > 0:
+            self.carry_kernel(frames - 1)
+        self.smooth_kernel(frames)
+        self.pick_kernel(frames, frame_base, 1 if final else 0)
+
+    def rows(self, frames: int) -> dict:
+        """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
+        row = self.frame_row.to_numpy()[:frames].astype(np.float64)
+        C, B = self.columns, self.bands
+        part = (lambda start, width: np.ascontiguousarray(row[:, start: start + width]))
+        return {"rms": part(self.row_rms, 1)[:, 0].copy(), "centroid": part(self.row_centroid, 1)[:, 0].copy(),
+                "flux": part(self.row_flux, 1)[:, 0].copy(), "band_energy": part(self.row_energy + 1, B),
+                "band_onset": part(self.row_flux + 1, B), "band_smooth": part(self.row_smooth, B)}
+
+    def decided(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run."""
+        count = self.event_count.to_numpy()
+        frame = self.event_frame.to_numpy().astype(np.int64)
+        strength = self.event_strength.to_numpy().astype(np.float64)
+        return [(frame[c, :count[c], 0], strength[c, :count[c]], frame[c, :count[c], 1]) for c in range(self.columns)]
+
+
+# one FeatureKernels per (runtime, frames, plan) for the offline path; ti.init drops them all
+_cache: dict = {}
+
+
+def kernels_for(frames: int, plan: FeaturePlan) -> FeatureKernels:
+    rt = runtime.current()
+    if _cache.get("runtime") is not rt:
+        _cache.clear()
+        _cache["runtime"] = rt
+    key = (int(frames), plan.key())
+    if key not in _cache:
+        _cache[key] = FeatureKernels(frames, plan, rt.real)
+    return _cache[key]
+
+
+def transform_frames(transform: fourier.FourierTransform, frames: int, layout: str) -> None:
+    """STFT of frames 0 … frames−1 of ``transform``'s loaded samples only (the live path's blocks);
+    the same kernels ``FourierTransform.run`` launches, for fewer frames than the transform holds."""
+    method, layout = transform.resolve("auto", layout)
+    if method == "dft":
+        transform.dft_kernel(0, frames)
+    elif layout == "frame":
+        transform.fft_by_frame_kernel(0, frames)
+    else:
+        transform.frame_kernel(0, frames)
+        for stage in range(transform.stages):
+            transform.stage_kernel(stage, frames)
+        transform.bins_kernel(transform.stages % 2, 0, frames)
+
+
+# --------------------------------------------------------------------------------------
+# tempo and beats (numpy: serial by nature)
+# --------------------------------------------------------------------------------------
+
+def tempo_prior(lag_s: np.ndarray) -> np.ndarray:
+    """W = exp(−½ (log2(lag / 0.5 s) / 1.4)²): mild log-Gaussian prior centred on 120 BPM."""
+    return np.exp(-0.5 * (np.log2(np.asarray(lag_s) * TEMPO_PRIOR_BPM / 60.0) / TEMPO_PRIOR_OCTAVES) ** 2)
+
+
+def estimate_tempo(envelope: np.ndarray, frame_rate: float, tempo_min: float = 60.0,
+                   tempo_max: float = 200.0) -> tuple[float, float]:
+    """(tempo [BPM], period [frames]) from the onset envelope's autocorrelation × the tempo prior;
+    (0, 0) when the envelope has no structure (silence, too short)."""
+    e = np.asarray(envelope, np.float64)
+    if e.size >= 3:                    # Gaussian, σ = 1 frame: a period of 21.5 frames shows as
+        e = np.convolve(e, ENVELOPE_SMOOTHING, "same")   # one peak at 21.5, not split over 21 and 22
+    x = e - e.mean() if e.size else e
+    lag_lo = max(1, int(math.floor(60.0 * frame_rate / tempo_max)))
+    lag_hi = min(int(math.ceil(60.0 * frame_rate / tempo_min)), x.size - 2)
+    if lag_hi < lag_lo or not np.any(x):
+        return 0.0, 0.0
+    size = 1 << int(math.ceil(math.log2(2 * x.size)))
+    spectrum = np.fft.rfft(x, size)
+    r = np.fft.irfft(spectrum * np.conj(spectrum), size)[: x.size]          # r(ℓ) = Σ_f x_f x_(f+ℓ)
+    lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side for the parabola
+    score = np.maximum(r[np.clip(lags, 0, x.size - 1)], 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
+    inner = score[1:-1]
+    if not np.any(inner > 0):
+        return 0.0, 0.0
+    i = int(np.argmax(inner)) + 1
+    s0, s1, s2 = score[i - 1], score[i], score[i + 1]
+    bend = s0 - 2.0 * s1 + s2
+    shift = 0.5 * (s0 - s2) / bend if bend < 0 else 0.0
+    period = float(lags[i]) + float(np.clip(shift, -0.5, 0.5))
+    return 60.0 * frame_rate / period, period
+
+
+def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS) -> np.ndarray:
+    """Beat frames by Ellis' dynamic programme (see the module docstring); empty without a period.
+
+    Serial over frames (each frame's best predecessor depends on the previous scores), so numpy.
+    """
+    e = np.asarray(envelope, np.float64)
+    if period <= 0 or e.size < 2 or e.std() == 0:
+        return np.zeros(0, np.int64)
+    span = max(1, int(round(period)))
+    gauss = np.exp(-0.5 * (np.arange(-span, span + 1) * 32.0 / period) ** 2)
+    local = np.convolve(e / e.std(), gauss, "same")                       # o(f)
+    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
+    offsets = np.arange(far, near - 1, -1)                                # f − j for j = f − far … f − near
+    penalty = -tightness * np.log(offsets / period) ** 2
+    cumulative = np.zeros(e.size)
+    backlink = np.full(e.size, -1, np.int64)
+    started = False
+    floor = 0.01 * local.max()
+    for f in range(e.size):
+        lo, hi = f - far, f - near                                        # predecessors j ∈ [lo, hi]
+        best_score, best_j = 0.0, -1
+        if hi >= 0:
+            start = max(lo, 0)
+            candidates = cumulative[start: hi + 1] + penalty[start - lo:]
+            b = int(np.argmax(candidates))
+            best_score, best_j = float(candidates[b]), start + b
+        cumulative[f] = local[f] + best_score
+        if started or local[f] >= floor:
+            backlink[f] = best_j
+            started = True
+    # last beat: the last local maximum of C above half the median local maximum
+    interior = np.r_[False, (cumulative[1:-1] > cumulative[:-2]) & (cumulative[1:-1] >= cumulative[2:]), False]
+    interior[-1] = e.size > 1 and cumulative[-1] > cumulative[-2]
+    if not np.any(interior):
+        return np.zeros(0, np.int64)
+    strong = np.flatnonzero(interior & (cumulative > 0.5 * np.median(cumulative[interior])))
+    beats = [int(strong[-1])] if strong.size else [int(np.flatnonzero(interior)[-1])]
+    while backlink[beats[-1]] >= 0:
+        beats.append(int(backlink[beats[-1]]))
+    beats = np.array(beats[::-1], np.int64)
+    # trim weak beats at both ends: smoothed local score at the beats ≤ half its rms
+    if beats.size > 2:
+        smooth = np.convolve(local[beats], np.hanning(5)[1:-1], "same")
+        threshold = 0.5 * math.sqrt(float(np.mean(smooth ** 2)))
+        keep = np.flatnonzero(smooth > threshold)
+        if keep.size:
+            beats = beats[keep[0]: keep[-1] + 1]
+    return beats
+
+
+def refine_period(beat_times: np.ndarray, period_s: float) -> float:
+    """Least-squares beat period [s] of the tracked beats when within 10 % of ``period_s``, else period_s."""
+    if beat_times.size < 4 or period_s <= 0:
+        return period_s
+    index = np.round((beat_times - beat_times[0]) / period_s)
+    if np.unique(index).size < 3:
+        return period_s
+    fitted = float(np.polyfit(index, beat_times, 1)[0])
+    return fitted if abs(fitted - period_s) <= 0.1 * period_s else period_s
+
+
+def beat_phase(times: np.ndarray, beats: np.ndarray, period_s: float) -> np.ndarray:
+    """Phase in [0, 1) of each time between consecutive beats; extrapolated with the period outside."""
+    times = np.asarray(times, np.float64)
+    phase = np.zeros(times.size)
+    if beats.size == 0 or period_s <= 0:
+        return phase
+    i = np.searchsorted(beats, times, side="right") - 1
+    inside = (i >= 0) & (i < beats.size - 1)
+    gap = beats[np.minimum(i[inside] + 1, beats.size - 1)] - beats[i[inside]]
+    phase[inside] = (times[inside] - beats[i[inside]]) / gap
+    before = i < 0
+    phase[before] = ((times[before] - beats[0]) / period_s) % 1.0
+    after = i >= beats.size - 1
+    phase[after] = ((times[after] - beats[-1]) / period_s) % 1.0
+    return np.clip(phase, 0.0, np.nextafter(1.0, 0.0))
+
+
+# --------------------------------------------------------------------------------------
+# results
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class Features:
+    """Features of one channel, one row per STFT frame (F frames, B bands); times in seconds."""
+    sample_rate: float
+    hop: int
+    frame_size: int
+    times: np.ndarray                 # [s] frame centres (f·hop + N/2)/sr, (F,)
+    rms: np.ndarray                   # [-] (F,)
+    centroid: np.ndarray              # [Hz] (F,)
+    flux: np.ndarray                  # Σ max(0, Δc), (F,)
+    band_edges: np.ndarray            # [Hz] (B + 1,)
+    band_energy: np.ndarray           # [-] mean-square power per band, (F, B)
+    band_smooth: np.ndarray           # [-] attack/decay-smoothed band_energy, (F, B)
+    onset_strength: np.ndarray        # = flux, (F,)
+    band_onset: np.ndarray            # per-band flux, (F, B)
+    onsets: np.ndarray                # [s] onset times of the mix, (n,)
+    onset_strengths: np.ndarray       # (0, 1] per onset, (n,)
+    band_onsets: list                 # [s] per band, B arrays
+    band_onset_strengths: list        # (0, 1] per band onset, B arrays
+    tempo_bpm: float                  # [BPM], 0 when none was found
+    beats: np.ndarray                 # [s] (m,)
+    beat_phase: np.ndarray            # [0, 1) (F,)
+    onset_frames: np.ndarray = None   # frame index of each onset, (n,)
+    band_onset_frames: list = None    # per band, B arrays
+    beat_frames: np.ndarray = None    # frame index of each beat, (m,)
+
+    @property
+    def frames(self) -> int:
+        return int(self.times.size)
+
+    @property
+    def bands(self) -> int:
+        return int(self.band_edges.size - 1)
+
+    def value(self, name: str) -> np.ndarray:
+        """One feature per frame, (F,) float64: "rms", "centroid", "flux", "onset" (onset strength at
+        onset frames, else 0), "beat" (1 at beat frames, else 0), "beat_phase", "band:K" (smoothed
+        band energy), "band_raw:K" (band energy), "band_onset:K" (band K's onset strengths at its
+        onset frames, else 0), "band_flux:K" (band K's flux).  KeyError for an unknown name,
+        ValueError for a bad band K."""
+        if not isinstance(name, str):
+            raise KeyError(f"feature name must be a string (got {name!r})")
+        simple = {"rms": self.rms, "centroid": self.centroid, "flux": self.flux, "beat_phase": self.beat_phase}
+        if name in simple:
+            return np.asarray(simple[name], np.float64).copy()
+        if name == "onset":
+            return self._pulses(self.onset_frames, self.onset_strengths)
+        if name == "beat":
+            return self._pulses(self.beat_frames, np.ones(len(self.beat_frames)))
+        kind, sep, index = name.partition(":")
+        if not sep or kind not in ("band", "band_raw", "band_onset", "band_flux"):
+            raise KeyError(f"unknown feature {name!r} (known: {', '.join(VALUE_NAMES)})")
+        try:
+            k = int(index)
+        except ValueError:
+            raise ValueError(f"feature {name!r}: band index must be an integer 0 … {self.bands - 1}") from None
+        if not 0 <= k < self.bands:
+            raise ValueError(f"feature {name!r}: band index must be 0 … {self.bands - 1} ({self.bands} bands)")
+        if kind == "band":
+            return self.band_smooth[:, k].astype(np.float64, copy=True)
+        if kind == "band_raw":
+            return self.band_energy[:, k].astype(np.float64, copy=True)
+        if kind == "band_flux":
+            return self.band_onset[:, k].astype(np.float64, copy=True)
+        return self._pulses(self.band_onset_frames[k], self.band_onset_strengths[k])
+
+    def _pulses(self, frames, values) -> np.ndarray:
+        out = np.zeros(self.frames)
+        frames = np.asarray(frames, np.int64)
+        ok = (frames >= 0) & (frames < self.frames)
+        out[frames[ok]] = np.asarray(values, np.float64)[ok]
+        return out
+
+    def to_json(self) -> dict:
+        """Every field as plain Python numbers and lists (json.dumps-ready)."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                out[f.name] = v.tolist()
+            elif isinstance(v, list):
+                out[f.name] = [np.asarray(a).tolist() for a in v]
+            elif isinstance(v, (np.floating, np.integer)):
+                out[f.name] = v.item()
+            else:
+                out[f.name] = v
+        return out
+
+
+def _assemble(plan: FeaturePlan, rows: dict, picks: list, tempo_bpm: float, beat_frames: np.ndarray,
+              beats: np.ndarray, phase: np.ndarray) -> Features:
+    frames = rows["rms"].size
+    times = plan.frame_times(frames)
+    time_of = (lambda f: plan.frame_times(np.asarray(f, np.int64)))
+    return Features(
+        sample_rate=plan.sample_rate, hop=plan.config.hop, frame_size=plan.config.frame_size, times=times,
+        rms=rows["rms"], centroid=rows["centroid"], flux=rows["flux"], band_edges=plan.band_edges.copy(),
+        band_energy=rows["band_energy"], band_smooth=rows["band_smooth"], onset_strength=rows["flux"].copy(),
+        band_onset=rows["band_onset"], onsets=time_of(picks[0][0]), onset_strengths=picks[0][1],
+        band_onsets=[time_of(p[0]) for p in picks[1:]], band_onset_strengths=[p[1] for p in picks[1:]],
+        tempo_bpm=float(tempo_bpm), beats=beats, beat_phase=phase, onset_frames=picks[0][0],
+        band_onset_frames=[p[0] for p in picks[1:]], beat_frames=beat_frames)
+
+
+def tempo_and_beats(plan: FeaturePlan, envelope: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Offline (tempo [BPM], beat frames, beat times [s], beat phase (F,)) of an onset envelope."""
+    cfg = plan.config
+    fr = plan.frame_rate
+    _, period = estimate_tempo(envelope, fr, cfg.tempo_min, cfg.tempo_max)
+    beat_frames = track_beats(envelope, period)
+    beats = plan.frame_times(beat_frames)
+    period_s = refine_period(beats, period / fr) if period > 0 else 0.0
+    tempo = 60.0 / period_s if period_s > 0 else 0.0
+    return tempo, beat_frames, beats, beat_phase(plan.frame_times(np.asarray(envelope).size), beats, period_s)
+
+
+# --------------------------------------------------------------------------------------
+# offline path
+# --------------------------------------------------------------------------------------
+
+def _mono(samples) -> np.ndarray:
+    x = np.asarray(samples, np.float64)
+    if x.ndim != 1:
+        x = x.reshape(-1) if x.ndim == 2 and 1 in x.shape else x
+    if x.ndim != 1:
+        raise ValueError(f"samples must be a mono array (n,), got shape {x.shape}; use analyze_channels")
+    if x.size == 0:
+        raise ValueError("samples must hold at least one sample")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("samples contain NaN or Inf")
+    return x
+
+
+def analyze(samples: np.ndarray, sample_rate: float, config: FeatureConfig | None = None) -> Features:
+    """Features of a mono clip: the STFT (sim.fourier, magnitudes kept on the device) then one launch
+    of each feature kernel over every frame; tempo and beats from the onset envelope (numpy)."""
+    config = FeatureConfig() if config is None else config
+    plan = FeaturePlan.build(config, sample_rate)
+    x = _mono(samples)
+    transform = fourier.transform_for(x.size, config.frame_size, config.hop, config.window)
+    transform.run(x, "auto", stft_layout())
+    kernels = kernels_for(transform.frames, plan)
+    kernels.reset()
+    kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
+    rows = kernels.rows(transform.frames)
+    picks = [(fr, st) for fr, st, _ in kernels.decided()]
+    tempo, beat_frames, beats, phase = tempo_and_beats(plan, rows["flux"])
+    return _assemble(plan, rows, picks, tempo, beat_frames, beats, phase)
+
+
+def analyze_channels(data: np.ndarray, sample_rate: float, config: FeatureConfig | None = None) -> dict:
+    """{"mix": features of the channel mean, "left": channel 0, "right": channel 1} for data (n, C);
+    one channel: all three are the mix (the same object).  More than two: left/right are channels 0/1."""
+    data = np.asarray(data, np.float64)
+    if data.ndim == 1:
+        data = data[:, None]
+    if data.ndim != 2 or data.shape[1] < 1:
+        raise ValueError(f"data must be (n, channels), got shape {data.shape}")
+    mix = analyze(data.mean(axis=1) if data.shape[1] > 1 else data[:, 0], sample_rate, config)
+    if data.shape[1] == 1:
+        return {"mix": mix, "left": mix, "right": mix}
+    return {"mix": mix, "left": analyze(data[:, 0], sample_rate, config),
+            "right": analyze(data[:, 1], sample_rate, config)}
+
+
+# --------------------------------------------------------------------------------------
+# live path
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class OnsetEvent:
+    """An onset the stream decided: column 0 = mix, 1 + b = band b."""
+    column: int
+    frame: int
+    time: float                       # [s] frame centre
+    strength: float                   # (0, 1]
+    decided_at: int                   # samples pushed when it could be decided (its last look-ahead frame)
+
+
+@dataclass
+class FeatureRows:
+    """What one ``push`` / ``finish`` completed: rows of frames ``frames`` and the onsets decided."""
+    frames: np.ndarray                # global frame indices, (r,)
+    times: np.ndarray                 # [s] (r,)
+    rms: np.ndarray
+    centroid: np.ndarray
+    flux: np.ndarray
+    band_energy: np.ndarray           # (r, B)
+    band_smooth: np.ndarray           # (r, B)
+    band_onset: np.ndarray            # (r, B)
+    beat_phase: np.ndarray            # live phase, (r,)
+    onsets: list                      # OnsetEvent, in decision order
+    beats: np.ndarray                 # [s] live beats passed in these rows
+    tempo_bpm: float                  # current live estimate (0: none yet)
+
+    @property
+    def onset_strength(self) -> np.ndarray:
+        return self.flux
+
+
+class FeatureStream:
+    """Live features: ``push`` any number of samples, get the rows of the hops they complete.
+
+    The same ``FeatureKernels`` as ``analyze`` run on blocks of up to ``block_frames`` complete
+    frames (a FourierTransform of N + (block_frames − 1)·hop samples, filled from the unconsumed
+    tail of the input, fewer than N + hop samples), so rows and onsets equal ``analyze()``'s bitwise.
+    An onset is decided once its L ≤ 2 look-ahead frames are complete (``OnsetEvent.decided_at``).
+    ``finish()`` runs the zero-padded last frames and decides the remaining onsets.
+
+    Tempo and beats live: every ``LIVE_TEMPO_EVERY`` s the tempo is re-estimated from the last
+    ``LIVE_TEMPO_WINDOW`` s of the envelope (``estimate_tempo``), its beat phase is the comb offset
+    that collects the most envelope, and beats are predicted forward from it as frames arrive.
+    Causal, so it differs from the offline DP (which sees the whole file both ways).
+    """
+
+    def __init__(self, config: FeatureConfig | None = None, sample_rate: float = 44100, block_frames: int = 16):
+        self.config = FeatureConfig() if config is None else config
+        self.plan = FeaturePlan.build(self.config, sample_rate)
+        if int(block_frames) != block_frames or block_frames < 1:
+            raise ValueError(f"block_frames must be an integer >= 1 (got {block_frames!r})")
+        cfg = self.config
+        self.block_frames = int(block_frames)
+        self.block_samples = cfg.frame_size + (self.block_frames - 1) * cfg.hop
+        rt = runtime.current()
+        self.transform = fourier.FourierTransform(self.block_samples, cfg.frame_size, cfg.hop, cfg.window, rt.real)
+        self.kernels = FeatureKernels(self.block_frames, self.plan, rt.real)
+        self.layout = stft_layout()
+        self._staging = np.zeros(self.block_samples, self.transform.np_real)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new stream with the same fields and compiled kernels (no samples, no state)."""
+        self.kernels.reset()
+        self._tail = np.zeros(0)                       # input from sample frames_done·hop on
+        self.samples_pushed = 0
+        self.frames_done = 0
+        self.finished = False
+        self.events: list[OnsetEvent] = []
+        self._rows: list[dict] = []
+        self._envelope: list[float] = []
+        self._tempo_bpm, self._period = 0.0, 0.0       # live estimate, period in frames
+        self._tempo_at = 0                             # frame of the last estimate
+        self._next_beat = None                         # predicted frame (float) of the next beat
+        self._last_beat = None
+        self._beat_frames: list[float] = []
+
+    # ---- input -------------------------------------------------------------------------
+
+    def push(self, chunk) -> FeatureRows:
+        """Add samples (any count); returns the rows of the frames they complete."""
+        if self.finished:
+            raise RuntimeError("FeatureStream.push after finish()")
+        x = np.asarray(chunk, np.float64).reshape(-1)
+        if not np.all(np.isfinite(x)):
+            raise ValueError("chunk contains NaN or Inf")
+        self._tail = np.concatenate([self._tail, x])
+        self.samples_pushed += x.size
+        n, hop = self.config.frame_size, self.config.hop
+        out = []
+        while self._tail.size >= n:
+            frames = min(self.block_frames, 1 + (self._tail.size - n) // hop)
+            out.append(self._block(self._tail[: n + (frames - 1) * hop], frames, final=False))
+            self._tail = self._tail[frames * hop:]
+        return self._merge(out)
+
+    def finish(self) -> FeatureRows:
+        """Run the zero-padded last frames (as ``analyze`` frames the clip) and decide every onset left."""
+        if self.finished:
+            return self._merge([])
+        self.finished = True
+        n, hop = self.config.frame_size, self.config.hop
+        total = fourier.frame_count(self.samples_pushed, n, hop) if self.samples_pushed else 0
+        out = []
+        remaining = total - self.frames_done
+        if remaining <= 0:
+            out.append(self._block(np.zeros(0), 0, final=True))
+        while remaining > 0:
+            frames = min(self.block_frames, remaining)
+            out.append(self._block(self._tail[: n + (frames - 1) * hop], frames, final=frames == remaining))
+            self._tail = self._tail[frames * hop:]
+            remaining -= frames
+        return self._merge(out)
+
+    # ---- blocks ------------------------------------------------------------------------
+
+    def _block(self, samples: np.ndarray, frames: int, final: bool) -> dict:
+        self._staging[:] = 0
+        self._staging[: samples.size] = samples
+        if frames > 0:
+            self.transform.sample_value.from_numpy(self._staging)
+            transform_frames(self.transform, frames, self.layout)
+        self.kernels.run(self.transform.bin_magnitude, self.transform.sample_value, frames, self.frames_done,
+                         self.block_samples, final)
+        rows = self.kernels.rows(frames)
+        rows["frames"] = np.arange(self.frames_done, self.frames_done + frames)
+        self.frames_done += frames
+        events = []
+        n, hop = self.config.frame_size, self.config.hop
+        for c, (fr, st, dec) in enumerate(self.kernels.decided()):
+            for f, s, d in zip(fr.tolist(), st.tolist(), dec.tolist()):
+                at = self.samples_pushed if d < 0 else min(d * hop + n, self.samples_pushed)
+                events.append(OnsetEvent(c, f, float(self.plan.frame_times(np.array([f]))[0]), s, int(at)))
+        events.sort(key=lambda e: (e.decided_at, e.column, e.frame))
+        self.events.extend(events)
+        rows["onsets"] = events
+        self._live_tempo(rows)
+        self._rows.append(rows)
+        return rows
+
+    def _live_tempo(self, rows: dict) -> None:
+        """Running tempo and predicted beats for the block's rows (see the class docstring)."""
+        fr = self.plan.frame_rate
+        cfg = self.config
+        self._envelope.extend(rows["flux"].tolist())
+        window = int(LIVE_TEMPO_WINDOW * fr)
+        if len(self._envelope) > 2 * window + self.block_frames:
+            del self._envelope[: len(self._envelope) - window - self.block_frames]
+        phases, beats = [], []
+        for f in rows["frames"].tolist():
+            if f - self._tempo_at >= LIVE_TEMPO_EVERY * fr and f + 1 >= 60.0 * fr / cfg.tempo_min * 2:
+                self._estimate(f)
+            if self._next_beat is not None and f + 0.5 >= self._next_beat:
+                beats.append(self._next_beat)
+                self._last_beat = self._next_beat
+                self._next_beat += self._period
+            if self._last_beat is not None and self._period > 0:
+                phases.append(((f - self._last_beat) / self._period) % 1.0)
+            else:
+                phases.append(0.0)
+        self._beat_frames.extend(beats)
+        rows["beat_phase"] = np.clip(np.array(phases, np.float64), 0.0, np.nextafter(1.0, 0.0))
+        rows["beats"] = (np.array(beats, np.float64) * cfg.hop + 0.5 * cfg.frame_size) / self.plan.sample_rate
+        rows["tempo_bpm"] = self._tempo_bpm
+
+    def _estimate(self, f: int) -> None:
+        fr = self.plan.frame_rate
+        history = np.asarray(self._envelope, np.float64)
+        first = self.frames_done - history.size               # global frame of history[0]
+        stop = f + 1 - first
+        start = max(0, stop - int(LIVE_TEMPO_WINDOW * fr))
+        env = history[start:stop]                             # the envelope up to frame f
+        base = first + start                                  # global frame of env[0]
+        self._tempo_at = f
+        bpm, period = estimate_tempo(env, fr, self.config.tempo_min, self.config.tempo_max)
+        if period <= 0:
+            return
+        offsets = np.arange(int(math.ceil(period)))
+        teeth = np.arange(0.0, env.size, period)
+        score = [env[np.minimum(np.round(o + teeth).astype(np.int64), env.size - 1)].sum() for o in offsets]
+        phase = float(offsets[int(np.argmax(score))])
+        latest = base + phase + period * math.floor((f - base - phase) / period)   # last comb tooth ≤ f
+        candidate = latest + period
+        if self._last_beat is not None:
+            while candidate < self._last_beat + 0.5 * period:
+                candidate += period
+        self._tempo_bpm, self._period, self._next_beat = bpm, period, candidate
+
+    def _merge(self, parts: list) -> FeatureRows:
+        B = self.plan.bands
+        cat = (lambda key, shape: np.concatenate([p[key] for p in parts]) if parts else np.zeros(shape))
+        return FeatureRows(
+            frames=cat("frames", 0).astype(np.int64), times=self.plan.frame_times(cat("frames", 0).astype(np.int64)),
+            rms=cat("rms", 0), centroid=cat("centroid", 0), flux=cat("flux", 0),
+            band_energy=cat("band_energy", (0, B)), band_smooth=cat("band_smooth", (0, B)),
+            band_onset=cat("band_onset", (0, B)), beat_phase=cat("beat_phase", 0),
+            onsets=[e for p in parts for e in p["onsets"]], beats=cat("beats", 0), tempo_bpm=self._tempo_bpm)
+
+    # ---- everything so far -------------------------------------------------------------
+
+    def features(self) -> Features:
+        """All rows and onsets so far as ``Features`` (tempo, beats and phase: the live estimates)."""
+        rows = self._merge(self._rows)
+        table = {"rms": rows.rms, "centroid": rows.centroid, "flux": rows.flux, "band_energy": rows.band_energy,
+                 "band_smooth": rows.band_smooth, "band_onset": rows.band_onset}
+        picks = []
+        for c in range(self.plan.bands + 1):
+            mine = [e for e in self.events if e.column == c]
+            picks.append((np.array([e.frame for e in mine], np.int64), np.array([e.strength for e in mine], np.float64)))
+        beat_frames = np.array(self._beat_frames, np.float64)
+        beats = (beat_frames * self.config.hop + 0.5 * self.config.frame_size) / self.plan.sample_rate
+        return _assemble(self.plan, table, picks, self._tempo_bpm, np.round(beat_frames).astype(np.int64),
+                         beats, rows.beat_phase)
+
+
+# --------------------------------------------------------------------------------------
+# plain numpy reference of every kernel feature (float64)
+# --------------------------------------------------------------------------------------
+
+def pick_reference(values: np.ndarray, plan: FeaturePlan, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Onset frames and strengths of a column of ``bins`` bins, the peak-picking rules by plain loops."""
+    cfg = plan.config
+    x = np.asarray(values, np.float64)
+    peak = np.zeros(x.size)
+    p = 0.0
+    for f in range(x.size):                                  # causal decaying maximum
+        p = max(x[f], plan.peak_decay * p)
+        peak[f] = p
+    frames, strengths, last = [], [], NO_ONSET
+    floor = float(bins) * plan.floor_per_bin
+    for d in range(x.size):
+        lo, hi = max(0, d - cfg.pre_max), min(x.size - 1, d + cfg.post_max)
+        mean = x[max(0, d - cfg.pre_avg): min(x.size - 1, d + cfg.post_avg) + 1].mean()
+        if (x[d] > 0 and x[d] >= floor and x[d] >= x[lo: hi + 1].max() and x[d] >= mean + cfg.onset_threshold * peak[d]
+                and d - last >= plan.refractory_frames):
+            frames.append(d)
+            strengths.append(x[d] / peak[d])
+            last = d
+    return np.array(frames, np.int64), np.array(strengths, np.float64)
+
+
+def features_reference(samples: np.ndarray, sample_rate: float, config: FeatureConfig | None = None,
+                       magnitudes: np.ndarray | None = None) -> dict:
+    """Every kernel feature in float64 numpy: rms, centroid, flux, band_energy, band_smooth, band_onset,
+    and per column (0 = mix, 1 + b = band b) the onset (frames, strengths).  ``magnitudes`` (F, bins)
+    replaces numpy's STFT (to compare the feature arithmetic alone)."""
+    config = FeatureConfig() if config is None else config
+    plan = FeaturePlan.build(config, sample_rate)
+    n, hop = config.frame_size, config.hop
+    x = np.asarray(samples, np.float64).reshape(-1)
+    if magnitudes is None:
+        magnitudes = np.abs(fourier.spectrum_reference(x, n, hop, config.window))
+    mag = np.asarray(magnitudes, np.float64)
+    raw = fourier.frames_reference(x, n, hop, "rect")                       # un-windowed frames
+    rms = np.sqrt((raw ** 2).mean(axis=1))
+    freqs = fourier.bin_frequencies(n, sample_rate)
+    total = mag.sum(axis=1)
+    centroid = np.where(total > 0, (mag @ freqs) / np.where(total > 0, total, 1.0), 0.0)
+    amplitude = mag * plan.amplitude_scale
+    c = np.log1p(config.compression * amplitude) if config.compression > 0 else amplitude
+    rise = np.maximum(c - np.vstack([np.zeros(c.shape[1]), c[:-1]]), 0.0)
+    B = plan.bands
+    band_energy = np.zeros((mag.shape[0], B))
+    band_onset = np.zeros((mag.shape[0], B))
+    for b in range(B):
+        lo, hi = plan.column_lo[b + 1], plan.column_hi[b + 1]
+        band_energy[:, b] = (mag[:, lo:hi] ** 2).sum(axis=1) * plan.energy_scale
+        band_onset[:, b] = rise[:, lo:hi].sum(axis=1)
+    band_smooth = np.zeros_like(band_energy)
+    y = np.zeros(B)
+    for f in range(mag.shape[0]):
+        a = np.where(band_energy[f] > y, plan.attack_coef, plan.decay_coef)
+        y = y + a * (band_energy[f] - y)
+        band_smooth[f] = y
+    flux = rise.sum(axis=1)
+    bins = plan.column_hi - plan.column_lo
+    picks = [pick_reference(flux, plan, bins[0])] + [pick_reference(band_onset[:, b], plan, bins[b + 1]) for b in range(B)]
+    return {"rms": rms, "centroid": centroid, "flux": flux, "band_energy": band_energy, "band_smooth": band_smooth,
+            "band_onset": band_onset, "picks": picks, "band_edges": plan.band_edges, "times": plan.frame_times(mag.shape[0])}
