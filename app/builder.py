@@ -73,6 +73,8 @@ def feature_config(analysis):
               refractory=analysis.refractory)
     if analysis.onset_threshold is not None:
         kw["onset_threshold"] = analysis.onset_threshold
+    if analysis.compression is not None:
+        kw["compression"] = analysis.compression
     return FeatureConfig(**kw)
 
 
@@ -89,7 +91,13 @@ def scene_features(scene: Scene) -> dict | None:
         data, rate = load_audio_channels(a.file, min_samples=a.frame_size)
     except AudioError as e:
         raise SceneError(f"{scene.path.name}: audio.file: {e}") from None
+    from sim.features import analyze
+
+    from .live import channel_names
     try:
+        used = channel_names(scene)
+        if used == ["mix"]:        # the usual case: one analysis, not three
+            return {"mix": analyze(data.mean(axis=1), rate, feature_config(a))}
         return analyze_channels(data, rate, feature_config(a))
     except ValueError as e:
         raise SceneError(f"{scene.path.name}: audio: {e}") from None

@@ -137,6 +137,7 @@ class AudioAnalysis:
     decay: float = 0.2                    # [s] ... when falling
     onset_threshold: float | None = None  # None: sim.features' default
     refractory: float = 0.1               # [s] least time between two onsets of one column
+    compression: float | None = None      # gamma of the log compression before the flux; None: sim.features' default
 
     @property
     def band_count(self) -> int:
@@ -694,7 +695,7 @@ def _check_inside(ctx, domain: Domain, groups) -> None:
 
 def _audio(ctx, t, base: Path) -> AudioAnalysis:
     r = _Reader(ctx, t, "audio", ("file", "frame_size", "hop", "bands", "band_edges", "fmin", "fmax", "attack",
-                                  "decay", "onset_threshold", "refractory"))
+                                  "decay", "onset_threshold", "refractory", "compression"))
     d = AudioAnalysis(file=Path())
     fname = r.string("file")
     path = (base / fname).resolve()
@@ -720,6 +721,7 @@ def _audio(ctx, t, base: Path) -> AudioAnalysis:
         decay=r.number("decay", d.decay, ge=0, le=60),
         onset_threshold=r.number("onset_threshold", None, ge=0) if r.has("onset_threshold") else None,
         refractory=r.number("refractory", d.refractory, ge=0, le=60),
+        compression=r.number("compression", None, ge=0, le=1e6) if r.has("compression") else None,
     )
 
 

@@ -11,7 +11,9 @@
 * ``drumloop.ogg`` — a 2-bar, 112 bpm groove played twice (8.6 s, 44.1 kHz stereo Vorbis):
   kicks on 1, the "and" of 2 and 3 (and a pickup on the "and" of 4 in bar 2), snares on 2
   and 4 panned a little left, sixteenth-note hats with accents panned right and an open hat
-  on the last "and": the demo's music (its kicks, snares and hats fire separate emitters).
+  on the last "and": the demo's music.  Each instrument keeps to its own bands (kick < 150 Hz
+  with a 4 ms attack, snare body 240 Hz plus noise high-passed above ~3 kHz, hats a fourth
+  difference of noise, mostly above 8 kHz), so its kicks, snares and hats fire separate emitters.
 * ``tune.mp3``   — an A-minor arpeggio over a bass note, 3 s, 44.1 kHz mono MP3 (libsndfile
   >= 1.1 writes and reads MP3).
 
@@ -85,16 +87,18 @@ def drumloop(sample_rate: int = 44100, bpm: float = 112.0, repeats: int = 2) -> 
         right[at:end] += hit[:end - at] * np.sqrt(0.5 * (1 + pan))
 
     tk = np.arange(int(0.4 * sample_rate)) / sample_rate
-    kick = np.sin(2 * np.pi * (48 * tk + 90 * (1 - np.exp(-tk * 35)) / 35)) * np.exp(-tk * 8)
+    ramp = np.minimum(1.0, tk / 0.004)                                   # 4 ms attack: a thump, not a click
+    kick = np.sin(2 * np.pi * (45 * tk + 60 * (1 - np.exp(-tk * 35)) / 35)) * np.exp(-tk * 8) * ramp
     ts = np.arange(int(0.25 * sample_rate)) / sample_rate
-    body = np.sin(2 * np.pi * 185 * ts) * np.exp(-ts * 30)
+    body = np.sin(2 * np.pi * 240 * ts) * np.exp(-ts * 30) * np.minimum(1.0, ts / 0.002)
     noise = rng.standard_normal(ts.size)
-    noise = noise - np.convolve(noise, np.ones(8) / 8, mode="same")         # remove the lows
-    snare = (0.55 * body + 0.5 * noise * np.exp(-ts * 16))
+    for width in (4, 4):                                                 # remove the lows (< ~3 kHz)
+        noise = noise - np.convolve(noise, np.ones(width) / width, mode="same")
+    snare = (0.35 * body + 0.6 * noise * np.exp(-ts * 16))
     def hat(seconds: float, decay: float) -> np.ndarray:
         th = np.arange(int(seconds * sample_rate)) / sample_rate
-        w = rng.standard_normal(th.size + 2)
-        return (w[2:] - 2 * w[1:-1] + w[:-2]) * 0.12 * np.exp(-th * decay)  # second difference: > ~7 kHz
+        w = np.diff(rng.standard_normal(th.size + 4), n=4)                  # fourth difference: mostly > 8 kHz
+        return w * 0.03 * np.exp(-th * decay)
     kicks = [0, 6, 8, 16, 22, 24, 30]
     snares = [4, 12, 20, 28]
     for r in range(repeats):

@@ -163,7 +163,7 @@ class World:
         if n == 0:
             raise ValueError("a world needs at least one particle")
         emit_time = np.zeros(n) if emit_time is None else np.asarray(emit_time, np.float64)
-        if np.any(np.diff(emit_time) < 0):
+        if np.any(emit_time[1:] < emit_time[:-1]):       # (inf - inf would warn in np.diff: live slots)
             raise ValueError("particles must be ordered by emission time")
         self.capacity = n
         self.emit_time = emit_time

@@ -281,7 +281,7 @@ from tests.contact_harness import ContactHarness
 rng = np.random.default_rng(21)
 r = 0.025
 g = np.stack(np.meshgrid(np.arange(6), np.arange(5), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
-x = 0.05 + g * 2.1 * r + rng.uniform(-0.05, 0.05, g.shape) * r
+x = 0.05 + g * 2.0 * r + rng.uniform(-0.05, 0.05, g.shape) * r   # touching lattice: contacts span the block
 v = rng.normal(size=x.shape) * 0.3
 m = rng.uniform(0.5, 2, len(x))
 out = {{}}
