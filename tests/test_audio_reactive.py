@@ -203,3 +203,35 @@ def test_live_without_an_input_device_is_a_clear_exit_2(tmp_path, capsys, monkey
     code = main(["live", str(scene.path), "--headless", "--frames", "2", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "no audio input here" in err[0] and "--input FILE" in err[0]
+
+
+def test_live_on_this_machine_without_a_microphone_is_a_clear_exit_2(tmp_path, capsys):
+    # the real DeviceSource: sounddevice missing, PortAudio missing, or no default input device
+    # each end in one line and exit 2 (a machine with a microphone would start; skip there)
+    try:
+        import sounddevice
+        sounddevice.check_input_settings()
+        pytest.skip("this machine has an audio input device")
+    except Exception:  # noqa: BLE001 -- ImportError, OSError (no PortAudio), PortAudioError (no device)
+        pass
+    from app.cli import main
+    scene = write_scene(tmp_path, ONSET_EMITTER, click_track(tmp_path / "clicks.wav"))
+    code = main(["live", str(scene.path), "--headless", "--frames", "2", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--input FILE" in err[0], err
+
+
+def test_sandbox_live_from_a_file_writes_its_frames(tmp_path, capsys):
+    import json
+
+    from app.cli import main
+    audio = click_track(tmp_path / "clicks.wav")
+    scene = write_scene(tmp_path, ONSET_EMITTER, audio)
+    out = tmp_path / "o"
+    code = main(["live", str(scene.path), "--input", str(audio), "--fast", "--headless", "--frames", "15",
+                 "--out", str(out), "--width", "64", "--height", "48", "--arch", "cpu"])
+    printed = capsys.readouterr().out
+    assert code == 0 and "burst latency" in printed
+    doc = json.loads((out / "run.json").read_text())
+    assert doc["frames"] == 15 and (out / "frame_00014.png").is_file()
+    assert doc["live_particles"] > 0                # the clicks at 0.30 s fired (15 frames = 0.5 s)
