@@ -235,3 +235,56 @@ def test_sandbox_live_from_a_file_writes_its_frames(tmp_path, capsys):
     doc = json.loads((out / "run.json").read_text())
     assert doc["frames"] == 15 and (out / "frame_00014.png").is_file()
     assert doc["live_particles"] > 0                # the clicks at 0.30 s fired (15 frames = 0.5 s)
+
+
+def test_a_binding_reads_the_channel_it_names(tmp_path):
+    # right = 0.2 x left, so with normalize = false the right channel's RMS is 0.2 x the left's
+    # (RMS is linear in the amplitude; f32 kernels: 1e-5 relative)
+    runtime_for("cpu", "f32")
+    from app.bindings import BindingSet
+    from app.builder import scene_features
+    body = ONSET_EMITTER + """
+    [[bindings]]
+    feature = "rms"
+    target = "pop.speed"
+    channel = "left"
+    normalize = false
+    [[bindings]]
+    feature = "rms"
+    target = "pop.rate"
+    channel = "right"
+    normalize = false
+    """
+    scene = write_scene(tmp_path, body, click_track(tmp_path / "clicks.wav", stereo=True))
+    features = scene_features(scene)
+    assert set(features) == {"mix", "left", "right"}
+    b = BindingSet(scene.bindings, features, scene.meta.fps)
+    left, right = b.series("pop.speed", 50), b.series("pop.rate", 50)
+    loud = left > 1e-3 * left.max()
+    np.testing.assert_allclose(right[loud], 0.2 * left[loud], rtol=1e-4)
+
+
+def test_a_burst_larger_than_its_nozzle_never_spawns_particles_into_each_other(tmp_path):
+    # 150 particles of r = 2 cm on one onset from a disc of radius 6 cm (room for ~9 at a time):
+    # sim.emission releases each only where it overlaps nobody by more than the slop (0.5 % r),
+    # so the burst leaves over several steps; the deepest overlap between live particles after
+    # each frame stays within 10 % r (the accuracy issue's bound for emitters)
+    runtime_for("cpu", "f32")
+    from app.session import Session
+    # aimed sideways and fast enough that the spray clears the nozzle (a slow upward fountain
+    # falls back onto its own nozzle and is rightly held back: it would leave at ~2 a step)
+    body = ONSET_EMITTER.replace("burst = 12", "burst = 150").replace("size = 0.3", "size = 0.06") \
+        .replace("speed = 2.0", "speed = 3.0").replace("direction = [0, 1, 0]", "direction = [1, 1, 0]") \
+        .replace("position = [0, 0.3, 0]", "position = [-0.6, 0.3, 0]")
+    scene = write_scene(tmp_path, body, click_track(tmp_path / "clicks.wav", times=[0.2]))
+    session = Session(scene, render=False)
+    deepest = 0.0
+    for _ in range(40):
+        session.advance_frame()
+        n = session.world.state.count()
+        x = session.world.state.particle_x.to_numpy()[:n].astype(np.float64)
+        if n > 1:
+            d = np.linalg.norm(x[:, None] - x[None], axis=2) + np.eye(n) * 1e9
+            deepest = max(deepest, float((2 * 0.02 - d.min()) / 0.02))
+    assert session.world.state.count() == 150
+    assert deepest <= 0.10, deepest
