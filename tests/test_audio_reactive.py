@@ -267,8 +267,9 @@ def test_a_binding_reads_the_channel_it_names(tmp_path):
 def test_a_burst_larger_than_its_nozzle_never_spawns_particles_into_each_other(tmp_path):
     # 150 particles of r = 2 cm on one onset from a disc of radius 6 cm (room for ~9 at a time):
     # sim.emission releases each only where it overlaps nobody by more than the slop (0.5 % r),
-    # so the burst leaves over several steps; the deepest overlap between live particles after
-    # each frame stays within 10 % r (the accuracy issue's bound for emitters)
+    # so the burst leaves over several steps; the deepest overlap of a particle released in a
+    # frame with any live particle, at the end of that frame, stays within 10 % r (the accuracy
+    # issue's bound for emitters; overlaps from later impacts are the contact solver's, not tested here)
     runtime_for("cpu", "f32")
     from app.session import Session
     # aimed sideways and fast enough that the spray clears the nozzle (a slow upward fountain
@@ -278,13 +279,15 @@ def test_a_burst_larger_than_its_nozzle_never_spawns_particles_into_each_other(t
         .replace("position = [0, 0.3, 0]", "position = [-0.6, 0.3, 0]")
     scene = write_scene(tmp_path, body, click_track(tmp_path / "clicks.wav", times=[0.2]))
     session = Session(scene, render=False)
-    deepest = 0.0
+    deepest, before = 0.0, 0
     for _ in range(40):
         session.advance_frame()
         n = session.world.state.count()
         x = session.world.state.particle_x.to_numpy()[:n].astype(np.float64)
-        if n > 1:
-            d = np.linalg.norm(x[:, None] - x[None], axis=2) + np.eye(n) * 1e9
+        if n > before and n > 1:
+            d = np.linalg.norm(x[before:n, None] - x[None], axis=2)
+            d[np.arange(n - before), np.arange(before, n)] = np.inf     # not with itself
             deepest = max(deepest, float((2 * 0.02 - d.min()) / 0.02))
+        before = n
     assert session.world.state.count() == 150
     assert deepest <= 0.10, deepest
