@@ -110,7 +110,7 @@ def initial_state(scene: Scene, features: dict | None = None, live: bool = False
     scene needs them).  ``live``: the emitters' particles are not scheduled here but kept as
     ``count`` free slots per emitter at t = inf, filled frame by frame (app.live)."""
     import time
-    xs, vs, rs, ms, ts, tags, los, his, streamed = [], [], [], [], [], [], [], [], []
+    parts = []          # dicts of x, v, r, m, t, tag, lo, hi (nozzle box), streamed: one per source
     fourier_s = 0.0
     if features is None and scene.needs_features and not live:
         t0 = time.perf_counter()
@@ -122,61 +122,33 @@ def initial_state(scene: Scene, features: dict | None = None, live: bool = False
             out = _audio_group(scene, g, features)
             fourier_s += time.perf_counter() - t0
             n = out["x"].shape[0]
-            xs.append(out["x"])
-            vs.append(out["v"])
-            ms.append(out["m"])
-            rs.append(np.full(n, g.audio.radius))
-            ts.append(out["emit_time"])
-            tags.append(out["tag"])
             lo, hi = _nozzle(g.audio, out["x"])
-            los.append(lo)
-            his.append(hi)
-            streamed.append(np.full(n, g.audio.emit == "stream"))
+            parts.append({"x": out["x"], "v": out["v"], "r": np.full(n, g.audio.radius), "m": out["m"],
+                          "t": out["emit_time"], "tag": out["tag"], "lo": lo, "hi": hi,
+                          "streamed": np.full(n, g.audio.emit == "stream")})
         else:
             n = g.count
-            xs.append(g.positions)
-            vs.append(g.velocities)
-            rs.append(g.radii)
-            ms.append(g.masses)
-            ts.append(np.zeros(n))
-            tags.append(np.full(n, float(g.index)))
-            los.append(g.positions)
-            his.append(g.positions)
-            streamed.append(np.zeros(n, bool))
-    if scene.emitters and live:
-        from .emitters import live_slots
-        slots = live_slots(scene)
-        xs.append(slots["x"])
-        vs.append(slots["v"])
-        rs.append(slots["r"])
-        ms.append(slots["m"])
-        ts.append(slots["t"])
-        tags.append(slots["tag"])
-        los.append(slots["lo"])
-        his.append(slots["hi"])
-        streamed.append(np.ones(slots["t"].size, bool))
-    elif scene.emitters:
+            parts.append({"x": g.positions, "v": g.velocities, "r": g.radii, "m": g.masses, "t": np.zeros(n),
+                          "tag": np.full(n, float(g.index)), "lo": g.positions, "hi": g.positions,
+                          "streamed": np.zeros(n, bool)})
+    if scene.emitters:
         from .bindings import BindingSet
-        from .emitters import offline_particles
-        bindings = BindingSet(scene.bindings, features, scene.meta.fps)
-        for e in offline_particles(scene, features, bindings, scene.meta.fps, scene.meta.seed):
-            xs.append(e["x"])
-            vs.append(e["v"])
-            rs.append(e["r"])
-            ms.append(e["m"])
-            ts.append(e["t"])
-            tags.append(e["tag"])
-            los.append(e["lo"])
-            his.append(e["hi"])
-            streamed.append(np.ones(e["t"].size, bool))    # t = 0 ones too go through the room check
-    t = np.concatenate(ts)
+        from .emitters import live_slots, offline_particles
+        if live:
+            emitted = [live_slots(scene)]
+        else:
+            bindings = BindingSet(scene.bindings, features, scene.meta.fps)
+            emitted = offline_particles(scene, features, bindings, scene.meta.fps, scene.meta.seed)
+        for e in emitted:       # emitted at t = 0 too, they go through the room check
+            parts.append(dict(e, streamed=np.ones(e["t"].size, bool)))
+    t = np.concatenate([p["t"] for p in parts])
     if t.size == 0:
         raise SceneError(f"{scene.path.name}: emitters: no particle is ever emitted (no onsets or beats in the "
                          "sound, or every rate and burst is 0)")
     order = np.argsort(t, kind="stable")
-    cat = lambda parts: np.concatenate(parts)[order]  # noqa: E731
-    return InitialState(cat(xs), cat(vs), cat(rs), cat(ms), t[order], cat(tags), fourier_s,
-                        cat(los), cat(his), cat(streamed), features)
+    cat = lambda key: np.concatenate([p[key] for p in parts])[order]  # noqa: E731
+    return InitialState(cat("x"), cat("v"), cat("r"), cat("m"), t[order], cat("tag"), fourier_s,
+                        cat("lo"), cat("hi"), cat("streamed"), features)
 
 
 def _nozzle(spec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
