@@ -1,19 +1,26 @@
 """The ``sandbox`` command.
 
     sandbox SCENE.toml                      viewer where a display and Vulkan are present, else headless
-    sandbox run SCENE.toml --headless --frames N --out DIR [--arch A] [--video FILE.mp4]
+    sandbox run SCENE.toml --frames N --out DIR [--arch A] [--video FILE.mp4|.webm|.gif] [--force]
+    sandbox plot DIR [--out PLOTDIR]
     sandbox bench SCENE.toml --arch cpu,vulkan --frames N --json FILE
     sandbox validate SCENE.toml
 
 Exit status: 0 success; 2 bad input (one line naming the file and the key); 3 numerical
-failure (step, particle, stage).  A user's mistake never prints a traceback.
+failure (step, particle, stage); 130 / 143 stopped by SIGINT / SIGTERM (at a frame boundary,
+run.json says so); 1 an internal error (a bug: one line, the traceback in a log file).  A user's
+mistake never prints a traceback.
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import signal
 import sys
+import tempfile
 import time
+import traceback
 from pathlib import Path
 
 EXIT_OK, EXIT_INPUT, EXIT_NUMERIC = 0, 2, 3
@@ -22,6 +29,10 @@ _STARTED = time.perf_counter()
 
 class UsageError(Exception):
     pass
+
+
+class _Terminated(BaseException):
+    """SIGTERM outside the frame loop (which stops at a frame boundary itself)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -40,11 +51,26 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--frames", type=int, default=frames_default, help="frames to simulate")
         sp.add_argument("--threads", type=int, default=None, help="CPU threads (cpu arch)")
 
-    r = sub.add_parser("run", help="simulate and export frames")
+    r = sub.add_parser("run", help="simulate and export frames (headless unless --window)")
     common(r)
-    r.add_argument("--headless", action="store_true", help="no window (always the case without a display)")
+    r.add_argument("--headless", action="store_true",
+                   help="kept for old scripts: run is always headless unless --window is given")
+    r.add_argument("--window", action="store_true",
+                   help="show the run in the viewer instead (writes no files; needs a display and Vulkan)")
     r.add_argument("--out", type=Path, default=None, help="output directory (default: the scene's output.dir)")
-    r.add_argument("--video", type=Path, default=None, help="also write an MP4 (with the scene's audio)")
+    r.add_argument("--force", action="store_true",
+                   help="replace an earlier run in --out: removes only the files a run writes there (frame_*.png, "
+                        "run.json, state.npz, error.log, *.sandbox-tmp, plots/ from `sandbox plot`, the run's "
+                        "video if inside), never other files")
+    r.add_argument("--video", type=Path, default=None,
+                   help="also write a video: .mp4/.mov/.mkv (H.264 + AAC), .webm (VP9 + Opus), .gif (no sound); "
+                        "the scene's audio is muxed where the container has sound")
+    r.add_argument("--crf", type=int, default=None,
+                   help="video quality, lower is better: 0-51 for H.264 (default 18), 0-63 for VP9 (default 31)")
+    r.add_argument("--fps", type=float, default=None,
+                   help="video frame rate (default: the scene's fps / --every, i.e. real time)")
+    r.add_argument("--every", type=int, default=1,
+                   help="write every Nth frame as PNG / video frame (the simulation still runs every frame)")
     r.add_argument("--no-png", action="store_true", help="skip the PNG frames")
     r.add_argument("--width", type=int, default=None)
     r.add_argument("--profile", action="store_true",
@@ -58,6 +84,10 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("validate", help="check a scene file only")
     v.add_argument("scene", type=Path)
+
+    pl = sub.add_parser("plot", help="draw a run's run.json as PNGs (needs the `plot` extra: matplotlib)")
+    pl.add_argument("dir", type=Path, help="a run's output folder (holding run.json)")
+    pl.add_argument("--out", type=Path, default=None, help="where the PNGs go (default: DIR/plots)")
     return p
 
 
@@ -78,8 +108,9 @@ def _positive(name: str, value: int | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] not in ("run", "bench", "validate", "-h", "--help") and not argv[0].startswith("-"):
+    if argv and argv[0] not in ("run", "bench", "validate", "plot", "-h", "--help") and not argv[0].startswith("-"):
         argv = ["view"] + argv
+    old_term = _on_sigterm()
     try:
         if argv and argv[0] == "view":
             return _view(argv[1:])
@@ -87,15 +118,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             _parser().print_help()
             return EXIT_INPUT
-        return {"run": _run, "bench": _bench, "validate": _validate}[args.command](args)
+        return {"run": _run, "bench": _bench, "validate": _validate, "plot": _plot}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt:
-        return _fail("sandbox: interrupted", 130)
+        return _fail("sandbox: interrupted by SIGINT", 130)
+    except _Terminated:
+        return _fail("sandbox: terminated by SIGTERM", 128 + signal.SIGTERM)
     except Exception as e:  # our own errors, mapped to exit codes
         from sim.runtime import ArchUnavailable
         from sim.world import NumericalError
 
+        from .export import FolderInUse, OutputError, RunStopped
         from .scene import SceneError
         if isinstance(e, SceneError):
             return _fail(str(e), EXIT_INPUT)
@@ -103,7 +137,46 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(f"sandbox: --arch: {e}", EXIT_INPUT)
         if isinstance(e, NumericalError):
             return _fail(f"sandbox: {e}", EXIT_NUMERIC)
-        raise
+        if isinstance(e, RunStopped):
+            return _fail(str(e), e.exit_code)
+        if isinstance(e, (FolderInUse, OutputError)):
+            return _fail(f"sandbox: {e}", EXIT_INPUT)
+        return _internal_error(e)
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+
+
+def _on_sigterm():
+    """SIGTERM ends the program with one line and 143 (the frame loop installs its own
+    handler, which stops at a frame boundary); returns the handler to restore."""
+    def handler(signum, frame):
+        raise _Terminated()
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except ValueError:                       # not the main thread
+        return None
+
+
+def _internal_error(e: BaseException) -> int:
+    """A bug: one line, the traceback in DIR/error.log (a run's folder) or a temporary file."""
+    text = "".join(traceback.format_exception(type(e), e, e.__traceback__))
+    log = None
+    folder = getattr(e, "sandbox_log_dir", None)
+    try:
+        if folder is not None:
+            log = Path(folder) / "error.log"
+            log.write_text(text)
+        else:
+            fd, name = tempfile.mkstemp(prefix="sandbox-error-", suffix=".log")
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            log = Path(name)
+        where = f"traceback in {log}"
+    except OSError:
+        where = "the traceback could not be logged"
+    detail = str(e).splitlines()[0] if str(e) else ""
+    return _fail(f"sandbox: internal error (a bug), {type(e).__name__}{': ' + detail if detail else ''}; {where}", 1)
 
 
 def _load(path: Path):
@@ -126,6 +199,31 @@ def _resolve_out(args, scene) -> Path | None:
     return Path("out") / scene.path.stem
 
 
+def _check_video_args(args, video: Path | None) -> None:
+    """--video's container, --crf, --fps, --every: one line naming the flag when wrong."""
+    from .export import video_format
+    _positive("--every", args.every)
+    fmt = None
+    if video is not None:
+        try:
+            fmt = video_format(video)
+        except ValueError as e:
+            raise UsageError(f"sandbox: {e}") from None
+    if args.fps is not None:
+        if fmt is None:
+            raise UsageError("sandbox: --fps: sets the video's frame rate; it needs --video")
+        if not (math.isfinite(args.fps) and 0 < args.fps <= 1000):
+            raise UsageError(f"sandbox: --fps: must be a number in (0, 1000] (got {args.fps:g})")
+    if args.crf is not None:
+        if fmt is None:
+            raise UsageError("sandbox: --crf: sets the video's quality; it needs --video")
+        if fmt.crf_max is None:
+            raise UsageError(f"sandbox: --crf: a {fmt.suffix} has no quality setting")
+        if not 0 <= args.crf <= fmt.crf_max:
+            raise UsageError(f"sandbox: --crf: must be 0..{fmt.crf_max} for {fmt.suffix} "
+                             f"({fmt.video_codec}) (got {args.crf})")
+
+
 def _run(args) -> int:
     _check_arch(args.arch)
     _positive("--frames", args.frames)
@@ -133,27 +231,53 @@ def _run(args) -> int:
     _positive("--width", args.width)
     _positive("--height", args.height)
     scene = _load(args.scene)
+    if args.window:
+        given = [f for f, v in (("--out", args.out), ("--video", args.video), ("--crf", args.crf),
+                                ("--fps", args.fps), ("--every", args.every != 1 or None),
+                                ("--force", args.force or None)) if v is not None]
+        if given:
+            raise UsageError(f"sandbox: --window: the window writes no files; drop {', '.join(given)} "
+                             f"(or --window to write them headless)")
+        reason = _display_reason()
+        if reason is not None:
+            raise UsageError(f"sandbox: --window: {reason}")
+        return _view_scene(scene, args)
     out = _resolve_out(args, scene)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"sandbox: --out: {out} exists and is not a directory")
     video = args.video
     if video is None and scene.output.video is not None:
         video = out / scene.output.video
-    if video is not None and video.suffix.lower() not in (".mp4", ".mkv", ".mov", ".webm"):
-        raise UsageError(f"sandbox: --video: must end in .mp4, .mkv, .mov or .webm (got {video})")
+    _check_video_args(args, video)
+    from .export import FolderInUse, check_folder
+    try:
+        check_folder(out, args.force)                  # before anything is built: fail fast
+    except FolderInUse as e:
+        raise UsageError(f"sandbox: {e}") from None
     frames = args.frames or scene.meta.frames
-    if not args.headless and _display_reason() is None:
-        return _view_scene(scene, args)
     from .export import run_headless
     from .session import Session
+    png = not args.no_png and scene.output.png
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      width=args.width, height=args.height,
-                      render=(not args.no_png and scene.output.png) or video is not None)
+                      width=args.width, height=args.height, render=png or video is not None)
     session.world.profile = bool(getattr(args, "profile", False))
-    doc = run_headless(session, frames, out, video, png=not args.no_png and scene.output.png,
-                       started=_STARTED, audio=scene.output.audio)
+    doc = run_headless(session, frames, out, video, png=png, started=_STARTED, audio=scene.output.audio,
+                       every=args.every, video_fps=args.fps or scene.meta.fps / args.every, crf=args.crf,
+                       force=args.force)
+    enc = doc.get("video_encoding")
+    clip = (f" + {enc['path']} ({enc['video_codec']}{' + ' + enc['audio_codec'] if enc['audio_codec'] else ''}, "
+            f"{enc['frames']} frames at {enc['fps']:g} fps)") if enc else ""
     print(f"{scene.path.name}: {doc['frames']} frames, {doc['steps']} steps of {doc['particle_count']} particles "
-          f"on {doc['arch']} in {doc['wall_time_s']:.2f} s ({doc['ms_per_step']:.3f} ms/step) -> {out}")
+          f"on {doc['arch']} in {doc['wall_time_s']:.2f} s ({doc['ms_per_step']:.3f} ms/step) -> {out}{clip}")
+    return EXIT_OK
+
+
+def _plot(args) -> int:
+    from .plot import PlotError, plot_run
+    try:
+        written = plot_run(args.dir, args.out)
+    except PlotError as e:
+        raise UsageError(str(e)) from None
+    print(f"{args.dir}: {len(written)} plots -> {written[0].parent if written else args.out}: "
+          + ", ".join(p.name for p in written))
     return EXIT_OK
 
 
@@ -178,6 +302,7 @@ def _view(argv: list[str]) -> int:
     p.add_argument("--video", type=Path, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
+    p.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     args = p.parse_args(argv)
     _check_arch(args.arch)
     scene = _load(args.scene)
@@ -186,7 +311,9 @@ def _view(argv: list[str]) -> int:
         return _view_scene(scene, args)
     print(f"sandbox: {reason}: running headless (frames go to "
           f"{_resolve_out(args, scene)})", file=sys.stderr)
-    args.headless, args.no_png = True, False
+    args.headless, args.window, args.no_png = True, False, False
+    args.crf = args.fps = None
+    args.every = 1
     return _run(args)
 
 

@@ -1,145 +1,656 @@
-"""Headless export: PNG frames, an MP4 (with the scene's sound), run.json and state.npz.
+"""Headless export: PNG frames, a video (with the scene's sound), run.json and state.npz.
 
 Contract (DESIGN.md): ``DIR/frame_00000.png ...``, ``DIR/run.json`` and ``DIR/state.npz``
-(final x, v, m, r as float64, shapes (n,3)/(n,3)/(n,)/(n,)).  run.json and state.npz are
-written to a temporary name and renamed, so a reader never sees half a file.
+(final x, v, m, r as float64, shapes (n,3)/(n,3)/(n,)/(n,)).
+
+Output that never lies:
+
+* a run owns its folder: a folder holding an earlier run is refused unless ``force``, which
+  removes that run's files (only the files listed in ``run_files``) before the new run writes;
+* every file is written under ``NAME.sandbox-tmp`` and renamed, so a reader never sees half a
+  file; the temporaries left by a failure are removed;
+* ``run.json`` is written first with ``"complete": false, "status": "running"`` and rewritten
+  on every way out (ok, numerical failure, SIGINT, SIGTERM, a write failure, an internal
+  error) with the status and the last whole frame;
+* SIGINT / SIGTERM stop the run at the next frame boundary: the video is closed (so it
+  plays), the encoder waited for, and ``RunStopped`` raised for the CLI to exit 130 / 143.
 """
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
+import re
+import signal
+import subprocess
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .session import Session
+if TYPE_CHECKING:                     # the session pulls in Taichi; plot and the CLI's checks do not need it
+    from .session import Session
 
-RUN_JSON_VERSION = 1
+RUN_JSON_VERSION = 2          # 2: complete, status while running, frames_written, stage_ms_series
+TMP_SUFFIX = ".sandbox-tmp"   # every file is written under NAME + TMP_SUFFIX, then renamed
+FRAME_RE = re.compile(r"frame_\d{5,}\.png")
+PLOT_NAMES = ("clusters.png", "stage_times.png", "energy.png", "momentum.png", "overlap.png")
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+# ---------------------------------------------------------------------------- errors
+
+class OutputError(Exception):
+    """A file of the run could not be written (disk full, read-only, the encoder failed)."""
+
+    def __init__(self, path: Path, reason: str):
+        super().__init__(f"cannot write {path}: {reason}")
+        self.path, self.reason = path, reason
+
+
+class FolderInUse(Exception):
+    """``--out`` holds an earlier run and ``force`` was not given."""
+
+
+class RunStopped(Exception):
+    """SIGINT / SIGTERM ended the run at a frame boundary; run.json says so."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class _StopNow(BaseException):
+    """A second SIGINT / SIGTERM: stop inside the frame (the frame is dropped)."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+
+
+SIGNAL_STATUS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
+
+
+# ---------------------------------------------------------------------------- the run's folder
+
+def run_files(out_dir: Path, video: Path | None = None) -> list[Path]:
+    """The files of an earlier sandbox run in ``out_dir``: ``frame_NNNNN.png``, ``run.json``,
+    ``state.npz``, ``error.log``, temporaries (``*.sandbox-tmp``), ``plots/`` written by
+    ``sandbox plot``, and the videos (this run's and the earlier one's) if they lie inside.
+    Nothing else is ever removed."""
+    if not out_dir.is_dir():
+        return []
+    found = [p for p in out_dir.iterdir() if p.is_file() and (
+        FRAME_RE.fullmatch(p.name) or p.name in ("run.json", "state.npz", "error.log")
+        or p.name.endswith(TMP_SUFFIX))]
+    plots = out_dir / "plots"
+    if plots.is_dir():
+        found += [plots / n for n in PLOT_NAMES if (plots / n).is_file()]
+        found += [p for p in plots.iterdir() if p.name.endswith(TMP_SUFFIX)]
+    videos = [video] if video is not None else []
+    try:
+        old = json.loads((out_dir / "run.json").read_text()).get("video")
+        if isinstance(old, str):
+            videos.append(Path(old))
+    except (OSError, ValueError, AttributeError):
+        pass
+    root = out_dir.resolve()
+    for v in videos:
+        for cand in (v, v.with_name(v.name + TMP_SUFFIX)):
+            if cand.is_file() and root in cand.resolve().parents and cand not in found:
+                found.append(cand)
+    return found
+
+
+def holds_run(out_dir: Path) -> bool:
+    """Whether ``out_dir`` holds an earlier run (run.json, state.npz or a frame PNG)."""
+    if not out_dir.is_dir():
+        return False
+    return any(p.name in ("run.json", "state.npz") or FRAME_RE.fullmatch(p.name) for p in out_dir.iterdir())
+
+
+def check_folder(out_dir: Path, force: bool) -> None:
+    """Refuse a folder holding an earlier run unless ``force`` (called before anything is built)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise FolderInUse(f"--out: {out_dir} exists and is not a directory")
+    if holds_run(out_dir) and not force:
+        raise FolderInUse(f"--out: {out_dir} holds an earlier run (run.json / frames / state.npz); "
+                          f"choose another folder or add --force to replace it")
+
+
+def clear_run(out_dir: Path, video: Path | None = None) -> list[Path]:
+    files = run_files(out_dir, video)
+    for p in files:
+        p.unlink(missing_ok=True)
+    plots = out_dir / "plots"
+    if plots.is_dir() and not any(plots.iterdir()):
+        plots.rmdir()
+    return files
+
+
+class Files:
+    """Atomic writes (temporary name, then rename) and the temporaries still open."""
+
+    def __init__(self):
+        self.pending: set[Path] = set()
+
+    def tmp(self, path: Path) -> Path:
+        t = path.with_name(path.name + TMP_SUFFIX)
+        self.pending.add(t)
+        return t
+
+    def commit(self, tmp: Path, path: Path) -> None:
+        try:
+            os.replace(tmp, path)
+        except OSError as e:
+            raise OutputError(path, e.strerror or str(e)) from e
+        self.pending.discard(tmp)
+
+    def write_bytes(self, path: Path, data: bytes) -> None:
+        tmp = self.tmp(path)
+        try:
+            _write_tmp(tmp, data)
+        except OSError as e:
+            self.discard(tmp)
+            raise OutputError(path, e.strerror or str(e)) from e
+        self.commit(tmp, path)
+
+    def discard(self, tmp: Path) -> None:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        self.pending.discard(tmp)
+
+    def cleanup(self) -> None:
+        for t in list(self.pending):
+            self.discard(t)
+
+
+def _write_tmp(tmp: Path, data: bytes) -> None:
+    """The one place bytes reach the disk (tests fail it to simulate a full disk)."""
+    with open(tmp, "wb") as f:
+        f.write(data)
+
+
+def png_bytes(img: np.ndarray) -> bytes:
+    import imageio.v3 as iio
+    return iio.imwrite("<bytes>", img, extension=".png")
+
+
+def state_bytes(arrays: dict) -> bytes:
+    buf = io.BytesIO()
+    np.savez(buf, **{k: np.asarray(arrays[k], np.float64) for k in ("x", "v", "m", "r")})
+    return buf.getvalue()
+
+
+def json_bytes(doc: dict) -> bytes:
+    return (json.dumps(doc, indent=2, sort_keys=False, default=_json_default) + "\n").encode()
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.ndarray,)):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON: {type(o).__name__}")
 
 
 def write_state(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **{k: np.asarray(arrays[k], np.float64) for k in ("x", "v", "m", "r")})
-    os.replace(tmp, path)
+    Files().write_bytes(path, state_bytes(arrays))
 
 
 def write_json(path: Path, doc: dict) -> None:
-    _atomic_write_bytes(path, (json.dumps(doc, indent=2, sort_keys=False) + "\n").encode())
+    Files().write_bytes(path, json_bytes(doc))
+
+
+# ---------------------------------------------------------------------------- video
+
+@dataclass(frozen=True)
+class VideoFormat:
+    """What a container gets: ffmpeg muxer, encoders, codec names as ffmpeg reports them."""
+    suffix: str
+    muxer: str
+    video_encoder: str
+    video_codec: str
+    audio_encoder: str | None      # None: the container carries no sound here
+    audio_codec: str | None
+    crf_max: int | None            # None: no quality setting (gif)
+    crf_default: int | None
+
+
+VIDEO_FORMATS = {
+    ".mp4": VideoFormat(".mp4", "mp4", "libx264", "h264", "aac", "aac", 51, 18),
+    ".mov": VideoFormat(".mov", "mov", "libx264", "h264", "aac", "aac", 51, 18),
+    ".mkv": VideoFormat(".mkv", "matroska", "libx264", "h264", "aac", "aac", 51, 18),
+    ".webm": VideoFormat(".webm", "webm", "libvpx-vp9", "vp9", "libopus", "opus", 63, 31),
+    ".gif": VideoFormat(".gif", "gif", "gif", "gif", None, None, None, None),
+}
+VIDEO_SUFFIXES = ".mp4, .mov, .mkv (H.264 + AAC), .webm (VP9 + Opus) or .gif (no sound)"
+
+
+def video_format(path: Path) -> VideoFormat:
+    """The format a video path asks for; ValueError (one line) for any other extension."""
+    fmt = VIDEO_FORMATS.get(path.suffix.lower())
+    if fmt is None:
+        raise ValueError(f"--video: {path.name}: the extension must be {VIDEO_SUFFIXES}")
+    return fmt
 
 
 class VideoWriter:
-    """Streams frames to ffmpeg (imageio-ffmpeg's bundled binary), optionally muxing audio."""
+    """Streams RGB frames to ffmpeg (imageio-ffmpeg's bundled binary), muxing audio where the
+    container has sound.  The file is written as ``NAME.sandbox-tmp`` and renamed by
+    ``close``; ffmpeg runs in its own session, so a Ctrl-C reaches only us and we close it
+    properly (an MP4 without its moov atom does not play)."""
 
-    def __init__(self, path: Path, width: int, height: int, fps: float, audio: Path | None,
-                 frames: int | None = None):
+    def __init__(self, path: Path, width: int, height: int, fps: float, audio: Path | None = None,
+                 frames: int | None = None, crf: int | None = None, files: Files | None = None):
         import imageio_ffmpeg
-        self.path = path
-        # The video sets the length: a longer track is cut at the last frame (-t), a shorter one
-        # leaves silence after it.  (-shortest would close ffmpeg's input early: broken pipe.)
-        params = None
-        if audio is not None and frames:
-            params = ["-t", f"{(frames + 0.5) / fps:.6f}"]
-        self._gen = imageio_ffmpeg.write_frames(
-            str(path), (width, height), fps=fps, codec="libx264", pix_fmt_out="yuv420p", quality=7,
-            macro_block_size=1, audio_path=str(audio) if audio else None,
-            audio_codec="aac" if audio else None, output_params=params, ffmpeg_log_level="error")
-        self._gen.send(None)
+        self.path, self.fps = path, fps
+        self.format = fmt = video_format(path)
+        self.files = files or Files()
+        self.tmp = self.files.tmp(path)
+        self.audio = audio if fmt.audio_encoder is not None else None
+        self.crf = None if fmt.crf_max is None else (fmt.crf_default if crf is None else crf)
+        self.frames = 0
+        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y",
+               "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}",
+               "-i", "-"]
+        if self.audio is not None:
+            cmd += ["-i", str(self.audio), "-map", "0:v:0", "-map", "1:a:0"]
+        even = "pad=ceil(iw/2)*2:ceil(ih/2)*2"        # 4:2:0 needs even sizes
+        if fmt.video_encoder == "libx264":
+            cmd += ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", str(self.crf), "-vf", even]
+        elif fmt.video_encoder == "libvpx-vp9":       # constant quality: -crf with -b:v 0
+            cmd += ["-c:v", "libvpx-vp9", "-pix_fmt", "yuv420p", "-crf", str(self.crf), "-b:v", "0",
+                    "-deadline", "good", "-cpu-used", "4", "-row-mt", "1", "-vf", even]
+        else:                                          # gif: one palette for the whole clip
+            cmd += ["-vf", "split[a][b];[a]palettegen[p];[b][p]paletteuse", "-loop", "0"]
+        if self.audio is not None:
+            cmd += ["-c:a", fmt.audio_encoder, "-b:a", "160k" if fmt.audio_encoder == "aac" else "128k"]
+            if frames:
+                # The video sets the length: a longer track is cut at the last frame (-t), a
+                # shorter one leaves silence after it (-shortest would close ffmpeg's input
+                # early: broken pipe).
+                cmd += ["-t", f"{(frames + 0.5) / fps:.6f}"]
+        if fmt.muxer in ("mp4", "mov"):
+            cmd += ["-movflags", "+faststart"]
+        cmd += ["-f", fmt.muxer, str(self.tmp)]
+        self._log = tempfile.TemporaryFile()
+        try:
+            self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                          stderr=self._log, start_new_session=True)
+        except OSError as e:
+            self._log.close()
+            self.files.discard(self.tmp)
+            raise OutputError(path, f"cannot start ffmpeg: {e}") from e
+
+    def _ffmpeg_said(self) -> str:
+        try:
+            self._log.seek(0)
+            lines = [s for s in self._log.read().decode(errors="replace").splitlines() if s.strip()]
+        except (OSError, ValueError):
+            lines = []
+        return lines[-1].strip() if lines else f"ffmpeg exited with status {self._proc.returncode}"
 
     def add(self, frame: np.ndarray) -> None:
-        self._gen.send(np.ascontiguousarray(frame))
+        try:
+            self._proc.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
+        except (BrokenPipeError, OSError) as e:
+            self._proc.wait()
+            reason = self._ffmpeg_said() if self._proc.returncode else str(e)
+            self.abort()
+            raise OutputError(self.path, f"ffmpeg: {reason}") from e
+        self.frames += 1
 
     def close(self) -> None:
-        self._gen.close()
+        """Finish the file (ffmpeg writes the index / moov atom), wait for ffmpeg, rename."""
+        if self._proc is None:
+            return
+        try:
+            self._proc.stdin.close()
+        except OSError:
+            pass
+        rc = self._proc.wait()
+        if rc != 0:
+            reason = self._ffmpeg_said()
+            self.abort()
+            raise OutputError(self.path, f"ffmpeg: {reason}")
+        self._proc = None
+        self._log.close()
+        self.files.commit(self.tmp, self.path)
 
+    def abort(self) -> None:
+        """Stop ffmpeg at once and remove the partial file."""
+        if self._proc is not None:
+            if self._proc.poll() is None:
+                self._proc.kill()
+            self._proc.wait()
+            self._proc = None
+        try:
+            self._log.close()
+        except OSError:
+            pass
+        self.files.discard(self.tmp)
+
+    def report(self) -> dict:
+        f = self.format
+        return {"path": str(self.path), "container": f.muxer, "video_codec": f.video_codec,
+                "audio_codec": f.audio_codec if self.audio is not None else None,
+                "audio": str(self.audio) if self.audio is not None else None,
+                "fps": self.fps, "crf": self.crf, "frames": self.frames}
+
+
+# ---------------------------------------------------------------------------- progress
 
 class _Progress:
-    """A rich progress bar on a terminal, nothing otherwise."""
+    """A rich progress bar (frames, simulated time, ETA) on a terminal, nothing otherwise."""
 
-    def __init__(self, total: int, label: str, enabled: bool):
+    def __init__(self, total: int, label: str, enabled: bool, console=None):
         self.bar = None
-        if enabled and sys.stderr.isatty():
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-            self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                                TextColumn("{task.completed}/{task.total} frames"), TimeRemainingColumn(),
-                                transient=True)
+        if enabled and (console is not None or sys.stderr.isatty()):
+            from rich.console import Console
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
+            self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                TextColumn("frames · t = {task.fields[sim_time]:.3f} s simulated ·"),
+                                TimeElapsedColumn(), TextColumn("elapsed · ETA"), TimeRemainingColumn(),
+                                console=console or Console(stderr=True), transient=True)
             self.bar.start()
-            self.task = self.bar.add_task(label, total=total)
+            self.task = self.bar.add_task(label, total=total, sim_time=0.0)
 
-    def advance(self) -> None:
+    def advance(self, sim_time: float) -> None:
         if self.bar:
-            self.bar.advance(self.task)
+            self.bar.update(self.task, advance=1, sim_time=sim_time)
 
     def close(self) -> None:
         if self.bar:
             self.bar.stop()
+            self.bar = None
+
+
+# ---------------------------------------------------------------------------- signals
+
+class _StopAtFrameBoundary:
+    """SIGINT / SIGTERM set a flag that the frame loop reads between frames; a second one
+    stops inside the frame; once the run is finishing (closing the video, writing run.json)
+    further signals are only noted.  Handlers are restored on exit (main thread only)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self.finishing = False
+        self._old = {}
+
+    def _handle(self, signum, _frame):
+        if self.signum is not None and not self.finishing:
+            raise _StopNow(signum)
+        if self.signum is None:
+            self.signum = signum
+
+    def __enter__(self):
+        try:
+            for s in SIGNAL_STATUS:
+                self._old[s] = signal.signal(s, self._handle)
+        except ValueError:                  # not the main thread: signals stay as they are
+            self._old = {}
+        return self
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        return False
+
+
+# ---------------------------------------------------------------------------- the run
+
+@dataclass
+class Outcome:
+    """How a run ended: run.json's ``status``, the exit code, the exception, the one line."""
+    status: str
+    exit_code: int
+    error: BaseException | None = None
+    message: str | None = None
+
+    @property
+    def stopped_by_signal(self) -> bool:
+        return self.status in SIGNAL_STATUS.values()
+
+    def report(self) -> dict | None:
+        if self.status == "ok":
+            return None
+        doc = {"message": self.message}
+        e = self.error
+        if self.status == "numerical_failure":
+            doc.update({"step": e.step, "particle": e.particle, "stage": e.stage, "detail": e.detail})
+        elif self.status == "write_failed":
+            doc.update({"path": str(e.path), "error": e.reason})
+        elif self.status == "internal_error":
+            doc.update({"error": f"{type(e).__name__}: {e}", "log": "error.log"})
+        return doc
 
 
 def run_headless(session: Session, frames: int, out_dir: Path | None, video: Path | None,
                  png: bool = True, progress: bool = True, started: float | None = None,
-                 audio: bool | None = None) -> dict:
-    """Simulate ``frames`` frames (frame 0 is the initial state), export, return run.json."""
+                 audio: bool | None = None, every: int = 1, video_fps: float | None = None,
+                 crf: int | None = None, force: bool = False) -> dict:
+    """Simulate ``frames`` frames (frame 0 is the initial state), write every ``every``-th as
+    PNG / video frame, keep run.json true to what is on disk, return the final run.json.
+
+    Raises, after run.json has been rewritten with the status: ``NumericalError`` (exit 3),
+    ``RunStopped`` (SIGINT / SIGTERM: 130 / 143), ``OutputError`` (a write failed); any other
+    exception is re-raised with ``sandbox_log_dir`` set to the folder, where the CLI logs the
+    traceback."""
     started = time.perf_counter() if started is None else started
-    scene, world = session.scene, session.world
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    need_pixels = session.renderer is not None and (png and out_dir is not None or video is not None)
-    writer = None
-    if video is not None:
-        video.parent.mkdir(parents=True, exist_ok=True)
-        mux = audio if audio is not None else bool(scene.audio_files)
-        track = scene.audio_files[0] if (mux and scene.audio_files) else None
-        writer = VideoWriter(video, session.renderer.width, session.renderer.height, scene.meta.fps, track,
-                             frames=frames)
-    series = []
-    first_frame_s = None
-    bar = _Progress(frames, scene.meta.name, progress)
-    failure = None
-    t_loop = time.perf_counter()
-    render_s = 0.0
-    try:
-        for f in range(frames):
+        check_folder(out_dir, force)
+        if force:
+            clear_run(out_dir, video)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise OutputError(out_dir, e.strerror or str(e)) from e
+    export = _Export(session, frames, out_dir, video, png, audio, every, video_fps, crf, started)
+    with _StopAtFrameBoundary() as stop:
+        try:
+            export.start(progress)
+            export.loop(stop)
+            outcome = Outcome("ok", 0) if stop.signum is None else export.signal_outcome(stop.signum)
+        except BaseException as e:                     # every way out is recorded
+            outcome = export.classify(e)
+        stop.finishing = True
+        doc, outcome = export.finish(outcome)
+    if outcome.status == "ok":
+        return doc
+    if outcome.stopped_by_signal:
+        raise RunStopped(outcome.message, outcome.exit_code)
+    raise outcome.error
+
+
+class _Export:
+    """One headless run: the frame loop and what it has written."""
+
+    def __init__(self, session, frames, out_dir, video, png, audio, every, video_fps, crf, started):
+        self.session, self.frames_requested, self.out_dir, self.video = session, frames, out_dir, video
+        self.every, self.crf, self.started = every, crf, started
+        self.files = Files()
+        self.png = bool(png and out_dir is not None and session.renderer is not None)
+        self.need_pixels = session.renderer is not None and (self.png or video is not None)
+        self.video_fps = float(video_fps or session.scene.meta.fps)
+        self.audio = audio
+        self.writer: VideoWriter | None = None
+        self.bar: _Progress | None = None
+        self.series: list[dict] = []
+        self.stage_series: dict = {"frame": [], "ms": {}, "render_ms": []}
+        self.frames_written = 0
+        self.last_frame: int | None = None
+        self.first_frame_s = None
+        self.t_loop = None
+        self.wall_s = 0.0
+        self.render_s = 0.0
+        self.meta = {"out": str(out_dir) if out_dir is not None else None, "png": self.png,
+                     "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "pid": os.getpid()}
+
+    # -- steps of the run
+    def start(self, progress: bool) -> None:
+        self._save_json(self._start_report())
+        scene = self.session.scene
+        if self.video is not None:
+            mux = self.audio if self.audio is not None else bool(scene.audio_files)
+            track = scene.audio_files[0] if (mux and scene.audio_files) else None
+            try:
+                self.video.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise OutputError(self.video.parent, e.strerror or str(e)) from e
+            r = self.session.renderer
+            self.writer = VideoWriter(self.video, r.width, r.height, self.video_fps, track,
+                                      frames=math.ceil(self.frames_requested / self.every), crf=self.crf,
+                                      files=self.files)
+        self.bar = _Progress(self.frames_requested, scene.meta.name, progress)
+
+    def loop(self, stop: _StopAtFrameBoundary) -> None:
+        session, world = self.session, self.session.world
+        self.t_loop = time.perf_counter()
+        for f in range(self.frames_requested):
+            if stop.signum is not None:
+                return
+            before = dict(world.stage_seconds)
             if f > 0:
                 session.advance_frame()
-            if need_pixels:
+            health = _frame_health(session)
+            render_s = 0.0
+            if self.need_pixels and f % self.every == 0:
                 t_r = time.perf_counter()
                 img = session.draw()
-                if png and out_dir is not None:
-                    import imageio.v3 as iio
-                    iio.imwrite(out_dir / f"frame_{f:05d}.png", img)
-                if writer is not None:
-                    writer.add(img)
-                render_s += time.perf_counter() - t_r
-            if first_frame_s is None:
-                first_frame_s = time.perf_counter() - started
-            series.append(_frame_health(session))
-            bar.advance()
-    except Exception as e:  # NumericalError ends the run; keep what we learnt in run.json
+                if self.png:
+                    self.files.write_bytes(self.out_dir / f"frame_{f:05d}.png", png_bytes(img))
+                if self.writer is not None:
+                    self.writer.add(img)
+                render_s = time.perf_counter() - t_r
+                self.frames_written += 1
+            self._whole_frame(f, health, before, world.stage_seconds, render_s)
+            self.bar.advance(world.time)
+
+    def _whole_frame(self, f, health, before, after, render_s) -> None:
+        """Frame ``f`` is simulated and every file of it written."""
+        self.series.append(health)
+        self.last_frame = f
+        self.render_s += render_s
+        if self.first_frame_s is None:
+            self.first_frame_s = time.perf_counter() - self.started
+        if f > 0:                       # frame 0 is the initial state: no step ran
+            s = self.stage_series
+            s["frame"].append(f)
+            for k, v in after.items():
+                s["ms"].setdefault(k, []).append(1e3 * (v - before.get(k, 0.0)))
+            s["render_ms"].append(1e3 * render_s)
+
+    def signal_outcome(self, signum: int) -> Outcome:
+        status = SIGNAL_STATUS[signum]
+        last = "no frame" if self.last_frame is None else f"frame {self.last_frame}"
+        where = f"; {self.out_dir / 'run.json'} says so" if self.out_dir is not None else ""
+        return Outcome(status, 128 + signum, None,
+                       f"sandbox: {status} by {signal.Signals(signum).name} after {last} of "
+                       f"{self.frames_requested} ({self.frames_written} written){where}")
+
+    def classify(self, e: BaseException) -> Outcome:
         from sim.world import NumericalError
-        if not isinstance(e, NumericalError):
-            raise
-        failure = e
-    finally:
-        bar.close()
-        if writer is not None:
-            writer.close()
-    wall = time.perf_counter() - t_loop
-    doc = run_report(session, frames=len(series), wall_s=wall, render_s=render_s, series=series,
-                     first_frame_s=first_frame_s, video=video, failure=failure)
-    if out_dir is not None:
-        write_json(out_dir / "run.json", doc)
-        if failure is None:
-            write_state(out_dir / "state.npz", world.arrays())
-    if failure is not None:
-        raise failure
-    return doc
+        if isinstance(e, _StopNow):
+            return self.signal_outcome(e.signum)
+        if isinstance(e, KeyboardInterrupt):
+            return self.signal_outcome(signal.SIGINT)
+        if isinstance(e, NumericalError):
+            return Outcome("numerical_failure", 3, e, f"sandbox: {e}")
+        if isinstance(e, OutputError):
+            return Outcome("write_failed", 2, e, f"sandbox: {e}")
+        if not isinstance(e, Exception):               # SystemExit and the like: not ours to map
+            return Outcome("internal_error", 1, e, f"sandbox: {type(e).__name__}")
+        if self.out_dir is not None and self.out_dir.is_dir():
+            e.sandbox_log_dir = self.out_dir
+        return Outcome("internal_error", 1, e, f"sandbox: internal error: {type(e).__name__}: {e}")
+
+    def finish(self, outcome: Outcome) -> tuple[dict, Outcome]:
+        """Close the video, write state.npz (after a clean stop) and the final run.json,
+        remove the temporaries.  A failure here replaces a clean outcome."""
+        if self.t_loop is not None:
+            self.wall_s = time.perf_counter() - self.t_loop
+        if self.bar is not None:
+            self.bar.close()
+        clean = outcome.status == "ok" or (outcome.stopped_by_signal and outcome.error is None)
+        video_report = None
+        if self.writer is not None:
+            try:                        # what was encoded stays playable, whatever ended the run
+                self.writer.close()
+                video_report = self.writer.report()
+            except Exception as e:
+                self.writer.abort()
+                if clean:
+                    outcome, clean = self.classify(e), False
+        state_frame = None
+        if self.out_dir is not None and clean and self.last_frame is not None:
+            try:
+                self.files.write_bytes(self.out_dir / "state.npz", state_bytes(self.session.world.arrays()))
+                state_frame = self.last_frame
+            except Exception as e:
+                outcome = self.classify(e)
+        try:
+            doc = self._final_report(outcome, video_report, state_frame)
+        except Exception:               # the world itself may be what failed: the short report
+            doc = {**self._start_report(), "status": outcome.status, "exit_code": outcome.exit_code,
+                   "frames": len(self.series), "frames_written": self.frames_written,
+                   "last_frame": self.last_frame, "failure": outcome.report()}
+        try:
+            self._save_json(doc)
+        except OutputError as e:
+            if outcome.status == "ok" or outcome.stopped_by_signal:
+                outcome = self.classify(e)
+            else:
+                outcome.message = f"{outcome.message} (and {e})"
+        finally:
+            self.files.cleanup()
+        return doc, outcome
+
+    # -- run.json
+    def _save_json(self, doc: dict) -> None:
+        if self.out_dir is not None:
+            self.files.write_bytes(self.out_dir / "run.json", json_bytes(doc))
+
+    def _start_report(self) -> dict:
+        session = self.session
+        scene, world = session.scene, session.world
+        return {
+            "version": RUN_JSON_VERSION,
+            "complete": False,
+            "status": "running",
+            "scene": {"name": scene.meta.name, "path": str(scene.path), "seed": scene.meta.seed},
+            "arch": session.runtime.arch,
+            "precision": session.runtime.precision,
+            "threads": session.runtime.threads,
+            "particle_count": world.capacity,
+            "frames_requested": self.frames_requested,
+            "every": self.every,
+            "substeps": scene.meta.substeps,
+            "dt": world.h,
+            "fps": scene.meta.fps,
+            "video": str(self.video) if self.video else None,
+            **self.meta,
+        }
+
+    def _final_report(self, outcome: Outcome, video_report, state_frame) -> dict:
+        doc = run_report(self.session, frames=len(self.series), wall_s=self.wall_s, render_s=self.render_s,
+                         series=self.series, first_frame_s=self.first_frame_s, video=self.video)
+        doc.update({"complete": outcome.status == "ok", "status": outcome.status,
+                    "exit_code": outcome.exit_code, "failure": outcome.report(),
+                    "frames_requested": self.frames_requested, "frames_written": self.frames_written,
+                    "last_frame": self.last_frame, "every": self.every, "state_frame": state_frame,
+                    "video_encoding": video_report, "stage_ms_series": self.stage_series, **self.meta})
+        return doc
 
 
 def _frame_health(session: Session) -> dict:
