@@ -448,16 +448,16 @@ def run_headless(session: Session, frames: int, out_dir: Path | None, video: Pat
     exception is re-raised with ``sandbox_log_dir`` set to the folder, where the CLI logs the
     traceback."""
     started = time.perf_counter() if started is None else started
-    if out_dir is not None:
-        check_folder(out_dir, force)
-        if force:
-            clear_run(out_dir, video)
-        try:
-            out_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise OutputError(out_dir, e.strerror or str(e)) from e
     export = _Export(session, frames, out_dir, video, png, audio, every, video_fps, crf, started)
-    with _StopAtFrameBoundary() as stop:
+    with _StopAtFrameBoundary() as stop:        # a signal from here on stops the run cleanly
+        if out_dir is not None:
+            check_folder(out_dir, force)
+            try:
+                if force:
+                    clear_run(out_dir, video)
+                out_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                raise OutputError(out_dir, e.strerror or str(e)) from e
         try:
             export.start(progress)
             export.loop(stop)
@@ -553,11 +553,11 @@ class _Export:
 
     def signal_outcome(self, signum: int) -> Outcome:
         status = SIGNAL_STATUS[signum]
-        last = "no frame" if self.last_frame is None else f"frame {self.last_frame}"
+        last = "" if self.last_frame is None else f", last whole frame {self.last_frame}"
         where = f"; {self.out_dir / 'run.json'} says so" if self.out_dir is not None else ""
         return Outcome(status, 128 + signum, None,
-                       f"sandbox: {status} by {signal.Signals(signum).name} after {last} of "
-                       f"{self.frames_requested} ({self.frames_written} written){where}")
+                       f"sandbox: {status} by {signal.Signals(signum).name} after {len(self.series)} of "
+                       f"{self.frames_requested} frames ({self.frames_written} written{last}){where}")
 
     def classify(self, e: BaseException) -> Outcome:
         from sim.world import NumericalError
