@@ -78,6 +78,8 @@ def test_numerical_blow_up_exits_3_naming_step_particle_stage(tmp_path):
     assert "Traceback" not in p.stderr
     doc = json.loads((tmp_path / "o" / "run.json").read_text())
     assert doc["status"] == "numerical_failure" and doc["failure"]["stage"] == "integrate_velocities"
+    assert doc["complete"] is False and doc["exit_code"] == 3 and doc["frames_written"] == doc["frames"]
+    assert not (tmp_path / "o" / "state.npz").exists()        # no state of a blown-up run
 
 
 def test_sandbox_without_display_says_headless(tmp_path):
