@@ -16,7 +16,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: $(VENV)/.installed
-	$(VENV)/bin/sandbox run $(DEMO_SCENE) --headless --frames $(DEMO_FRAMES) --out out/$(basename $(notdir $(DEMO_SCENE))) --video out/$(basename $(notdir $(DEMO_SCENE))).mp4
+	$(VENV)/bin/sandbox run $(DEMO_SCENE) --frames $(DEMO_FRAMES) --force --out out/$(basename $(notdir $(DEMO_SCENE))) --video out/$(basename $(notdir $(DEMO_SCENE))).mp4
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2
