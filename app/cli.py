@@ -60,8 +60,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", type=Path, default=None, help="output directory (default: the scene's output.dir)")
     r.add_argument("--force", action="store_true",
                    help="replace an earlier run in --out: removes only the files a run writes there (frame_*.png, "
-                        "run.json, state.npz, error.log, *.sandbox-tmp, plots/ from `sandbox plot`, the run's "
-                        "video if inside), never other files")
+                        "run.json, state.npz, error.log, *.sandbox-tmp, the PNGs `sandbox plot` wrote in plots/, the "
+                        "run's video if inside), never other files")
     r.add_argument("--video", type=Path, default=None,
                    help="also write a video: .mp4/.mov/.mkv (H.264 + AAC), .webm (VP9 + Opus), .gif (no sound); "
                         "the scene's audio is muxed where the container has sound")
@@ -263,7 +263,7 @@ def _run(args) -> int:
                        every=args.every, video_fps=args.fps or scene.meta.fps / args.every, crf=args.crf,
                        force=args.force)
     enc = doc.get("video_encoding")
-    clip = (f" + {enc['path']} ({enc['video_codec']}{' + ' + enc['audio_codec'] if enc['audio_codec'] else ''}, "
+    clip = (f" + {doc['video']} ({enc['video_codec']}{' + ' + enc['audio_codec'] if enc['audio_codec'] else ''}, "
             f"{enc['frames']} frames at {enc['fps']:g} fps)") if enc else ""
     print(f"{scene.path.name}: {doc['frames']} frames, {doc['steps']} steps of {doc['particle_count']} particles "
           f"on {doc['arch']} in {doc['wall_time_s']:.2f} s ({doc['ms_per_step']:.3f} ms/step) -> {out}{clip}")

@@ -78,9 +78,9 @@ SIGNAL_STATUS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
 
 def run_files(out_dir: Path, video: Path | None = None) -> list[Path]:
     """The files of an earlier sandbox run in ``out_dir``: ``frame_NNNNN.png``, ``run.json``,
-    ``state.npz``, ``error.log``, temporaries (``*.sandbox-tmp``), ``plots/`` written by
-    ``sandbox plot``, and the videos (this run's and the earlier one's) if they lie inside.
-    Nothing else is ever removed."""
+    ``state.npz``, ``error.log``, temporaries (``*.sandbox-tmp``), the PNGs ``sandbox plot``
+    writes in ``plots/``, and the videos (this run's and the earlier one's, as its run.json
+    records them) if they lie inside.  Nothing else is ever removed."""
     if not out_dir.is_dir():
         return []
     found = [p for p in out_dir.iterdir() if p.is_file() and (
@@ -92,9 +92,9 @@ def run_files(out_dir: Path, video: Path | None = None) -> list[Path]:
         found += [p for p in plots.iterdir() if p.name.endswith(TMP_SUFFIX)]
     videos = [video] if video is not None else []
     try:
-        old = json.loads((out_dir / "run.json").read_text()).get("video")
-        if isinstance(old, str):
-            videos.append(Path(old))
+        old = json.loads((out_dir / "run.json").read_text())
+        enc = old.get("video_encoding") or {}
+        videos += [Path(p) for p in (old.get("video"), enc.get("path")) if isinstance(p, str)]
     except (OSError, ValueError, AttributeError):
         pass
     root = out_dir.resolve()
@@ -116,7 +116,11 @@ def check_folder(out_dir: Path, force: bool) -> None:
     """Refuse a folder holding an earlier run unless ``force`` (called before anything is built)."""
     if out_dir.exists() and not out_dir.is_dir():
         raise FolderInUse(f"--out: {out_dir} exists and is not a directory")
-    if holds_run(out_dir) and not force:
+    try:
+        used = holds_run(out_dir)
+    except OSError as e:
+        raise FolderInUse(f"--out: cannot read {out_dir}: {e.strerror or e}") from None
+    if used and not force:
         raise FolderInUse(f"--out: {out_dir} holds an earlier run (run.json / frames / state.npz); "
                           f"choose another folder or add --force to replace it")
 
@@ -201,14 +205,6 @@ def _json_default(o):
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON: {type(o).__name__}")
-
-
-def write_state(path: Path, arrays: dict) -> None:
-    Files().write_bytes(path, state_bytes(arrays))
-
-
-def write_json(path: Path, doc: dict) -> None:
-    Files().write_bytes(path, json_bytes(doc))
 
 
 # ---------------------------------------------------------------------------- video
@@ -342,7 +338,7 @@ class VideoWriter:
 
     def report(self) -> dict:
         f = self.format
-        return {"path": str(self.path), "container": f.muxer, "video_codec": f.video_codec,
+        return {"path": str(self.path.resolve()), "container": f.muxer, "video_codec": f.video_codec,
                 "audio_codec": f.audio_codec if self.audio is not None else None,
                 "audio": str(self.audio) if self.audio is not None else None,
                 "fps": self.fps, "crf": self.crf, "frames": self.frames}

@@ -126,6 +126,21 @@ def test_force_clears_the_earlier_run_and_nothing_else(tmp_path, capsys):
     assert doc["complete"] is True and doc["status"] == "ok" and doc["frames_written"] == 2
 
 
+def test_run_files_are_only_the_sandboxs(tmp_path):
+    from app.export import run_files
+    out = tmp_path / "o"
+    _earlier_run(out)
+    (tmp_path / "outside.mp4").write_bytes(b"mine")              # an earlier video outside the folder stays
+    doc = json.loads((out / "run.json").read_text())
+    doc["video_encoding"] = {"path": str(tmp_path / "outside.mp4")}
+    (out / "run.json").write_text(json.dumps(doc))
+    names = sorted(str(p.relative_to(tmp_path)) for p in run_files(out, video=out / "new.mp4"))
+    assert names == ["o/frame_00000.png", "o/frame_00001.png", "o/frame_00002.png", "o/frame_00003.png",
+                     "o/frame_00004.png", "o/frame_00005.png", "o/frame_00006.png", "o/frame_00007.png",
+                     "o/frame_00008.png.sandbox-tmp", "o/old.webm", "o/plots/energy.png", "o/run.json",
+                     "o/state.npz"]
+
+
 def test_out_that_is_a_file_is_refused(tmp_path):
     (tmp_path / "f").write_text("x")
     p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SMALL), "--out", str(tmp_path / "f")],
