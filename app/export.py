@@ -256,6 +256,8 @@ class VideoWriter:
         self.audio = audio if fmt.audio_encoder is not None else None
         self.crf = None if fmt.crf_max is None else (fmt.crf_default if crf is None else crf)
         self.frames = 0
+        self.planned = frames                     # the sound is cut for this many frames
+        self.audio_trimmed = False
         cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y",
                "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-framerate", f"{fps:.6g}",
                "-i", "-"]
@@ -321,7 +323,31 @@ class VideoWriter:
             raise OutputError(self.path, f"ffmpeg: {reason}")
         self._proc = None
         self._log.close()
+        if self.audio is not None and self.planned and self.frames < self.planned:
+            self._trim_sound()
         self.files.commit(self.tmp, self.path)
+
+    def _trim_sound(self) -> None:
+        """A run stopped early: the track was cut for the planned length, so copy the streams
+        once more (no re-encoding), cut where the last frame ends.  Untrimmed if that fails."""
+        import imageio_ffmpeg
+        trimmed = self.files.tmp(self.path.with_name(self.path.name + ".trim"))
+        cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-hide_banner", "-nostdin", "-loglevel", "error", "-y",
+               "-i", str(self.tmp), "-map", "0", "-c", "copy", "-t", f"{(self.frames + 0.5) / self.fps:.6f}"]
+        if self.format.muxer in ("mp4", "mov"):
+            cmd += ["-movflags", "+faststart"]
+        cmd += ["-f", self.format.muxer, str(trimmed)]
+        try:
+            ok = subprocess.run(cmd, stdin=subprocess.DEVNULL, capture_output=True, timeout=120,
+                                start_new_session=True).returncode == 0
+        except (OSError, subprocess.TimeoutExpired):
+            ok = False
+        if ok:
+            os.replace(trimmed, self.tmp)
+            self.files.pending.discard(trimmed)
+            self.audio_trimmed = True
+        else:
+            self.files.discard(trimmed)
 
     def abort(self) -> None:
         """Stop ffmpeg at once and remove the partial file."""
@@ -341,7 +367,7 @@ class VideoWriter:
         return {"path": str(self.path.resolve()), "container": f.muxer, "video_codec": f.video_codec,
                 "audio_codec": f.audio_codec if self.audio is not None else None,
                 "audio": str(self.audio) if self.audio is not None else None,
-                "fps": self.fps, "crf": self.crf, "frames": self.frames}
+                "fps": self.fps, "crf": self.crf, "frames": self.frames, "audio_trimmed": self.audio_trimmed}
 
 
 # ---------------------------------------------------------------------------- progress

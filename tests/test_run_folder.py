@@ -42,14 +42,16 @@ def main_in_process(capsys, *args) -> tuple[int, str]:
 
 # ---------------------------------------------------------------------------- signals
 
-@pytest.mark.parametrize("sig, code, status", [(signal.SIGINT, 130, "interrupted"),
-                                               (signal.SIGTERM, 143, "terminated")], ids=["SIGINT", "SIGTERM"])
-def test_signal_stops_at_a_frame_boundary_with_a_playable_video(tmp_path, sig, code, status):
+@pytest.mark.parametrize("sig, code, status, scene, clip", [
+    (signal.SIGINT, 130, "interrupted", "test_small.toml", "clip.mp4"),
+    (signal.SIGTERM, 143, "terminated", "test_audio.toml", "clip.webm"),    # with sound: cut at the last frame
+], ids=["SIGINT", "SIGTERM"])
+def test_signal_stops_at_a_frame_boundary_with_a_playable_video(tmp_path, sig, code, status, scene, clip):
     out = tmp_path / "o"
-    video = out / "clip.mp4"
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(SMALL), "--frames", "400", "--out", str(out),
-                             "--arch", "cpu", "--video", str(video)], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    video = out / clip
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(SCENES / scene), "--frames", "400",
+                             "--out", str(out), "--arch", "cpu", "--video", str(video)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240
         while not (out / "frame_00001.png").exists():         # the first frames exist: mid-run
@@ -77,6 +79,12 @@ def test_signal_stops_at_a_frame_boundary_with_a_playable_video(tmp_path, sig, c
     assert doc["video_encoding"]["frames"] == n
     assert mp.decode_errors(video) == ""                    # closed properly: moov atom written
     assert mp.video_frames(video) == n
+    if mp.streams(video)["audio"]:
+        # the sound is cut where the last frame ends, (n + 0.5) / fps, by a stream copy, which
+        # cuts at an Opus packet boundary (20 ms); it still covers the last frame (n / fps)
+        assert doc["video_encoding"]["audio_trimmed"] is True
+        seconds, cut = mp.audio_seconds(video), (n + 0.5) / 30.0
+        assert abs(seconds - cut) <= 0.021 and seconds >= n / 30.0, seconds
     assert not mp.processes_mentioning(str(video)), "an ffmpeg outlived the run"
     assert temporaries(tmp_path) == []
 
