@@ -52,6 +52,10 @@ class OutputError(Exception):
         self.path, self.reason = path, reason
 
 
+class VideoFormatError(ValueError):
+    """A video path whose extension names no container the sandbox writes (exit 2)."""
+
+
 class FolderInUse(Exception):
     """``--out`` holds an earlier run and ``force`` was not given."""
 
@@ -236,7 +240,7 @@ def video_format(path: Path) -> VideoFormat:
     """The format a video path asks for; ValueError (one line) for any other extension."""
     fmt = VIDEO_FORMATS.get(path.suffix.lower())
     if fmt is None:
-        raise ValueError(f"--video: {path.name}: the extension must be {VIDEO_SUFFIXES}")
+        raise VideoFormatError(f"--video: {path.name}: the extension must be {VIDEO_SUFFIXES}")
     return fmt
 
 
@@ -591,6 +595,8 @@ class _Export:
             return Outcome("numerical_failure", 3, e, f"sandbox: {e}")
         if isinstance(e, OutputError):
             return Outcome("write_failed", 2, e, f"sandbox: {e}")
+        if isinstance(e, VideoFormatError):
+            return Outcome("bad_input", 2, e, f"sandbox: {e}")
         if not isinstance(e, Exception):               # SystemExit and the like: not ours to map
             return Outcome("internal_error", 1, e, f"sandbox: {type(e).__name__}")
         if self.out_dir is not None and self.out_dir.is_dir():

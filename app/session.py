@@ -17,12 +17,13 @@ from .scene import Scene
 class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
-                 width: int | None = None, height: int | None = None):
+                 width: int | None = None, height: int | None = None, live: bool = False):
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
         self.runtime = runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads)
-        self.world, self.initial = build_world(scene, deterministic=deterministic)
+        self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
+        self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
         self.renderer = None
@@ -39,6 +40,10 @@ class Session:
             target = target if target is not None else d_target
         self.camera = (tuple(eye), tuple(target), tuple(cam.up), cam.fov)
         self._color_scale = self._initial_color_scale()
+        if self.renderer is not None and r.color_by == "emitter":
+            from .emitters import palette
+            self.renderer.set_palette(palette(scene))
+        self._physics_series = self._bound_physics()
         lo = self.world.cfg.domain_min
         pts = self.initial.x if lo is None else np.array([lo, self.world.cfg.domain_max])
         self.scene_radius = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) + 1.0
@@ -60,13 +65,37 @@ class Session:
         v0 = float(np.linalg.norm(init.v, axis=1).max())
         return 0.0, max(v0, float(np.sqrt(2 * g * max(height, 0.0))), 1e-6)
 
+    def _bound_physics(self) -> dict:
+        """Per-frame series of the bound physics targets (app.bindings), empty without any."""
+        from .bindings import PHYSICS_TARGETS, BindingSet
+        from .emitters import schedule_frames
+        scene = self.scene
+        if self.initial.features is None or not any(b.target in PHYSICS_TARGETS for b in scene.bindings):
+            return {}
+        features = self.initial.features
+        frames = schedule_frames(scene, features, scene.meta.fps)
+        bindings = BindingSet(scene.bindings, features, scene.meta.fps)
+        return {t: bindings.series(t, frames) for t in bindings.targets if t in PHYSICS_TARGETS}
+
+    def physics_at(self, frame: int) -> dict:
+        """Gravity and restitution the bindings give frame ``frame`` (after the sound: its last value)."""
+        from .bindings import physics_parameters
+        values = {t: float(v[min(frame, v.size - 1)]) for t, v in self._physics_series.items()}
+        return physics_parameters(self.scene, values)
+
     @property
     def substeps(self) -> int:
         return self.scene.meta.substeps
 
     def advance_frame(self) -> None:
+        if self.live is not None:
+            self.live.before_frame(self)      # sound so far -> bindings, emitters (app.live)
+        elif self._physics_series:
+            self.world.set_parameters(**self.physics_at(self.frame_index))
         self.world.advance(self.substeps)
         self.frame_index += 1
+        if self.live is not None:
+            self.live.after_frame(self)
 
     def draw(self) -> np.ndarray:
         """Render the current state; returns (height, width, 3) uint8."""
