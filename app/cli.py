@@ -89,7 +89,8 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--fast", action="store_true", help="with --input: do not wait for real time")
     lv.add_argument("--headless", action="store_true", help="no window: write frames to --out")
     lv.add_argument("--out", type=Path, default=None, help="output directory when headless")
-    lv.add_argument("--video", type=Path, default=None, help="also write an MP4 when headless")
+    lv.add_argument("--video", type=Path, default=None, help="also write a video when headless")
+    lv.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     lv.add_argument("--width", type=int, default=None)
     lv.add_argument("--height", type=int, default=None)
 
@@ -353,6 +354,9 @@ def _live(args) -> int:
     out = _resolve_out(args, scene) if headless else None
     if out is not None and out.exists() and not out.is_dir():
         raise UsageError(f"sandbox: --out: {out} exists and is not a directory")
+    if out is not None:
+        from .export import check_folder
+        check_folder(out, args.force)                  # before the input opens: fail fast
     source = FileSource(args.input, realtime=not args.fast) if args.input is not None else DeviceSource()
     from .session import Session
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
@@ -368,7 +372,8 @@ def _live(args) -> int:
             return run_viewer(scene, frames=args.frames, session=session)
         from .export import run_headless
         frames = args.frames or scene.meta.frames
-        doc = run_headless(session, frames, out, args.video, png=True, started=_STARTED, audio=False)
+        doc = run_headless(session, frames, out, args.video, png=True, started=_STARTED, audio=False,
+                           force=args.force)
         lat = session.live.latencies()
         worst = f", burst latency <= {1000 * lat.max():.0f} ms" if lat.size else ""
         print(f"{scene.path.name}: live, {doc['frames']} frames, {doc['live_particles']} particles{worst} -> {out}")
