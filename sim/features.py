@@ -29,10 +29,12 @@ Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = 
 * onsets         peak picking, one thread per column (column 0 = the mix's flux, column 1 + b = band
                  b's flux), serial over frames.  Frame d is an onset when its value x_d
                  - is > 0 and the maximum over [d − pre_max, d + post_max],
-                 - is ≥ the column's floor n_c · log(1 + γ 10^(onset_floor/20)) (n_c bins; default
-                   −65 dBFS: a rise from silence to that sinusoid level in every bin).  Without it a
-                   relative threshold fires on leakage before a band's first loud event, and
-                   on hiss once the scale has decayed in a long quiet passage,
+                 - is ≥ the floor: the flux of a bin-centred sinusoid of amplitude A = 10^(onset_floor/20)
+                   appearing from silence, Σ_m log(1 + γ A |Ŵ_m|/Σw) over the window's lobe (Hann:
+                   log(1 + γA) + 2 log(1 + γA/2)); default −40 dBFS, the compression knee A = 1/γ.
+                   Without it a relative threshold fires on leakage before a band's first loud event
+                   (a kick's click in the snare band) and on hiss once the scale has decayed in a long
+                   quiet passage.  Material whose loudest events stay below ~−40 dBFS needs a lower floor,
                  - is ≥ mean over [d − pre_avg, d + post_avg] + δ_d, δ_d = ``onset_threshold`` · p_d,
                  - comes ≥ ``refractory`` s after the column's previous onset,
                  windows clipped to the frames that exist.  The column's scale p_d is a *causal
@@ -117,8 +119,8 @@ class FeatureConfig:
     pre_avg: int = 10                     # [hops] and ≥ mean over [d − pre_avg, d + post_avg] + δ
     post_avg: int = 2                     # [hops] look-ahead of the mean, ≤ 2
     peak_memory: float = 3.0              # [s] time constant of the decaying maximum that scales δ
-    onset_floor: float = -65.0            # [dBFS] onsets rise at least as much as every bin of the column
-                                          # going from silence to a sinusoid of this amplitude
+    onset_floor: float = -40.0            # [dBFS] an onset's flux must be at least that of a sinusoid of
+                                          # this amplitude appearing from silence (−inf: no floor)
 
     def __post_init__(self):
         if self.band_edges is not None and not isinstance(self.band_edges, tuple):
@@ -205,7 +207,7 @@ class FeaturePlan:
     decay_coef: float                                # a = 1 − exp(−hop/(sr·decay))
     peak_decay: float                                # ρ = exp(−hop/(sr·peak_memory))
     refractory_frames: int                           # ceil(refractory·sr/hop)
-    floor_per_bin: float                             # c of a sinusoid at onset_floor dBFS: log(1 + γ 10^(dB/20))
+    onset_floor: float                               # flux of a sinusoid at onset_floor dBFS appearing from silence
     lookahead: int                                   # L = max(post_max, post_avg)
     history: int                                     # P = max(pre_max, pre_avg)
 
@@ -227,8 +229,7 @@ class FeaturePlan:
             attack_coef=coef(config.attack), decay_coef=coef(config.decay),
             peak_decay=math.exp(-hop / (sr * config.peak_memory)),
             refractory_frames=int(math.ceil(config.refractory * sr / hop - 1e-9)),
-            floor_per_bin=(math.log1p(config.compression * 10.0 ** (config.onset_floor / 20.0)) if config.compression > 0
-                           else 10.0 ** (config.onset_floor / 20.0)),
+            onset_floor=sinusoid_flux(config, 10.0 ** (config.onset_floor / 20.0)),
             lookahead=max(config.post_max, config.post_avg), history=max(config.pre_max, config.pre_avg))
 
     @property
@@ -247,6 +248,18 @@ class FeaturePlan:
 
     def key(self) -> tuple:
         return (self.config, self.sample_rate)
+
+
+def sinusoid_flux(config: FeatureConfig, amplitude: float) -> float:
+    """Flux of a bin-centred sinusoid of ``amplitude`` (1 = full scale) appearing from silence:
+    Σ_m c(A |Ŵ_m| / Σw) over the bins its window spectrum Ŵ reaches (c the compression)."""
+    if amplitude <= 0:
+        return 0.0
+    w = fourier.window_values(config.window, config.frame_size)
+    lobe = amplitude * np.abs(np.fft.fft(w)) / w.sum()          # a at k0 + m, m = 0 … N−1 (periodic)
+    lobe = lobe[lobe > 1e-12 * amplitude]                        # Hann: A, A/2, A/2; rect: A
+    c = np.log1p(config.compression * lobe) if config.compression > 0 else lobe
+    return float(c.sum())
 
 
 def stft_layout() -> str:
@@ -289,7 +302,7 @@ class FeatureKernels:
         self.attack_coef, self.decay_coef, self.peak_decay = plan.attack_coef, plan.decay_coef, plan.peak_decay
         self.threshold = float(cfg.onset_threshold)
         self.refractory_frames = int(plan.refractory_frames)
-        self.floor_per_bin = float(plan.floor_per_bin)
+        self.onset_floor = float(plan.onset_floor)
         self.pre_max, self.post_max, self.pre_avg, self.post_avg = cfg.pre_max, cfg.post_max, cfg.pre_avg, cfg.post_avg
         K, C, B = self.capacity, self.columns, self.bands
         # one row of outputs per frame of a block, (K, width): read back with one copy
@@ -331,8 +344,7 @@ class FeatureKernels:
     def decide(self, c, d, last, count, decided_at):
         """Onset test of frame d of column c with frames ≤ ``last`` known (window clipped to [0, last])."""
         x = self.ring_value[c, d % self.ring]
-        floor = ti.cast(self.column_bins[c, 1] - self.column_bins[c, 0], self.real) * ti.cast(self.floor_per_bin, self.real)
-        is_peak = x > 0 and x >= floor
+        is_peak = x > 0 and x >= ti.cast(self.onset_floor, self.real)
         for j in range(ti.max(0, d - self.pre_max), ti.min(last, d + self.post_max) + 1):
             if self.ring_value[c, j % self.ring] > x:
                 is_peak = False
@@ -355,14 +367,8 @@ class FeatureKernels:
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.kernel
-    def compress_kernel(self, magnitude: ti.template(), frames: ti.i32):
-        """c_fk = log(1 + γ|X_fk|·2/Σw) for the block's frames."""
-        for g, k in ti.ndrange(frames, self.bins):
-            self.compressed[g, k] = self.compress(magnitude[g, k])
-
-    @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
-        """rms of the raw samples and the spectral centroid, one thread per frame."""
+        """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
             for t in range(self.frame_size):
@@ -376,6 +382,7 @@ class FeatureKernels:
                 m = magnitude[g, k]
                 weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
                 total += m
+                self.compressed[g, k] = self.compress(m)
             centroid = ti.cast(0.0, self.real)
             if total > 0:
                 centroid = weighted / total
@@ -398,31 +405,28 @@ class FeatureKernels:
             self.frame_row[g, self.row_flux + c] = flux
 
     @ti.kernel
-    def carry_kernel(self, last: ti.i32):
-        """Keep the block's last compressed row for the next block's flux."""
-        for k in range(self.bins):
-            self.previous_compressed[k] = self.compressed[last, k]
+    def column_state_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+        """One thread per column, serial over the block's frames: the column's onsets, and for a band
+        column its attack/decay envelope; the mix column also keeps the last compressed row.
 
-    @ti.kernel
-    def smooth_kernel(self, frames: ti.i32):
-        """Attack/decay follower of each band's energy: one thread per band, serial over frames."""
-        for b in range(self.bands):
-            y = self.smooth_state[b]
-            for g in range(frames):
-                x = self.frame_row[g, self.row_energy + 1 + b]
-                a = ti.cast(self.decay_coef, self.real)
-                if x > y:
-                    a = ti.cast(self.attack_coef, self.real)
-                y = y + a * (x - y)
-                self.frame_row[g, self.row_smooth + b] = y
-            self.smooth_state[b] = y
-
-    @ti.kernel
-    def pick_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
-        """Onsets of each column: one thread per column, serial over frames.  Frame f enters the ring
-        (with its decaying max p_f = max(x_f, ρ p_(f−1))); frame f − L is then decided; ``final``
-        decides the last L frames with their windows clipped to the end."""
+        Onsets: frame f enters the ring with its decaying max p_f = max(x_f, ρ p_(f−1)); frame f − L is
+        then decided; ``final`` decides the last L frames with their windows clipped to the end.
+        Envelope of band b = c − 1: y = y + a(x − y), a = attack while x > y, else decay.
+        """
         for c in range(self.columns):
+            if c == 0 and frames > 0:                       # the next block's flux starts from this row
+                for k in range(self.bins):
+                    self.previous_compressed[k] = self.compressed[frames - 1, k]
+            if c > 0:
+                y = self.smooth_state[c - 1]
+                for g in range(frames):
+                    x = self.frame_row[g, self.row_energy + c]
+                    a = ti.cast(self.decay_coef, self.real)
+                    if x > y:
+                        a = ti.cast(self.attack_coef, self.real)
+                    y = y + a * (x - y)
+                    self.frame_row[g, self.row_smooth + c - 1] = y
+                self.smooth_state[c - 1] = y
             count = 0
             peak = self.peak_state[c]
             for g in range(frames):
@@ -443,18 +447,19 @@ class FeatureKernels:
 
     @ti.kernel
     def reset_kernel(self):
-        """Zero the state that links blocks: per column (rings, scale, last onset), then per bin."""
+        """Zero the state that links blocks, one thread per column (the mix's also clears the row)."""
         for c in range(self.columns):
             self.peak_state[c] = 0.0
             self.last_onset[c] = NO_ONSET
             self.event_count[c] = 0
-            if c < self.bands:
-                self.smooth_state[c] = 0.0
+            if c > 0:
+                self.smooth_state[c - 1] = 0.0
             for j in range(self.ring):
                 self.ring_value[c, j] = 0.0
                 self.ring_peak[c, j] = 0.0
-        for k in range(self.bins):
-            self.previous_compressed[k] = 0.0
+            if c == 0:
+                for k in range(self.bins):
+                    self.previous_compressed[k] = 0.0
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -466,13 +471,9 @@ class FeatureKernels:
         """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g)."""
         if not 0 <= frames <= self.capacity:
             raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
-        self.compress_kernel(magnitude, frames)
         self.frame_kernel(magnitude, samples, frames, valid_samples)
         self.column_kernel(magnitude, frames)
-        if frames > 0:
-            self.carry_kernel(frames - 1)
-        self.smooth_kernel(frames)
-        self.pick_kernel(frames, frame_base, 1 if final else 0)
+        self.column_state_kernel(frames, frame_base, 1 if final else 0)
 
     def rows(self, frames: int) -> dict:
         """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
@@ -484,8 +485,12 @@ class FeatureKernels:
                 "band_onset": part(self.row_flux + 1, B), "band_smooth": part(self.row_smooth, B)}
 
     def decided(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run."""
+        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run
+        (the event arrays are copied only when some column decided an onset)."""
         count = self.event_count.to_numpy()
+        if not count.any():
+            empty = np.zeros(0, np.int64)
+            return [(empty, np.zeros(0), empty) for _ in range(self.columns)]
         frame = self.event_frame.to_numpy().astype(np.int64)
         strength = self.event_strength.to_numpy().astype(np.float64)
         return [(frame[c, :count[c], 0], strength[c, :count[c]], frame[c, :count[c], 1]) for c in range(self.columns)]
@@ -1028,8 +1033,8 @@ class FeatureStream:
 # plain numpy reference of every kernel feature (float64)
 # --------------------------------------------------------------------------------------
 
-def pick_reference(values: np.ndarray, plan: FeaturePlan, bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """Onset frames and strengths of a column of ``bins`` bins, the peak-picking rules by plain loops."""
+def pick_reference(values: np.ndarray, plan: FeaturePlan) -> tuple[np.ndarray, np.ndarray]:
+    """Onset frames and strengths of one column, the peak-picking rules by plain loops."""
     cfg = plan.config
     x = np.asarray(values, np.float64)
     peak = np.zeros(x.size)
@@ -1038,11 +1043,10 @@ def pick_reference(values: np.ndarray, plan: FeaturePlan, bins: int) -> tuple[np
         p = max(x[f], plan.peak_decay * p)
         peak[f] = p
     frames, strengths, last = [], [], NO_ONSET
-    floor = float(bins) * plan.floor_per_bin
     for d in range(x.size):
         lo, hi = max(0, d - cfg.pre_max), min(x.size - 1, d + cfg.post_max)
         mean = x[max(0, d - cfg.pre_avg): min(x.size - 1, d + cfg.post_avg) + 1].mean()
-        if (x[d] > 0 and x[d] >= floor and x[d] >= x[lo: hi + 1].max() and x[d] >= mean + cfg.onset_threshold * peak[d]
+        if (x[d] > 0 and x[d] >= plan.onset_floor and x[d] >= x[lo: hi + 1].max() and x[d] >= mean + cfg.onset_threshold * peak[d]
                 and d - last >= plan.refractory_frames):
             frames.append(d)
             strengths.append(x[d] / peak[d])
@@ -1084,7 +1088,6 @@ def features_reference(samples: np.ndarray, sample_rate: float, config: FeatureC
         y = y + a * (band_energy[f] - y)
         band_smooth[f] = y
     flux = rise.sum(axis=1)
-    bins = plan.column_hi - plan.column_lo
-    picks = [pick_reference(flux, plan, bins[0])] + [pick_reference(band_onset[:, b], plan, bins[b + 1]) for b in range(B)]
+    picks = [pick_reference(flux, plan)] + [pick_reference(band_onset[:, b], plan) for b in range(B)]
     return {"rms": rms, "centroid": centroid, "flux": flux, "band_energy": band_energy, "band_smooth": band_smooth,
             "band_onset": band_onset, "picks": picks, "band_edges": plan.band_edges, "times": plan.frame_times(mag.shape[0])}
