@@ -4,6 +4,7 @@
     sandbox run SCENE.toml --headless --frames N --out DIR [--arch A] [--video FILE.mp4]
     sandbox bench SCENE.toml --arch cpu,vulkan --frames N --json FILE
     sandbox validate SCENE.toml
+    sandbox analyze AUDIO [--json FILE] [--plot FILE.png] [--bands N] [--hop N] [--frame-size N]
 
 Exit status: 0 success; 2 bad input (one line naming the file and the key); 3 numerical
 failure (step, particle, stage).  A user's mistake never prints a traceback.
@@ -58,6 +59,15 @@ def _parser() -> argparse.ArgumentParser:
 
     v = sub.add_parser("validate", help="check a scene file only")
     v.add_argument("scene", type=Path)
+
+    a = sub.add_parser("analyze", help="describe a sound: tempo, beats, onsets, bands, RMS per hop")
+    a.add_argument("audio", type=Path, help="audio file (WAV, FLAC, OGG, MP3)")
+    a.add_argument("--json", type=Path, default=None, help="write the features here")
+    a.add_argument("--plot", type=Path, default=None, help="draw them over the spectrogram (PNG; needs matplotlib)")
+    a.add_argument("--bands", type=int, default=None, help="log-spaced bands (default 8)")
+    a.add_argument("--hop", type=int, default=None, help="samples between frames (default 512)")
+    a.add_argument("--frame-size", type=int, default=None, help="STFT frame (default 1024)")
+    a.add_argument("--arch", default=None, help="cpu | cuda | vulkan | auto (default cpu)")
     return p
 
 
@@ -78,7 +88,7 @@ def _positive(name: str, value: int | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] not in ("run", "bench", "validate", "-h", "--help") and not argv[0].startswith("-"):
+    if argv and argv[0] not in ("run", "bench", "validate", "analyze", "-h", "--help") and not argv[0].startswith("-"):
         argv = ["view"] + argv
     try:
         if argv and argv[0] == "view":
@@ -87,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             _parser().print_help()
             return EXIT_INPUT
-        return {"run": _run, "bench": _bench, "validate": _validate}[args.command](args)
+        return {"run": _run, "bench": _bench, "validate": _validate, "analyze": _analyze}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt:
@@ -204,6 +214,12 @@ def _bench(args) -> int:
     for a in arches:
         _check_arch(a)
     return run_bench(scene, arches, args.frames, args.json, args.repeats, args.precision, args.threads)
+
+
+def _analyze(args) -> int:
+    _check_arch(args.arch)
+    from .analyze import run_analyze
+    return run_analyze(args)
 
 
 if __name__ == "__main__":  # pragma: no cover
