@@ -3,9 +3,9 @@ kernels on the STFT magnitudes that ``sim.fourier`` already keeps on the device.
 
 Framing is the STFT's (sim/fourier.py): frame f covers samples [f·hop, f·hop + N), windowed,
 the last frame zero-padded; frames F = 1 + ceil(max(0, n − N)/hop).  A frame's **time** is its
-centre, t_f = (f·hop + N/2)/sr: a click at t first shows (as flux) in the frame whose window
-weight jumps most, whose centre lies within ±N/4 of t (hop = N/2, Hann), so a click at t is
-reported at t ± N/(4 sr) (±5.8 ms at 44.1 kHz, N = 1024).
+centre, t_f = (f·hop + N/2)/sr: a click at t shows (as flux) in the frame whose window weight
+jumps most, whose centre lies within ±N/4 of t (hop = N/2, Hann), so a click at t is reported at
+t ± N/(4 sr) (±5.8 ms at 44.1 kHz, N = 1024), plus up to half a hop where the jump is split.
 
 Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = k·sr/N):
 
@@ -48,13 +48,15 @@ Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = 
 
 Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
 
-* ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the mean-removed envelope over the
-  lags of ``tempo_min`` … ``tempo_max`` BPM, weighted by a mild log-Gaussian prior
-  W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²) centred on 120 BPM (1.4 octaves wide, Ellis 2007): where
-  the envelope fits two tempi an octave apart equally well (a click track fits ℓ and 2ℓ), the one
-  nearer 120 BPM wins; below that it barely moves the peak.  The best lag is refined by a
-  parabola through its neighbours, then by the least-squares period of the tracked beats when that
-  is within 10 % of it.
+* ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the envelope (smoothed by a Gaussian
+  of σ = 1 frame, so that a period of 21.5 frames is one peak, not split over lags 21 and 22 and
+  beaten by the exactly aligned lag 43; then mean-removed) over the lags of ``tempo_min`` …
+  ``tempo_max`` BPM, weighted by a mild log-Gaussian prior W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²)
+  centred on 120 BPM (1.4 octaves wide, Ellis 2007): where the envelope fits two tempi an octave
+  apart equally well (a click track fits ℓ and 2ℓ), the one nearer 120 BPM wins — click tracks
+  from ~85 to ~170 BPM read as themselves, faster ones as half — and elsewhere it barely moves
+  the peak.  The best lag is refined by a parabola through its neighbours, then by the
+  least-squares period of the tracked beats when that is within 10 % of it.
 * ``track_beats``: Ellis' dynamic programme ("Beat tracking by dynamic programming", JNMR 2007):
   C(f) = o(f) + max_{f − 2P ≤ j ≤ f − P/2} [C(j) − α log²((f − j)/P)], α = 100, o the envelope over
   its std smoothed by a Gaussian of std P/32; backtrack from the last strong local maximum of C,
@@ -178,11 +180,12 @@ class FeatureConfig:
                     and sample_rate > 0):
                 raise ValueError(f"sample_rate must be a number > 0 (got {sample_rate!r})")
             nyquist = 0.5 * float(sample_rate)
-            if self.band_edges is None:
+            if self.band_edges is None:             # (explicit edges above sr/2 just give empty bands)
                 if self.fmax is not None and self.fmax > nyquist:
                     raise ValueError(f"fmax must be <= sample_rate/2 = {nyquist:g} Hz (got {self.fmax!r})")
-                if self.fmin >= (nyquist if self.fmax is None else self.fmax) or self.fmin >= nyquist:
-                    raise ValueError(f"fmin must be < fmax and < sample_rate/2 = {nyquist:g} Hz (got {self.fmin!r})")
+                top = min(16000.0, nyquist) if self.fmax is None else self.fmax
+                if self.fmin >= top:
+                    raise ValueError(f"fmin must be < the top band edge {top:g} Hz (got {self.fmin!r})")
         return self
 
     def edges(self, sample_rate: float) -> np.ndarray:
@@ -371,10 +374,10 @@ class FeatureKernels:
         """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
-            for t in range(self.frame_size):
-                j = g * self.hop + t
-                if j < valid:
-                    square += samples[j] * samples[j]
+            for t in range(self.frame_size):          # fixed trip count, branch-free: zeros past the end
+                j = g * self.hop + t                    # (a branch here cost 4× the loop on cpu)
+                v = ti.select(j < valid, samples[ti.min(j, samples.shape[0] - 1)], 0.0)
+                square += v * v
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
             weighted = ti.cast(0.0, self.real)
             total = ti.cast(0.0, self.real)
@@ -858,10 +861,15 @@ class FeatureStream:
     ``LIVE_TEMPO_WINDOW`` s of the envelope (``estimate_tempo``), its beat phase is the comb offset
     that collects the most envelope, and beats are predicted forward from it as frames arrive.
     Causal, so it differs from the offline DP (which sees the whole file both ways).
+
+    Every row is kept for ``features()`` (~20 KB per second of audio); ``keep_rows=False`` keeps
+    only the onset events, for long live sessions.  ``reset()`` starts over without recompiling.
     """
 
-    def __init__(self, config: FeatureConfig | None = None, sample_rate: float = 44100, block_frames: int = 16):
+    def __init__(self, config: FeatureConfig | None = None, sample_rate: float = 44100, block_frames: int = 16,
+                 keep_rows: bool = True):
         self.config = FeatureConfig() if config is None else config
+        self.keep_rows = bool(keep_rows)            # False: a long live session keeps only the onsets
         self.plan = FeaturePlan.build(self.config, sample_rate)
         if int(block_frames) != block_frames or block_frames < 1:
             raise ValueError(f"block_frames must be an integer >= 1 (got {block_frames!r})")
@@ -951,7 +959,8 @@ class FeatureStream:
         self.events.extend(events)
         rows["onsets"] = events
         self._live_tempo(rows)
-        self._rows.append(rows)
+        if self.keep_rows:
+            self._rows.append(rows)
         return rows
 
     def _live_tempo(self, rows: dict) -> None:
@@ -1015,7 +1024,8 @@ class FeatureStream:
     # ---- everything so far -------------------------------------------------------------
 
     def features(self) -> Features:
-        """All rows and onsets so far as ``Features`` (tempo, beats and phase: the live estimates)."""
+        """All rows and onsets so far as ``Features`` (tempo, beats and phase: the live estimates);
+        with ``keep_rows=False`` the rows are empty and only onsets, tempo and beats remain."""
         rows = self._merge(self._rows)
         table = {"rms": rows.rms, "centroid": rows.centroid, "flux": rows.flux, "band_energy": rows.band_energy,
                  "band_smooth": rows.band_smooth, "band_onset": rows.band_onset}
