@@ -55,8 +55,11 @@ Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
   centred on 120 BPM (1.4 octaves wide, Ellis 2007): where the envelope fits two tempi an octave
   apart equally well (a click track fits ℓ and 2ℓ), the one nearer 120 BPM wins — click tracks
   from ~85 to ~170 BPM read as themselves, faster ones as half — and elsewhere it barely moves
-  the peak.  The best lag is refined by a parabola through its neighbours, then by the
-  least-squares period of the tracked beats when that is within 10 % of it.
+  the peak.  The best lag must be a local maximum of r (counting the lags just outside the
+  range: an envelope without a beat decays from the shortest lag) with periodicity
+  r(ℓ)/r(0) ≥ 0.1, else there is no tempo (0) and no beats.  It is refined by a parabola through
+  its neighbours, then by the least-squares period of the tracked beats when that is within 10 %
+  of it and inside the range.
 * ``track_beats``: Ellis' dynamic programme ("Beat tracking by dynamic programming", JNMR 2007):
   C(f) = o(f) + max_{f − 2P ≤ j ≤ f − P/2} [C(j) − α log²((f − j)/P)], α = 100, o the envelope over
   its std smoothed by a Gaussian of std P/32; backtrack from the last strong local maximum of C,
@@ -93,6 +96,7 @@ LIVE_TEMPO_WINDOW = 8.0          # [s] envelope the live tempo looks at
 LIVE_TEMPO_EVERY = 1.0           # [s] how often the live tempo is re-estimated
 NO_ONSET = -(1 << 30)            # "no previous onset" frame index
 ENVELOPE_SMOOTHING = np.exp(-0.5 * np.arange(-3, 4) ** 2)   # σ = 1 frame, before the autocorrelation
+MIN_PERIODICITY = 0.1            # r(ℓ)/r(0) below this: no tempo (a held chord: 0.02, clicks: 0.8)
 
 
 # --------------------------------------------------------------------------------------
@@ -541,28 +545,37 @@ def tempo_prior(lag_s: np.ndarray) -> np.ndarray:
 def estimate_tempo(envelope: np.ndarray, frame_rate: float, tempo_min: float = 60.0,
                    tempo_max: float = 200.0) -> tuple[float, float]:
     """(tempo [BPM], period [frames]) from the onset envelope's autocorrelation × the tempo prior;
-    (0, 0) when the envelope has no structure (silence, too short)."""
+    (0, 0) when the envelope shows no period in the range: silence, too short, a best lag that is
+    no local maximum (an envelope without a beat decays from the shortest lag: a sweep, a held
+    chord), or periodicity r(ℓ)/r(0) below ``MIN_PERIODICITY``."""
     e = np.asarray(envelope, np.float64)
     if e.size >= 3:                    # Gaussian, σ = 1 frame: a period of 21.5 frames shows as
         e = np.convolve(e, ENVELOPE_SMOOTHING, "same")   # one peak at 21.5, not split over 21 and 22
     x = e - e.mean() if e.size else e
-    lag_lo = max(1, int(math.floor(60.0 * frame_rate / tempo_max)))
-    lag_hi = min(int(math.ceil(60.0 * frame_rate / tempo_min)), x.size - 2)
+    lag_lo = max(1, int(math.ceil(60.0 * frame_rate / tempo_max - 1e-9)))     # tempo ≤ tempo_max
+    lag_hi = min(int(math.floor(60.0 * frame_rate / tempo_min + 1e-9)), x.size - 2)
     if lag_hi < lag_lo or not np.any(x):
         return 0.0, 0.0
     size = 1 << int(math.ceil(math.log2(2 * x.size)))
     spectrum = np.fft.rfft(x, size)
     r = np.fft.irfft(spectrum * np.conj(spectrum), size)[: x.size]          # r(ℓ) = Σ_f x_f x_(f+ℓ)
-    lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side for the parabola
-    score = np.maximum(r[np.clip(lags, 0, x.size - 1)], 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
-    inner = score[1:-1]
-    if not np.any(inner > 0):
+    if r[0] <= 0:
         return 0.0, 0.0
-    i = int(np.argmax(inner)) + 1
+    lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side
+    lagged = r[np.clip(lags, 0, x.size - 1)]
+    score = np.maximum(lagged, 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
+    inner = lagged[1:-1]
+    peak = (inner > 0) & (inner >= lagged[:-2]) & (inner >= lagged[2:])   # local maxima of r in the range
+    if not np.any(peak):
+        return 0.0, 0.0
+    i = int(np.argmax(np.where(peak, score[1:-1], -1.0))) + 1               # the best of them, weighted
+    if lagged[i] < MIN_PERIODICITY * r[0]:
+        return 0.0, 0.0
     s0, s1, s2 = score[i - 1], score[i], score[i + 1]
     bend = s0 - 2.0 * s1 + s2
     shift = 0.5 * (s0 - s2) / bend if bend < 0 else 0.0
-    period = float(lags[i]) + float(np.clip(shift, -0.5, 0.5))
+    period = float(np.clip(lags[i] + np.clip(shift, -0.5, 0.5), 60.0 * frame_rate / tempo_max,
+                           60.0 * frame_rate / tempo_min))
     return 60.0 * frame_rate / period, period
 
 
@@ -616,15 +629,18 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
     return beats
 
 
-def refine_period(beat_times: np.ndarray, period_s: float) -> float:
-    """Least-squares beat period [s] of the tracked beats when within 10 % of ``period_s``, else period_s."""
+def refine_period(beat_times: np.ndarray, period_s: float, tempo_min: float = 0.0,
+                  tempo_max: float = math.inf) -> float:
+    """Least-squares beat period [s] of the tracked beats when within 10 % of ``period_s`` and of a
+    tempo inside [tempo_min, tempo_max], else period_s."""
     if beat_times.size < 4 or period_s <= 0:
         return period_s
     index = np.round((beat_times - beat_times[0]) / period_s)
     if np.unique(index).size < 3:
         return period_s
     fitted = float(np.polyfit(index, beat_times, 1)[0])
-    return fitted if abs(fitted - period_s) <= 0.1 * period_s else period_s
+    inside = fitted > 0 and tempo_min <= 60.0 / fitted <= tempo_max
+    return fitted if inside and abs(fitted - period_s) <= 0.1 * period_s else period_s
 
 
 def beat_phase(times: np.ndarray, beats: np.ndarray, period_s: float) -> np.ndarray:
@@ -759,7 +775,7 @@ def tempo_and_beats(plan: FeaturePlan, envelope: np.ndarray) -> tuple[float, np.
     _, period = estimate_tempo(envelope, fr, cfg.tempo_min, cfg.tempo_max)
     beat_frames = track_beats(envelope, period)
     beats = plan.frame_times(beat_frames)
-    period_s = refine_period(beats, period / fr) if period > 0 else 0.0
+    period_s = refine_period(beats, period / fr, cfg.tempo_min, cfg.tempo_max) if period > 0 else 0.0
     tempo = 60.0 / period_s if period_s > 0 else 0.0
     return tempo, beat_frames, beats, beat_phase(plan.frame_times(np.asarray(envelope).size), beats, period_s)
 

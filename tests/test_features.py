@@ -208,6 +208,7 @@ def test_kernels_match_numpy_reference_on_random_audio(rt):
         frames, strengths = features.pick_reference(got.band_onset[:, b], plan)
         np.testing.assert_array_equal(got.band_onset_frames[b], frames)
         np.testing.assert_allclose(got.band_onset_strengths[b], strengths, rtol=1e-5)
+    assert got.tempo_bpm == 0.0 or cfg.tempo_min <= got.tempo_bpm <= cfg.tempo_max
     # whole pipeline against numpy's own STFT: within the STFT's f32 error (≤ 1e-5, tests/test_fourier.py)
     full = features.features_reference(x, SR, cfg)
     np.testing.assert_allclose(got.band_energy, full["band_energy"], rtol=0, atol=3e-5 * full["band_energy"].max())
@@ -274,6 +275,7 @@ def test_tone_lands_in_its_band_and_sets_the_centroid(rt, freq):
     assert f.band_smooth[-3, band] == pytest.approx(amplitude ** 2 / 2, rel=0.02)   # the envelope settles on it
     # onsets only where the tone starts and where the clip cuts it off (the zero-padded last frames)
     assert np.all((f.onset_frames <= 1) | (f.onset_frames >= f.frames - 2)), f.onset_frames
+    assert f.tempo_bpm == 0.0 and f.beats.size == 0 and np.all(f.beat_phase == 0)   # a held tone has no beat
 
 
 def test_silence_gives_nothing_and_no_nan(rt):
