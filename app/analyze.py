@@ -21,6 +21,7 @@ from .audio import AudioError, load_audio_channels
 
 EXIT_OK, EXIT_INPUT = 0, 2
 FLAG_OF_FIELD = {"frame_size": "--frame-size", "hop": "--hop", "bands": "--bands"}
+BAND_RANGE_DB = 40.0            # the band envelopes' plotted range below the loudest band
 PLOT_HINT = "pip install matplotlib (or the plot extra: pip install 'particle-sandbox[plot]')"
 
 
@@ -91,7 +92,8 @@ def write_json_atomic(path: Path, doc: dict) -> None:
 
 
 def plot(path: Path, title: str, mix, magnitudes: np.ndarray, amplitude_scale: float) -> None:
-    """Spectrogram (log frequency, dBFS) with onset ticks and beat lines; band envelopes; RMS."""
+    """Spectrogram (log frequency, dBFS) with onset ticks and beat lines; band envelopes (dB, 40 dB
+    below the loudest band) with their onsets; RMS (dBFS)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -129,9 +131,10 @@ def plot(path: Path, title: str, mix, magnitudes: np.ndarray, amplitude_scale: f
     env = mix.band_smooth
     from matplotlib import colormaps
     colors = colormaps["viridis"](np.linspace(0.05, 0.9, mix.bands))
+    reference = float(env.max()) if env.size else 0.0          # the loudest band's peak = 0 dB
     for b in range(mix.bands):
-        scale = float(env[:, b].max())
-        y = env[:, b] / scale if scale > 0 else env[:, b]
+        level = 10.0 * np.log10(np.maximum(env[:, b], 1e-30) / reference) if reference > 0 else np.full(times.size, -99.0)
+        y = np.clip(1.0 + level / BAND_RANGE_DB, 0.0, 1.0)     # 0 at −40 dB, 1 at the loudest band's peak
         bands.fill_between(times, b, b + 0.9 * y, color=colors[b], alpha=0.75, lw=0)
         onsets = mix.band_onsets[b]
         bands.plot(onsets, np.full(onsets.size, b + 0.05), ls="none", marker="|", ms=7, color="black", mew=1.0)
@@ -139,7 +142,7 @@ def plot(path: Path, title: str, mix, magnitudes: np.ndarray, amplitude_scale: f
     bands.set_yticklabels([_hz(lo) + "–" + _hz(hi) for lo, hi in zip(mix.band_edges[:-1], mix.band_edges[1:])],
                           fontsize=7)
     bands.set_ylim(-0.1, mix.bands)
-    bands.set_ylabel("bands (each to its max)\n| = band onsets", fontsize=8)
+    bands.set_ylabel(f"bands, {BAND_RANGE_DB:.0f} dB below\nthe loudest; | onsets", fontsize=8)
     for beat in mix.beats:
         bands.axvline(beat, color="#3a9bb0", lw=0.7, alpha=0.5, ls=(0, (4, 3)))
 
@@ -155,6 +158,10 @@ def plot(path: Path, title: str, mix, magnitudes: np.ndarray, amplitude_scale: f
     for a in (ax, bands):
         a.tick_params(labelbottom=False)
     fig.savefig(path, format="png")
+
+
+def _tempo(bpm: float) -> str:
+    return f"{bpm:.1f} BPM" if bpm > 0 else "no tempo"
 
 
 def _hz(f: float) -> str:
@@ -201,7 +208,7 @@ def run_analyze(args) -> int:
     mix = result["mix"]
     duration = data.shape[0] / sample_rate
     print(f"{args.audio.name}: {duration:.2f} s, {sample_rate} Hz, {data.shape[1]} channel"
-          f"{'s' if data.shape[1] != 1 else ''}, tempo {mix.tempo_bpm:.1f} BPM, {mix.onsets.size} onsets, "
+          f"{'s' if data.shape[1] != 1 else ''}, {'tempo ' * (mix.tempo_bpm > 0)}{_tempo(mix.tempo_bpm)}, {mix.onsets.size} onsets, "
           f"{mix.beats.size} beats ({mix.frames} hops of {mix.hop} samples, {mix.bands} bands)")
     if args.json is not None:
         try:
@@ -214,7 +221,7 @@ def run_analyze(args) -> int:
         magnitudes = fourier.spectrogram(samples, config.frame_size, config.hop, config.window,
                                          layout=features.stft_layout())
         plan = features.FeaturePlan.build(config, sample_rate)
-        title = (f"{args.audio.name} — {mix.tempo_bpm:.1f} BPM · {mix.onsets.size} onsets · {mix.beats.size} beats · "
+        title = (f"{args.audio.name} — {_tempo(mix.tempo_bpm)} · {mix.onsets.size} onsets · {mix.beats.size} beats · "
                  f"{duration:.1f} s, {sample_rate} Hz, {data.shape[1]} ch")
         try:
             plot(args.plot, title, mix, magnitudes, plan.amplitude_scale)
