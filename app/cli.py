@@ -5,6 +5,7 @@
     sandbox plot DIR [--out PLOTDIR]
     sandbox bench SCENE.toml --arch cpu,vulkan --frames N --json FILE
     sandbox validate SCENE.toml
+    sandbox analyze AUDIO [--json FILE] [--plot FILE.png] [--bands N] [--hop N] [--frame-size N]
 
 Exit status: 0 success; 2 bad input (one line naming the file and the key); 3 numerical
 failure (step, particle, stage); 130 / 143 stopped by SIGINT / SIGTERM (at a frame boundary,
@@ -100,6 +101,15 @@ def _parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw a run's run.json as PNGs (needs the `plot` extra: matplotlib)")
     pl.add_argument("dir", type=Path, help="a run's output folder (holding run.json)")
     pl.add_argument("--out", type=Path, default=None, help="where the PNGs go (default: DIR/plots)")
+
+    a = sub.add_parser("analyze", help="describe a sound: tempo, beats, onsets, bands, RMS per hop")
+    a.add_argument("audio", type=Path, help="audio file (WAV, FLAC, OGG, MP3)")
+    a.add_argument("--json", type=Path, default=None, help="write the features here")
+    a.add_argument("--plot", type=Path, default=None, help="draw them over the spectrogram (PNG; needs matplotlib)")
+    a.add_argument("--bands", type=int, default=None, help="log-spaced bands (default 8)")
+    a.add_argument("--hop", type=int, default=None, help="samples between frames (default 512)")
+    a.add_argument("--frame-size", type=int, default=None, help="STFT frame (default 1024)")
+    a.add_argument("--arch", default=None, help="cpu | cuda | vulkan | auto (default cpu)")
     return p
 
 
@@ -120,7 +130,7 @@ def _positive(name: str, value: int | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = ("run", "bench", "validate", "live", "plot", "-h", "--help")
+    commands = ("run", "bench", "validate", "live", "plot", "analyze", "-h", "--help")
     if argv and argv[0] not in commands and not argv[0].startswith("-"):
         argv = ["view"] + argv
     old_term = _on_sigterm()
@@ -132,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             _parser().print_help()
             return EXIT_INPUT
         return {"run": _run, "bench": _bench, "validate": _validate, "live": _live,
-                "plot": _plot}[args.command](args)
+                "plot": _plot, "analyze": _analyze}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
     except KeyboardInterrupt:
@@ -390,6 +400,12 @@ def _bench(args) -> int:
     for a in arches:
         _check_arch(a)
     return run_bench(scene, arches, args.frames, args.json, args.repeats, args.precision, args.threads)
+
+
+def _analyze(args) -> int:
+    _check_arch(args.arch)
+    from .analyze import run_analyze
+    return run_analyze(args)
 
 
 if __name__ == "__main__":  # pragma: no cover

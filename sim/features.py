@@ -3,9 +3,9 @@ kernels on the STFT magnitudes that ``sim.fourier`` already keeps on the device.
 
 Framing is the STFT's (sim/fourier.py): frame f covers samples [f·hop, f·hop + N), windowed,
 the last frame zero-padded; frames F = 1 + ceil(max(0, n − N)/hop).  A frame's **time** is its
-centre, t_f = (f·hop + N/2)/sr: a click at t first shows (as flux) in the frame whose window
-weight jumps most, whose centre lies within ±N/4 of t (hop = N/2, Hann), so a click at t is
-reported at t ± N/(4 sr) (±5.8 ms at 44.1 kHz, N = 1024).
+centre, t_f = (f·hop + N/2)/sr: a click at t shows (as flux) in the frame whose window weight
+jumps most, whose centre lies within ±N/4 of t (hop = N/2, Hann), so a click at t is reported at
+t ± N/(4 sr) (±5.8 ms at 44.1 kHz, N = 1024), plus up to half a hop where the jump is split.
 
 Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = k·sr/N):
 
@@ -29,10 +29,12 @@ Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = 
 * onsets         peak picking, one thread per column (column 0 = the mix's flux, column 1 + b = band
                  b's flux), serial over frames.  Frame d is an onset when its value x_d
                  - is > 0 and the maximum over [d − pre_max, d + post_max],
-                 - is ≥ the column's floor n_c · log(1 + γ 10^(onset_floor/20)) (n_c bins; default
-                   −65 dBFS: a rise from silence to that sinusoid level in every bin).  Without it a
-                   relative threshold fires on leakage before a band's first loud event, and
-                   on hiss once the scale has decayed in a long quiet passage,
+                 - is ≥ the floor: the flux of a bin-centred sinusoid of amplitude A = 10^(onset_floor/20)
+                   appearing from silence, Σ_m log(1 + γ A |Ŵ_m|/Σw) over the window's lobe (Hann:
+                   log(1 + γA) + 2 log(1 + γA/2)); default −40 dBFS, the compression knee A = 1/γ.
+                   Without it a relative threshold fires on leakage before a band's first loud event
+                   (a kick's click in the snare band) and on hiss once the scale has decayed in a long
+                   quiet passage.  Material whose loudest events stay below ~−40 dBFS needs a lower floor,
                  - is ≥ mean over [d − pre_avg, d + post_avg] + δ_d, δ_d = ``onset_threshold`` · p_d,
                  - comes ≥ ``refractory`` s after the column's previous onset,
                  windows clipped to the frames that exist.  The column's scale p_d is a *causal
@@ -46,13 +48,18 @@ Per-frame features (kernels; X_fk = STFT bin k of frame f, k = 0 … N/2, f_k = 
 
 Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
 
-* ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the mean-removed envelope over the
-  lags of ``tempo_min`` … ``tempo_max`` BPM, weighted by a mild log-Gaussian prior
-  W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²) centred on 120 BPM (1.4 octaves wide, Ellis 2007): where
-  the envelope fits two tempi an octave apart equally well (a click track fits ℓ and 2ℓ), the one
-  nearer 120 BPM wins; below that it barely moves the peak.  The best lag is refined by a
-  parabola through its neighbours, then by the least-squares period of the tracked beats when that
-  is within 10 % of it.
+* ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the envelope (smoothed by a Gaussian
+  of σ = 1 frame, so that a period of 21.5 frames is one peak, not split over lags 21 and 22 and
+  beaten by the exactly aligned lag 43; then mean-removed) over the lags of ``tempo_min`` …
+  ``tempo_max`` BPM, weighted by a mild log-Gaussian prior W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²)
+  centred on 120 BPM (1.4 octaves wide, Ellis 2007): where the envelope fits two tempi an octave
+  apart equally well (a click track fits ℓ and 2ℓ), the one nearer 120 BPM wins — click tracks
+  from ~85 to ~170 BPM read as themselves, faster ones as half — and elsewhere it barely moves
+  the peak.  The best lag must be a local maximum of r (counting the lags just outside the
+  range: an envelope without a beat decays from the shortest lag) with periodicity
+  r(ℓ)/r(0) ≥ 0.1, else there is no tempo (0) and no beats.  It is refined by a parabola through
+  its neighbours, then by the least-squares period of the tracked beats when that is within 10 %
+  of it and inside the range.
 * ``track_beats``: Ellis' dynamic programme ("Beat tracking by dynamic programming", JNMR 2007):
   C(f) = o(f) + max_{f − 2P ≤ j ≤ f − P/2} [C(j) − α log²((f − j)/P)], α = 100, o the envelope over
   its std smoothed by a Gaussian of std P/32; backtrack from the last strong local maximum of C,
@@ -89,6 +96,7 @@ LIVE_TEMPO_WINDOW = 8.0          # [s] envelope the live tempo looks at
 LIVE_TEMPO_EVERY = 1.0           # [s] how often the live tempo is re-estimated
 NO_ONSET = -(1 << 30)            # "no previous onset" frame index
 ENVELOPE_SMOOTHING = np.exp(-0.5 * np.arange(-3, 4) ** 2)   # σ = 1 frame, before the autocorrelation
+MIN_PERIODICITY = 0.1            # r(ℓ)/r(0) below this: no tempo (a held chord: 0.02, clicks: 0.8)
 
 
 # --------------------------------------------------------------------------------------
@@ -117,8 +125,8 @@ class FeatureConfig:
     pre_avg: int = 10                     # [hops] and ≥ mean over [d − pre_avg, d + post_avg] + δ
     post_avg: int = 2                     # [hops] look-ahead of the mean, ≤ 2
     peak_memory: float = 3.0              # [s] time constant of the decaying maximum that scales δ
-    onset_floor: float = -65.0            # [dBFS] onsets rise at least as much as every bin of the column
-                                          # going from silence to a sinusoid of this amplitude
+    onset_floor: float = -40.0            # [dBFS] an onset's flux must be at least that of a sinusoid of
+                                          # this amplitude appearing from silence (−inf: no floor)
 
     def __post_init__(self):
         if self.band_edges is not None and not isinstance(self.band_edges, tuple):
@@ -176,11 +184,12 @@ class FeatureConfig:
                     and sample_rate > 0):
                 raise ValueError(f"sample_rate must be a number > 0 (got {sample_rate!r})")
             nyquist = 0.5 * float(sample_rate)
-            if self.band_edges is None:
+            if self.band_edges is None:             # (explicit edges above sr/2 just give empty bands)
                 if self.fmax is not None and self.fmax > nyquist:
                     raise ValueError(f"fmax must be <= sample_rate/2 = {nyquist:g} Hz (got {self.fmax!r})")
-                if self.fmin >= (nyquist if self.fmax is None else self.fmax) or self.fmin >= nyquist:
-                    raise ValueError(f"fmin must be < fmax and < sample_rate/2 = {nyquist:g} Hz (got {self.fmin!r})")
+                top = min(16000.0, nyquist) if self.fmax is None else self.fmax
+                if self.fmin >= top:
+                    raise ValueError(f"fmin must be < the top band edge {top:g} Hz (got {self.fmin!r})")
         return self
 
     def edges(self, sample_rate: float) -> np.ndarray:
@@ -205,7 +214,7 @@ class FeaturePlan:
     decay_coef: float                                # a = 1 − exp(−hop/(sr·decay))
     peak_decay: float                                # ρ = exp(−hop/(sr·peak_memory))
     refractory_frames: int                           # ceil(refractory·sr/hop)
-    floor_per_bin: float                             # c of a sinusoid at onset_floor dBFS: log(1 + γ 10^(dB/20))
+    onset_floor: float                               # flux of a sinusoid at onset_floor dBFS appearing from silence
     lookahead: int                                   # L = max(post_max, post_avg)
     history: int                                     # P = max(pre_max, pre_avg)
 
@@ -227,8 +236,7 @@ class FeaturePlan:
             attack_coef=coef(config.attack), decay_coef=coef(config.decay),
             peak_decay=math.exp(-hop / (sr * config.peak_memory)),
             refractory_frames=int(math.ceil(config.refractory * sr / hop - 1e-9)),
-            floor_per_bin=(math.log1p(config.compression * 10.0 ** (config.onset_floor / 20.0)) if config.compression > 0
-                           else 10.0 ** (config.onset_floor / 20.0)),
+            onset_floor=sinusoid_flux(config, 10.0 ** (config.onset_floor / 20.0)),
             lookahead=max(config.post_max, config.post_avg), history=max(config.pre_max, config.pre_avg))
 
     @property
@@ -247,6 +255,18 @@ class FeaturePlan:
 
     def key(self) -> tuple:
         return (self.config, self.sample_rate)
+
+
+def sinusoid_flux(config: FeatureConfig, amplitude: float) -> float:
+    """Flux of a bin-centred sinusoid of ``amplitude`` (1 = full scale) appearing from silence:
+    Σ_m c(A |Ŵ_m| / Σw) over the bins its window spectrum Ŵ reaches (c the compression)."""
+    if amplitude <= 0:
+        return 0.0
+    w = fourier.window_values(config.window, config.frame_size)
+    lobe = amplitude * np.abs(np.fft.fft(w)) / w.sum()          # a at k0 + m, m = 0 … N−1 (periodic)
+    lobe = lobe[lobe > 1e-12 * amplitude]                        # Hann: A, A/2, A/2; rect: A
+    c = np.log1p(config.compression * lobe) if config.compression > 0 else lobe
+    return float(c.sum())
 
 
 def stft_layout() -> str:
@@ -289,7 +309,7 @@ class FeatureKernels:
         self.attack_coef, self.decay_coef, self.peak_decay = plan.attack_coef, plan.decay_coef, plan.peak_decay
         self.threshold = float(cfg.onset_threshold)
         self.refractory_frames = int(plan.refractory_frames)
-        self.floor_per_bin = float(plan.floor_per_bin)
+        self.onset_floor = float(plan.onset_floor)
         self.pre_max, self.post_max, self.pre_avg, self.post_avg = cfg.pre_max, cfg.post_max, cfg.pre_avg, cfg.post_avg
         K, C, B = self.capacity, self.columns, self.bands
         # one row of outputs per frame of a block, (K, width): read back with one copy
@@ -331,8 +351,7 @@ class FeatureKernels:
     def decide(self, c, d, last, count, decided_at):
         """Onset test of frame d of column c with frames ≤ ``last`` known (window clipped to [0, last])."""
         x = self.ring_value[c, d % self.ring]
-        floor = ti.cast(self.column_bins[c, 1] - self.column_bins[c, 0], self.real) * ti.cast(self.floor_per_bin, self.real)
-        is_peak = x > 0 and x >= floor
+        is_peak = x > 0 and x >= ti.cast(self.onset_floor, self.real)
         for j in range(ti.max(0, d - self.pre_max), ti.min(last, d + self.post_max) + 1):
             if self.ring_value[c, j % self.ring] > x:
                 is_peak = False
@@ -355,20 +374,14 @@ class FeatureKernels:
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.kernel
-    def compress_kernel(self, magnitude: ti.template(), frames: ti.i32):
-        """c_fk = log(1 + γ|X_fk|·2/Σw) for the block's frames."""
-        for g, k in ti.ndrange(frames, self.bins):
-            self.compressed[g, k] = self.compress(magnitude[g, k])
-
-    @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
-        """rms of the raw samples and the spectral centroid, one thread per frame."""
+        """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
-            for t in range(self.frame_size):
-                j = g * self.hop + t
-                if j < valid:
-                    square += samples[j] * samples[j]
+            for t in range(self.frame_size):          # fixed trip count, branch-free: zeros past the end
+                j = g * self.hop + t                    # (a branch here cost 4× the loop on cpu)
+                v = ti.select(j < valid, samples[ti.min(j, samples.shape[0] - 1)], 0.0)
+                square += v * v
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
             weighted = ti.cast(0.0, self.real)
             total = ti.cast(0.0, self.real)
@@ -376,6 +389,7 @@ class FeatureKernels:
                 m = magnitude[g, k]
                 weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
                 total += m
+                self.compressed[g, k] = self.compress(m)
             centroid = ti.cast(0.0, self.real)
             if total > 0:
                 centroid = weighted / total
@@ -398,31 +412,28 @@ class FeatureKernels:
             self.frame_row[g, self.row_flux + c] = flux
 
     @ti.kernel
-    def carry_kernel(self, last: ti.i32):
-        """Keep the block's last compressed row for the next block's flux."""
-        for k in range(self.bins):
-            self.previous_compressed[k] = self.compressed[last, k]
+    def column_state_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+        """One thread per column, serial over the block's frames: the column's onsets, and for a band
+        column its attack/decay envelope; the mix column also keeps the last compressed row.
 
-    @ti.kernel
-    def smooth_kernel(self, frames: ti.i32):
-        """Attack/decay follower of each band's energy: one thread per band, serial over frames."""
-        for b in range(self.bands):
-            y = self.smooth_state[b]
-            for g in range(frames):
-                x = self.frame_row[g, self.row_energy + 1 + b]
-                a = ti.cast(self.decay_coef, self.real)
-                if x > y:
-                    a = ti.cast(self.attack_coef, self.real)
-                y = y + a * (x - y)
-                self.frame_row[g, self.row_smooth + b] = y
-            self.smooth_state[b] = y
-
-    @ti.kernel
-    def pick_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
-        """Onsets of each column: one thread per column, serial over frames.  Frame f enters the ring
-        (with its decaying max p_f = max(x_f, ρ p_(f−1))); frame f − L is then decided; ``final``
-        decides the last L frames with their windows clipped to the end."""
+        Onsets: frame f enters the ring with its decaying max p_f = max(x_f, ρ p_(f−1)); frame f − L is
+        then decided; ``final`` decides the last L frames with their windows clipped to the end.
+        Envelope of band b = c − 1: y = y + a(x − y), a = attack while x > y, else decay.
+        """
         for c in range(self.columns):
+            if c == 0 and frames > 0:                       # the next block's flux starts from this row
+                for k in range(self.bins):
+                    self.previous_compressed[k] = self.compressed[frames - 1, k]
+            if c > 0:
+                y = self.smooth_state[c - 1]
+                for g in range(frames):
+                    x = self.frame_row[g, self.row_energy + c]
+                    a = ti.cast(self.decay_coef, self.real)
+                    if x > y:
+                        a = ti.cast(self.attack_coef, self.real)
+                    y = y + a * (x - y)
+                    self.frame_row[g, self.row_smooth + c - 1] = y
+                self.smooth_state[c - 1] = y
             count = 0
             peak = self.peak_state[c]
             for g in range(frames):
@@ -443,18 +454,19 @@ class FeatureKernels:
 
     @ti.kernel
     def reset_kernel(self):
-        """Zero the state that links blocks: per column (rings, scale, last onset), then per bin."""
+        """Zero the state that links blocks, one thread per column (the mix's also clears the row)."""
         for c in range(self.columns):
             self.peak_state[c] = 0.0
             self.last_onset[c] = NO_ONSET
             self.event_count[c] = 0
-            if c < self.bands:
-                self.smooth_state[c] = 0.0
+            if c > 0:
+                self.smooth_state[c - 1] = 0.0
             for j in range(self.ring):
                 self.ring_value[c, j] = 0.0
                 self.ring_peak[c, j] = 0.0
-        for k in range(self.bins):
-            self.previous_compressed[k] = 0.0
+            if c == 0:
+                for k in range(self.bins):
+                    self.previous_compressed[k] = 0.0
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -466,13 +478,9 @@ class FeatureKernels:
         """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g)."""
         if not 0 <= frames <= self.capacity:
             raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
-        self.compress_kernel(magnitude, frames)
         self.frame_kernel(magnitude, samples, frames, valid_samples)
         self.column_kernel(magnitude, frames)
-        if frames > 0:
-            self.carry_kernel(frames - 1)
-        self.smooth_kernel(frames)
-        self.pick_kernel(frames, frame_base, 1 if final else 0)
+        self.column_state_kernel(frames, frame_base, 1 if final else 0)
 
     def rows(self, frames: int) -> dict:
         """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
@@ -484,8 +492,12 @@ class FeatureKernels:
                 "band_onset": part(self.row_flux + 1, B), "band_smooth": part(self.row_smooth, B)}
 
     def decided(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run."""
+        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run
+        (the event arrays are copied only when some column decided an onset)."""
         count = self.event_count.to_numpy()
+        if not count.any():
+            empty = np.zeros(0, np.int64)
+            return [(empty, np.zeros(0), empty) for _ in range(self.columns)]
         frame = self.event_frame.to_numpy().astype(np.int64)
         strength = self.event_strength.to_numpy().astype(np.float64)
         return [(frame[c, :count[c], 0], strength[c, :count[c]], frame[c, :count[c], 1]) for c in range(self.columns)]
@@ -533,28 +545,37 @@ def tempo_prior(lag_s: np.ndarray) -> np.ndarray:
 def estimate_tempo(envelope: np.ndarray, frame_rate: float, tempo_min: float = 60.0,
                    tempo_max: float = 200.0) -> tuple[float, float]:
     """(tempo [BPM], period [frames]) from the onset envelope's autocorrelation × the tempo prior;
-    (0, 0) when the envelope has no structure (silence, too short)."""
+    (0, 0) when the envelope shows no period in the range: silence, too short, a best lag that is
+    no local maximum (an envelope without a beat decays from the shortest lag: a sweep, a held
+    chord), or periodicity r(ℓ)/r(0) below ``MIN_PERIODICITY``."""
     e = np.asarray(envelope, np.float64)
     if e.size >= 3:                    # Gaussian, σ = 1 frame: a period of 21.5 frames shows as
         e = np.convolve(e, ENVELOPE_SMOOTHING, "same")   # one peak at 21.5, not split over 21 and 22
     x = e - e.mean() if e.size else e
-    lag_lo = max(1, int(math.floor(60.0 * frame_rate / tempo_max)))
-    lag_hi = min(int(math.ceil(60.0 * frame_rate / tempo_min)), x.size - 2)
+    lag_lo = max(1, int(math.ceil(60.0 * frame_rate / tempo_max - 1e-9)))     # tempo ≤ tempo_max
+    lag_hi = min(int(math.floor(60.0 * frame_rate / tempo_min + 1e-9)), x.size - 2)
     if lag_hi < lag_lo or not np.any(x):
         return 0.0, 0.0
     size = 1 << int(math.ceil(math.log2(2 * x.size)))
     spectrum = np.fft.rfft(x, size)
     r = np.fft.irfft(spectrum * np.conj(spectrum), size)[: x.size]          # r(ℓ) = Σ_f x_f x_(f+ℓ)
-    lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side for the parabola
-    score = np.maximum(r[np.clip(lags, 0, x.size - 1)], 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
-    inner = score[1:-1]
-    if not np.any(inner > 0):
+    if r[0] <= 0:
         return 0.0, 0.0
-    i = int(np.argmax(inner)) + 1
+    lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side
+    lagged = r[np.clip(lags, 0, x.size - 1)]
+    score = np.maximum(lagged, 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
+    inner = lagged[1:-1]
+    peak = (inner > 0) & (inner >= lagged[:-2]) & (inner >= lagged[2:])   # local maxima of r in the range
+    if not np.any(peak):
+        return 0.0, 0.0
+    i = int(np.argmax(np.where(peak, score[1:-1], -1.0))) + 1               # the best of them, weighted
+    if lagged[i] < MIN_PERIODICITY * r[0]:
+        return 0.0, 0.0
     s0, s1, s2 = score[i - 1], score[i], score[i + 1]
     bend = s0 - 2.0 * s1 + s2
     shift = 0.5 * (s0 - s2) / bend if bend < 0 else 0.0
-    period = float(lags[i]) + float(np.clip(shift, -0.5, 0.5))
+    period = float(np.clip(lags[i] + np.clip(shift, -0.5, 0.5), 60.0 * frame_rate / tempo_max,
+                           60.0 * frame_rate / tempo_min))
     return 60.0 * frame_rate / period, period
 
 
@@ -608,15 +629,18 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
     return beats
 
 
-def refine_period(beat_times: np.ndarray, period_s: float) -> float:
-    """Least-squares beat period [s] of the tracked beats when within 10 % of ``period_s``, else period_s."""
+def refine_period(beat_times: np.ndarray, period_s: float, tempo_min: float = 0.0,
+                  tempo_max: float = math.inf) -> float:
+    """Least-squares beat period [s] of the tracked beats when within 10 % of ``period_s`` and of a
+    tempo inside [tempo_min, tempo_max], else period_s."""
     if beat_times.size < 4 or period_s <= 0:
         return period_s
     index = np.round((beat_times - beat_times[0]) / period_s)
     if np.unique(index).size < 3:
         return period_s
     fitted = float(np.polyfit(index, beat_times, 1)[0])
-    return fitted if abs(fitted - period_s) <= 0.1 * period_s else period_s
+    inside = fitted > 0 and tempo_min <= 60.0 / fitted <= tempo_max
+    return fitted if inside and abs(fitted - period_s) <= 0.1 * period_s else period_s
 
 
 def beat_phase(times: np.ndarray, beats: np.ndarray, period_s: float) -> np.ndarray:
@@ -751,7 +775,7 @@ def tempo_and_beats(plan: FeaturePlan, envelope: np.ndarray) -> tuple[float, np.
     _, period = estimate_tempo(envelope, fr, cfg.tempo_min, cfg.tempo_max)
     beat_frames = track_beats(envelope, period)
     beats = plan.frame_times(beat_frames)
-    period_s = refine_period(beats, period / fr) if period > 0 else 0.0
+    period_s = refine_period(beats, period / fr, cfg.tempo_min, cfg.tempo_max) if period > 0 else 0.0
     tempo = 60.0 / period_s if period_s > 0 else 0.0
     return tempo, beat_frames, beats, beat_phase(plan.frame_times(np.asarray(envelope).size), beats, period_s)
 
@@ -853,10 +877,15 @@ class FeatureStream:
     ``LIVE_TEMPO_WINDOW`` s of the envelope (``estimate_tempo``), its beat phase is the comb offset
     that collects the most envelope, and beats are predicted forward from it as frames arrive.
     Causal, so it differs from the offline DP (which sees the whole file both ways).
+
+    Every row is kept for ``features()`` (~20 KB per second of audio); ``keep_rows=False`` keeps
+    only the onset events, for long live sessions.  ``reset()`` starts over without recompiling.
     """
 
-    def __init__(self, config: FeatureConfig | None = None, sample_rate: float = 44100, block_frames: int = 16):
+    def __init__(self, config: FeatureConfig | None = None, sample_rate: float = 44100, block_frames: int = 16,
+                 keep_rows: bool = True):
         self.config = FeatureConfig() if config is None else config
+        self.keep_rows = bool(keep_rows)            # False: a long live session keeps only the onsets
         self.plan = FeaturePlan.build(self.config, sample_rate)
         if int(block_frames) != block_frames or block_frames < 1:
             raise ValueError(f"block_frames must be an integer >= 1 (got {block_frames!r})")
@@ -946,7 +975,8 @@ class FeatureStream:
         self.events.extend(events)
         rows["onsets"] = events
         self._live_tempo(rows)
-        self._rows.append(rows)
+        if self.keep_rows:
+            self._rows.append(rows)
         return rows
 
     def _live_tempo(self, rows: dict) -> None:
@@ -1010,7 +1040,8 @@ class FeatureStream:
     # ---- everything so far -------------------------------------------------------------
 
     def features(self) -> Features:
-        """All rows and onsets so far as ``Features`` (tempo, beats and phase: the live estimates)."""
+        """All rows and onsets so far as ``Features`` (tempo, beats and phase: the live estimates);
+        with ``keep_rows=False`` the rows are empty and only onsets, tempo and beats remain."""
         rows = self._merge(self._rows)
         table = {"rms": rows.rms, "centroid": rows.centroid, "flux": rows.flux, "band_energy": rows.band_energy,
                  "band_smooth": rows.band_smooth, "band_onset": rows.band_onset}
@@ -1028,8 +1059,8 @@ class FeatureStream:
 # plain numpy reference of every kernel feature (float64)
 # --------------------------------------------------------------------------------------
 
-def pick_reference(values: np.ndarray, plan: FeaturePlan, bins: int) -> tuple[np.ndarray, np.ndarray]:
-    """Onset frames and strengths of a column of ``bins`` bins, the peak-picking rules by plain loops."""
+def pick_reference(values: np.ndarray, plan: FeaturePlan) -> tuple[np.ndarray, np.ndarray]:
+    """Onset frames and strengths of one column, the peak-picking rules by plain loops."""
     cfg = plan.config
     x = np.asarray(values, np.float64)
     peak = np.zeros(x.size)
@@ -1038,11 +1069,10 @@ def pick_reference(values: np.ndarray, plan: FeaturePlan, bins: int) -> tuple[np
         p = max(x[f], plan.peak_decay * p)
         peak[f] = p
     frames, strengths, last = [], [], NO_ONSET
-    floor = float(bins) * plan.floor_per_bin
     for d in range(x.size):
         lo, hi = max(0, d - cfg.pre_max), min(x.size - 1, d + cfg.post_max)
         mean = x[max(0, d - cfg.pre_avg): min(x.size - 1, d + cfg.post_avg) + 1].mean()
-        if (x[d] > 0 and x[d] >= floor and x[d] >= x[lo: hi + 1].max() and x[d] >= mean + cfg.onset_threshold * peak[d]
+        if (x[d] > 0 and x[d] >= plan.onset_floor and x[d] >= x[lo: hi + 1].max() and x[d] >= mean + cfg.onset_threshold * peak[d]
                 and d - last >= plan.refractory_frames):
             frames.append(d)
             strengths.append(x[d] / peak[d])
@@ -1084,7 +1114,6 @@ def features_reference(samples: np.ndarray, sample_rate: float, config: FeatureC
         y = y + a * (band_energy[f] - y)
         band_smooth[f] = y
     flux = rise.sum(axis=1)
-    bins = plan.column_hi - plan.column_lo
-    picks = [pick_reference(flux, plan, bins[0])] + [pick_reference(band_onset[:, b], plan, bins[b + 1]) for b in range(B)]
+    picks = [pick_reference(flux, plan)] + [pick_reference(band_onset[:, b], plan) for b in range(B)]
     return {"rms": rms, "centroid": centroid, "flux": flux, "band_energy": band_energy, "band_smooth": band_smooth,
             "band_onset": band_onset, "picks": picks, "band_edges": plan.band_edges, "times": plan.frame_times(mag.shape[0])}
