@@ -6,6 +6,7 @@
     sandbox bench SCENE.toml --arch cpu,vulkan --frames N --json FILE
     sandbox validate SCENE.toml
     sandbox analyze AUDIO [--json FILE] [--plot FILE.png] [--bands N] [--hop N] [--frame-size N]
+    sandbox live SCENE.toml [--input FILE [--fast]] [--headless --out DIR]
 
 Exit status: 0 success; 2 bad input (one line naming the file and the key); 3 numerical
 failure (step, particle, stage); 130 / 143 stopped by SIGINT / SIGTERM (at a frame boundary,
