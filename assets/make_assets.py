@@ -73,7 +73,14 @@ def drums(sample_rate: int = 44100, seconds: float = 4.0, bpm: float = 120.0) ->
     return np.stack([out, out], axis=1)
 
 
-def drumloop(sample_rate: int = 44100, bpm: float = 112.0, repeats: int = 2) -> np.ndarray:
+DRUMLOOP_KICKS = (0, 6, 8, 16, 22, 24, 30)     # sixteenths of the 2-bar pattern
+DRUMLOOP_SNARES = (4, 12, 20, 28)
+
+
+def drumloop(sample_rate: int = 44100, bpm: float = 112.0, repeats: int = 2, kicks=DRUMLOOP_KICKS,
+             snares=DRUMLOOP_SNARES) -> np.ndarray:
+    """The demo groove (module docstring); ``kicks`` / ``snares``: other sixteenths of the 2-bar
+    pattern with the same instruments and hats (tests synthesise grooves of known tempo with it)."""
     rng = np.random.default_rng(11)
     sixteenth = 60.0 / bpm / 4.0
     bars = 2
@@ -99,8 +106,6 @@ def drumloop(sample_rate: int = 44100, bpm: float = 112.0, repeats: int = 2) -> 
         th = np.arange(int(seconds * sample_rate)) / sample_rate
         w = np.diff(rng.standard_normal(th.size + 4), n=4)                  # fourth difference: mostly > 8 kHz
         return w * 0.03 * np.exp(-th * decay)
-    kicks = [0, 6, 8, 16, 22, 24, 30]
-    snares = [4, 12, 20, 28]
     for r in range(repeats):
         base = r * bars * 16
         for s in kicks:
