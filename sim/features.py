@@ -97,6 +97,9 @@ LIVE_TEMPO_EVERY = 1.0           # [s] how often the live tempo is re-estimated
 NO_ONSET = -(1 << 30)            # "no previous onset" frame index
 ENVELOPE_SMOOTHING = np.exp(-0.5 * np.arange(-3, 4) ** 2)   # σ = 1 frame, before the autocorrelation
 MIN_PERIODICITY = 0.1            # r(ℓ)/r(0) below this: no tempo (a held chord: 0.02, clicks: 0.8)
+TEMPO_HARMONICS = 4              # K: the comb scores a lag ℓ by r at ℓ, 2ℓ, …, Kℓ
+LEVEL_PERIODICITY = 0.05         # r/r(0) an octave relative of the comb's lag needs to count as a metrical level
+OCTAVE_TOLERANCE = 0.05          # … within this fraction (≥ 1 lag) of 2^k times that lag
 
 
 # --------------------------------------------------------------------------------------
@@ -542,18 +545,39 @@ def tempo_prior(lag_s: np.ndarray) -> np.ndarray:
     return np.exp(-0.5 * (np.log2(np.asarray(lag_s) * TEMPO_PRIOR_BPM / 60.0) / TEMPO_PRIOR_OCTAVES) ** 2)
 
 
+def pulse_comb(r: np.ndarray, lags: np.ndarray, harmonics: int = TEMPO_HARMONICS) -> np.ndarray:
+    """S(ℓ) = Σ_{p=1..K} max_{|j − pℓ| ≤ ⌊p/2⌋} r(j) for each lag ℓ (≥ 1), r = 0 past its end.
+
+    An integer lag ℓ stands for the periods ℓ ± ½, whose p-th multiple lies within pℓ ± p/2: the
+    tooth takes the best lag there, so a period of 21.5 frames scores its multiples 43, 64.5, 86
+    in full.  r is the biased autocorrelation (a sum over the overlap), so a long tooth counts by
+    the envelope it has seen."""
+    r = np.asarray(r, np.float64)
+    lags = np.maximum(np.asarray(lags, np.int64), 1)
+    need = harmonics * int(lags.max()) + harmonics // 2 + 1
+    padded = np.concatenate([r, np.zeros(max(0, need - r.size))])
+    total = np.zeros(lags.size)
+    for p in range(1, harmonics + 1):
+        h = p // 2
+        total += padded[p * lags[None, :] + np.arange(-h, h + 1)[:, None]].max(axis=0)
+    return total
+
+
 def estimate_tempo(envelope: np.ndarray, frame_rate: float, tempo_min: float = 60.0,
                    tempo_max: float = 200.0) -> tuple[float, float]:
-    """(tempo [BPM], period [frames]) from the onset envelope's autocorrelation × the tempo prior;
-    (0, 0) when the envelope shows no period in the range: silence, too short, a best lag that is
-    no local maximum (an envelope without a beat decays from the shortest lag: a sweep, a held
-    chord), or periodicity r(ℓ)/r(0) below ``MIN_PERIODICITY``."""
+    """(tempo [BPM], period [frames]) from the onset envelope's autocorrelation r (module docstring):
+    the local maximum of r whose pulse comb S(ℓ) = Σ_p r(pℓ) (``pulse_comb``) × the tempo prior is
+    largest, then the metrical level among its octave relatives that the prior prefers;
+    (0, 0) when the envelope shows no period in the range: silence, too short, no local maximum of r
+    (an envelope without a beat decays from the shortest lag: a sweep, a held chord), or periodicity
+    r(ℓ)/r(0) below ``MIN_PERIODICITY``."""
     e = np.asarray(envelope, np.float64)
     if e.size >= 3:                    # Gaussian, σ = 1 frame: a period of 21.5 frames shows as
         e = np.convolve(e, ENVELOPE_SMOOTHING, "same")   # one peak at 21.5, not split over 21 and 22
     x = e - e.mean() if e.size else e
-    lag_lo = max(1, int(math.ceil(60.0 * frame_rate / tempo_max - 1e-9)))     # tempo ≤ tempo_max
-    lag_hi = min(int(math.floor(60.0 * frame_rate / tempo_min + 1e-9)), x.size - 2)
+    lag_min, lag_max = 60.0 * frame_rate / tempo_max, 60.0 * frame_rate / tempo_min
+    lag_lo = max(1, int(math.ceil(lag_min - 1e-9)))                          # tempo ≤ tempo_max
+    lag_hi = min(int(math.floor(lag_max + 1e-9)), x.size - 2)
     if lag_hi < lag_lo or not np.any(x):
         return 0.0, 0.0
     size = 1 << int(math.ceil(math.log2(2 * x.size)))
@@ -563,20 +587,44 @@ def estimate_tempo(envelope: np.ndarray, frame_rate: float, tempo_min: float = 6
         return 0.0, 0.0
     lags = np.arange(lag_lo - 1, lag_hi + 2)                                # one lag either side
     lagged = r[np.clip(lags, 0, x.size - 1)]
-    score = np.maximum(lagged, 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
+    score = np.maximum(pulse_comb(r, lags), 0.0) * tempo_prior(np.maximum(lags, 1) / frame_rate)
     inner = lagged[1:-1]
     peak = (inner > 0) & (inner >= lagged[:-2]) & (inner >= lagged[2:])   # local maxima of r in the range
     if not np.any(peak):
         return 0.0, 0.0
-    i = int(np.argmax(np.where(peak, score[1:-1], -1.0))) + 1               # the best of them, weighted
+    i = int(np.argmax(np.where(peak, score[1:-1], -1.0))) + 1               # the best of them by S × W
     if lagged[i] < MIN_PERIODICITY * r[0]:
         return 0.0, 0.0
     s0, s1, s2 = score[i - 1], score[i], score[i + 1]
     bend = s0 - 2.0 * s1 + s2
     shift = 0.5 * (s0 - s2) / bend if bend < 0 else 0.0
-    period = float(np.clip(lags[i] + np.clip(shift, -0.5, 0.5), 60.0 * frame_rate / tempo_max,
-                           60.0 * frame_rate / tempo_min))
+    period = metrical_level(r, lags[1:-1][peak], lags[i] + float(np.clip(shift, -0.5, 0.5)), lag_min, lag_max,
+                            frame_rate)
+    period = float(np.clip(period, lag_min, lag_max))
     return 60.0 * frame_rate / period, period
+
+
+def metrical_level(r: np.ndarray, peaks: np.ndarray, period: float, lag_min: float, lag_max: float,
+                   frame_rate: float) -> float:
+    """The octave relative 2^k · period (k ≠ 0, inside [lag_min, lag_max]) that the tempo prior weights
+    most, among those that are metrical levels of the envelope: a local maximum of r (``peaks``) lies
+    within ±max(1, OCTAVE_TOLERANCE · 2^k period) lags of it with r ≥ LEVEL_PERIODICITY · r(0);
+    ``period`` itself when none is weighted more.  The octave is then a choice of level (the one
+    nearest the prior's 120 BPM), not of which level is most periodic (module docstring)."""
+    best, weight = period, float(tempo_prior(period / frame_rate))
+    peaks = np.asarray(peaks, np.int64)
+    strong = peaks[r[peaks] >= LEVEL_PERIODICITY * r[0]]
+    octaves = int(math.ceil(math.log2(lag_max / lag_min))) if lag_max > lag_min else 0
+    for k in range(-octaves, octaves + 1):
+        target = period * 2.0 ** k
+        if k == 0 or not lag_min <= target <= lag_max:
+            continue
+        if not np.any(np.abs(strong - target) <= max(1.0, OCTAVE_TOLERANCE * target)):
+            continue
+        w = float(tempo_prior(target / frame_rate))
+        if w > weight:
+            best, weight = target, w
+    return best
 
 
 def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS) -> np.ndarray:
