@@ -657,13 +657,17 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
         if started or local[f] >= floor:
             backlink[f] = best_j
             started = True
-    # last beat: the last local maximum of C above half the median local maximum
+    # last beat: of the strong local maxima of C (above half the median local maximum) within one period
+    # of the last one, the best-scoring.  The last one alone may be the clip's final frame or an off-beat,
+    # and the path that reaches it bends the beats before it (a groove's last beats 50–100 ms early)
     interior = np.r_[False, (cumulative[1:-1] > cumulative[:-2]) & (cumulative[1:-1] >= cumulative[2:]), False]
     interior[-1] = e.size > 1 and cumulative[-1] > cumulative[-2]
     if not np.any(interior):
         return np.zeros(0, np.int64)
     strong = np.flatnonzero(interior & (cumulative > 0.5 * np.median(cumulative[interior])))
-    beats = [int(strong[-1])] if strong.size else [int(np.flatnonzero(interior)[-1])]
+    ends = strong if strong.size else np.flatnonzero(interior)[-1:]
+    ends = ends[ends >= ends[-1] - period]
+    beats = [int(ends[np.argmax(cumulative[ends])])]
     while backlink[beats[-1]] >= 0:
         beats.append(int(backlink[beats[-1]]))
     beats = np.array(beats[::-1], np.int64)
