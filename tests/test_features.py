@@ -11,6 +11,8 @@ Reference equations (module docstring of sim/features.py): rms = sqrt(Σ s²/N);
 """
 from __future__ import annotations
 
+import functools
+import importlib.util
 import json
 
 import numpy as np
@@ -18,7 +20,7 @@ import pytest
 import scipy.signal
 import soundfile
 
-from tests.conftest import ARCH_MATRIX, runtime_for
+from tests.conftest import ARCH_MATRIX, ROOT, runtime_for
 
 SR = 22050
 SECONDS = 6.0
@@ -73,6 +75,32 @@ def drum_pattern(bpm: float = 110.0, seed: int = 7):
             i = int(round(at * SR))
             x[i:i + n] += sounds[name]()[: N_SAMPLES - i]
     return x, hits
+
+
+@functools.lru_cache(maxsize=None)
+def make_assets():
+    """assets/make_assets.py as a module (assets/ is no package): its ``drumloop`` plays the grooves below."""
+    spec = importlib.util.spec_from_file_location("make_assets", ROOT / "assets" / "make_assets.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+SNARES_2_4 = (4, 12, 20, 28)
+GROOVES = {                              # (kicks, snares) in sixteenths of a 2-bar pattern; None: the demo loop's
+    "drumloop": None,                    # kicks on 1, the "and" of 2, 3 (+ the "and" of 4 in bar 2), snares 2 and 4
+    "four_on_the_floor": (tuple(range(0, 32, 4)), SNARES_2_4),
+    "kick_1_and_2": ((0, 6, 16, 22), SNARES_2_4),           # kicks on 1 and the "and" of 2, snares 2 and 4
+}
+
+
+def groove(name: str, bpm: float) -> tuple[np.ndarray, np.ndarray]:
+    """make_assets.drumloop's instruments (sixteenth hats accented on the "and"s, open hat on the last
+    "and") playing pattern ``name`` at ``bpm``, mono, the module's 6 s clip; (samples, beat times)."""
+    assets = make_assets()
+    kicks, snares = GROOVES[name] or (assets.DRUMLOOP_KICKS, assets.DRUMLOOP_SNARES)
+    x = assets.drumloop(SR, bpm, kicks=kicks, snares=snares).mean(axis=1)[:N_SAMPLES]
+    return np.pad(x, (0, N_SAMPLES - x.size)), np.arange(0.0, SECONDS, 60.0 / bpm)
 
 
 def random_audio(seed: int = 11) -> np.ndarray:
@@ -231,7 +259,7 @@ def test_click_track_onsets_at_the_clicks(rt):
         assert err.max() <= (1024 / 4 + 256) / SR
 
 
-@pytest.mark.parametrize("bpm", [90.0, 120.0, 150.0])
+@pytest.mark.parametrize("bpm", [60.0, 90.0, 120.0, 150.0])
 def test_tempo_and_beats_of_click_tracks(rt, bpm):
     from sim.features import analyze
     x, clicks = click_track(bpm, 0.31)
@@ -242,6 +270,19 @@ def test_tempo_and_beats_of_click_tracks(rt, bpm):
     # phase rises from 0 at each beat to ~1 just before the next
     at_beats = f.beat_phase[f.beat_frames[1:-1]]
     assert np.all(at_beats < 0.1)
+
+
+@pytest.mark.parametrize("name, bpm", [("drumloop", 92.0), ("drumloop", 112.0), ("drumloop", 128.0),
+                                       ("four_on_the_floor", 124.0), ("kick_1_and_2", 96.0)])
+def test_tempo_and_beats_of_grooves(rt, name, bpm):
+    # Before the pulse comb and the octave choice these read 183.5, 74.7, 64.0, 62.0 and 192.0 BPM: the kick on
+    # the "and" of 2 and the snare-to-accented-hat pairs make r(1.5 beats) and r(½ beat) beat r(1 beat), and the
+    # snare backbeat (the kicks barely show in log-compressed flux) makes 2 beats the most periodic lag.
+    from sim.features import analyze
+    x, beats = groove(name, bpm)
+    f = analyze(x, SR)
+    assert abs(f.tempo_bpm / bpm - 1) <= 0.02, f.tempo_bpm
+    assert f_measure(f.beats, beats) >= 0.9, (f.beats, beats)
 
 
 def test_drum_pattern_each_instrument_in_its_band(rt):
@@ -357,6 +398,16 @@ def test_stream_onset_latency_is_at_most_two_hops_and_a_frame(rt, stream):
     assert abs(live.tempo_bpm / 120.0 - 1) <= 0.02
     later = live.beats[live.beats > 3.0]
     assert later.size >= 4 and np.abs(later[:, None] - clicks[None, :]).min(axis=1).max() <= TOL_S
+
+
+def test_stream_tempo_and_beats_of_a_groove(rt, stream):
+    # the live estimate (estimate_tempo on the last 8 s, every 1 s) on the demo groove at its 112 BPM
+    x, beats = groove("drumloop", 112.0)
+    feed(stream, x, [4096])
+    live = stream.features()
+    assert abs(live.tempo_bpm / 112.0 - 1) <= 0.02, live.tempo_bpm
+    later = live.beats[(live.beats > 3.0) & (live.beats < SECONDS - 0.05)]
+    assert later.size >= 4 and np.abs(later[:, None] - beats[None, :]).min(axis=1).max() <= TOL_S, later
 
 
 # --------------------------------------------------------------------------------------
