@@ -51,18 +51,44 @@ Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
 * ``estimate_tempo``: autocorrelation r(ℓ) = Σ_f e_f e_(f+ℓ) of the envelope (smoothed by a Gaussian
   of σ = 1 frame, so that a period of 21.5 frames is one peak, not split over lags 21 and 22 and
   beaten by the exactly aligned lag 43; then mean-removed) over the lags of ``tempo_min`` …
-  ``tempo_max`` BPM, weighted by a mild log-Gaussian prior W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²)
-  centred on 120 BPM (1.4 octaves wide, Ellis 2007): where the envelope fits two tempi an octave
-  apart equally well (a click track fits ℓ and 2ℓ), the one nearer 120 BPM wins — click tracks
-  from ~85 to ~170 BPM read as themselves, faster ones as half — and elsewhere it barely moves
-  the peak.  The best lag must be a local maximum of r (counting the lags just outside the
-  range: an envelope without a beat decays from the shortest lag) with periodicity
-  r(ℓ)/r(0) ≥ 0.1, else there is no tempo (0) and no beats.  It is refined by a parabola through
-  its neighbours, then by the least-squares period of the tracked beats when that is within 10 %
-  of it and inside the range.
+  ``tempo_max`` BPM, in two steps:
+
+  1. Pulse comb.  Each local maximum ℓ of r (counting the lags just outside the range) is scored by
+     S(ℓ) = Σ_{p=1..4} max_{|j − pℓ| ≤ ⌊p/2⌋} r(j) (``pulse_comb``), the autocorrelation at the lag
+     and at its multiples (a harmonic sum like Percival & Tzanetakis' enhanced autocorrelation, 2014,
+     or Davies & Plumbley's comb, 2007), times a mild log-Gaussian prior
+     W(ℓ) = exp(−½ (log2(ℓ/ℓ_120) / 1.4)²) centred on 120 BPM (1.4 octaves wide, Ellis 2007).  The
+     multiples of a beat (2, 3, 4 beats: half bar, bar) recur; those of a syncopated figure do not:
+     on drumloop.ogg the kick on 1 → the "and" of 2 and the snare → accented-hat pairs make
+     r(1.5 beats) = 0.40 r(0) beat r(1 beat) = 0.30 r(0) (it read 71.2 BPM), while S is 1.59 r(0)
+     against 1.99 r(0).  A tooth takes the best lag within pℓ ± p/2, where the p-th multiples of the
+     periods ℓ ± ½ lie; r sums over the overlap, so a long tooth counts by the envelope it has seen.
+     The best lag ℓ̂ must have periodicity r(ℓ̂)/r(0) ≥ 0.1, and there must be a local maximum at all
+     (an envelope without a beat decays from the shortest lag), else there is no tempo (0) and no
+     beats.  ℓ̂ is refined by a parabola through S·W at its neighbours.
+  2. Metrical level.  S (like r) says how periodic a level is, and where a backbeat dominates the
+     envelope the slowest strongly periodic level wins: flux sums log-compressed rises over linear
+     bins, so a broadband snare (flux ≈ 140–260) outweighs a kick with its hat (≈ 40–80), and 2
+     beats, snare to snare, is the most periodic lag (the drumloop pattern at 128 BPM, 6 s at
+     22.05 kHz: S = 2.14 r(0) at 2 beats, 1.71 r(0) at the beat; the prior's 0.82 against 1.00 does
+     not overturn it).  Which octave is "the" tempo is a choice of level, not of strength: listeners
+     tend to tap the metrical level nearest a preferred tempo around 120 BPM (van Noorden & Moelants
+     1999, McKinney & Moelants 2006).  So among the octave relatives 2^k ℓ̂ (k ≠ 0) inside the range
+     that are levels of the envelope — a local maximum of r within ±max(1, 5 %) lags with r ≥ 0.05
+     r(0) — the one W weights most (nearest 120 BPM) replaces ℓ̂ (``metrical_level``).  A click
+     track has no level at half its period (r < 0 between the clicks): it reads as itself from 60 to
+     ~170 BPM, and as half above (180 → 90).  A groove with periodic eighths reads double below ~85
+     BPM (the drumloop pattern at 80 → 160).  The level's 0.05 lies below the 0.1 for any tempo at
+     all: a kick-on-the-"and"-of-2 groove at 140 BPM has its beat at r = 0.07 r(0); white noise has
+     0.03.
+
+  The period is then refined by the least-squares period of the tracked beats when that is within
+  10 % of it and inside the range.
 * ``track_beats``: Ellis' dynamic programme ("Beat tracking by dynamic programming", JNMR 2007):
   C(f) = o(f) + max_{f − 2P ≤ j ≤ f − P/2} [C(j) − α log²((f − j)/P)], α = 100, o the envelope over
-  its std smoothed by a Gaussian of std P/32; backtrack from the last strong local maximum of C,
+  its std smoothed by a Gaussian of std P/32; backtrack from the best-scoring (largest C) of the
+  strong local maxima of C (> half their median) within one period of the last one (the last alone
+  may be the clip's final frame or an off-beat, and the path that reaches it bends the last beats),
   weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy.
 * ``beat_phase``: (t − b_i)/(b_(i+1) − b_i) between consecutive beats, extrapolated with the period
   before the first and after the last beat, in [0, 1).
