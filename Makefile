@@ -4,7 +4,7 @@
 PYTHON ?= python3
 VENV   ?= .venv
 PY      = $(VENV)/bin/python
-DEMO_SCENE ?= scenes/fountain.toml
+DEMO_SCENE ?= scenes/drumloop.toml
 DEMO_FRAMES ?= 150
 
 .PHONY: demo test test-slow bench clean
