@@ -61,8 +61,13 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
     threads = int(threads or os.cpu_count() or 1)
     fp = ti.f64 if precision == "f64" else ti.f32
+    # Taichi's own warnings (the offline cache's lock contention when two processes share it,
+    # loop unrolling, the CUDA fallback of "auto") stay out of the user's terminal: a message
+    # there breaks the one-line error contract.  SANDBOX_TAICHI_LOG=warn|info|debug shows them.
+    level = {"warn": ti.WARN, "info": ti.INFO, "debug": ti.DEBUG, "trace": ti.TRACE}.get(
+        os.environ.get("SANDBOX_TAICHI_LOG", "").lower(), ti.ERROR)
     kwargs = dict(default_fp=fp, default_ip=ti.i32, offline_cache=True, debug=debug,
-                  log_level=ti.WARN, random_seed=0)
+                  log_level=level, random_seed=0)
     want = "cuda" if arch == "auto" else arch
     ti.init(arch=_TI_ARCH[want], cpu_max_num_threads=threads, **kwargs)
     got = _arch_name(ti.lang.impl.current_cfg().arch)
