@@ -63,3 +63,49 @@ def arch(request) -> str:
     """Arch matrix: cpu and vulkan (lavapipe) here, cpu and cuda on a GPU machine."""
     require_arch(request.param)
     return request.param
+
+
+# ---------------------------------------------------------------------------- the default suite's budget
+# CI runs the default suite on a 2-core machine with a cold kernel cache and must stay under
+# 15 minutes (measured per test with `pytest -n 2 -v` and time stamps, 2026-12-16).  These
+# tests run under `-m slow` (`make test-slow`) instead; each keeps a sibling in the default suite
+# that covers the same code path more cheaply, named after the arrow.
+SLOW_IN_DEFAULT_BUDGET = {
+    "test_colliders.py::test_toi_matches_reference": "test_ccd thin box [auto], test_tunnelling",
+    "test_cli.py::test_bench_writes_json_per_arch": "sandbox bench is benchmark code; test_cli run tests",
+    "test_cli.py::test_frames_change_over_time": "test_cli::test_run_writes_frames_run_json_and_state",
+    "test_cli.py::test_audio_shorter_than_the_video_is_muxed_whole": "test_video_export audio cut",
+    "test_cli.py::test_video_export_has_every_frame": "test_video_export container matrix",
+    "test_run_folder.py::test_signal_stops_at_a_frame_boundary_with_a_playable_video[SIGINT]": "[SIGTERM]",
+    "test_run_folder.py::test_disk_full_mid_run_says_what_failed_and_leaves_no_temporary":
+        "test_run_folder internal error (same exit path)",
+    "test_emission.py::test_emission_repeats_bitwise_across_thread_counts": "test_world_solver determinism",
+    "test_emission.py::test_run_json_reports_particles_waiting": "test_emission fountain overlap",
+    "test_ccd.py::test_fast_particle_through_thin_box[on]": "[auto]",
+    "test_ccd.py::test_fast_particle_through_thin_box[off]": "[auto]",
+    "test_dynamics.py::test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step[0.0]": "[0.5]",
+    "test_dynamics.py::test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step[1.0]": "[0.5]",
+    "test_dynamics.py::test_free_fall_matches_exact_discrete_solution[f32]": "[f64], test_world_physics free fall",
+    "test_impulses.py::test_vulkan_deterministic_across_runs[vulkan]": "test_arch vulkan vs cpu",
+    "test_impulses.py::test_resting_column_settles": "test_world_physics stacks (through the World)",
+    "test_impulses.py::test_elastic_gas_keeps_energy": "test_world_solver gas energy (through the World)",
+    "test_impulses.py::test_linear_momentum_conserved[f32-1e-06]": "[f64-1e-12]",
+    "test_impulses.py::test_two_body_head_on_matches_analytic[f32]": "[f64], test_world_physics head-on",
+    "test_narrow_phase.py::test_collider_and_overflow_on_arch[vulkan]": "[cpu], test_narrow_phase_on_arch[vulkan]",
+    "test_audio_reactive.py::test_brightness_binding_sets_the_colour_key_of_each_particle": "test_emitters bindings",
+    "test_audio_reactive.py::test_audio_group_emits_its_spectrum_on_onsets": "test_params frame mapping",
+    "test_audio_reactive.py::test_a_binding_reads_the_channel_it_names": "test_features channels",
+    "test_audio_reactive.py::test_a_burst_larger_than_its_nozzle_never_spawns_particles_into_each_other":
+        "test_emission room check",
+    "test_audio_reactive.py::test_sandbox_live_from_a_file_writes_its_frames": "the live latency test",
+    "test_audio_reactive.py::test_live_without_an_input_device_is_a_clear_exit_2": "the no-microphone test",
+    "test_audio_reactive.py::test_a_bound_gravity_follows_the_binding_each_frame": "test_emitters bindings",
+}
+
+
+@pytest.hookimpl(tryfirst=True)          # before -m deselects: the marks must be on already
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        key = f"{Path(item.fspath).name}::{item.name}"
+        if key in SLOW_IN_DEFAULT_BUDGET:
+            item.add_marker(pytest.mark.slow)
