@@ -21,14 +21,15 @@ Target (issue 10): features ≤ 2× numpy's rfft of the prepared frames.  Prints
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from timing import timed  # noqa: E402
 
 from sim import features, fourier, runtime
 
@@ -36,17 +37,6 @@ SAMPLE_RATE = 44100
 SECONDS = 10.0
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(first-call ms, median ms of the following ``repeats`` calls)."""
-    t0 = time.perf_counter()
-    fn()
-    first = (time.perf_counter() - t0) * 1e3
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        runs.append((time.perf_counter() - t0) * 1e3)
-    return first, statistics.median(runs)
 
 
 def music_like(n: int, seed: int = 0) -> np.ndarray:

@@ -17,15 +17,16 @@ Prints a markdown table for docs/benchmarks.md.
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from timing import timed  # noqa: E402
 
 from sim import fourier, params, runtime
 
@@ -33,17 +34,6 @@ PAPER_SEQUENTIAL_MS = 6966.87       # the paper's N = 1024 DFT, sequential (Inte
 SAMPLE_RATE = 44100
 
 
-def timed(fn, repeats: int) -> tuple[float, float]:
-    """(first-call ms, median ms of the following ``repeats`` calls)."""
-    t0 = time.perf_counter()
-    fn()
-    first = (time.perf_counter() - t0) * 1e3
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        runs.append((time.perf_counter() - t0) * 1e3)
-    return first, statistics.median(runs)
 
 
 def rel_error(got, ref) -> float:
