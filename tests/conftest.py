@@ -100,6 +100,17 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_audio_reactive.py::test_sandbox_live_from_a_file_writes_its_frames": "the live latency test",
     "test_audio_reactive.py::test_live_without_an_input_device_is_a_clear_exit_2": "the no-microphone test",
     "test_audio_reactive.py::test_a_bound_gravity_follows_the_binding_each_frame": "test_emitters bindings",
+    # second pass, from `pytest -n 2 --durations=40` on the default suite (29.5 min, warm cache)
+    "test_world_solver.py::test_momentum_conserved_by_particle_collisions[f32-1e-06]": "[f64] (251 s)",
+    "test_shock.py::test_falling_stack_is_caught_by_the_speculative_reach": "test_shock falling column (169 s)",
+    "test_shock.py::test_shock_pass_matches_sequential_reference[False]": "[True]",
+    "test_tunnelling.py::test_fast_particle_bounces_off_a_thin_box[on]": "[auto]",
+    "test_tunnelling.py::test_thin_box_is_tunnelled_with_ccd_off": "test_ccd thin box [auto]",
+    "test_tunnelling.py::test_fast_particle_hits_a_resting_particle[off-False]": "[auto-True]",
+    "test_video_export.py::test_explicit_fps_and_crf_reach_the_encoder": "test_video_export --every",
+    "test_cli.py::test_sandbox_without_display_says_headless": "test_video_export webm with a display",
+    "test_run_folder.py::test_force_clears_the_earlier_run_and_nothing_else": "test_run_folder refusals",
+    "test_world_physics.py::test_free_fall_of_a_touching_lattice_f32": "the f64 lattice free fall",
 }
 
 
