@@ -21,8 +21,7 @@ import math
 
 import numpy as np
 
-PHYSICS_TARGETS = ("physics.gravity", "physics.gravity.x", "physics.gravity.y", "physics.gravity.z",
-                   "physics.restitution")
+from .scene import PHYSICS_TARGETS  # noqa: F401 -- the targets a scene may bind, re-exported for the session
 
 
 def smoothing_factor(smoothing: float, fps: float) -> float:

@@ -190,12 +190,9 @@ def _trigger_frames(scene: Scene, g, features: dict, n_samples: int, rate: int):
     onset's strength (1 for beats); the particles are drawn from those frames (a burst per
     trigger, its size following the strength) and emitted at the trigger's time."""
     from sim import fourier
-    f = features["mix"]
-    if g.audio.emit == "onset":
-        times, strength = np.asarray(f.onsets, np.float64), np.asarray(f.onset_strengths, np.float64)
-    else:
-        times = np.asarray(f.beats, np.float64)
-        strength = np.ones_like(times)
+
+    from .emitters import trigger_times
+    times, strength = trigger_times(features["mix"], g.audio.emit)
     frames = fourier.frame_count(n_samples, g.audio.frame_size, g.audio.hop)
     if times.size == 0:
         raise SceneError(f"{scene.path.name}: particles[{g.index}].emit: the sound has no "

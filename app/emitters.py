@@ -19,7 +19,12 @@ import numpy as np
 
 from sim.nozzles import EmitterClock, nozzle_box, place
 
-PARAMETERS = ("rate", "speed", "spread", "burst", "brightness")
+from .scene import EMITTER_PARAMETERS as PARAMETERS
+
+
+def scene_value(spec, parameter: str) -> float:
+    """An emitter parameter as the scene sets it (brightness is 1: it has no scene key)."""
+    return 1.0 if parameter == "brightness" else float(getattr(spec, parameter))
 
 
 def schedule_frames(scene, features: dict | None, fps: float) -> int:
@@ -47,18 +52,23 @@ def live_triggers(spec, events, t0: float, t1: float, sample_rate: float):
     return t, np.array([e.strength for e in chosen], np.float64), chosen
 
 
+def trigger_times(f, emit: str, trigger: str = "onset") -> tuple[np.ndarray, np.ndarray]:
+    """(times [s], strengths in (0, 1]) of one channel's features ``f`` for ``emit = "beat"``
+    (strength 1) or ``"onset"`` of ``trigger`` ("onset": the mix column; "band:K": band K)."""
+    if emit == "beat":
+        beats = np.asarray(f.beats, np.float64)
+        return beats, np.ones_like(beats)
+    if trigger == "onset":
+        return np.asarray(f.onsets, np.float64), np.asarray(f.onset_strengths, np.float64)
+    k = int(trigger.split(":")[1])
+    return np.asarray(f.band_onsets[k], np.float64), np.asarray(f.band_onset_strengths[k], np.float64)
+
+
 def triggers(spec, features: dict | None) -> tuple[np.ndarray, np.ndarray]:
     """(times [s], strengths in [0, 1]) that fire ``spec`` (empty for start / stream)."""
     if spec.emit not in ("onset", "beat") or not features:
         return np.zeros(0), np.zeros(0)
-    f = features[spec.channel]
-    if spec.emit == "beat":
-        beats = np.asarray(f.beats, np.float64)
-        return beats, np.ones_like(beats)
-    if spec.trigger == "onset":
-        return np.asarray(f.onsets, np.float64), np.asarray(f.onset_strengths, np.float64)
-    k = int(spec.trigger.split(":")[1])
-    return np.asarray(f.band_onsets[k], np.float64), np.asarray(f.band_onset_strengths[k], np.float64)
+    return trigger_times(features[spec.channel], spec.emit, spec.trigger)
 
 
 def parameter_series(spec, bindings, frames: int) -> dict:
@@ -66,8 +76,7 @@ def parameter_series(spec, bindings, frames: int) -> dict:
     out = {}
     for p in PARAMETERS:
         bound = bindings.series(f"{spec.name}.{p}", frames) if bindings is not None else None
-        const = 1.0 if p == "brightness" else float(getattr(spec, p))
-        out[p] = np.full(frames, const) if bound is None else bound
+        out[p] = np.full(frames, scene_value(spec, p)) if bound is None else bound
     return out
 
 

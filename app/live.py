@@ -28,7 +28,7 @@ import numpy as np
 
 from .audio import AudioError, load_audio_channels
 from .bindings import PHYSICS_TARGETS, LiveBindings, physics_parameters
-from .emitters import PARAMETERS, live_triggers, particles_for
+from .emitters import PARAMETERS, live_triggers, particles_for, scene_value
 from .scene import SceneError
 
 
@@ -49,10 +49,6 @@ class FileSource:
         self.realtime = bool(realtime)
         self.position = 0
         self._t0 = None
-
-    @property
-    def exhausted(self) -> bool:
-        return self.position >= self.data.shape[0]
 
     def read(self, n: int) -> np.ndarray:
         n = int(n)
@@ -92,7 +88,6 @@ class DeviceSource:
             self._stream.start()
         except Exception as e:  # noqa: BLE001 -- PortAudioError, ValueError: no device / bad settings
             raise LiveError(f"sandbox live: no usable input device ({' '.join(str(e).split())}); use --input FILE") from None
-        self.exhausted = False
 
     def read(self, n: int) -> np.ndarray:
         while self._buffer.shape[0] < n:
@@ -142,7 +137,6 @@ class LiveDriver:
         except ValueError as e:
             raise SceneError(f"{scene.path.name}: audio: {e}") from None
         self.bindings = LiveBindings(scene.bindings, self.fps)
-        self.names = {b.feature for b in scene.bindings}
         self.latest = {c: {} for c in self.streams}
         from sim.nozzles import EmitterClock
         self.clocks = [EmitterClock(e.emit, e.count, e.start, e.stop) for e in scene.emitters]
@@ -197,8 +191,7 @@ class LiveDriver:
             world.set_parameters(**physics_parameters(self.scene, values))
         made = []
         for spec, clock, rng in zip(self.scene.emitters, self.clocks, self.rngs):
-            params = {p: np.array([values.get(f"{spec.name}.{p}", 1.0 if p == "brightness" else getattr(spec, p))])
-                      for p in PARAMETERS}
+            params = {p: np.array([values.get(f"{spec.name}.{p}", scene_value(spec, p))]) for p in PARAMETERS}
             chosen = []
             if spec.emit == "beat":
                 trig = np.clip(np.asarray(rows[spec.channel].beats, np.float64), t0, np.nextafter(t1, -np.inf))
