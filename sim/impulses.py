@@ -251,12 +251,40 @@ class GaussSeidel:
     ``extra``: a field the operation reads (the collider restitution), or any field.
     """
 
-    def __init__(self, colouring: ContactColouring):
+    def __init__(self, colouring: ContactColouring, particle_capacity: int):
         self.colouring = colouring
+        # 1: cluster label l has a contact some operation could change (``mark_live``); the
+        # sweeps skip the contacts of the other clusters (exact: see ``mark_live``)
+        self.label_live = ti.field(ti.i32, int(particle_capacity))
+
+    @ti.kernel
+    def mark_live(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+                  clusters: ti.template(), impulse: ti.template(), m: ti.i32, h: ti.f64):
+        """Which clusters a solve must visit.  A contact is *live* when its gap closes within
+        the step under the current velocities or already overlaps, ``gap + h min(v_ab.n, 0) <
+        0``, or it carries a warm-start impulse (``impulse[k] > 0``).  Every operation is a
+        no-op on a contact that is not live: a collision needs ``gap + h v_ab.n < 0`` with
+        ``v_ab.n < 0``; Eq. 11 changes the impulse only where ``v_ab.n < -max(gap, 0)/h``
+        or the accumulated impulse is > 0; the push-out only where ``gap + h v_ab.n < -slop``.
+        Velocities change only through such a change, so in a cluster with no live contact
+        nothing changes in any sweep: skipping it gives the same bits.  A block in free fall
+        (first-shell contacts, none closing) then costs no sweep at all."""
+        for i in range(state.particle_count[None]):
+            self.label_live[i] = 0
+        hh = ti.cast(h, contacts.contact_gap.dtype)
+        for k in range(m):
+            a = contacts.contact_a[k]
+            b = contacts.contact_b[k]
+            vn = state.particle_v[a].dot(contacts.contact_normal[k])
+            if b >= 0:
+                vn -= state.particle_v[b].dot(contacts.contact_normal[k])
+            if contacts.contact_gap[k] + hh * ti.min(vn, 0.0) < 0 or impulse[k] > 0:
+                self.label_live[clusters.particle_cluster[a]] = 1   # every writer stores 1
 
     @ti.kernel
     def sweep_colours(self, op: ti.template(), colours: ti.template(), state: ti.template(),
-                      model: ti.template(), contacts: ti.template(), extra: ti.template()):
+                      model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+                      extra: ti.template()):
         # One Gauss-Seidel sweep: one parallel loop per colour (unrolled), in colour order.
         active = 1
         if ti.static(op.until_settled):
@@ -269,10 +297,12 @@ class GaussSeidel:
             if active == 0:
                 hi = lo
             for j in range(lo, hi):
-                hit = op.apply(state, model, contacts, extra, self.colouring.colour_contact[j])
-                if ti.static(op.until_settled):
-                    if hit:
-                        op.hits[None] = 1
+                k = self.colouring.colour_contact[j]
+                if self.label_live[clusters.particle_cluster[contacts.contact_a[k]]] == 1:
+                    hit = op.apply(state, model, contacts, extra, k)
+                    if ti.static(op.until_settled):
+                        if hit:
+                            op.hits[None] = 1
         if ti.static(op.until_settled):
             if active == 1:
                 op.sweep_count[None] += 1
@@ -281,12 +311,19 @@ class GaussSeidel:
 
     @ti.func
     def _cluster(self, op: ti.template(), state: ti.template(), model: ti.template(),
-                 contacts: ti.template(), clusters: ti.template(), extra: ti.template(), c, iterations):
-        """``iterations`` sweeps over cluster c's contacts in key order (fewer if settled)."""
+                 contacts: ti.template(), clusters: ti.template(), extra: ti.template(), c, iterations,
+                 skip_dead: ti.template()):
+        """``iterations`` sweeps over cluster c's contacts in key order (fewer if settled);
+        none where the cluster is not live (``mark_live``; not in the sequential reference,
+        ``skip_dead`` False)."""
         lo = clusters.cluster_start[c]
         hi = lo + clusters.cluster_contact_count[c]
         sweeps = 0
-        for _ in range(iterations):
+        rounds = iterations
+        if ti.static(skip_dead):
+            if self.label_live[clusters.cluster_root[c]] == 0:
+                rounds = 0
+        for _ in range(rounds):
             hits = 0
             for j in range(lo, hi):
                 hits += op.apply(state, model, contacts, extra, clusters.contact_order[j])
@@ -305,14 +342,15 @@ class GaussSeidel:
         # else the paper's parallel algorithm (clusters in parallel).
         ti.loop_config(serialize=serial)
         for c in range(clusters.cluster_count[None]):
-            self._cluster(op, state, model, contacts, clusters, extra, c, iterations)
+            self._cluster(op, state, model, contacts, clusters, extra, c, iterations, ti.static(not serial))
 
     def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra) -> None:
-        """``iterations`` sweeps of ``op`` in the order of ``mode`` (colours: coloured first)."""
+        """``iterations`` sweeps of ``op`` in the order of ``mode`` (colours: coloured first).
+        Parallel and cluster orders visit the live clusters only (``mark_live`` first)."""
         if mode == "parallel":
             colours = self.colouring.sweep_colours()
             for _ in range(int(iterations)):
-                self.sweep_colours(op, colours, state, model, contacts, extra)
+                self.sweep_colours(op, colours, state, model, contacts, clusters, extra)
         else:
             self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
                                 int(iterations))
@@ -610,11 +648,12 @@ class ImpulseSolver:
         self.contact_capacity = int(contact_capacity)
         self.real = real
         self.colouring = ContactColouring(self.contact_capacity)
-        self.gauss_seidel = GaussSeidel(self.colouring)
+        self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity)
         self.collision_impulses = CollisionImpulses(real, self.particle_capacity)
         self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
         self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
+        self._no_impulse = ti.field(real, self.contact_capacity)   # zeros: mark_live without warm start
         self.contact_impulse = self.contact_impulses.contact_impulse  # [N s] accumulated Eq. 11 impulse
         self.last_sweeps = 0
         self.shock_changed = 0
@@ -658,6 +697,9 @@ class ImpulseSolver:
         op.set_parameters(h, restitution, threshold)
         op.begin(state)
         mode = self._order(mode, contacts, clusters)
+        # no warm start here: the contact impulses of the last step stand in as "none"
+        self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse,
+                                    clusters.contact_stored, float(h))
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
         sweeps = int(counter[None])                                   # host read: the return value
@@ -693,6 +735,7 @@ class ImpulseSolver:
             op.cold_start(m)
         mode = self._order(mode, contacts, clusters)
         dummy = self.no_collider_restitution
+        self.gauss_seidel.mark_live(state, model, contacts, clusters, op.contact_impulse, m, float(h))
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
         op.warm_start_store(state, contacts, clusters, m)
         op.has_previous = True

@@ -67,7 +67,9 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     level = {"warn": ti.WARN, "info": ti.INFO, "debug": ti.DEBUG, "trace": ti.TRACE}.get(
         os.environ.get("SANDBOX_TAICHI_LOG", "").lower(), ti.ERROR)
     kwargs = dict(default_fp=fp, default_ip=ti.i32, offline_cache=True, debug=debug,
-                  log_level=level, random_seed=0)
+                  log_level=level, random_seed=0,
+                  # SANDBOX_KERNEL_PROFILER=1: Taichi's per-kernel timings (bench/profile_kernels.py)
+                  kernel_profiler=os.environ.get("SANDBOX_KERNEL_PROFILER", "") not in ("", "0"))
     want = "cuda" if arch == "auto" else arch
     ti.init(arch=_TI_ARCH[want], cpu_max_num_threads=threads, **kwargs)
     got = _arch_name(ti.lang.impl.current_cfg().arch)
