@@ -61,6 +61,7 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         speculative_reach=p.speculative_reach,
         speculative_shell=p.speculative_shell,
         shock_propagation=p.shock_propagation,
+        collision_passes=p.collision_passes,
         contact_slop=p.contact_slop,
     )
 

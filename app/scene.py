@@ -62,6 +62,7 @@ class Physics:
     speculative_reach: float = 1.0        # [-] f: near a collider, pairs within f h (s_a + s_b) are contacts
     speculative_shell: float = 0.5        # [-] pairs with a gap under shell * r_min are contacts (first shell)
     shock_propagation: bool = True        # bottom-up support pass after the contact sweeps (sim.shock)
+    collision_passes: int = 0             # detect + collision solve rounds per step; 0: auto (2 without gravity, else 1)
     contact_slop: float = -1.0            # [m] overlap left alone by the push-out; <0: auto (0.5 % r)
     stages: dict = field(default_factory=dict)   # explicit on/off per stage
 
@@ -390,7 +391,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
     r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
                                     "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages",
                                     "speculative_reach", "speculative_shell", "shock_propagation",
-                                    "contact_slop"))
+                                    "contact_slop", "collision_passes"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -412,6 +413,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         speculative_reach=r.number("speculative_reach", d.speculative_reach, ge=0, le=1),
         speculative_shell=r.number("speculative_shell", d.speculative_shell, ge=0, le=1),
         shock_propagation=r.boolean("shock_propagation", d.shock_propagation),
+        collision_passes=r.number("collision_passes", d.collision_passes, ge=0, le=16, integer=True),
         contact_slop=r.number("contact_slop", d.contact_slop),
         stages=stages,
     )

@@ -1,6 +1,7 @@
 """Contact accuracy through the World on the scenes of the accuracy issue (docs/benchmarks.md).
 
-    PYTHONPATH=. python bench/bench_contact_accuracy.py CASE [STEPS] [--precision f32|f64]
+    PYTHONPATH=. python bench/bench_contact_accuracy.py CASE [STEPS] [--precision f32|f64] [--passes N]
+        [--iterations N] [--no-contact-stage]
 
 CASE: ``gas`` (an elastic gas, no gravity, e = 1, ~0.5 r per step, closed box),
 ``midair`` (two blocks of different density meeting at 6 m/s relative under gravity, far from
@@ -17,6 +18,7 @@ import numpy as np
 
 ITERATIONS = 8
 CONTACT_STAGE = True       # --no-contact-stage: the gas without Eq. 11 / push-out
+PASSES = 0                 # --passes N: WorldConfig.collision_passes (0: auto, 1: no recheck)
 
 
 def build(case, precision):
@@ -34,7 +36,7 @@ def build(case, precision):
         v -= v.mean(axis=0)
         cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
                           domain_max=(0.6, 0.6, 0.6), domain_restitution=1.0, solver_mode="cluster",
-                          stages={"contact_impulses": CONTACT_STAGE})
+                          stages={"contact_impulses": CONTACT_STAGE}, collision_passes=PASSES)
         m = np.full(len(x), 1e-3)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "midair":
@@ -47,7 +49,7 @@ def build(case, precision):
         v = np.concatenate([np.tile([3.0, 0, 0], (len(a), 1)), np.tile([-3.0, 0, 0], (len(a), 1))])
         m = np.concatenate([np.full(len(a), 4e-3), np.full(len(a), 1e-3)])     # density ratio 4
         cfg = WorldConfig(dt=1 / 240, restitution=0.2, domain_min=(-3, -20, -3), domain_max=(3, 4, 3),
-                          solver_mode="cluster", solver_iterations=ITERATIONS)
+                          solver_mode="cluster", solver_iterations=ITERATIONS, collision_passes=PASSES)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "block":
         r = 0.01
@@ -55,7 +57,7 @@ def build(case, precision):
         a = np.stack(np.meshgrid(*(np.arange(13) * s,) * 3, indexing="ij"), -1).reshape(-1, 3)
         x = a + [-6 * s, 0.1, -6 * s]
         cfg = WorldConfig(dt=1 / 240, restitution=0.1, domain_min=(-0.16, 0, -0.16), domain_max=(0.16, 1.0, 0.16),
-                          solver_mode="cluster", solver_iterations=16)
+                          solver_mode="cluster", solver_iterations=16, collision_passes=PASSES)
         return World(cfg, x, np.zeros_like(x), np.full(len(x), r), np.full(len(x), 4e-3))
     raise SystemExit(f"unknown case {case}")
 
@@ -64,7 +66,8 @@ def main(argv):
     case = argv[0]
     steps = int(argv[1]) if len(argv) > 1 and not argv[1].startswith("--") else 600
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
-    global ITERATIONS, CONTACT_STAGE
+    global ITERATIONS, CONTACT_STAGE, PASSES
+    PASSES = int(argv[argv.index("--passes") + 1]) if "--passes" in argv else PASSES
     CONTACT_STAGE = "--no-contact-stage" not in argv
     ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else ITERATIONS
     w = build(case, precision)
@@ -74,6 +77,8 @@ def main(argv):
     deep, mean, over10, ke_peak = [], [], 0, ke0
     t0 = time.perf_counter()
     for k in range(steps):
+        if k == 2:                          # the first steps compile (every recheck pass too)
+            t0 = time.perf_counter()
         w.step()
         c = w.contact_report()
         deep.append(c["penetration_max"])
@@ -87,7 +92,8 @@ def main(argv):
     ke = 0.5 * np.sum(a["m"] * np.sum(a["v"] ** 2, axis=1))
     p = (a["m"][:, None] * a["v"]).sum(axis=0)
     after = len(deep) // 3
-    print(f"{case} {precision}: {w.capacity} particles, {steps} steps, {1e3 * wall / steps:.1f} ms/step; "
+    print(f"{case} {precision}: {w.capacity} particles, {steps} steps, {1e3 * wall / max(1, steps - 2):.1f} ms/step "
+          f"(from step 2), passes {PASSES}; "
           f"deepest overlap {max(deep):.4f} r (after the first third {max(deep[after:]):.4f} r, median "
           f"{np.median(deep):.4f}), mean overlap {np.mean(mean):.5f} r, steps over 10 % r: {over10}")
     if case == "gas":

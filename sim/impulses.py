@@ -367,14 +367,14 @@ class CollisionImpulses:
         self.real = real
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self.label_toi = ti.field(real, int(particle_capacity))   # earliest impact of each cluster label
-        self.parameter = ti.field(real, 3)        # h, restitution, threshold (a field: compiled once)
+        self.parameter = ti.field(real, 4)        # h, restitution, threshold, record toi (a field: compiled once)
         self.hits = ti.field(ti.i32, ())          # 1: the current colour-order sweep applied an impulse
         self.settled = ti.field(ti.i32, ())       # 1: a colour-order sweep applied none (the rest skip)
         self.sweep_count = ti.field(ti.i32, ())   # colour-order sweeps run
         self.sweeps_max = ti.field(ti.i32, ())    # most sweeps any cluster needed (cluster order)
 
-    def set_parameters(self, h, restitution, threshold) -> None:
-        self.parameter.from_numpy(np.array([h, restitution, threshold], self._np_real))
+    def set_parameters(self, h, restitution, threshold, record_toi=1.0) -> None:
+        self.parameter.from_numpy(np.array([h, restitution, threshold, record_toi], self._np_real))
 
     @ti.func
     def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
@@ -412,7 +412,7 @@ class CollisionImpulses:
             # toi 1 moved it the whole step at its pre-impulse velocity: measured 15 % r
             # overlaps in a falling column, tests/test_shock.py).
             toi = contacts.contact_toi[k]
-            if toi < 1.0:
+            if toi < 1.0 and self.parameter[3] > 0:
                 state.particle_impact_toi[a] = ti.min(state.particle_impact_toi[a], toi)
                 if b >= 0:
                     state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
@@ -420,13 +420,15 @@ class CollisionImpulses:
         return hit
 
     @ti.kernel
-    def begin(self, state: ti.template()):
-        """Impact times to the sentinel; sweep counters and flags to zero."""
+    def begin(self, state: ti.template(), first: ti.template()):
+        """Sweep counters and flags to zero; in a step's first pass the impact times to the
+        sentinel."""
         self.settled[None] = 0
         self.sweep_count[None] = 0
         self.sweeps_max[None] = 0
-        for i in range(state.particle_count[None]):
-            state.particle_impact_toi[i] = _NOT_HIT
+        if ti.static(first):
+            for i in range(state.particle_count[None]):
+                state.particle_impact_toi[i] = _NOT_HIT
 
     @ti.kernel
     def finish(self, state: ti.template(), clusters: ti.template()):
@@ -683,19 +685,26 @@ class ImpulseSolver:
     # ---------------------------------------------------------------- solves
     def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
                          h: float, iterations: int = 8, restitution: float = 0.0,
-                         threshold: float = 0.0, mode: str = "parallel") -> int:
+                         threshold: float = 0.0, mode: str = "parallel", first: bool = True,
+                         last: bool = True) -> int:
         """Collision impulses (Eq. 9-10) on the contacts of the last ``clusters.build``.
 
         Sweeps until no contact approaches, at most ``iterations``; returns the sweeps used
         (the most any cluster needed in the cluster modes).  Writes ``particle_v`` and
         ``particle_impact_toi``.  ``collider_restitution``: a real field, e per collider.
+
+        A step may solve in passes over contact sets detected again from the solved
+        velocities (``sim.world``): ``first`` starts the impact times, ``last`` turns them into
+        the clusters' earliest (``CollisionImpulses.finish``, with the last build's clusters).
+        A later pass records no impact time: its contacts close only because the solve
+        changed the velocities (as a speculative contact in the first pass).
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         rest = self.no_collider_restitution if collider_restitution is None else collider_restitution
         op = self.collision_impulses
-        op.set_parameters(h, restitution, threshold)
-        op.begin(state)
+        op.set_parameters(h, restitution, threshold, 1.0 if first else 0.0)
+        op.begin(state, first)
         mode = self._order(mode, contacts, clusters)
         # no warm start here: the contact impulses of the last step stand in as "none"
         self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse,
@@ -703,7 +712,8 @@ class ImpulseSolver:
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
         sweeps = int(counter[None])                                   # host read: the return value
-        op.finish(state, clusters)
+        if last:
+            op.finish(state, clusters)
         self.last_sweeps = sweeps
         return sweeps
 

@@ -59,6 +59,18 @@ class WorldConfig:
     speculative_reach: float = 1.0              # [-] f: collider-approach reach (sim.narrow_phase)
     speculative_shell: float = 0.5              # [-] pairs closer than shell * r_min are contacts
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
+    collision_passes: int = 0                   # detect + collision solve rounds per step; 0: auto (World.passes)
+
+    def passes(self) -> int:
+        """Collision passes a step may take (``World._stage_collision_impulses``: the recheck).
+        Auto (0): 2 without gravity, 1 with.  Measured (docs/benchmarks.md, same runs): an
+        elastic gas (no gravity, no contact stage to catch what a pass misses) gets its median
+        deepest overlap 0.61 -> 0.37 r for 1.13x the step; under gravity a dam break's collapse
+        paid 1.77x and the fountain 1.34x for the recheck, and the mid-air impact 1.7x for
+        0.46 -> 0.31 r, so scenes with gravity ask for it with ``physics.collision_passes``."""
+        if self.collision_passes > 0:
+            return int(self.collision_passes)
+        return 1 if float(np.linalg.norm(self.gravity)) > 0 else 2
 
     @property
     def has_domain(self) -> bool:
@@ -94,7 +106,9 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
         Stage("broad_phase", det, why_det),
         Stage("narrow_phase", det, why_det),
         Stage("clusters", det and cfg.stages.get("clusters", True), why_det),
-        Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True), why_det),
+        Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True),
+              why_det if not det else f"Eq. 9-10; up to {cfg.passes()} detect + solve pass(es) a step "
+              "(a recheck only after a pass that applied an impulse)"),
         # Without gravity the stage stays off by default: measured on an elastic gas (e = 1,
         # f64, bench/bench_contact_accuracy.py gas 300) it halves the mean overlap (0.15 ->
         # 0.08 r) but loses 0.24 % of the kinetic energy in 300 steps (off: 4e-16), and the
@@ -286,7 +300,7 @@ class World:
                            self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach,
                            shell=self.cfg.speculative_shell)
 
-    def _stage_narrow_phase(self):
+    def _stage_narrow_phase(self, report: bool = True):
         self._detect()
         pushed = self.contacts.pushed()
         if pushed > self.contacts.capacity:
@@ -299,17 +313,43 @@ class World:
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
         self.contact_max = max(self.contact_max, pushed)
         self.contact_last = pushed
-        _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
+        if report:      # a recheck pass sees the same positions: counted once
+            _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
 
     def _stage_clusters(self):
         self.clusters.build(self.contacts, self.state.count(), stored=min(self.contact_last, self.contacts.capacity))
 
     def _stage_collision_impulses(self):
+        """Collision impulses, then (``collision_passes`` > 1) the recheck: where the solve
+        applied an impulse, the velocities changed, and a pair that was no contact under the
+        step-start velocities may now close within the step (a particle bounced back into a
+        neighbour, the second layer of a block that hit another).  Detection runs again
+        from the same positions with the solved velocities, and the collisions are solved
+        again on the new contact set (its already-solved contacts cost one sweep) until a
+        pass applies nothing or the passes are used up.  The recheck's time counts here.
+
+        How many passes: ``WorldConfig.passes`` (what each costs and buys, measured)."""
         rest = self.colliders.collider_restitution if self.colliders is not None else None
-        self.collision_sweeps = self.solver.solve_collisions(
-            self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
-            iterations=self.cfg.solver_iterations, restitution=self.restitution,
-            threshold=self.threshold, mode=self.cfg.solver_mode)
+        passes = self.cfg.passes()
+        iterations = self.cfg.solver_iterations
+        self.collision_passes_run = 0
+        for p in range(passes):
+            if p > 0:
+                self._stage_broad_phase()
+                self._stage_narrow_phase(report=False)
+                self._stage_clusters()
+            sweeps = self.solver.solve_collisions(
+                self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
+                iterations=iterations, restitution=self.restitution, threshold=self.threshold,
+                mode=self.cfg.solver_mode, first=p == 0, last=False)
+            self.collision_passes_run += 1
+            if p == 0:
+                self.collision_sweeps = sweeps
+            # a sweep that hit nothing ends the sweeps: fewer than 2 sweeps = no impulse (with
+            # one iteration allowed, a single sweep may have hit: recheck then)
+            if sweeps < 2 and not (iterations == 1 and sweeps == 1):
+                break
+        self.solver.collision_impulses.finish(self.state, self.clusters)
 
     def _stage_contact_impulses(self):
         shock = None

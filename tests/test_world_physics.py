@@ -327,6 +327,50 @@ def test_block_collision_overlap():
 
 
 # ---------------------------------------------------------------------------------------------
+# 5b: the recheck (WorldConfig.collision_passes): a bounce into a pair that was no contact
+
+def test_recheck_catches_a_bounce_into_a_neighbour():
+    # Three equal balls on the x axis, f64, no gravity, no walls, e = 1, h = 0.01 s, r = 1 cm:
+    # A at x = 0 moving at +2 m/s (2 r a step), B at rest 0.05 r beyond A's surface, C at rest
+    # 0.8 r beyond B's: over the first shell (0.5 r), and still, so B-C is no contact at
+    # step start.  A-B meet at s = 0.05 r / 2 r = 0.025 of the step (TOI split).
+    # One collision pass (the paper): Eq. 10 with e = 1 and equal masses swaps the velocities,
+    # B leaves at 2 m/s and covers (1 - s) h 2 m/s = 1.95 r, so B-C overlap by
+    # 1.95 r - 0.8 r = 1.15 r at the step's end; exactly, up to rounding of O(eps x).
+    # With the recheck (collision_passes = 2) the solved velocities close B-C within the step,
+    # the second pass finds it and passes the momentum on: A and B at rest, C at 2 m/s, no
+    # overlap (A-B end touching: gap 0 up to rounding).  Momentum m v = 2 m and kinetic
+    # energy are kept either way (equal-mass elastic swaps are exact up to a few roundings).
+    import dataclasses
+    rt = runtime_for("cpu", "f64")
+    from sim.world import WorldConfig
+    r, h, speed = 0.01, 0.01, 2.0
+    x = np.array([[0.0, 0, 0], [2 * r + 0.05 * r, 0, 0], [4 * r + 0.85 * r, 0, 0]])
+    v = np.array([[speed, 0, 0], [0.0, 0, 0], [0.0, 0, 0]])
+    cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, collision_passes=2)
+    w = world(cfg, x, v, r, 1.0)
+    tol_v = 16 * rt.eps * speed                  # a few rounded impulse updates of O(speed)
+    tol_x = 16 * rt.eps * (np.abs(x).max() + h * speed)
+    results = {}
+    for passes in (2, 1):
+        w.cfg = dataclasses.replace(cfg, collision_passes=passes)
+        w.state.load(x, v, 3)
+        w.solver.forget()
+        w.step()
+        a = w.arrays()
+        gaps = np.diff(a["x"][:, 0]) - 2 * r
+        results[passes] = (a["v"][:, 0].copy(), gaps)
+        assert abs(a["v"][:, 0].sum() - speed) <= tol_v                           # momentum
+        assert abs((a["v"][:, 0] ** 2).sum() - speed ** 2) <= 2 * speed * tol_v  # energy
+    v2, gaps2 = results[2]
+    assert np.allclose(v2, [0.0, 0.0, speed], atol=tol_v, rtol=0), v2
+    assert gaps2.min() >= -tol_x, gaps2 / r
+    v1, gaps1 = results[1]
+    assert np.allclose(v1, [0.0, speed, 0.0], atol=tol_v, rtol=0), v1
+    assert abs(gaps1[1] + 1.15 * r) <= tol_x + 1e-12, gaps1 / r     # the overlap the recheck removes
+
+
+# ---------------------------------------------------------------------------------------------
 # 6: a small pile settles (f32)
 
 @pytest.mark.slow
