@@ -548,18 +548,9 @@ def kernels_for(frames: int, plan: FeaturePlan) -> FeatureKernels:
 
 
 def transform_frames(transform: fourier.FourierTransform, frames: int, layout: str) -> None:
-    """STFT of frames 0 … frames−1 of ``transform``'s loaded samples only (the live path's blocks);
-    the same kernels ``FourierTransform.run`` launches, for fewer frames than the transform holds."""
-    method, layout = transform.resolve("auto", layout)
-    if method == "dft":
-        transform.dft_kernel(0, frames)
-    elif layout == "frame":
-        transform.fft_by_frame_kernel(0, frames)
-    else:
-        transform.frame_kernel(0, frames)
-        for stage in range(transform.stages):
-            transform.stage_kernel(stage, frames)
-        transform.bins_kernel(transform.stages % 2, 0, frames)
+    """STFT (magnitudes) of frames 0 … frames−1 of ``transform``'s loaded samples only (the live
+    path's blocks): the same kernels ``FourierTransform.run`` launches, for fewer frames."""
+    transform.run_frames(frames, "auto", layout)
 
 
 # --------------------------------------------------------------------------------------

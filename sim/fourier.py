@@ -11,12 +11,16 @@ so it stopped at N = 1024.  Here the same transform runs per *frame* of an audio
   with F never stored: F_tk = W[(k·t) mod N] is read from an N-entry table of roots of unity
   (computed once in float64), the index advanced by k each step so it never overflows.
   O(N²) per frame, any N.
-* ``fft``: radix-2 Stockham autosort FFT for power-of-two N, O(N log N), natural-order
-  output without a bit-reversal pass; log2 N stages ping-pong between two buffers.  Two
-  layouts of the same butterflies: ``"frame"`` — one thread per frame runs all stages in
-  registers/L1 (one kernel launch; best on CPUs and whenever frames ≥ cores), ``"stage"`` —
-  one kernel per stage with one thread per butterfly of every frame (best on GPUs when
-  frames are few).  Non-power-of-two frames go through ``dft`` ("auto").
+* ``fft``: Stockham autosort FFT for power-of-two N, O(N log N), natural-order output without
+  a bit-reversal pass.  The real frame is packed as an M = N/2-point complex one and unpacked
+  after (X_k = E_k + W_N^k O_k, two bins per load).  The M-point transform runs in as few
+  passes of radix ≤ 8 as cover log2 M (M = 512: three radix-8 passes), each butterfly group's 8
+  points in registers; the window is applied as pass 0 loads the samples, and only magnitudes
+  are written unless a caller asks for the complex bins.  Two layouts of the same passes:
+  ``"frame"`` — one thread per frame runs every pass (one kernel launch; best on CPUs and
+  whenever frames ≥ cores), ``"stage"`` — one kernel per pass with one thread per butterfly
+  group of every frame (best on GPUs when frames are few; 4 launches at N = 1024).
+  Non-power-of-two frames go through ``dft`` ("auto").
 * Only the non-negative bins k = 0 … N/2 of the real input are produced (the rest are their
   conjugates).
 
@@ -33,6 +37,8 @@ processed in batches of at most ``FRAME_BATCH`` frames so scratch memory stays b
 """
 # no `from __future__ import annotations`: Taichi reads kernel annotations at definition
 
+import math
+
 import numpy as np
 import taichi as ti
 
@@ -41,7 +47,8 @@ from sim import runtime
 WINDOWS = ("hann", "rect")
 METHODS = ("auto", "fft", "dft")
 LAYOUTS = ("auto", "frame", "stage")
-FRAME_BATCH = 2048          # frames per batch of scratch buffers (2 × 2048 × N complex)
+FRAME_BATCH = 2048          # frames per batch of scratch buffers (2 × 2048 × N/2 complex)
+RADIX_BITS = 3              # FFT passes of radix ≤ 2^3 = 8 (measured against 2, 4, 16: docs/fourier.md)
 
 
 # --------------------------------------------------------------------------------------
@@ -137,6 +144,26 @@ def paper_matrix_dft(samples: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
+# FFT plan (host side)
+# --------------------------------------------------------------------------------------
+
+def radix_plan(half: int, radix_bits: int = RADIX_BITS) -> list[int]:
+    """log2 of each pass's radix for an M = ``half``-point FFT (M a power of two): as few passes of
+    radix ≤ 2^radix_bits as cover log2 M, their sizes as even as possible (M = 512, radix_bits 3:
+    [3, 3, 3], three radix-8 passes; M = 1: no pass)."""
+    total = half.bit_length() - 1
+    if total <= 0:
+        return []
+    passes = -(-total // max(1, int(radix_bits)))
+    return [total // passes + (1 if p < total % passes else 0) for p in range(passes)]
+
+
+def bit_reverse(u: int, bits: int) -> int:
+    """u with its ``bits`` low bits in reverse order (the output order of an in-place radix-2 DIF)."""
+    return int(format(u, f"0{bits}b")[::-1], 2) if bits else 0
+
+
+# --------------------------------------------------------------------------------------
 # Taichi math
 # --------------------------------------------------------------------------------------
 
@@ -147,7 +174,7 @@ def complex_mul(a, b):
 
 
 @ti.func
-def hypot(a, b):
+def scaled_hypot(a, b):
     """sqrt(a² + b²) without under/overflow of the squares (quiet signals in f32)."""
     big = ti.max(ti.abs(a), ti.abs(b))
     result = big
@@ -158,18 +185,76 @@ def hypot(a, b):
     return result
 
 
+@ti.func
+def hypot(a, b, tiny: ti.template(), huge: ti.template()):
+    """sqrt(a² + b²): the plain form where the sum of squares is safe, else ``scaled_hypot``.
+
+    Safe means tiny ≤ a² + b² ≤ huge (2^∓100 in f32, 2^∓1000 in f64): the larger square is then a
+    normal number and the smaller one, even where it underflows, changes the sum by < 2^-49 of
+    it (f32), below the round-off; nothing overflows.  The plain form costs one sqrt and no
+    division; the scaled one two divisions (it ran on every bin before)."""
+    s = a * a + b * b
+    result = ti.sqrt(s)
+    if not (s >= tiny and s <= huge):       # also NaN / inf: the scaled form decides
+        result = scaled_hypot(a, b)
+    return result
+
+
+@ti.func
+def dft_in_registers(v, bits: ti.template()):
+    """In-place radix-2 decimation-in-frequency DFT of R = 2^bits points held in registers.
+
+    ``v`` is a (2, R) matrix [re; im] indexed only with compile-time constants (so it stays in
+    registers); its twiddles W_R^p = e^{-i2πp/R} are compile-time constants rounded once from
+    float64, and p = 0 (W = 1) and 4p = n (W = −i) are exact.  Returns v with v[:, u] = Y_{bitrev(u)},
+    Y_t = Σ_l x_l W_R^{tl} (the bit-reversed order of an in-place DIF).
+
+    Unrolled (ti.static) because its constant twiddles and register-resident v are what make a
+    radix-8 pass fast; the passes' loads and stores around it are plain loops of constant trip count
+    (LLVM unrolls them), which cut the kernel's compile time from 5.3 s to 2.5 s (cpu, N = 1024) at
+    the same speed.  The same butterflies as loops over a table ran 20 % slower."""
+    R = ti.static(1 << bits)
+    for level in ti.static(range(bits)):
+        n = ti.static(R >> level)
+        h = ti.static(n // 2)
+        for block in ti.static(range(R // n)):
+            for p in ti.static(range(h)):
+                a = ti.static(block * n + p)
+                b = ti.static(block * n + p + h)
+                ar, ai, br, bi = v[0, a], v[1, a], v[0, b], v[1, b]
+                v[0, a] = ar + br
+                v[1, a] = ai + bi
+                dr = ar - br
+                di = ai - bi
+                if ti.static(p == 0):
+                    v[0, b] = dr
+                    v[1, b] = di
+                elif ti.static(4 * p == n):                 # W = −i
+                    v[0, b] = di
+                    v[1, b] = -dr
+                else:
+                    wr = ti.static(math.cos(2.0 * math.pi * p / n))
+                    wi = ti.static(-math.sin(2.0 * math.pi * p / n))
+                    v[0, b] = dr * wr - di * wi
+                    v[1, b] = dr * wi + di * wr
+    return v
+
+
 @ti.data_oriented
 class FourierTransform:
     """Fields and kernels for the spectra of one clip length / framing, allocated once.
 
-    ``run(samples, method, layout)`` fills ``bin_value`` (complex spectrum) and
-    ``bin_magnitude``; ``magnitudes()`` / ``spectrum()`` copy them to the host.
+    ``run(samples, method, layout)`` fills ``bin_magnitude`` and (``complex_out``) ``bin_value``;
+    ``magnitudes()`` / ``spectrum()`` copy them to the host.
     """
 
-    def __init__(self, sample_count: int, frame_size: int, hop: int, window: str = "hann", real=None):
+    def __init__(self, sample_count: int, frame_size: int, hop: int, window: str = "hann", real=None,
+                 radix_bits: int = RADIX_BITS):
         check_framing(frame_size, hop, window)
         if sample_count < 1:
             raise ValueError(f"sample_count must be >= 1 (got {sample_count})")
+        if int(radix_bits) != radix_bits or not 1 <= radix_bits <= 5:
+            raise ValueError(f"radix_bits must be an integer in 1 … 5 (got {radix_bits!r})")
         self.real = runtime.current().real if real is None else real
         self.np_real = np.float64 if self.real == ti.f64 else np.float32
         self.sample_count = int(sample_count)
@@ -179,14 +264,17 @@ class FourierTransform:
         self.frames = frame_count(sample_count, frame_size, hop)
         self.bins = self.frame_size // 2 + 1
         self.half = self.frame_size // 2                 # M: length of the packed complex FFT
-        self.quarter = max(self.half // 2, 1)            # butterflies per stage
-        self.stages = self.half.bit_length() - 1 if is_power_of_two(self.frame_size) else 0
+        self.pow2 = is_power_of_two(self.frame_size)
+        self.radix_bits = int(radix_bits)
+        self.passes = radix_plan(self.half, self.radix_bits) if self.pow2 else []   # log2 radix per pass
         self.batch = min(self.frames, FRAME_BATCH)
+        self.safe_square = (2.0 ** -1000, 2.0 ** 1000) if self.real == ti.f64 else (2.0 ** -100, 2.0 ** 100)
         self.sample_value = ti.field(self.real, self.sample_count)          # [-] mono samples, (n,)
         self.window_value = ti.field(self.real, self.frame_size)            # [-] w_t, (N,)
         self.root_value = ti.Vector.field(2, self.real, self.frame_size)    # W_j = e^{-i2πj/N}, (N, 2)
-        # ping-pong scratch for the Stockham stages: [buffer, frame in batch, t] -> [re, im]
-        self.frame_value = ti.Vector.field(2, self.real, (2, self.batch, max(self.half, 1)))
+        # ping-pong scratch of the Stockham passes, flat: [(g·2 + buffer)·M + t] -> [re, im]
+        # (flat indexing: a 3-d field's address arithmetic cost ~6× a 1-d one's in the pass loops)
+        self.frame_value = ti.Vector.field(2, self.real, max(1, self.batch * 2 * max(self.half, 1)))
         self.bin_value = ti.Vector.field(2, self.real, (self.frames, self.bins))   # X_fk, (frames, bins, 2)
         self.bin_magnitude = ti.field(self.real, (self.frames, self.bins))         # |X_fk|, (frames, bins)
         self.window_value.from_numpy(window_values(window, self.frame_size).astype(self.np_real))
@@ -196,55 +284,90 @@ class FourierTransform:
 
     @ti.func
     def windowed_sample(self, f, t):
-        """x_ft = s[f·hop + t] · w_t, zero past the clip's end (padding of the last frame)."""
+        """x_ft = s[f·hop + t] · w_t, zero past the clip's end (padding of the last frame); branch-free."""
         j = f * self.hop + t
-        value = ti.cast(0.0, self.real)
-        if j < self.sample_count:
-            value = self.sample_value[j] * self.window_value[t]
-        return value
+        value = self.sample_value[ti.min(j, self.sample_count - 1)]
+        return ti.select(j < self.sample_count, value, 0.0) * self.window_value[t]
 
     @ti.func
-    def stockham_butterfly(self, src, g, i, stage):
-        """Stage ``stage`` (stride s = 2^stage, sub-transform length M/s) of the M-point FFT.
-
-        Butterfly i = q + s·p (q < s):  a = z[q + sp], b = z[q + sp + M/2],
-        y[q + 2sp] = a + b,  y[q + 2sp + s] = (a − b)·W_M^{ps},  W_M^{ps} = W_N^{2ps}
-        (Stockham autosort: after log2 M stages the output is in natural order).
-        """
-        s = 1 << stage
-        p = i >> stage
-        a = self.frame_value[src, g, i]
-        b = self.frame_value[src, g, i + self.quarter]
-        j = i + s * p
-        self.frame_value[1 - src, g, j] = a + b
-        self.frame_value[1 - src, g, j + s] = complex_mul(a - b, self.root_value[2 * p * s])
+    def scratch(self, g, buffer, t):
+        """Flat index of z_t of frame g of the batch in ping-pong buffer ``buffer``."""
+        return (g * 2 + buffer) * self.half + t
 
     @ti.func
-    def packed_pair(self, f, t):
-        """z_t = x_{2t} + i·x_{2t+1}: the real frame packed into an M = N/2 point complex one."""
-        return ti.Vector([self.windowed_sample(f, 2 * t), self.windowed_sample(f, 2 * t + 1)])
+    def stockham_pass(self, f, g, i, p_index: ti.template()):
+        """Butterfly group i of pass ``p_index``: one radix-R DIF step of the M-point Stockham FFT.
+
+        Before the pass the sub-transforms have length n = M/s, s = the product of the earlier
+        radices (the stride), m = n/R.  Group i = q + s·p (q < s, p < m) loads x_l = z[q + s(p + lm)],
+        l < R (pass 0: the windowed, packed samples z_t = x_{2t} + i·x_{2t+1} straight from the clip),
+        forms Y_t = Σ_l x_l W_R^{tl} in registers, and stores y[q + s(Rp + t)] = Y_t · W_n^{tp}
+        (W_n^{tp} = W_N^{(N/n)tp}, from the table; t·p < n so the index stays below N).  After the
+        last pass z holds Z_k in natural order (Stockham autosort: no bit-reversal pass)."""
+        bits = ti.static(self.passes[p_index])
+        R = ti.static(1 << bits)
+        log_s = ti.static(sum(self.passes[:p_index]))
+        s = ti.static(1 << log_s)
+        m = ti.static((self.half >> log_s) // R)
+        step = ti.static(self.frame_size // (self.half >> log_s))
+        src = ti.static(p_index % 2)
+        q = i & (s - 1)
+        p = i >> log_s
+        v = ti.Matrix.zero(self.real, 2, R)
+        for l in range(R):
+            t = q + s * (p + l * m)
+            if ti.static(p_index == 0):
+                v[0, l] = self.windowed_sample(f, 2 * t)
+                v[1, l] = self.windowed_sample(f, 2 * t + 1)
+            else:
+                z = self.frame_value[self.scratch(g, src, t)]
+                v[0, l] = z[0]
+                v[1, l] = z[1]
+        v = dft_in_registers(v, bits)
+        for u in range(R):
+            t = 0                                           # t = bitrev(u): position u holds Y_t
+            for b in range(bits):
+                t |= ((u >> b) & 1) << (bits - 1 - b)
+            y = ti.Vector([v[0, u], v[1, u]])
+            if ti.static(m > 1):                            # m = 1 (last pass): W_n^0 = 1
+                y = complex_mul(y, self.root_value[step * t * p])
+            self.frame_value[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
 
     @ti.func
-    def unpacked_bin(self, src, g, k):
-        """X_k = E_k + W_N^k O_k from Z = FFT_M(z), k = 0 … M (real-input FFT identity):
-        E_k = (Z_k + conj Z_{M−k}) / 2,  O_k = (Z_k − conj Z_{M−k}) / (2i),  Z_M = Z_0."""
-        z = self.frame_value[src, g, k % self.half]
-        zc = self.frame_value[src, g, (self.half - k) % self.half]
+    def load_packed(self, f, g):
+        """z_t into buffer 0 without a pass (M = 1, N = 2: the frame is its own transform)."""
+        for t in range(self.half):
+            self.frame_value[self.scratch(g, 0, t)] = ti.Vector([self.windowed_sample(f, 2 * t),
+                                                                 self.windowed_sample(f, 2 * t + 1)])
+
+    @ti.func
+    def store_bin_pair(self, f, g, k, complex_out: ti.template()):
+        """X_k and X_{M−k} (k = 0 … M/2) from Z = FFT_M(z) (real-input FFT identity):
+        E_k = (Z_k + conj Z_{M−k})/2,  O_k = (Z_k − conj Z_{M−k})/(2i),  X_k = E_k + W_N^k O_k,
+        and, since E_{M−k} = conj E_k, O_{M−k} = conj O_k, W_N^{M−k} = −conj W_N^k:
+        X_{M−k} = conj(E_k − W_N^k O_k).  One load of each Z and of W for two bins.  X_{M−k} is
+        stored first, so at k = M/2 (both the same bin) X_k is the value kept."""
+        src = ti.static(len(self.passes) % 2)
+        z = self.frame_value[self.scratch(g, src, k & (self.half - 1))]
+        zc = self.frame_value[self.scratch(g, src, (self.half - k) & (self.half - 1))]
         zc[1] = -zc[1]
         even = 0.5 * (z + zc)
         d = 0.5 * (z - zc)
-        odd = ti.Vector([d[1], -d[0]])              # d / i
-        return even + complex_mul(self.root_value[k], odd)
-
-    @ti.func
-    def store_bin(self, f, k, value):
-        self.bin_value[f, k] = value
-        self.bin_magnitude[f, k] = hypot(value[0], value[1])
+        odd = complex_mul(self.root_value[k], ti.Vector([d[1], -d[0]]))      # W_N^k · d/i
+        tiny, huge = ti.static(self.safe_square)
+        mirror = even - odd
+        mirror[1] = -mirror[1]
+        value = even + odd
+        self.bin_magnitude[f, self.half - k] = hypot(mirror[0], mirror[1], tiny, huge)
+        self.bin_magnitude[f, k] = hypot(value[0], value[1], tiny, huge)
+        if ti.static(complex_out):
+            self.bin_value[f, self.half - k] = mirror
+            self.bin_value[f, k] = value
 
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.kernel
-    def dft_kernel(self, frame_offset: ti.i32, frames: ti.i32):
+    def dft_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
         """Eq. 5 as a matrix–vector product per frame: X_fk = Σ_t x_ft F_tk, F_tk = W_{kt mod N}."""
         for g, k in ti.ndrange(frames, self.bins):
             f = frame_offset + g
@@ -255,38 +378,41 @@ class FourierTransform:
                 j += k
                 if j >= self.frame_size:
                     j -= self.frame_size
-            self.store_bin(f, k, acc)
+            tiny, huge = ti.static(self.safe_square)
+            self.bin_magnitude[f, k] = hypot(acc[0], acc[1], tiny, huge)
+            if ti.static(complex_out):
+                self.bin_value[f, k] = acc
 
     @ti.kernel
-    def fft_by_frame_kernel(self, frame_offset: ti.i32, frames: ti.i32):
-        """Whole Stockham FFT of one frame per thread: window, log2 N stages, bins."""
+    def fft_by_frame_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
+        """Whole FFT of one frame per thread: the windowed load fused into pass 0, the passes, the bins."""
         for g in range(frames):
             f = frame_offset + g
-            for t in range(self.half):
-                self.frame_value[0, g, t] = self.packed_pair(f, t)
-            for stage in range(self.stages):
-                for i in range(self.quarter):
-                    self.stockham_butterfly(stage % 2, g, i, stage)
-            for k in range(self.bins):
-                self.store_bin(f, k, self.unpacked_bin(self.stages % 2, g, k))
+            if ti.static(len(self.passes) == 0):
+                self.load_packed(f, g)
+            for p_index in ti.static(range(len(self.passes))):
+                for i in range(self.half >> self.passes[p_index]):
+                    self.stockham_pass(f, g, i, p_index)
+            for k in range(self.half // 2 + 1):
+                self.store_bin_pair(f, g, k, complex_out)
 
     @ti.kernel
-    def frame_kernel(self, frame_offset: ti.i32, frames: ti.i32):
-        """Windowed frames into buffer 0 (stage layout)."""
-        for g, t in ti.ndrange(frames, self.half):
-            self.frame_value[0, g, t] = self.packed_pair(frame_offset + g, t)
+    def pass_kernel(self, frame_offset: ti.i32, frames: ti.i32, p_index: ti.template()):
+        """One Stockham pass of every frame: one thread per butterfly group (stage layout)."""
+        for g, i in ti.ndrange(frames, self.half >> self.passes[p_index]):
+            self.stockham_pass(frame_offset + g, g, i, p_index)
 
     @ti.kernel
-    def stage_kernel(self, stage: ti.i32, frames: ti.i32):
-        """One Stockham stage of every frame: one thread per butterfly (stage layout)."""
-        for g, i in ti.ndrange(frames, self.quarter):
-            self.stockham_butterfly(stage % 2, g, i, stage)
+    def load_kernel(self, frame_offset: ti.i32, frames: ti.i32):
+        """z_t of every frame into buffer 0 (stage layout, M = 1 only: otherwise pass 0 loads)."""
+        for g in range(frames):
+            self.load_packed(frame_offset + g, g)
 
     @ti.kernel
-    def bins_kernel(self, src: ti.i32, frame_offset: ti.i32, frames: ti.i32):
-        """Bins k = 0 … N/2 and their magnitudes from the last stage's buffer (stage layout)."""
-        for g, k in ti.ndrange(frames, self.bins):
-            self.store_bin(frame_offset + g, k, self.unpacked_bin(src, g, k))
+    def bins_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
+        """Bins k and M − k and their magnitudes from the last pass's buffer (stage layout)."""
+        for g, k in ti.ndrange(frames, self.half // 2 + 1):
+            self.store_bin_pair(frame_offset + g, g, k, complex_out)
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -303,39 +429,52 @@ class FourierTransform:
             raise ValueError(f"method must be one of {', '.join(METHODS)} (got {method!r})")
         if layout not in LAYOUTS:
             raise ValueError(f"layout must be one of {', '.join(LAYOUTS)} (got {layout!r})")
-        pow2 = is_power_of_two(self.frame_size)
-        if method == "fft" and not pow2:
+        if method == "fft" and not self.pow2:
             raise ValueError(f"method 'fft' needs a power-of-two frame_size (got {self.frame_size}); "
                              "use 'dft' or 'auto'")
         if method == "auto":
-            method = "fft" if pow2 else "dft"
+            method = "fft" if self.pow2 else "dft"
         if layout == "auto":
             layout = "frame" if (runtime.current().arch == "cpu" or self.frames >= 4096) else "stage"
         return method, layout
 
-    def run(self, samples: np.ndarray | None = None, method: str = "auto", layout: str = "auto") -> None:
-        """Transform every frame (samples loaded first when given)."""
+    def run_frames(self, frames: int, method: str = "auto", layout: str = "auto", frame_offset: int = 0,
+                   complex_out: bool = False) -> None:
+        """Transform frames frame_offset … frame_offset + frames − 1 of the loaded samples (at most
+        one batch).  Magnitudes always; the complex bins too with ``complex_out``.  Launches: one
+        ("frame" layout or dft), or one per pass + one ("stage": log2(N/2)/3 + 1 for radix 8)."""
         method, layout = self.resolve(method, layout)
+        if not 0 <= frames <= self.batch:
+            raise ValueError(f"frames must be in 0 … {self.batch} (got {frames})")
+        if frames == 0:
+            return
+        complex_out = bool(complex_out)
+        if method == "dft":
+            self.dft_kernel(frame_offset, frames, complex_out)
+        elif layout == "frame":
+            self.fft_by_frame_kernel(frame_offset, frames, complex_out)
+        else:
+            if not self.passes:
+                self.load_kernel(frame_offset, frames)
+            for p_index in range(len(self.passes)):
+                self.pass_kernel(frame_offset, frames, p_index)
+            self.bins_kernel(frame_offset, frames, complex_out)
+
+    def run(self, samples: np.ndarray | None = None, method: str = "auto", layout: str = "auto",
+            complex_out: bool = False) -> None:
+        """Transform every frame (samples loaded first when given); ``complex_out`` for ``spectrum()``."""
+        self.resolve(method, layout)
         if samples is not None:
             self.load(samples)
         for offset in range(0, self.frames, self.batch):        # batches of frames, not particles
-            frames = min(self.batch, self.frames - offset)
-            if method == "dft":
-                self.dft_kernel(offset, frames)
-            elif layout == "frame":
-                self.fft_by_frame_kernel(offset, frames)
-            else:
-                self.frame_kernel(offset, frames)
-                for stage in range(self.stages):            # log2(N/2) launches
-                    self.stage_kernel(stage, frames)
-                self.bins_kernel(self.stages % 2, offset, frames)
+            self.run_frames(min(self.batch, self.frames - offset), method, layout, offset, complex_out)
 
     def magnitudes(self) -> np.ndarray:
         """|X_fk| as float64 (frames, N/2+1)."""
         return self.bin_magnitude.to_numpy().astype(np.float64, copy=False)
 
     def spectrum(self) -> np.ndarray:
-        """X_fk as complex128 (frames, N/2+1)."""
+        """X_fk as complex128 (frames, N/2+1); needs a run with ``complex_out``."""
         value = self.bin_value.to_numpy().astype(np.float64, copy=False)
         return value[..., 0] + 1j * value[..., 1]
 
@@ -370,5 +509,5 @@ def spectrum(samples: np.ndarray, frame_size: int, hop: int, window: str = "hann
     """Complex spectra X_fk of every frame, complex128 (frames, frame_size//2 + 1)."""
     samples = np.asarray(samples).reshape(-1)
     transform = transform_for(samples.size, frame_size, hop, window)
-    transform.run(samples, method, layout)
+    transform.run(samples, method, layout, complex_out=True)
     return transform.spectrum()
