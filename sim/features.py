@@ -349,9 +349,10 @@ class FeatureKernels:
         self.row_width = 2 + 2 * C + B
         self.frame_row = ti.field(self.real, (K, self.row_width))          # (K, 2 + 2C + B)
         self.column_bins = ti.field(ti.i32, (C, 2))                        # [first bin, one past last], (C, 2)
-        self.compressed = ti.field(self.real, (K, self.bins))              # c_fk = log(1 + γ a_fk), (K, bins)
+        # c_fk = log(1 + γ a_fk) of frame g of the block in row g + 1; row 0 holds the row before the
+        # block (the previous block's last, zeros at the start), so the flux reads row g with no branch
+        self.compressed = ti.field(self.real, (K + 1, self.bins))          # (K + 1, bins)
         # state carried from block to block
-        self.previous_compressed = ti.field(self.real, self.bins)          # c of the last frame so far, (bins,)
         self.smooth_state = ti.field(self.real, B)                         # y of the last frame, (B,)
         self.peak_state = ti.field(self.real, C)                           # decaying max p, (C,)
         self.last_onset = ti.field(ti.i32, C)                              # frame of the last onset, (C,)
@@ -407,10 +408,10 @@ class FeatureKernels:
         """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
-            for t in range(self.frame_size):          # fixed trip count, branch-free: zeros past the end
-                j = g * self.hop + t                    # (a branch here cost 4× the loop on cpu)
-                v = ti.select(j < valid, samples[ti.min(j, samples.shape[0] - 1)], 0.0)
-                square += v * v
+            start = g * self.hop                        # the samples the frame has (zeros past the end add
+            for t in range(ti.max(0, ti.min(self.frame_size, valid - start))):   # nothing): no branch or
+                v = samples[start + t]                  # select in the body (a branch cost 4×, a select 3×
+                square += v * v                         # this loop on cpu: 2.3 → 0.7 ms for 10 s)
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
             weighted = ti.cast(0.0, self.real)
             total = ti.cast(0.0, self.real)
@@ -418,7 +419,7 @@ class FeatureKernels:
                 m = magnitude[g, k]
                 weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
                 total += m
-                self.compressed[g, k] = self.compress(m)
+                self.compressed[g + 1, k] = self.compress(m)
             centroid = ti.cast(0.0, self.real)
             if total > 0:
                 centroid = weighted / total
@@ -433,10 +434,7 @@ class FeatureKernels:
             for k in range(self.column_bins[c, 0], self.column_bins[c, 1]):
                 m = magnitude[g, k]
                 energy += m * m
-                previous = self.previous_compressed[k]
-                if g > 0:
-                    previous = self.compressed[g - 1, k]
-                flux += ti.max(self.compressed[g, k] - previous, 0.0)
+                flux += ti.max(self.compressed[g + 1, k] - self.compressed[g, k], 0.0)
             self.frame_row[g, self.row_energy + c] = energy * ti.cast(self.energy_scale, self.real)
             self.frame_row[g, self.row_flux + c] = flux
 
@@ -452,7 +450,7 @@ class FeatureKernels:
         for c in range(self.columns):
             if c == 0 and frames > 0:                       # the next block's flux starts from this row
                 for k in range(self.bins):
-                    self.previous_compressed[k] = self.compressed[frames - 1, k]
+                    self.compressed[0, k] = self.compressed[frames, k]
             if c > 0:
                 y = self.smooth_state[c - 1]
                 for g in range(frames):
@@ -495,7 +493,7 @@ class FeatureKernels:
                 self.ring_peak[c, j] = 0.0
             if c == 0:
                 for k in range(self.bins):
-                    self.previous_compressed[k] = 0.0
+                    self.compressed[0, k] = 0.0
 
     # ---- launchers ---------------------------------------------------------------------
 
