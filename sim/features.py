@@ -1027,8 +1027,10 @@ class FeatureStream:
         if frames > 0:
             self.transform.sample_value.from_numpy(self._staging)
             transform_frames(self.transform, frames, self.layout)
+        # valid = the real samples of the block (the rest is zeros): the rms loop then has the trip
+        # count analyze() gives the same frame, so the two sum alike (bitwise)
         self.kernels.run(self.transform.bin_magnitude, self.transform.sample_value, frames, self.frames_done,
-                         self.block_samples, final)
+                         samples.size, final)
         rows = self.kernels.rows(frames)
         rows["frames"] = np.arange(self.frames_done, self.frames_done + frames)
         self.frames_done += frames

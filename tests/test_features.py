@@ -381,6 +381,19 @@ def test_stream_equals_analyze_bitwise(rt, stream):
     assert_same_features(analyze(short, SR), stream.features())
 
 
+def test_stream_equals_analyze_bitwise_when_hops_do_not_align(rt):
+    # hop = 100 samples: frame starts are not multiples of a SIMD width in either path, and the last
+    # frames are partial; the rms, FFT and feature loops must still sum alike (same trip counts).
+    from sim.features import FeatureConfig, FeatureStream, analyze
+    cfg = FeatureConfig(frame_size=256, hop=100, bands=4, fmin=50.0)
+    x, _ = click_track(120, 0.31, n=int(1.5 * SR) + 37)
+    offline = analyze(x, SR, cfg)
+    live = FeatureStream(cfg, SR, block_frames=5)
+    for sizes in ([333], [1, 2000, 77]):
+        feed(live, x, sizes)
+        assert_same_features(offline, live.features())
+
+
 def test_stream_onset_latency_is_at_most_two_hops_and_a_frame(rt, stream):
     from sim.features import analyze
     x, clicks = click_track(120, 0.2731)
