@@ -96,7 +96,7 @@ Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
 Two paths run the *same* kernels: ``analyze`` (one launch per kernel over every frame of a clip)
 and ``FeatureStream`` (the live path: blocks of complete hops as samples arrive).  Per-frame
 arithmetic and the order of every serial loop are the same, and the state that crosses a block
-(previous compressed row, smoothing state, the onset columns' rings, scale and last onset) lives
+(previous magnitude row, smoothing state, the onset columns' rings, scale and last onset) lives
 in fields, so a file fed chunk by chunk gives bitwise the same rows and onsets as ``analyze``.
 The STFT layout is fixed per arch for both paths ("frame" on cpu, "stage" on GPUs).
 No kernel uses float atomics or float64 unless the runtime's precision is f64, so every kernel
@@ -349,10 +349,8 @@ class FeatureKernels:
         self.row_width = 2 + 2 * C + B
         self.frame_row = ti.field(self.real, (K, self.row_width))          # (K, 2 + 2C + B)
         self.column_bins = ti.field(ti.i32, (C, 2))                        # [first bin, one past last], (C, 2)
-        # c_fk = log(1 + γ a_fk) of frame g of the block in row g + 1; row 0 holds the row before the
-        # block (the previous block's last, zeros at the start), so the flux reads row g with no branch
-        self.compressed = ti.field(self.real, (K + 1, self.bins))          # (K + 1, bins)
         # state carried from block to block
+        self.previous_magnitude = ti.field(self.real, self.bins)           # |X| of the frame before the block, (bins,)
         self.smooth_state = ti.field(self.real, B)                         # y of the last frame, (B,)
         self.peak_state = ti.field(self.real, C)                           # decaying max p, (C,)
         self.last_onset = ti.field(ti.i32, C)                              # frame of the last onset, (C,)
@@ -369,12 +367,23 @@ class FeatureKernels:
     # ---- math --------------------------------------------------------------------------
 
     @ti.func
-    def compress(self, magnitude):
-        """c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a)."""
+    def rise(self, magnitude, previous):
+        """max(0, c − c_prev) of one bin, c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a).
+
+        Taken as log(x / x_prev), x = 1 + γa ≥ 1, and only where x rises: one log per rising bin
+        (about half of them) instead of one per bin and frame, and no compressed row to store and
+        read back.  log of the ratio rounds once (≤ 1 u of the rise, plus the ratio's u) where the
+        difference of two logs rounded each (≤ u·c, c up to ~5)."""
         a = magnitude * ti.cast(self.amplitude_scale, self.real)
-        result = a
+        b = previous * ti.cast(self.amplitude_scale, self.real)
+        result = ti.max(a - b, 0.0)
         if ti.static(self.gamma > 0):
-            result = ti.log(1.0 + ti.cast(self.gamma, self.real) * a)
+            gamma = ti.cast(self.gamma, self.real)
+            x = 1.0 + gamma * a
+            x_prev = 1.0 + gamma * b
+            result = ti.cast(0.0, self.real)
+            if x > x_prev:
+                result = ti.log(x / x_prev)
         return result
 
     @ti.func
@@ -403,9 +412,23 @@ class FeatureKernels:
 
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
+    @ti.func
+    def bin_terms(self, magnitude: ti.template(), g, k):
+        """Bin k of frame g's terms of [Σ f_k|X|, Σ|X|, Σ|X|², Σ rise]; the frame before frame g is row
+        g − 1 (for g = 0 the previous block's last frame, zeros at the start)."""
+        m = magnitude[g, k]
+        previous = self.previous_magnitude[k]
+        if g > 0:
+            previous = magnitude[g - 1, k]
+        return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m,
+                          self.rise(m, previous)])
+
     @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
-        """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
+        """One thread per frame: rms of the raw samples; then one pass over the bins for the centroid and,
+        per column (0 = all bins, 1 + b = band b), the energy (2/(NΣw²))·Σ|X|² and the flux
+        Σ max(0, c_fk − c_(f−1)k).  The bands are consecutive runs of bins, so each bin is read once and
+        added to the mix and to its band; the mix sums in bin order."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
             start = g * self.hop                        # the samples the frame has (zeros past the end add
@@ -413,35 +436,30 @@ class FeatureKernels:
                 v = samples[start + t]                  # select in the body (a branch cost 4×, a select 3×
                 square += v * v                         # this loop on cpu: 2.3 → 0.7 ms for 10 s)
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
-            weighted = ti.cast(0.0, self.real)
-            total = ti.cast(0.0, self.real)
-            for k in range(self.bins):
-                m = magnitude[g, k]
-                weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
-                total += m
-                self.compressed[g + 1, k] = self.compress(m)
+            total = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)          # the mix: all bins
+            for k in range(0, self.column_bins[1, 0]):                      # below the first band
+                total += self.bin_terms(magnitude, g, k)
+            for b in range(self.bands):
+                band = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)
+                for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
+                    term = self.bin_terms(magnitude, g, k)
+                    band += term
+                    total += term
+                self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
+                self.frame_row[g, self.row_flux + 1 + b] = band[3]
+            for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
+                total += self.bin_terms(magnitude, g, k)
             centroid = ti.cast(0.0, self.real)
-            if total > 0:
-                centroid = weighted / total
+            if total[1] > 0:
+                centroid = total[0] / total[1]
             self.frame_row[g, self.row_centroid] = centroid
+            self.frame_row[g, self.row_energy] = total[2] * ti.cast(self.energy_scale, self.real)
+            self.frame_row[g, self.row_flux] = total[3]
 
     @ti.kernel
-    def column_kernel(self, magnitude: ti.template(), frames: ti.i32):
-        """Per (frame, column): energy (2/(NΣw²))·Σ|X|² and flux Σ max(0, c_fk − c_(f−1)k) over its bins."""
-        for g, c in ti.ndrange(frames, self.columns):
-            energy = ti.cast(0.0, self.real)
-            flux = ti.cast(0.0, self.real)
-            for k in range(self.column_bins[c, 0], self.column_bins[c, 1]):
-                m = magnitude[g, k]
-                energy += m * m
-                flux += ti.max(self.compressed[g + 1, k] - self.compressed[g, k], 0.0)
-            self.frame_row[g, self.row_energy + c] = energy * ti.cast(self.energy_scale, self.real)
-            self.frame_row[g, self.row_flux + c] = flux
-
-    @ti.kernel
-    def column_state_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+    def column_state_kernel(self, magnitude: ti.template(), frames: ti.i32, frame_base: ti.i32, final: ti.i32):
         """One thread per column, serial over the block's frames: the column's onsets, and for a band
-        column its attack/decay envelope; the mix column also keeps the last compressed row.
+        column its attack/decay envelope; the mix column also keeps the last magnitude row.
 
         Onsets: frame f enters the ring with its decaying max p_f = max(x_f, ρ p_(f−1)); frame f − L is
         then decided; ``final`` decides the last L frames with their windows clipped to the end.
@@ -450,7 +468,7 @@ class FeatureKernels:
         for c in range(self.columns):
             if c == 0 and frames > 0:                       # the next block's flux starts from this row
                 for k in range(self.bins):
-                    self.compressed[0, k] = self.compressed[frames, k]
+                    self.previous_magnitude[k] = magnitude[frames - 1, k]
             if c > 0:
                 y = self.smooth_state[c - 1]
                 for g in range(frames):
@@ -493,7 +511,7 @@ class FeatureKernels:
                 self.ring_peak[c, j] = 0.0
             if c == 0:
                 for k in range(self.bins):
-                    self.compressed[0, k] = 0.0
+                    self.previous_magnitude[k] = 0.0
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -506,8 +524,7 @@ class FeatureKernels:
         if not 0 <= frames <= self.capacity:
             raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
         self.frame_kernel(magnitude, samples, frames, valid_samples)
-        self.column_kernel(magnitude, frames)
-        self.column_state_kernel(frames, frame_base, 1 if final else 0)
+        self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0)
 
     def rows(self, frames: int) -> dict:
         """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
