@@ -1,35 +1,43 @@
 """Audio-feature benchmark: sim/features on 10 s of 44.1 kHz audio (frames 1024, hop 512) against
 numpy's rfft of the same prepared (framed, windowed) frames.
 
-    PYTHONPATH=. python bench/bench_features.py [--arch cpu] [--precision f32] [--repeats 9]
+    PYTHONPATH=. python bench/bench_features.py [--arch cpu] [--precision f32] [--threads T] [--repeats 15]
 
-Rows (medians over ``--repeats`` calls after one warm-up call, whose extra time — kernel
-compilation, field allocation — is the "first call" column):
+Rows, timed round-robin (every case once per round, ``--repeats`` rounds after one warm-up call
+each, whose extra time — kernel compilation, field allocation — is the "first call" column), so a
+change of the machine's load hits every case alike; medians of wall time and of this process's
+CPU time (all threads: it leaves out the time other processes took from the 2 cores):
 
 * numpy rfft of the prepared frames (the baseline: framing and window already done);
+* numpy framing + window + rfft + abs;
 * Taichi STFT alone: samples in, FFT + magnitudes on the device, nothing copied out;
 * Taichi STFT + magnitudes copied out (what ``fourier.spectrogram`` costs);
 * features, kernels only: STFT + every per-hop feature kernel + one copy of the rows (no tempo);
 * tempo + beats (numpy autocorrelation and Ellis' DP, serial by nature);
 * ``analyze``: everything a caller gets (STFT, kernels, onsets, tempo, beats, beat phase);
-* the numpy reference of the kernel features (``features_reference``, float64) for scale;
-* ``FeatureStream.push`` of one hop (live path), per hop, against the hop's duration.
 
-Target (issue 10): features ≤ 2× numpy's rfft of the prepared frames.  Prints a markdown table.
+then, apart (fewer calls): the numpy reference of the kernel features (``features_reference``,
+float64) and ``FeatureStream.push`` of one hop (live path), per hop, against the hop's duration.
+
+Runs against any checkout that has these APIs (``PYTHONPATH=<tree> python bench/bench_features.py``),
+so a before/after can be measured with the same script.  Target (issue 10): features ≤ 2× numpy's
+rfft of the prepared frames.  Prints a markdown table.
 """
 # ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
+import taichi as ti
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from timing import timed  # noqa: E402
+from timing import timed, timed_together  # noqa: E402
 
 from sim import features, fourier, runtime
 
@@ -55,9 +63,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--precision", default="f32")
-    ap.add_argument("--repeats", type=int, default=9)
+    ap.add_argument("--threads", type=int, default=None, help="Taichi cpu threads (default: all cores)")
+    ap.add_argument("--repeats", type=int, default=15)
     args = ap.parse_args()
-    rt = runtime.init(args.arch, args.precision)
+    rt = runtime.init(args.arch, args.precision, threads=args.threads)
+    load_start = os.getloadavg()[0]
     x = music_like(int(SAMPLE_RATE * SECONDS))
     cfg = features.FeatureConfig()
     n, hop = cfg.frame_size, cfg.hop
@@ -74,20 +84,23 @@ def main() -> None:
         return kernels.rows(transform.frames), kernels.decided()
 
     envelope = features.analyze(x, SAMPLE_RATE, cfg).flux
-    rows = []
-    rows.append(("numpy rfft of prepared frames", *timed(lambda: np.fft.rfft(frames, axis=1), args.repeats)))
-    rows.append(("numpy framing + window + rfft + abs",
-                 *timed(lambda: np.abs(fourier.spectrum_reference(x, n, hop, cfg.window)), args.repeats)))
-    rows.append(("Taichi STFT alone (magnitudes stay on the device)",
-                 *timed(lambda: transform.run(x, "auto", layout), args.repeats)))
-    rows.append(("Taichi STFT + magnitudes copied out",
-                 *timed(lambda: fourier.spectrogram(x, n, hop, cfg.window, layout=layout), args.repeats)))
-    rows.append(("features, kernels only (STFT + per-hop kernels + rows)", *timed(kernels_only, args.repeats)))
-    rows.append(("tempo + beats (numpy autocorrelation + DP)",
-                 *timed(lambda: features.tempo_and_beats(plan, envelope), args.repeats)))
-    rows.append(("analyze() (everything)", *timed(lambda: features.analyze(x, SAMPLE_RATE, cfg), args.repeats)))
-    rows.append(("numpy reference features (float64)",
-                 *timed(lambda: features.features_reference(x, SAMPLE_RATE, cfg), max(1, args.repeats // 3))))
+
+    def synced(fn):
+        return lambda: (fn(), ti.sync())
+
+    cases = {
+        "numpy rfft of prepared frames": lambda: np.fft.rfft(frames, axis=1),
+        "numpy framing + window + rfft + abs": lambda: np.abs(fourier.spectrum_reference(x, n, hop, cfg.window)),
+        "Taichi STFT alone (magnitudes stay on the device)": synced(lambda: transform.run(x, "auto", layout)),
+        "Taichi STFT + magnitudes copied out": lambda: fourier.spectrogram(x, n, hop, cfg.window, layout=layout),
+        "features, kernels only (STFT + per-hop kernels + rows)": kernels_only,
+        "tempo + beats (numpy autocorrelation + DP)": lambda: features.tempo_and_beats(plan, envelope),
+        "analyze() (everything)": lambda: features.analyze(x, SAMPLE_RATE, cfg),
+    }
+    together = timed_together(cases, args.repeats)
+    rows = [(name, *together[name]) for name in cases]
+    first, med = timed(lambda: features.features_reference(x, SAMPLE_RATE, cfg), max(1, args.repeats // 3))
+    rows.append(("numpy reference features (float64)", first, med, float("nan")))
     stream = features.FeatureStream(cfg, SAMPLE_RATE)
 
     def live():
@@ -97,22 +110,26 @@ def main() -> None:
 
     first, med = timed(live, max(1, args.repeats // 3))
     hop_ms = 1e3 * hop / SAMPLE_RATE
-    base = rows[0][2]
+    base, base_cpu = rows[0][2], rows[0][3]
     print(f"machine: {rt.arch}, {rt.precision}, {rt.threads} threads; {SECONDS:.0f} s at {SAMPLE_RATE} Hz, "
-          f"frames {n}, hop {hop}: {transform.frames} frames")
+          f"frames {n}, hop {hop}: {transform.frames} frames; load average {load_start:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} at the end; {args.repeats} rounds")
     print()
-    print("| case | first call ms | median ms | × numpy rfft |")
-    print("|---|---:|---:|---:|")
-    for name, first_ms, median_ms in rows:
-        print(f"| {name} | {first_ms:.1f} | {median_ms:.2f} | {median_ms / base:.2f} |")
+    print("| case | first call ms | median ms | × numpy rfft | CPU ms | × numpy rfft (CPU) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, first_ms, median_ms, cpu_ms in rows:
+        cpu = "— | —" if cpu_ms != cpu_ms else f"{cpu_ms:.2f} | {cpu_ms / base_cpu:.2f}"    # nan: not timed together
+        print(f"| {name} | {first_ms:.1f} | {median_ms:.2f} | {median_ms / base:.2f} | {cpu} |")
     print(f"| FeatureStream.push, one hop (200 hops) | {first / 200:.2f} / hop | {med / 200:.2f} / hop | "
-          f"{med / 200 / hop_ms:.2f} of a hop ({hop_ms:.1f} ms) |")
+          f"{med / 200 / hop_ms:.2f} of a hop ({hop_ms:.1f} ms) | — | — |")
     print()
-    feature_ms = dict((r[0], r[2]) for r in rows)
-    print(f"- features (kernels only) = {feature_ms['features, kernels only (STFT + per-hop kernels + rows)'] / base:.2f}× "
-          f"numpy rfft of the prepared frames (target ≤ 2×); analyze() = "
-          f"{feature_ms['analyze() (everything)'] / base:.2f}×; STFT alone = "
-          f"{feature_ms['Taichi STFT alone (magnitudes stay on the device)'] / base:.2f}×")
+    feature = dict((r[0], r[2]) for r in rows)
+    feature_cpu = dict((r[0], r[3]) for r in rows)
+    kernels_name, stft_name = "features, kernels only (STFT + per-hop kernels + rows)", "Taichi STFT alone (magnitudes stay on the device)"
+    print(f"- features (kernels only) = {feature[kernels_name] / base:.2f}× numpy rfft of the prepared frames "
+          f"(CPU time {feature_cpu[kernels_name] / base_cpu:.2f}×; target ≤ 2×); analyze() = "
+          f"{feature['analyze() (everything)'] / base:.2f}× (CPU {feature_cpu['analyze() (everything)'] / base_cpu:.2f}×); "
+          f"STFT alone = {feature[stft_name] / base:.2f}× (CPU {feature_cpu[stft_name] / base_cpu:.2f}×)")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Timing helper shared by the bench scripts (run as scripts: ``bench/`` is on sys.path)."""
+"""Timing helpers shared by the bench scripts (run as scripts: ``bench/`` is on sys.path)."""
 from __future__ import annotations
 
 import statistics
@@ -16,3 +16,26 @@ def timed(fn, repeats: int) -> tuple[float, float]:
         fn()
         runs.append((time.perf_counter() - t0) * 1e3)
     return first, statistics.median(runs)
+
+
+def timed_together(cases: dict, repeats: int) -> dict:
+    """Time several cases round-robin, so a change of the machine's load hits all alike.
+
+    ``cases``: name -> callable (which must finish its work before returning, e.g. end with
+    ``ti.sync()``).  One warm-up call each, then ``repeats`` rounds calling every case once.
+    Returns name -> (first-call wall ms, median wall ms, median CPU ms of this process: all its
+    threads, so it excludes the time the OS gave to other processes but counts a Taichi
+    kernel's threads together)."""
+    first, wall, cpu = {}, {name: [] for name in cases}, {name: [] for name in cases}
+    for name, fn in cases.items():
+        t0 = time.perf_counter()
+        fn()
+        first[name] = (time.perf_counter() - t0) * 1e3
+    for _ in range(repeats):
+        for name, fn in cases.items():
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            fn()
+            wall[name].append((time.perf_counter() - t0) * 1e3)
+            cpu[name].append((time.process_time() - c0) * 1e3)
+    return {name: (first[name], statistics.median(wall[name]), statistics.median(cpu[name])) for name in cases}
