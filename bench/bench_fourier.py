@@ -8,6 +8,11 @@ call whose extra time (kernel compilation, field allocation) is reported separat
 "first call".  Every Taichi time includes copying the samples in and the result out
 (what a caller pays).  Error: max over frames of ||X − X̂||₂/||X̂||₂, X̂ = numpy float64.
 
+``--radix``: only the FFT pass-radix comparison instead — the 10 s clip's STFT (frames 1024,
+hop 512, "frame" layout, magnitudes only, samples already loaded) with passes of radix 2, 4, 8 and
+32/16 (``FourierTransform(radix_bits=…)``), timed round-robin with numpy's rfft of the prepared
+frames (wall and CPU-time medians; first call = compilation).
+
 Targets (issue 5): (1) 10 s clip parameterized (transform + bin selection + mapping,
 ``audio_particles``) in ≤ 2× numpy's rfft of the same frames; (2) the 1024-sample
 transform ≥ 10,000× faster than the paper's sequential 6966.87 ms.
@@ -22,11 +27,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import taichi as ti
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from timing import timed  # noqa: E402
+from timing import timed, timed_together  # noqa: E402
 
 from sim import fourier, params, runtime
 
@@ -42,12 +48,46 @@ def rel_error(got, ref) -> float:
     return float(np.max(np.linalg.norm(got - ref, axis=1) / np.linalg.norm(ref, axis=1)))
 
 
+def radix_comparison(args) -> None:
+    """The same STFT with passes of radix 2, 4, 8, 32/16, round-robin with numpy's rfft."""
+    import os
+    rt = runtime.init(args.arch, args.precision[0], threads=args.threads)
+    load_start = os.getloadavg()[0]
+    x = np.random.default_rng(0).uniform(-1, 1, 441000)
+    frames = fourier.frames_reference(x, 1024, 512)
+    ref = fourier.spectrum_reference(x, 1024, 512)
+    cases = {"numpy rfft of prepared frames": lambda: np.fft.rfft(frames, axis=1)}
+    errors = {}
+    for bits in (1, 2, 3, 5):
+        transform = fourier.FourierTransform(x.size, 1024, 512, "hann", radix_bits=bits)
+        transform.load(x)
+        name = f"Taichi FFT, radix {2 ** bits} passes (log2 radix {fourier.radix_plan(512, bits)})"
+        cases[name] = lambda t=transform: (t.run(None, "fft", "frame"), ti.sync())
+        transform.run(None, "fft", "frame", complex_out=True)
+        errors[name] = rel_error(transform.spectrum(), ref)
+    result = timed_together(cases, args.repeats * 3)
+    base, base_cpu = result["numpy rfft of prepared frames"][1:]
+    print(f"machine: {rt.arch}, {rt.precision}, {rt.threads} threads; 10 s clip, frames 1024, hop 512 (861 frames); "
+          f"load average {load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end; {args.repeats * 3} rounds")
+    print()
+    print("| case | first call ms | median ms | × numpy rfft | CPU ms | × numpy rfft (CPU) | rel. error |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, (first, med, cpu) in result.items():
+        print(f"| {name} | {first:.1f} | {med:.2f} | {med / base:.2f} | {cpu:.2f} | {cpu / base_cpu:.2f} | "
+              f"{errors.get(name, 0.0):.1e} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--precision", nargs="+", default=["f32", "f64"])
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--radix", action="store_true", help="only the pass-radix comparison (10 s clip, first precision)")
+    ap.add_argument("--threads", type=int, default=None, help="Taichi cpu threads (default: all cores)")
     args = ap.parse_args()
+    if args.radix:
+        radix_comparison(args)
+        return
     rng = np.random.default_rng(0)
     cases = [("N = 1024 (one transform)", 1024, 1024, 1024), ("N = 4096 (one transform)", 4096, 4096, 4096),
              ("1 s clip (44,100 samples)", 44100, 1024, 512), ("10 s clip (441,000 samples)", 441000, 1024, 512)]
@@ -56,7 +96,7 @@ def main() -> None:
     print("|---|---|---|---:|---:|---:|")
     summary = []
     for precision in args.precision:
-        runtime.init(args.arch, precision)
+        runtime.init(args.arch, precision, threads=args.threads)
         for label, n, frame_size, hop in cases:
             x = signals[n]
             ref = fourier.spectrum_reference(x, frame_size, hop)

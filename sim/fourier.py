@@ -149,13 +149,28 @@ def paper_matrix_dft(samples: np.ndarray) -> np.ndarray:
 
 def radix_plan(half: int, radix_bits: int = RADIX_BITS) -> list[int]:
     """log2 of each pass's radix for an M = ``half``-point FFT (M a power of two): as few passes of
-    radix ≤ 2^radix_bits as cover log2 M, their sizes as even as possible (M = 512, radix_bits 3:
-    [3, 3, 3], three radix-8 passes; M = 1: no pass)."""
+    radix ≤ 2^radix_bits as cover log2 M, their sizes as even as possible, the smaller first (M = 512,
+    radix_bits 3: [3, 3, 3], three radix-8 passes; M = 256: [2, 3, 3]; M = 1: no pass).  Smaller
+    first: pass 0 (which also loads the windowed samples) is compiled on its own, and the passes
+    after it then share one radix and so one compiled body."""
     total = half.bit_length() - 1
     if total <= 0:
         return []
     passes = -(-total // max(1, int(radix_bits)))
-    return [total // passes + (1 if p < total % passes else 0) for p in range(passes)]
+    return sorted(total // passes + (1 if p < total % passes else 0) for p in range(passes))
+
+
+def pass_groups(plan: list[int]) -> list[tuple[int, int, int, int]]:
+    """The passes after pass 0 as runs of equal radix: (log2 radix, first pass, count, log2 of the
+    stride before the run's first pass)."""
+    groups = []
+    for p in range(1, len(plan)):
+        if groups and groups[-1][0] == plan[p]:
+            bits, first, count, log_s = groups[-1]
+            groups[-1] = (bits, first, count + 1, log_s)
+        else:
+            groups.append((plan[p], p, 1, sum(plan[:p])))
+    return groups
 
 
 def bit_reverse(u: int, bits: int) -> int:
@@ -295,28 +310,27 @@ class FourierTransform:
         return (g * 2 + buffer) * self.half + t
 
     @ti.func
-    def stockham_pass(self, f, g, i, p_index: ti.template()):
-        """Butterfly group i of pass ``p_index``: one radix-R DIF step of the M-point Stockham FFT.
+    def stockham_pass(self, f, g, i, bits: ti.template(), first: ti.template(), log_s, src):
+        """Butterfly group i of one radix-R (R = 2^bits) DIF pass of the M-point Stockham FFT.
 
-        Before the pass the sub-transforms have length n = M/s, s = the product of the earlier
-        radices (the stride), m = n/R.  Group i = q + s·p (q < s, p < m) loads x_l = z[q + s(p + lm)],
-        l < R (pass 0: the windowed, packed samples z_t = x_{2t} + i·x_{2t+1} straight from the clip),
-        forms Y_t = Σ_l x_l W_R^{tl} in registers, and stores y[q + s(Rp + t)] = Y_t · W_n^{tp}
-        (W_n^{tp} = W_N^{(N/n)tp}, from the table; t·p < n so the index stays below N).  After the
-        last pass z holds Z_k in natural order (Stockham autosort: no bit-reversal pass)."""
-        bits = ti.static(self.passes[p_index])
+        Before the pass the sub-transforms have length n = M/s, s = 2^log_s = the product of the
+        earlier radices (the stride), m = n/R.  Group i = q + s·p (q < s, p < m) loads
+        x_l = z[q + s(p + lm)], l < R, from buffer ``src`` (``first``, pass 0: the windowed, packed
+        samples z_t = x_{2t} + i·x_{2t+1} straight from the clip), forms Y_t = Σ_l x_l W_R^{tl} in
+        registers, and stores y[q + s(Rp + t)] = Y_t · W_n^{tp} into the other buffer (W_n^{tp} =
+        W_N^{(N/n)tp} = W_N^{2s·tp}, from the table; t·p < n so the index stays below N; the last
+        pass has p = 0 and multiplies by W^0 = 1 exactly).  After the last pass z holds Z_k in
+        natural order (Stockham autosort: no bit-reversal pass).  The stride is a run-time value,
+        so the passes after pass 0 that share a radix share one compiled body."""
         R = ti.static(1 << bits)
-        log_s = ti.static(sum(self.passes[:p_index]))
-        s = ti.static(1 << log_s)
-        m = ti.static((self.half >> log_s) // R)
-        step = ti.static(self.frame_size // (self.half >> log_s))
-        src = ti.static(p_index % 2)
+        s = 1 << log_s
+        m = (self.half >> log_s) >> bits
         q = i & (s - 1)
         p = i >> log_s
         v = ti.Matrix.zero(self.real, 2, R)
         for l in range(R):
             t = q + s * (p + l * m)
-            if ti.static(p_index == 0):
+            if ti.static(first):
                 v[0, l] = self.windowed_sample(f, 2 * t)
                 v[1, l] = self.windowed_sample(f, 2 * t + 1)
             else:
@@ -328,9 +342,7 @@ class FourierTransform:
             t = 0                                           # t = bitrev(u): position u holds Y_t
             for b in range(bits):
                 t |= ((u >> b) & 1) << (bits - 1 - b)
-            y = ti.Vector([v[0, u], v[1, u]])
-            if ti.static(m > 1):                            # m = 1 (last pass): W_n^0 = 1
-                y = complex_mul(y, self.root_value[step * t * p])
+            y = complex_mul(ti.Vector([v[0, u], v[1, u]]), self.root_value[2 * s * t * p])
             self.frame_value[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
 
     @ti.func
@@ -390,17 +402,23 @@ class FourierTransform:
             f = frame_offset + g
             if ti.static(len(self.passes) == 0):
                 self.load_packed(f, g)
-            for p_index in ti.static(range(len(self.passes))):
-                for i in range(self.half >> self.passes[p_index]):
-                    self.stockham_pass(f, g, i, p_index)
+            else:
+                for i in range(self.half >> self.passes[0]):
+                    self.stockham_pass(f, g, i, self.passes[0], True, 0, 0)
+            for group in ti.static(pass_groups(self.passes)):           # runs of passes of one radix
+                bits, first_pass, count, log_s = ti.static(group)
+                for j in range(count):
+                    for i in range(self.half >> bits):
+                        self.stockham_pass(f, g, i, bits, False, log_s + j * bits, (first_pass + j) % 2)
             for k in range(self.half // 2 + 1):
                 self.store_bin_pair(f, g, k, complex_out)
 
     @ti.kernel
-    def pass_kernel(self, frame_offset: ti.i32, frames: ti.i32, p_index: ti.template()):
+    def pass_kernel(self, frame_offset: ti.i32, frames: ti.i32, bits: ti.template(), first: ti.template(),
+                    log_s: ti.i32, src: ti.i32):
         """One Stockham pass of every frame: one thread per butterfly group (stage layout)."""
-        for g, i in ti.ndrange(frames, self.half >> self.passes[p_index]):
-            self.stockham_pass(frame_offset + g, g, i, p_index)
+        for g, i in ti.ndrange(frames, self.half >> bits):
+            self.stockham_pass(frame_offset + g, g, i, bits, first, log_s, src)
 
     @ti.kernel
     def load_kernel(self, frame_offset: ti.i32, frames: ti.i32):
@@ -456,8 +474,8 @@ class FourierTransform:
         else:
             if not self.passes:
                 self.load_kernel(frame_offset, frames)
-            for p_index in range(len(self.passes)):
-                self.pass_kernel(frame_offset, frames, p_index)
+            for p_index, bits in enumerate(self.passes):
+                self.pass_kernel(frame_offset, frames, bits, p_index == 0, sum(self.passes[:p_index]), p_index % 2)
             self.bins_kernel(frame_offset, frames, complex_out)
 
     def run(self, samples: np.ndarray | None = None, method: str = "auto", layout: str = "auto",
