@@ -19,6 +19,9 @@ CPU time (all threads: it leaves out the time other processes took from the 2 co
 then, apart (fewer calls): the numpy reference of the kernel features (``features_reference``,
 float64) and ``FeatureStream.push`` of one hop (live path), per hop, against the hop's duration.
 
+``--parts``: instead, the parts of "features, kernels only" (samples in, FFT kernel, feature
+kernels, copies out) and numpy's log1p of as many values, round-robin with numpy's rfft.
+
 Runs against any checkout that has these APIs (``PYTHONPATH=<tree> python bench/bench_features.py``),
 so a before/after can be measured with the same script.  Target (issue 10): features ≤ 2× numpy's
 rfft of the prepared frames.  Prints a markdown table.
@@ -59,12 +62,46 @@ def music_like(n: int, seed: int = 0) -> np.ndarray:
     return x
 
 
+def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
+    """Where the time of "features, kernels only" goes: each launch on its own, round-robin."""
+    transform.run(x)
+    kernels.reset()
+    bins = transform.bins
+    mags = np.abs(frames[:, :bins]).astype(np.float32)
+
+    def synced(fn):
+        return lambda: (fn(), ti.sync())
+
+    cases = {
+        "numpy rfft of prepared frames (float64)": lambda: np.fft.rfft(frames, axis=1),
+        f"numpy log1p of {mags.size:,} float32 values": lambda: np.log1p(mags),
+        "samples to the device (FourierTransform.load)": synced(lambda: transform.load(x)),
+        "FFT kernel(s), magnitudes only": synced(lambda: transform.run_frames(transform.frames, "auto",
+                                                                             features.stft_layout())),
+        "feature frame kernel (rms, centroid, energy, flux)": synced(lambda: kernels.frame_kernel(
+            transform.bin_magnitude, transform.sample_value, transform.frames, x.size)),
+        "feature column-state kernel (smoothing, onsets)": synced(lambda: kernels.column_state_kernel(
+            transform.bin_magnitude, transform.frames, 0, 1)),
+        "rows and onsets copied to the host": lambda: (kernels.rows(transform.frames), kernels.decided()),
+    }
+    result = timed_together(cases, repeats)
+    base, base_cpu = result["numpy rfft of prepared frames (float64)"][1:]
+    print(f"machine: {rt.arch}, {rt.precision}, {rt.threads} threads; load average {load_start:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} at the end; {repeats} rounds")
+    print()
+    print("| part | median ms | × numpy rfft | CPU ms | × numpy rfft (CPU) |")
+    print("|---|---:|---:|---:|---:|")
+    for name, (_, med, cpu) in result.items():
+        print(f"| {name} | {med:.2f} | {med / base:.2f} | {cpu:.2f} | {cpu / base_cpu:.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--precision", default="f32")
     ap.add_argument("--threads", type=int, default=None, help="Taichi cpu threads (default: all cores)")
     ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--parts", action="store_true", help="time the parts of 'features, kernels only' instead")
     args = ap.parse_args()
     rt = runtime.init(args.arch, args.precision, threads=args.threads)
     load_start = os.getloadavg()[0]
@@ -83,6 +120,9 @@ def main() -> None:
         kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
         return kernels.rows(transform.frames), kernels.decided()
 
+    if args.parts:
+        parts(x, frames, transform, kernels, args.repeats, rt, load_start)
+        return
     envelope = features.analyze(x, SAMPLE_RATE, cfg).flux
 
     def synced(fn):

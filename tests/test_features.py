@@ -199,7 +199,10 @@ def test_kernels_match_numpy_reference_on_random_audio(rt):
     #   rms        relative ≤ (N/2 + 2)u      (N + 1 roundings in Σs², halved by the sqrt, + sqrt)
     #   centroid   relative ≤ (2 bins + 8)u   (numerator: bins + 3 roundings, denominator: bins)
     #   band energy relative ≤ (n_b + 3)u      (n_b squares summed, one scale)
-    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (c = log(1 + γa): ≤ 4u(1 + c) each, two per term)
+    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (each term is log(x/x_prev), x = 1 + γa: x and
+    #              x_prev carry ≤ 3u each, the ratio 1u, the log ≤ u(1 + c): ≤ 8u(1 + c); a bin on the edge
+    #              of rising, counted or not, is off by less than that; the same as the 4u(1 + c) of each of
+    #              two logs c − c_prev, the form before)
     #   band_smooth absolute ≤ tol(energy) + 4u·max x / a_min   (each step rounds 3×; errors decay as (1 − a))
     from sim import features
     x = random_audio()

@@ -7,6 +7,9 @@ a direct DFT's like c·eps·√N (twiddles are rounded once from float64, so c i
 eps = 2^-23, c = 8: FFT 8·eps·log2(4096) = 1.1e-5, DFT 8·eps·√1024 = 3.1e-5 in the worst
 case; measured f32 errors are 1.5e-7 (FFT, N ≤ 16384) and 6e-7 (DFT, N = 1024), so the
 issue's 1e-5 holds for the sizes tested here (see docs/fourier.md).  f64: 8·eps·√4096 = 1e-13.
+The FFT runs in radix-8 passes (an 8-point DFT in registers per butterfly group): the same
+log2 N levels of butterflies, each rounding as a radix-2 one would, with the twiddles rounded
+once, so the c·eps·log2 N bound holds unchanged; N = 2 (no pass) and 8 (one radix-4 pass) are cases.
 """
 from __future__ import annotations
 
