@@ -662,7 +662,8 @@ def metrical_level(r: np.ndarray, peaks: np.ndarray, period: float, lag_min: flo
 def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS) -> np.ndarray:
     """Beat frames by Ellis' dynamic programme (see the module docstring); empty without a period.
 
-    Serial over frames (each frame's best predecessor depends on the previous scores), so numpy.
+    Serial over frames (each frame's best predecessor depends on the previous scores), so numpy,
+    in blocks of frames that do not depend on each other (``beat_programme``).
     """
     e = np.asarray(envelope, np.float64)
     if period <= 0 or e.size < 2 or e.std() == 0:
@@ -670,25 +671,7 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
     span = max(1, int(round(period)))
     gauss = np.exp(-0.5 * (np.arange(-span, span + 1) * 32.0 / period) ** 2)
     local = np.convolve(e / e.std(), gauss, "same")                       # o(f)
-    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
-    offsets = np.arange(far, near - 1, -1)                                # f − j for j = f − far … f − near
-    penalty = -tightness * np.log(offsets / period) ** 2
-    cumulative = np.zeros(e.size)
-    backlink = np.full(e.size, -1, np.int64)
-    started = False
-    floor = 0.01 * local.max()
-    for f in range(e.size):
-        lo, hi = f - far, f - near                                        # predecessors j ∈ [lo, hi]
-        best_score, best_j = 0.0, -1
-        if hi >= 0:
-            start = max(lo, 0)
-            candidates = cumulative[start: hi + 1] + penalty[start - lo:]
-            b = int(np.argmax(candidates))
-            best_score, best_j = float(candidates[b]), start + b
-        cumulative[f] = local[f] + best_score
-        if started or local[f] >= floor:
-            backlink[f] = best_j
-            started = True
+    cumulative, backlink = beat_programme(local, period, tightness)
     # last beat: of the strong local maxima of C (above half the median local maximum) within one period
     # of the last one, the best-scoring.  The last one alone may be the clip's final frame or an off-beat,
     # and the path that reaches it bends the beats before it (a groove's last beats 50–100 ms early)
@@ -711,6 +694,75 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
         if keep.size:
             beats = beats[keep[0]: keep[-1] + 1]
     return beats
+
+
+def beat_programme(local: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS,
+                   block: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Ellis' DP scores C and back-links: C(f) = o(f) + max_{f−far ≤ j ≤ f−near} [C(j) − α log²((f−j)/P)]
+    (0 and no link where no j ≥ 0), near = round(P/2) ≥ 1, far = round(2P) ≥ 2; links only from the
+    first frame with o ≥ 1 % of its max on.
+
+    A frame's predecessors lie ≥ near frames back, so the frames of a block of ``near`` (default)
+    consecutive frames depend only on earlier blocks: each block is one vectorised gather + argmax
+    (its rows are the frame-by-frame loop's candidates, in the same order, summed alike), 861 frames
+    in ~86 steps instead of 861 (the loop took ~21 of tempo_and_beats' ~23 ms for 10 s of audio).
+    Bitwise equal to ``beat_programme_reference`` (tested)."""
+    local = np.asarray(local, np.float64)
+    n = local.size
+    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
+    offsets = np.arange(far, near - 1, -1)                                # f − j for j = f − far … f − near
+    penalty = -tightness * np.log(offsets / period) ** 2
+    cumulative = np.zeros(n)
+    backlink = np.full(n, -1, np.int64)
+    step = near if block is None else max(1, min(int(block), near))
+    rows = np.arange(step)
+    back = rows[:, None] - offsets[None, :]                               # j − start, ascending per row
+    for start in range(0, n, step):
+        count = min(step, n - start)
+        j = start + back[:count]
+        if start >= far:                                                  # every predecessor exists
+            candidates = cumulative[j] + penalty
+        else:
+            candidates = np.where(j >= 0, cumulative[np.maximum(j, 0)] + penalty, -np.inf)
+        b = np.argmax(candidates, axis=1)                                 # first best, as the loop's
+        best = candidates[rows[:count], b]
+        if start < far:
+            has = np.isfinite(best)                                       # some j ≥ 0
+            best = np.where(has, best, 0.0)
+            link = np.where(has, start + rows[:count] - offsets[b], -1)
+        else:
+            link = start + rows[:count] - offsets[b]
+        cumulative[start:start + count] = local[start:start + count] + best
+        backlink[start:start + count] = link
+    strong = np.flatnonzero(local >= 0.01 * local.max())
+    backlink[: strong[0] if strong.size else n] = -1                      # links start at the first strong frame
+    return cumulative, backlink
+
+
+def beat_programme_reference(local: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """``beat_programme`` frame by frame (the plain loop it replaced; the reference for the tests)."""
+    local = np.asarray(local, np.float64)
+    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
+    offsets = np.arange(far, near - 1, -1)
+    penalty = -tightness * np.log(offsets / period) ** 2
+    cumulative = np.zeros(local.size)
+    backlink = np.full(local.size, -1, np.int64)
+    started = False
+    floor = 0.01 * local.max()
+    for f in range(local.size):
+        lo, hi = f - far, f - near                                        # predecessors j ∈ [lo, hi]
+        best_score, best_j = 0.0, -1
+        if hi >= 0:
+            start = max(lo, 0)
+            candidates = cumulative[start: hi + 1] + penalty[start - lo:]
+            b = int(np.argmax(candidates))
+            best_score, best_j = float(candidates[b]), start + b
+        cumulative[f] = local[f] + best_score
+        if started or local[f] >= floor:
+            backlink[f] = best_j
+            started = True
+    return cumulative, backlink
 
 
 def refine_period(beat_times: np.ndarray, period_s: float, tempo_min: float = 0.0,

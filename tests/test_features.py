@@ -262,6 +262,20 @@ def test_click_track_onsets_at_the_clicks(rt):
         assert err.max() <= (1024 / 4 + 256) / SR
 
 
+def test_beat_programme_in_blocks_equals_the_frame_by_frame_loop():
+    # The DP's frames within round(P/2) of each other never link, so blocks of them are independent:
+    # the blocked form must give the loop's scores and links exactly (same sums, same first argmax).
+    from sim.features import beat_programme, beat_programme_reference
+    rng = np.random.default_rng(8)
+    for trial in range(60):
+        n, period = int(rng.integers(2, 900)), float(rng.uniform(1.0, 60.0))
+        local = np.abs(rng.standard_normal(n)) ** rng.uniform(0.5, 3.0)
+        if trial % 5 == 0:
+            local[: n // 3] = 0.0                                     # links start at the first strong frame
+        got, ref = beat_programme(local, period), beat_programme_reference(local, period)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]), (n, period)
+
+
 @pytest.mark.parametrize("bpm", [60.0, 90.0, 120.0, 150.0])
 def test_tempo_and_beats_of_click_tracks(rt, bpm):
     from sim.features import analyze
