@@ -104,6 +104,19 @@ def test_pure_tone_peaks_at_its_bin(arch):
     assert np.all(np.argmax(mag[:-1], axis=1) == round(f * frame_size / sr))   # last frame is padded
 
 
+def test_load_rounds_float64_samples_as_numpy_does():
+    # FourierTransform.load hands float64 samples to Taichi's copy kernel on cpu (no numpy astype):
+    # the stored float32 values must be numpy's round-to-nearest of each sample, bit for bit.
+    runtime_for("cpu", "f32")
+    from sim import fourier
+    rng = np.random.default_rng(12)
+    x = np.concatenate([rng.uniform(-1, 1, 5000), rng.standard_normal(500) * 1e-39,   # float32 subnormals
+                        [0.0, -0.0, 1.0 + 2.0 ** -24, 1.0 + 3 * 2.0 ** -24, 3.4e38, 1e-46]])
+    transform = fourier.FourierTransform(x.size, 64, 32, "hann")
+    transform.load(x)
+    assert np.array_equal(transform.sample_value.to_numpy().view(np.uint32), x.astype(np.float32).view(np.uint32))
+
+
 def test_framing_zero_pads_the_last_frame():
     # frames = 1 + ceil(max(0, n − N)/hop); frame f = s[f·hop : f·hop + N]·w, zeros past the end.
     runtime_for("cpu", "f64")
