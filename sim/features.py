@@ -89,7 +89,8 @@ Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
   its std smoothed by a Gaussian of std P/32; backtrack from the best-scoring (largest C) of the
   strong local maxima of C (> half their median) within one period of the last one (the last alone
   may be the clip's final frame or an off-beat, and the path that reaches it bends the last beats),
-  weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy.
+  weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy (in blocks of
+  round(P/2) frames, which cannot link to each other: ``beat_programme``).
 * ``beat_phase``: (t − b_i)/(b_(i+1) − b_i) between consecutive beats, extrapolated with the period
   before the first and after the last beat, in [0, 1).
 
