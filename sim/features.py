@@ -89,14 +89,15 @@ Tempo and beats (numpy, serial by nature; from the mix's onset envelope):
   its std smoothed by a Gaussian of std P/32; backtrack from the best-scoring (largest C) of the
   strong local maxima of C (> half their median) within one period of the last one (the last alone
   may be the clip's final frame or an off-beat, and the path that reaches it bends the last beats),
-  weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy.
+  weak beats at both ends trimmed.  Serial over frames by nature, so it is numpy (in blocks of
+  round(P/2) frames, which cannot link to each other: ``beat_programme``).
 * ``beat_phase``: (t − b_i)/(b_(i+1) − b_i) between consecutive beats, extrapolated with the period
   before the first and after the last beat, in [0, 1).
 
 Two paths run the *same* kernels: ``analyze`` (one launch per kernel over every frame of a clip)
 and ``FeatureStream`` (the live path: blocks of complete hops as samples arrive).  Per-frame
 arithmetic and the order of every serial loop are the same, and the state that crosses a block
-(previous compressed row, smoothing state, the onset columns' rings, scale and last onset) lives
+(previous magnitude row, smoothing state, the onset columns' rings, scale and last onset) lives
 in fields, so a file fed chunk by chunk gives bitwise the same rows and onsets as ``analyze``.
 The STFT layout is fixed per arch for both paths ("frame" on cpu, "stage" on GPUs).
 No kernel uses float atomics or float64 unless the runtime's precision is f64, so every kernel
@@ -349,9 +350,8 @@ class FeatureKernels:
         self.row_width = 2 + 2 * C + B
         self.frame_row = ti.field(self.real, (K, self.row_width))          # (K, 2 + 2C + B)
         self.column_bins = ti.field(ti.i32, (C, 2))                        # [first bin, one past last], (C, 2)
-        self.compressed = ti.field(self.real, (K, self.bins))              # c_fk = log(1 + γ a_fk), (K, bins)
         # state carried from block to block
-        self.previous_compressed = ti.field(self.real, self.bins)          # c of the last frame so far, (bins,)
+        self.previous_magnitude = ti.field(self.real, self.bins)           # |X| of the frame before the block, (bins,)
         self.smooth_state = ti.field(self.real, B)                         # y of the last frame, (B,)
         self.peak_state = ti.field(self.real, C)                           # decaying max p, (C,)
         self.last_onset = ti.field(ti.i32, C)                              # frame of the last onset, (C,)
@@ -368,12 +368,23 @@ class FeatureKernels:
     # ---- math --------------------------------------------------------------------------
 
     @ti.func
-    def compress(self, magnitude):
-        """c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a)."""
+    def rise(self, magnitude, previous):
+        """max(0, c − c_prev) of one bin, c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a).
+
+        Taken as log(x / x_prev), x = 1 + γa ≥ 1, and only where x rises: one log per rising bin
+        (about half of them) instead of one per bin and frame, and no compressed row to store and
+        read back.  log of the ratio rounds once (≤ 1 u of the rise, plus the ratio's u) where the
+        difference of two logs rounded each (≤ u·c, c up to ~5)."""
         a = magnitude * ti.cast(self.amplitude_scale, self.real)
-        result = a
+        b = previous * ti.cast(self.amplitude_scale, self.real)
+        result = ti.max(a - b, 0.0)
         if ti.static(self.gamma > 0):
-            result = ti.log(1.0 + ti.cast(self.gamma, self.real) * a)
+            gamma = ti.cast(self.gamma, self.real)
+            x = 1.0 + gamma * a
+            x_prev = 1.0 + gamma * b
+            result = ti.cast(0.0, self.real)
+            if x > x_prev:
+                result = ti.log(x / x_prev)
         return result
 
     @ti.func
@@ -402,48 +413,54 @@ class FeatureKernels:
 
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
+    @ti.func
+    def bin_terms(self, magnitude: ti.template(), g, k):
+        """Bin k of frame g's terms of [Σ f_k|X|, Σ|X|, Σ|X|², Σ rise]; the frame before frame g is row
+        g − 1 (for g = 0 the previous block's last frame, zeros at the start)."""
+        m = magnitude[g, k]
+        previous = self.previous_magnitude[k]
+        if g > 0:
+            previous = magnitude[g - 1, k]
+        return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m,
+                          self.rise(m, previous)])
+
     @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
-        """One thread per frame: rms of the raw samples, the centroid, and the compressed row c_fk."""
+        """One thread per frame: rms of the raw samples; then one pass over the bins for the centroid and,
+        per column (0 = all bins, 1 + b = band b), the energy (2/(NΣw²))·Σ|X|² and the flux
+        Σ max(0, c_fk − c_(f−1)k).  The bands are consecutive runs of bins, so each bin is read once and
+        added to the mix and to its band; the mix sums in bin order."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
-            for t in range(self.frame_size):          # fixed trip count, branch-free: zeros past the end
-                j = g * self.hop + t                    # (a branch here cost 4× the loop on cpu)
-                v = ti.select(j < valid, samples[ti.min(j, samples.shape[0] - 1)], 0.0)
-                square += v * v
+            start = g * self.hop                        # the samples the frame has (zeros past the end add
+            for t in range(ti.max(0, ti.min(self.frame_size, valid - start))):   # nothing): no branch or
+                v = samples[start + t]                  # select in the body (a branch cost 4×, a select 3×
+                square += v * v                         # this loop on cpu: 2.3 → 0.7 ms for 10 s)
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
-            weighted = ti.cast(0.0, self.real)
-            total = ti.cast(0.0, self.real)
-            for k in range(self.bins):
-                m = magnitude[g, k]
-                weighted += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
-                total += m
-                self.compressed[g, k] = self.compress(m)
+            total = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)          # the mix: all bins
+            for k in range(0, self.column_bins[1, 0]):                      # below the first band
+                total += self.bin_terms(magnitude, g, k)
+            for b in range(self.bands):
+                band = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)
+                for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
+                    term = self.bin_terms(magnitude, g, k)
+                    band += term
+                    total += term
+                self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
+                self.frame_row[g, self.row_flux + 1 + b] = band[3]
+            for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
+                total += self.bin_terms(magnitude, g, k)
             centroid = ti.cast(0.0, self.real)
-            if total > 0:
-                centroid = weighted / total
+            if total[1] > 0:
+                centroid = total[0] / total[1]
             self.frame_row[g, self.row_centroid] = centroid
+            self.frame_row[g, self.row_energy] = total[2] * ti.cast(self.energy_scale, self.real)
+            self.frame_row[g, self.row_flux] = total[3]
 
     @ti.kernel
-    def column_kernel(self, magnitude: ti.template(), frames: ti.i32):
-        """Per (frame, column): energy (2/(NΣw²))·Σ|X|² and flux Σ max(0, c_fk − c_(f−1)k) over its bins."""
-        for g, c in ti.ndrange(frames, self.columns):
-            energy = ti.cast(0.0, self.real)
-            flux = ti.cast(0.0, self.real)
-            for k in range(self.column_bins[c, 0], self.column_bins[c, 1]):
-                m = magnitude[g, k]
-                energy += m * m
-                previous = self.previous_compressed[k]
-                if g > 0:
-                    previous = self.compressed[g - 1, k]
-                flux += ti.max(self.compressed[g, k] - previous, 0.0)
-            self.frame_row[g, self.row_energy + c] = energy * ti.cast(self.energy_scale, self.real)
-            self.frame_row[g, self.row_flux + c] = flux
-
-    @ti.kernel
-    def column_state_kernel(self, frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+    def column_state_kernel(self, magnitude: ti.template(), frames: ti.i32, frame_base: ti.i32, final: ti.i32):
         """One thread per column, serial over the block's frames: the column's onsets, and for a band
-        column its attack/decay envelope; the mix column also keeps the last compressed row.
+        column its attack/decay envelope; the mix column also keeps the last magnitude row.
 
         Onsets: frame f enters the ring with its decaying max p_f = max(x_f, ρ p_(f−1)); frame f − L is
         then decided; ``final`` decides the last L frames with their windows clipped to the end.
@@ -452,7 +469,7 @@ class FeatureKernels:
         for c in range(self.columns):
             if c == 0 and frames > 0:                       # the next block's flux starts from this row
                 for k in range(self.bins):
-                    self.previous_compressed[k] = self.compressed[frames - 1, k]
+                    self.previous_magnitude[k] = magnitude[frames - 1, k]
             if c > 0:
                 y = self.smooth_state[c - 1]
                 for g in range(frames):
@@ -495,7 +512,7 @@ class FeatureKernels:
                 self.ring_peak[c, j] = 0.0
             if c == 0:
                 for k in range(self.bins):
-                    self.previous_compressed[k] = 0.0
+                    self.previous_magnitude[k] = 0.0
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -508,8 +525,7 @@ class FeatureKernels:
         if not 0 <= frames <= self.capacity:
             raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
         self.frame_kernel(magnitude, samples, frames, valid_samples)
-        self.column_kernel(magnitude, frames)
-        self.column_state_kernel(frames, frame_base, 1 if final else 0)
+        self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0)
 
     def rows(self, frames: int) -> dict:
         """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
@@ -548,18 +564,9 @@ def kernels_for(frames: int, plan: FeaturePlan) -> FeatureKernels:
 
 
 def transform_frames(transform: fourier.FourierTransform, frames: int, layout: str) -> None:
-    """STFT of frames 0 … frames−1 of ``transform``'s loaded samples only (the live path's blocks);
-    the same kernels ``FourierTransform.run`` launches, for fewer frames than the transform holds."""
-    method, layout = transform.resolve("auto", layout)
-    if method == "dft":
-        transform.dft_kernel(0, frames)
-    elif layout == "frame":
-        transform.fft_by_frame_kernel(0, frames)
-    else:
-        transform.frame_kernel(0, frames)
-        for stage in range(transform.stages):
-            transform.stage_kernel(stage, frames)
-        transform.bins_kernel(transform.stages % 2, 0, frames)
+    """STFT (magnitudes) of frames 0 … frames−1 of ``transform``'s loaded samples only (the live
+    path's blocks): the same kernels ``FourierTransform.run`` launches, for fewer frames."""
+    transform.run_frames(frames, "auto", layout)
 
 
 # --------------------------------------------------------------------------------------
@@ -656,7 +663,8 @@ def metrical_level(r: np.ndarray, peaks: np.ndarray, period: float, lag_min: flo
 def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS) -> np.ndarray:
     """Beat frames by Ellis' dynamic programme (see the module docstring); empty without a period.
 
-    Serial over frames (each frame's best predecessor depends on the previous scores), so numpy.
+    Serial over frames (each frame's best predecessor depends on the previous scores), so numpy,
+    in blocks of frames that do not depend on each other (``beat_programme``).
     """
     e = np.asarray(envelope, np.float64)
     if period <= 0 or e.size < 2 or e.std() == 0:
@@ -664,25 +672,7 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
     span = max(1, int(round(period)))
     gauss = np.exp(-0.5 * (np.arange(-span, span + 1) * 32.0 / period) ** 2)
     local = np.convolve(e / e.std(), gauss, "same")                       # o(f)
-    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
-    offsets = np.arange(far, near - 1, -1)                                # f − j for j = f − far … f − near
-    penalty = -tightness * np.log(offsets / period) ** 2
-    cumulative = np.zeros(e.size)
-    backlink = np.full(e.size, -1, np.int64)
-    started = False
-    floor = 0.01 * local.max()
-    for f in range(e.size):
-        lo, hi = f - far, f - near                                        # predecessors j ∈ [lo, hi]
-        best_score, best_j = 0.0, -1
-        if hi >= 0:
-            start = max(lo, 0)
-            candidates = cumulative[start: hi + 1] + penalty[start - lo:]
-            b = int(np.argmax(candidates))
-            best_score, best_j = float(candidates[b]), start + b
-        cumulative[f] = local[f] + best_score
-        if started or local[f] >= floor:
-            backlink[f] = best_j
-            started = True
+    cumulative, backlink = beat_programme(local, period, tightness)
     # last beat: of the strong local maxima of C (above half the median local maximum) within one period
     # of the last one, the best-scoring.  The last one alone may be the clip's final frame or an off-beat,
     # and the path that reaches it bends the beats before it (a groove's last beats 50–100 ms early)
@@ -705,6 +695,75 @@ def track_beats(envelope: np.ndarray, period: float, tightness: float = BEAT_TIG
         if keep.size:
             beats = beats[keep[0]: keep[-1] + 1]
     return beats
+
+
+def beat_programme(local: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS,
+                   block: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Ellis' DP scores C and back-links: C(f) = o(f) + max_{f−far ≤ j ≤ f−near} [C(j) − α log²((f−j)/P)]
+    (0 and no link where no j ≥ 0), near = round(P/2) ≥ 1, far = round(2P) ≥ 2; links only from the
+    first frame with o ≥ 1 % of its max on.
+
+    A frame's predecessors lie ≥ near frames back, so the frames of a block of ``near`` (default)
+    consecutive frames depend only on earlier blocks: each block is one vectorised gather + argmax
+    (its rows are the frame-by-frame loop's candidates, in the same order, summed alike), 861 frames
+    in ~86 steps instead of 861 (the loop took ~21 of tempo_and_beats' ~23 ms for 10 s of audio).
+    Bitwise equal to ``beat_programme_reference`` (tested)."""
+    local = np.asarray(local, np.float64)
+    n = local.size
+    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
+    offsets = np.arange(far, near - 1, -1)                                # f − j for j = f − far … f − near
+    penalty = -tightness * np.log(offsets / period) ** 2
+    cumulative = np.zeros(n)
+    backlink = np.full(n, -1, np.int64)
+    step = near if block is None else max(1, min(int(block), near))
+    rows = np.arange(step)
+    back = rows[:, None] - offsets[None, :]                               # j − start, ascending per row
+    for start in range(0, n, step):
+        count = min(step, n - start)
+        j = start + back[:count]
+        if start >= far:                                                  # every predecessor exists
+            candidates = cumulative[j] + penalty
+        else:
+            candidates = np.where(j >= 0, cumulative[np.maximum(j, 0)] + penalty, -np.inf)
+        b = np.argmax(candidates, axis=1)                                 # first best, as the loop's
+        best = candidates[rows[:count], b]
+        if start < far:
+            has = np.isfinite(best)                                       # some j ≥ 0
+            best = np.where(has, best, 0.0)
+            link = np.where(has, start + rows[:count] - offsets[b], -1)
+        else:
+            link = start + rows[:count] - offsets[b]
+        cumulative[start:start + count] = local[start:start + count] + best
+        backlink[start:start + count] = link
+    strong = np.flatnonzero(local >= 0.01 * local.max())
+    backlink[: strong[0] if strong.size else n] = -1                      # links start at the first strong frame
+    return cumulative, backlink
+
+
+def beat_programme_reference(local: np.ndarray, period: float, tightness: float = BEAT_TIGHTNESS
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """``beat_programme`` frame by frame (the plain loop it replaced; the reference for the tests)."""
+    local = np.asarray(local, np.float64)
+    near, far = max(1, int(round(period / 2))), max(2, int(round(2 * period)))
+    offsets = np.arange(far, near - 1, -1)
+    penalty = -tightness * np.log(offsets / period) ** 2
+    cumulative = np.zeros(local.size)
+    backlink = np.full(local.size, -1, np.int64)
+    started = False
+    floor = 0.01 * local.max()
+    for f in range(local.size):
+        lo, hi = f - far, f - near                                        # predecessors j ∈ [lo, hi]
+        best_score, best_j = 0.0, -1
+        if hi >= 0:
+            start = max(lo, 0)
+            candidates = cumulative[start: hi + 1] + penalty[start - lo:]
+            b = int(np.argmax(candidates))
+            best_score, best_j = float(candidates[b]), start + b
+        cumulative[f] = local[f] + best_score
+        if started or local[f] >= floor:
+            backlink[f] = best_j
+            started = True
+    return cumulative, backlink
 
 
 def refine_period(beat_times: np.ndarray, period_s: float, tempo_min: float = 0.0,
@@ -1038,8 +1097,10 @@ class FeatureStream:
         if frames > 0:
             self.transform.sample_value.from_numpy(self._staging)
             transform_frames(self.transform, frames, self.layout)
+        # valid = the real samples of the block (the rest is zeros): the rms loop then has the trip
+        # count analyze() gives the same frame, so the two sum alike (bitwise)
         self.kernels.run(self.transform.bin_magnitude, self.transform.sample_value, frames, self.frames_done,
-                         self.block_samples, final)
+                         samples.size, final)
         rows = self.kernels.rows(frames)
         rows["frames"] = np.arange(self.frames_done, self.frames_done + frames)
         self.frames_done += frames

@@ -199,7 +199,10 @@ def test_kernels_match_numpy_reference_on_random_audio(rt):
     #   rms        relative ≤ (N/2 + 2)u      (N + 1 roundings in Σs², halved by the sqrt, + sqrt)
     #   centroid   relative ≤ (2 bins + 8)u   (numerator: bins + 3 roundings, denominator: bins)
     #   band energy relative ≤ (n_b + 3)u      (n_b squares summed, one scale)
-    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (c = log(1 + γa): ≤ 4u(1 + c) each, two per term)
+    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (each term is log(x/x_prev), x = 1 + γa: x and
+    #              x_prev carry ≤ 3u each, the ratio 1u, the log ≤ u(1 + c): ≤ 8u(1 + c); a bin on the edge
+    #              of rising, counted or not, is off by less than that; the same as the 4u(1 + c) of each of
+    #              two logs c − c_prev, the form before)
     #   band_smooth absolute ≤ tol(energy) + 4u·max x / a_min   (each step rounds 3×; errors decay as (1 − a))
     from sim import features
     x = random_audio()
@@ -257,6 +260,20 @@ def test_click_track_onsets_at_the_clicks(rt):
         # frame times are frame centres: each click is reported within N/(4 sr) + half a hop
         err = np.abs(f.onsets[:, None] - clicks[None, :]).min(axis=1)
         assert err.max() <= (1024 / 4 + 256) / SR
+
+
+def test_beat_programme_in_blocks_equals_the_frame_by_frame_loop():
+    # The DP's frames within round(P/2) of each other never link, so blocks of them are independent:
+    # the blocked form must give the loop's scores and links exactly (same sums, same first argmax).
+    from sim.features import beat_programme, beat_programme_reference
+    rng = np.random.default_rng(8)
+    for trial in range(60):
+        n, period = int(rng.integers(2, 900)), float(rng.uniform(1.0, 60.0))
+        local = np.abs(rng.standard_normal(n)) ** rng.uniform(0.5, 3.0)
+        if trial % 5 == 0:
+            local[: n // 3] = 0.0                                     # links start at the first strong frame
+        got, ref = beat_programme(local, period), beat_programme_reference(local, period)
+        assert np.array_equal(got[0], ref[0]) and np.array_equal(got[1], ref[1]), (n, period)
 
 
 @pytest.mark.parametrize("bpm", [60.0, 90.0, 120.0, 150.0])
@@ -379,6 +396,19 @@ def test_stream_equals_analyze_bitwise(rt, stream):
     short = x[int(0.2 * SR):int(0.2 * SR) + 700]
     feed(stream, short, [333])
     assert_same_features(analyze(short, SR), stream.features())
+
+
+def test_stream_equals_analyze_bitwise_when_hops_do_not_align(rt):
+    # hop = 100 samples: frame starts are not multiples of a SIMD width in either path, and the last
+    # frames are partial; the rms, FFT and feature loops must still sum alike (same trip counts).
+    from sim.features import FeatureConfig, FeatureStream, analyze
+    cfg = FeatureConfig(frame_size=256, hop=100, bands=4, fmin=50.0)
+    x, _ = click_track(120, 0.31, n=int(1.5 * SR) + 37)
+    offline = analyze(x, SR, cfg)
+    live = FeatureStream(cfg, SR, block_frames=5)
+    for sizes in ([333], [1, 2000, 77]):
+        feed(live, x, sizes)
+        assert_same_features(offline, live.features())
 
 
 def test_stream_onset_latency_is_at_most_two_hops_and_a_frame(rt, stream):

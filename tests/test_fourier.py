@@ -7,6 +7,9 @@ a direct DFT's like c·eps·√N (twiddles are rounded once from float64, so c i
 eps = 2^-23, c = 8: FFT 8·eps·log2(4096) = 1.1e-5, DFT 8·eps·√1024 = 3.1e-5 in the worst
 case; measured f32 errors are 1.5e-7 (FFT, N ≤ 16384) and 6e-7 (DFT, N = 1024), so the
 issue's 1e-5 holds for the sizes tested here (see docs/fourier.md).  f64: 8·eps·√4096 = 1e-13.
+The FFT runs in radix-8 passes (an 8-point DFT in registers per butterfly group): the same
+log2 N levels of butterflies, each rounding as a radix-2 one would, with the twiddles rounded
+once, so the c·eps·log2 N bound holds unchanged; N = 2 (no pass) and 8 (one radix-4 pass) are cases.
 """
 from __future__ import annotations
 
@@ -99,6 +102,19 @@ def test_pure_tone_peaks_at_its_bin(arch):
     x = np.sin(2 * np.pi * f * np.arange(frame_size * 4) / sr)
     mag = fourier.spectrogram(x, frame_size, frame_size // 2, "hann")
     assert np.all(np.argmax(mag[:-1], axis=1) == round(f * frame_size / sr))   # last frame is padded
+
+
+def test_load_rounds_float64_samples_as_numpy_does():
+    # FourierTransform.load hands float64 samples to Taichi's copy kernel on cpu (no numpy astype):
+    # the stored float32 values must be numpy's round-to-nearest of each sample, bit for bit.
+    runtime_for("cpu", "f32")
+    from sim import fourier
+    rng = np.random.default_rng(12)
+    x = np.concatenate([rng.uniform(-1, 1, 5000), rng.standard_normal(500) * 1e-39,   # float32 subnormals
+                        [0.0, -0.0, 1.0 + 2.0 ** -24, 1.0 + 3 * 2.0 ** -24, 3.4e38, 1e-46]])
+    transform = fourier.FourierTransform(x.size, 64, 32, "hann")
+    transform.load(x)
+    assert np.array_equal(transform.sample_value.to_numpy().view(np.uint32), x.astype(np.float32).view(np.uint32))
 
 
 def test_framing_zero_pads_the_last_frame():
