@@ -4,7 +4,8 @@ Counted by wrapping the Python-scope accessors of Taichi fields (``field[i]`` re
 ``to_numpy``) while a World steps; writes from the host (``field[i] = v``) are launches, not
 waits for the device, and are not counted.  The aim is 0.  What a default step still reads,
 each once, is listed in ``REMAINING``; the test fails if a step reads more than those, so a new
-round trip cannot creep in unnoticed.
+round trip cannot creep in unnoticed.  (drop.toml has gravity, so its steps take one collision
+pass: a recheck pass, ``WorldConfig.passes``, would repeat the first, third and fourth.)
 """
 import contextlib
 
