@@ -37,6 +37,13 @@ def solver_mode(scene: Scene, arch: str) -> str:
     return "cluster" if arch == "cpu" else "parallel"
 
 
+def scene_colliders(scene: Scene) -> tuple:
+    """The static colliders the world gets: none with ``physics.stages.colliders = false``."""
+    if scene.physics.stages.get("colliders") is False:
+        return ()
+    return tuple(c.as_dict() for c in scene.colliders)
+
+
 def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
     from sim.world import WorldConfig
     p = scene.physics
@@ -54,7 +61,7 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         domain_min=d.min if d else None,
         domain_max=d.max if d else None,
         domain_restitution=d.restitution if d else None,
-        colliders=tuple(c.as_dict() for c in scene.colliders),
+        colliders=scene_colliders(scene),
         stages=dict(p.stages),
         audio=bool(scene.audio_files),
         solver_mode=solver_mode(scene, arch),
@@ -226,3 +233,67 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
                                           recheck_from=int(first_streamed[0]) if first_streamed.size else None)
         world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init
+
+
+MIN_SAMPLE_RATE = 1000    # [Hz] below this a file holds no sound the spectrum or the features can use
+
+
+def check_inputs(scene: Scene) -> dict:
+    """What the build would reject in the scene's inputs, checked before anything is allocated
+    (``sandbox validate`` and ``run`` call it): every audio file is opened and decoded (a text
+    file named .wav, 0 bytes, NaN samples, silence, fewer samples than one analysis frame, a
+    sample rate under MIN_SAMPLE_RATE) and the features' settings are checked against its
+    sample rate.  Raises ``SceneError`` naming the file and the key; returns, per audio file,
+    its sample rate, frames and channels (for ``validate`` to print)."""
+    from .audio import AudioError, load_audio, load_audio_channels
+    keys = [(f"particles[{g.index}].file", g.audio.file, g.audio.frame_size, load_audio) for g in scene.particles
+            if g.audio is not None]
+    if scene.audio is not None and scene.audio.file not in [k[1] for k in keys]:   # an [audio] table's own file
+        keys.insert(0, ("audio.file", scene.audio.file, scene.audio.frame_size, load_audio_channels))
+    found = {}
+    for key, path, frame_size, loader in keys:
+        try:        # as the build reads it: the features per channel, an audio group's mono mix
+            data, rate = loader(path, min_samples=frame_size)
+        except AudioError as e:
+            raise SceneError(f"{scene.path.name}: {key}: {e}") from None
+        except MemoryError:
+            raise SceneError(f"{scene.path.name}: {key}: {path}: too large to decode in memory") from None
+        if rate < MIN_SAMPLE_RATE:
+            raise SceneError(f"{scene.path.name}: {key}: {path}: sample rate {rate} Hz is below "
+                             f"{MIN_SAMPLE_RATE} Hz: not a sound the spectrum can use")
+        found[str(path)] = {"sample_rate": rate, "frames": int(data.shape[0])}
+        if path == getattr(scene.audio, "file", None) and scene.needs_features:
+            try:
+                feature_config(scene.audio).validate(rate)
+            except ValueError as e:
+                raise SceneError(f"{scene.path.name}: audio: {e}") from None
+    return found
+
+
+def radius_range(scene: Scene) -> tuple[float, float]:
+    """[m] smallest and largest particle radius of the scene (groups and emitters)."""
+    radii = [float(g.audio.radius) for g in scene.particles if g.audio is not None]
+    radii += [float(x) for g in scene.particles if g.radii is not None for x in (g.radii.min(), g.radii.max())]
+    radii += [float(e.radius) for e in scene.emitters]
+    return min(radii), max(radii)
+
+
+def resolved_config(scene: Scene, arch: str | None = None, precision: str | None = None,
+                    deterministic: bool | None = None) -> dict:
+    """The configuration a run of ``scene`` resolves to, every derived value included
+    (sim.world.resolved_settings), without a Taichi runtime: ``validate`` prints it.  With
+    arch "auto" the values are those of the cpu arch (the solver mode and determinism follow
+    the arch found at run time; run.json records the one used)."""
+    from sim.world import resolved_settings
+    arch = arch or scene.meta.arch
+    resolved_arch = "cpu" if arch == "auto" else arch
+    det = scene.physics.deterministic if scene.physics.deterministic is not None else resolved_arch == "cpu"
+    if deterministic is not None:
+        det = deterministic
+    cfg = world_config(scene, det, resolved_arch)
+    r_min, r_max = radius_range(scene)
+    emits = bool(scene.emitters) or any(g.audio is not None and g.audio.emit != "start" for g in scene.particles)
+    doc = {"arch": arch if arch != "auto" else "auto (values for cpu)", "precision": precision or scene.meta.precision,
+           "particles": scene.particle_count}
+    doc.update(resolved_settings(cfg, scene.particle_count, r_min, r_max, emits))
+    return doc

@@ -52,6 +52,11 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--precision", choices=("f32", "f64"), default=None)
         sp.add_argument("--frames", type=int, default=frames_default, help="frames to simulate")
         sp.add_argument("--threads", type=int, default=None, help="CPU threads (cpu arch)")
+        outside(sp)
+
+    def outside(sp):
+        sp.add_argument("--allow-outside-paths", action="store_true",
+                        help="let the scene's asset paths be absolute or leave the scene's folder tree")
 
     r = sub.add_parser("run", help="simulate and export frames (headless unless --window)")
     common(r)
@@ -78,6 +83,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--profile", action="store_true",
                    help="sync after every stage so per-stage times are exact on cuda/vulkan (slower)")
     r.add_argument("--height", type=int, default=None)
+    r.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
+                   help="save the full state every K frames into the output folder (checkpoint.npz)")
+    r.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="continue the run in DIR from its last checkpoint (the same command otherwise)")
 
     b = sub.add_parser("bench", help="time each stage per arch")
     common(b, frames_default=30)
@@ -96,8 +105,12 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--width", type=int, default=None)
     lv.add_argument("--height", type=int, default=None)
 
-    v = sub.add_parser("validate", help="check a scene file only")
+    v = sub.add_parser("validate", help="check a scene and its inputs; print the resolved configuration")
     v.add_argument("scene", type=Path)
+    v.add_argument("--precision", choices=("f32", "f64"), default=None, help="for the memory estimate")
+    v.add_argument("--width", type=int, default=None, help="for the memory estimate")
+    v.add_argument("--height", type=int, default=None, help="for the memory estimate")
+    outside(v)
 
     pl = sub.add_parser("plot", help="draw a run's run.json as PNGs (needs the `plot` extra: matplotlib)")
     pl.add_argument("dir", type=Path, help="a run's output folder (holding run.json)")
@@ -146,6 +159,12 @@ def main(argv: list[str] | None = None) -> int:
                 "plot": _plot, "analyze": _analyze}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
+    except BrokenPipeError:        # whoever read our output stopped reading (`sandbox validate x | head`)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # no second error at exit
+        except (OSError, ValueError):
+            pass
+        return EXIT_OK
     except KeyboardInterrupt:
         return _fail("sandbox: interrupted by SIGINT", 130)
     except _Terminated:
@@ -205,15 +224,60 @@ def _internal_error(e: BaseException) -> int:
     return _fail(f"sandbox: internal error (a bug), {type(e).__name__}{': ' + detail if detail else ''}; {where}", 1)
 
 
-def _load(path: Path):
+MAX_IMAGE = 8192          # pixels per side, as the scene's render.width / height
+
+
+def _check_limits(args) -> None:
+    """The flags' limits, with the reason, before the scene is read."""
+    from .scene import MAX_FRAMES
+    for flag in ("--frames", "--threads", "--width", "--height", "--checkpoint-every"):
+        _positive(flag, getattr(args, flag[2:].replace("-", "_"), None))
+    frames = getattr(args, "frames", None)
+    if frames is not None and frames > MAX_FRAMES:
+        raise UsageError(f"sandbox: --frames: must be <= {MAX_FRAMES} (got {frames})")
+    for flag in ("--width", "--height"):
+        v = getattr(args, flag[2:], None)
+        if v is not None and not 16 <= v <= MAX_IMAGE:
+            raise UsageError(f"sandbox: {flag}: must be 16 .. {MAX_IMAGE} pixels, as render.{flag[2:]} (got {v})")
+    threads = getattr(args, "threads", None)
+    if threads is not None and threads > 1024:
+        raise UsageError(f"sandbox: --threads: must be <= 1024 (got {threads})")
+
+
+def _load(path: Path, args=None, render: bool = True):
+    """The scene, its inputs checked (audio decoded) and its memory estimated against what the
+    machine has available, before anything is allocated: (scene, memory estimate)."""
+    from .builder import check_inputs
+    from .memory import OutOfMemory, check, estimate
     from .scene import load_scene
-    return load_scene(path)
+    if args is not None:
+        _check_limits(args)
+    scene = load_scene(path, allow_outside_paths=bool(getattr(args, "allow_outside_paths", False)))
+    audio = check_inputs(scene)
+    est = estimate(scene, getattr(args, "width", None), getattr(args, "height", None),
+                   getattr(args, "precision", None), render=render)
+    try:
+        check(scene, est)
+    except OutOfMemory as e:
+        raise UsageError(str(e)) from None
+    return scene, est, audio
 
 
 def _validate(args) -> int:
-    scene = _load(args.scene)
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")   # validate's output is the report only
+    from .builder import resolved_config
+    scene, est, audio = _load(args.scene, args)
     print(f"{scene.path.name}: ok ({scene.particle_count} particles, {len(scene.colliders)} colliders, "
           f"h = {scene.meta.dt:.6g} s)")
+    for path, a in audio.items():
+        print(f"  audio {Path(path).name}: {a['sample_rate']} Hz, {a['frames'] / a['sample_rate']:.3f} s")
+    print(f"  memory: about {est.line()}")
+    for key, value in resolved_config(scene, precision=args.precision).items():
+        if key == "stages":
+            for st in value:
+                print(f"  stage {st['stage']}: {'on' if st['enabled'] else 'off'} ({st['reason']})")
+        else:
+            print(f"  {key} = {value}")
     return EXIT_OK
 
 
@@ -252,11 +316,7 @@ def _check_video_args(args, video: Path | None) -> None:
 
 def _run(args) -> int:
     _check_arch(args.arch)
-    _positive("--frames", args.frames)
-    _positive("--threads", args.threads)
-    _positive("--width", args.width)
-    _positive("--height", args.height)
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args, render=not args.window and (not args.no_png or args.video is not None))
     if args.window:
         given = [f for f, v in (("--out", args.out), ("--video", args.video), ("--crf", args.crf),
                                 ("--fps", args.fps), ("--every", args.every != 1 or None),
@@ -329,9 +389,11 @@ def _view(argv: list[str]) -> int:
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
+    p.add_argument("--allow-outside-paths", action="store_true",
+                   help="let the scene's asset paths be absolute or leave the scene's folder tree")
     args = p.parse_args(argv)
     _check_arch(args.arch)
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     reason = _display_reason()
     if reason is None:
         return _view_scene(scene, args)
@@ -353,11 +415,8 @@ def _live(args) -> int:
     """Live input -> the scene's emitters and bindings (app.live): a window where one can
     open, else (or with --headless) frames into --out."""
     _check_arch(args.arch)
-    _positive("--frames", args.frames)
-    _positive("--width", args.width)
-    _positive("--height", args.height)
     from .live import DeviceSource, FileSource, LiveDriver, LiveError, check_live_scene
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     check_live_scene(scene)
     if args.fast and args.input is None:
         raise UsageError("sandbox: --fast: only with --input FILE (a device arrives in real time)")
@@ -394,9 +453,8 @@ def _live(args) -> int:
 
 
 def _bench(args) -> int:
-    _positive("--frames", args.frames)
     from .bench import run_bench
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     arches = [a.strip() for a in (args.arch or "cpu").split(",") if a.strip()]
     for a in arches:
         _check_arch(a)

@@ -9,6 +9,8 @@ Units: metres, seconds, kilograms; angles in degrees.
 from __future__ import annotations
 
 import math
+import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -298,8 +300,12 @@ class _Reader:
             return v
         if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
             self.ctx.fail(self.key(k), f"must be {'an integer' if integer else 'a number'} (got {_show(v)})")
+        if isinstance(v, int) and abs(v) > 2**63:     # TOML integers are 64-bit; tomllib reads any size
+            self.ctx.fail(self.key(k), f"must fit in 64 bits (got {_show(v)})")
         if not math.isfinite(v):
             self.ctx.fail(self.key(k), f"must be finite (got {v})")
+        if le is None and abs(v) > MAX_MAGNITUDE:
+            self.ctx.fail(self.key(k), f"must be within +-{MAX_MAGNITUDE:g}: not a physical value (got {v:g})")
         if gt is not None and not v > gt:
             self.ctx.fail(self.key(k), f"must be > {gt} (got {v})")
         if ge is not None and not v >= ge:
@@ -322,22 +328,27 @@ class _Reader:
             self.ctx.fail(self.key(k), f"must be one of {', '.join(repr(c) for c in choices)} (got {v!r})")
         return v
 
-    def vec3(self, k, default=_MISSING, *, positive=False) -> Vec3:
+    def vec3(self, k, default=_MISSING, *, positive=False, bound=None) -> Vec3:
+        """3 finite numbers, each within +-``bound`` (default MAX_COORDINATE)."""
         v = self.raw(k, default)
         if v is default and default is not _MISSING:
             return v
         vec = _as_vec3(self.ctx, self.key(k), v)
+        bound = MAX_COORDINATE if bound is None else bound
+        if max(abs(c) for c in vec) > bound:
+            self.ctx.fail(self.key(k), f"components must lie within +-{bound:g} (got {list(vec)})")
         if positive and min(vec) <= 0:
             self.ctx.fail(self.key(k), f"components must be > 0 (got {list(vec)})")
         return vec
 
-    def array(self, k, shape_tail: tuple[int, ...], default=_MISSING) -> np.ndarray:
+    def array(self, k, shape_tail: tuple[int, ...], default=_MISSING, bound=None) -> np.ndarray:
+        """Finite numbers of shape (n, *shape_tail), each within +-``bound`` (default MAX_COORDINATE)."""
         v = self.raw(k, default)
         if v is default and default is not _MISSING:
             return v
         try:
             a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             self.ctx.fail(self.key(k), "must be an array of numbers")
         want = "(n, 3)" if shape_tail == (3,) else "(n,)"
         if a.ndim != 1 + len(shape_tail) or a.shape[1:] != shape_tail or a.shape[0] == 0:
@@ -345,11 +356,19 @@ class _Reader:
         bad = np.argwhere(~np.isfinite(a))
         if bad.size:
             self.ctx.fail(f"{self.key(k)}[{bad[0][0]}]", "must be finite")
+        bound = MAX_COORDINATE if bound is None else bound
+        bad = np.argwhere(np.abs(a) > bound)
+        if bad.size:
+            self.ctx.fail(f"{self.key(k)}[{bad[0][0]}]", f"must lie within +-{bound:g} (got {a[tuple(bad[0])]:g})")
         return a
 
 
 def _show(v) -> str:
-    s = repr(v)
+    try:
+        s = repr(v)
+    except ValueError:             # an int past Python's int-string limit
+        return f"<{type(v).__name__} of ~{v.bit_length() * 0.30103:.0f} digits>" if isinstance(v, int) else "<value>"
+    s = " ".join(s.split())        # one line, whatever the string held
     return s if len(s) <= 40 else s[:37] + "..."
 
 
@@ -357,6 +376,8 @@ def _as_vec3(ctx, path, v) -> Vec3:
     if (not isinstance(v, list) or len(v) != 3
             or any(isinstance(c, bool) or not isinstance(c, (int, float)) for c in v)):
         ctx.fail(path, f"must be 3 numbers [x, y, z] (got {_show(v)})")
+    if any(isinstance(c, int) and abs(c) > 2**63 for c in v):
+        ctx.fail(path, f"components must fit in 64 bits (got {_show(v)})")
     if not all(math.isfinite(c) for c in v):
         ctx.fail(path, f"must be finite (got {v})")
     return (float(v[0]), float(v[1]), float(v[2]))
@@ -365,25 +386,88 @@ def _as_vec3(ctx, path, v) -> Vec3:
 @dataclass
 class _Ctx:
     file: Path
+    allow_outside_paths: bool = False     # --allow-outside-paths: asset paths may leave the scene's tree
 
     def fail(self, key: str, problem: str):
         raise SceneError(f"{self.file.name}: {key}: {problem}")
 
 
+def scene_root(scene_path: Path) -> Path:
+    """The folder tree a scene's asset paths must stay in: the scene file's folder, or, for a
+    scene inside a project's ``scenes/`` folder (``scenes/x.toml``, ``scenes/bench/y.toml``),
+    the project folder holding ``scenes/`` and ``assets/`` (the shipped scenes say
+    ``../assets/drums.ogg``)."""
+    folder = Path(scene_path).resolve().parent
+    for f in (folder, *folder.parents):
+        if f.name == "scenes":
+            return f.parent
+    return folder
+
+
+def _asset_path(ctx: _Ctx, key: str, name: str, base: Path) -> Path:
+    """An asset (audio) path of the scene: relative to the scene file, inside the scene's
+    tree (``scene_root``) unless --allow-outside-paths, and a regular file."""
+    if "\0" in name or not name.strip():
+        ctx.fail(key, f"must be a file name (got {_show(name)})")
+    given = Path(name)
+    if given.is_absolute() and not ctx.allow_outside_paths:
+        ctx.fail(key, f"absolute path '{name}' refused: asset paths are relative to the scene file "
+                      "(--allow-outside-paths allows it)")
+    problem = None
+    try:
+        path = (base / given).resolve()
+        root = scene_root(ctx.file)
+    except (OSError, RuntimeError, ValueError) as e:     # a symlink loop (RuntimeError on 3.10), NUL
+        ctx.fail(key, f"cannot resolve {_show(name)}: {e}")
+    if not (path == root or root in path.parents) and not ctx.allow_outside_paths:
+        ctx.fail(key, f"'{name}' leaves the scene's folder tree {root} (--allow-outside-paths allows it)")
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        problem = f"no such audio file '{name}'"
+    except OSError as e:            # ENAMETOOLONG, ELOOP, EACCES, ...
+        problem = f"cannot open {_show(name)}: {e.strerror or e}"
+    if problem:
+        ctx.fail(key, problem)
+    if stat.S_ISDIR(mode):
+        ctx.fail(key, f"'{name}' is a directory, not an audio file")
+    if not stat.S_ISREG(mode):
+        kind = ("a character device" if stat.S_ISCHR(mode) else "a block device" if stat.S_ISBLK(mode)
+                else "a fifo" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) else "not a file")
+        ctx.fail(key, f"'{name}' is {kind}, not a regular file: audio must be a regular file")
+    return path
+
+
 # ---------------------------------------------------------------------------- sections
+
+# Limits checked at validation, with the reason in the message (issue 13: a value past them
+# used to fail later, as a ZeroDivisionError, an allocation failure or a run that never ends).
+MAX_FPS = 10_000.0             # [1/s] frames per second
+MAX_SUBSTEPS = 10_000          # steps per frame
+MIN_STEP, MAX_STEP = 1e-7, 1.0  # [s] step size h: below, f32 time stops advancing; above, nothing is resolved
+MAX_FRAMES = 10_000_000        # frames of a run (46 h of video at 60 fps)
+MAX_SPEED = 1e6                # [m/s] initial speeds: sim.world's blow-up speed (WorldConfig.speed_limit)
+MAX_GRAVITY = 1e6              # [m/s^2]
+MAX_COORDINATE = 1e9           # [m] positions, domain and collider geometry (every 3-vector, every array)
+MAX_MAGNITUDE = 1e15           # any other number without a bound of its own
+MIN_RADIUS = 1e-6              # [m] particle radius (a smaller one has no mass in f32)
 
 def _meta(ctx: _Ctx, t) -> SceneMeta:
     r = _Reader(ctx, t, "scene", ("name", "seed", "fps", "substeps", "frames", "arch", "precision"))
     d = SceneMeta()
-    return SceneMeta(
+    meta = SceneMeta(
         name=r.string("name", d.name),
-        seed=r.number("seed", d.seed, ge=0, integer=True),
-        fps=r.number("fps", d.fps, gt=0),
-        substeps=r.number("substeps", d.substeps, ge=1, integer=True),
-        frames=r.number("frames", d.frames, ge=0, integer=True),
+        seed=r.number("seed", d.seed, ge=0, le=2**63 - 1, integer=True),
+        fps=r.number("fps", d.fps, gt=0, le=MAX_FPS),
+        substeps=r.number("substeps", d.substeps, ge=1, le=MAX_SUBSTEPS, integer=True),
+        frames=r.number("frames", d.frames, ge=0, le=MAX_FRAMES, integer=True),
         arch=r.string("arch", d.arch, ("auto", "cpu", "cuda", "vulkan")),
         precision=r.string("precision", d.precision, ("f32", "f64")),
     )
+    if not MIN_STEP <= meta.dt <= MAX_STEP:
+        ctx.fail("scene.fps", f"gives a step h = 1 / (fps * substeps) = {meta.dt:.3g} s, outside "
+                              f"[{MIN_STEP:g}, {MAX_STEP:g}] s (fps {meta.fps:g}, substeps {meta.substeps})")
+    return meta
 
 
 def _physics(ctx: _Ctx, t) -> Physics:
@@ -396,15 +480,27 @@ def _physics(ctx: _Ctx, t) -> Physics:
     if r.has("stages"):
         s = _Reader(ctx, r.raw("stages"), "physics.stages", STAGE_NAMES)
         stages = {k: s.boolean(k) for k in s.table}
+    ccd = r.string("ccd", d.ccd, ("auto", "on", "off"))
+    if "ccd" in stages:            # the same switch as physics.ccd = "on" | "off"
+        want = "on" if stages["ccd"] else "off"
+        if r.has("ccd") and ccd not in ("auto", want):
+            ctx.fail("physics.stages.ccd", f"= {str(stages['ccd']).lower()} contradicts physics.ccd = {ccd!r}")
+        ccd = want
+    gravity = r.vec3("gravity", d.gravity, bound=MAX_GRAVITY)
+    if stages.get("clusters") is False and (stages.get("collision_impulses", True)    # contact impulses are
+                                            or stages.get("contact_impulses", any(gravity))):  # on under gravity
+        ctx.fail("physics.stages.clusters", "= false is refused: the impulse solvers work cluster by cluster "
+                 "(without clusters no impulse would be applied); to solve no contacts, set "
+                 "stages.collision_impulses = false and stages.contact_impulses = false as well")
     det = r.raw("deterministic", None)
     if det is not None:
         det = r.boolean("deterministic")
     return Physics(
-        gravity=r.vec3("gravity", d.gravity),
+        gravity=gravity,
         restitution=r.number("restitution", d.restitution, ge=0, le=1),
         restitution_threshold=r.number("restitution_threshold", d.restitution_threshold),
-        solver_iterations=r.number("solver_iterations", d.solver_iterations, ge=1, integer=True),
-        ccd=r.string("ccd", d.ccd, ("auto", "on", "off")),
+        solver_iterations=r.number("solver_iterations", d.solver_iterations, ge=1, le=10_000, integer=True),
+        ccd=ccd,
         max_push_speed=r.number("max_push_speed", d.max_push_speed),
         contact_margin=r.number("contact_margin", d.contact_margin, ge=0),
         deterministic=det,
@@ -439,15 +535,28 @@ def _per_particle(r: _Reader, n: int, single: str, many: str, what: str) -> np.n
         bad = np.flatnonzero(a <= 0)
         if bad.size:
             r.ctx.fail(f"{r.key(many)}[{bad[0]}]", f"{what} must be > 0 (got {a[bad[0]]})")
+        bad = np.flatnonzero(a < MIN_RADIUS) if what == "radius" else bad
+        if bad.size:
+            r.ctx.fail(f"{r.key(many)}[{bad[0]}]", f"radius must be >= {MIN_RADIUS:g} m (got {a[bad[0]]:g})")
         return a
-    v = r.number(single, gt=0) if r.has(single) else r.ctx.fail(r.key(single), "missing required key")
+    if not r.has(single):
+        r.ctx.fail(r.key(single), "missing required key")
+    v = _radius(r, single, _MISSING) if what == "radius" else r.number(single, gt=0)
     return np.full(n, v)
+
+
+def _radius(r: _Reader, key: str, default) -> float:
+    """A particle radius: > 0 and at least MIN_RADIUS (a smaller one has no mass in f32)."""
+    v = r.number(key, default, gt=0)
+    if v < MIN_RADIUS:
+        r.ctx.fail(r.key(key), f"must be >= {MIN_RADIUS:g} m (got {v:g})")
+    return v
 
 
 def _particles_list(ctx, r: _Reader, i: int) -> ParticleGroup:
     x = r.array("positions", (3,))
     n = x.shape[0]
-    v = r.array("velocities", (3,), None)
+    v = r.array("velocities", (3,), None, bound=MAX_SPEED)
     if v is None:
         v = np.zeros((n, 3))
     elif v.shape[0] != n:
@@ -486,14 +595,17 @@ def _particles_block(ctx, r: _Reader, i: int, seed: int) -> ParticleGroup:
     for ax in range(3):
         if not hi[ax] >= lo[ax]:
             ctx.fail(r.key("max"), f"must be >= min on every axis (got min {list(lo)}, max {list(hi)})")
-    radius = r.number("radius", 0.5 * spacing, gt=0)
+    radius = _radius(r, "radius", 0.5 * spacing)
     jitter = r.number("jitter", 0.0, ge=0, le=0.5)
     density = r.number("density", 1000.0, gt=0)
-    vel = r.vec3("velocity", (0.0, 0.0, 0.0))
-    counts = [int(math.floor((hi[ax] - lo[ax]) / spacing + 1e-9)) + 1 for ax in range(3)]
+    vel = r.vec3("velocity", (0.0, 0.0, 0.0), bound=MAX_SPEED)
+    per_axis = [math.floor((hi[ax] - lo[ax]) / spacing + 1e-9) + 1.0 for ax in range(3)]   # floats: may be 1e300
+    if math.prod(per_axis) > MAX_BLOCK_PARTICLES:
+        total = math.prod(per_axis)
+        ctx.fail(r.key("spacing"), f"gives {f'{total:.3g}' if math.isfinite(total) else 'more than 1e308'} particles "
+                 f"({' x '.join(f'{c:.3g}' for c in per_axis)}), more than {MAX_BLOCK_PARTICLES}")
+    counts = [int(c) for c in per_axis]
     n = counts[0] * counts[1] * counts[2]
-    if n > MAX_BLOCK_PARTICLES:
-        ctx.fail(r.key("spacing"), f"gives {n} particles, more than {MAX_BLOCK_PARTICLES}")
     lattice = r.string("lattice", "cubic", choices=("cubic", "hexagonal"))
     if lattice == "cubic":
         axes = [lo[ax] + spacing * np.arange(counts[ax]) for ax in range(3)]
@@ -513,25 +625,22 @@ def _particles_block(ctx, r: _Reader, i: int, seed: int) -> ParticleGroup:
 
 def _particles_audio(ctx, r: _Reader, i: int, base: Path) -> ParticleGroup:
     d = AudioSpec(file=Path())
-    fname = r.string("file")
-    path = (base / fname).resolve()
-    if not path.is_file():
-        ctx.fail(r.key("file"), f"no such audio file '{fname}'")
+    path = _asset_path(ctx, r.key("file"), r.string("file"), base)
     frame_size = r.number("frame_size", d.frame_size, ge=2, integer=True)
     hop = r.number("hop", d.hop, ge=1, integer=True)
     spec = AudioSpec(
         file=path,
-        count=r.number("count", d.count, ge=1, integer=True),
+        count=r.number("count", d.count, ge=1, le=MAX_BLOCK_PARTICLES, integer=True),
         frame_size=frame_size,
         hop=hop,
         window=r.string("window", d.window, ("hann", "rect")),
         mapping=r.string("mapping", d.mapping, ("paper", "spectral")),
         emit=r.string("emit", d.emit, ("start", "stream", "onset", "beat")),
-        radius=r.number("radius", d.radius, gt=0),
+        radius=_radius(r, "radius", d.radius),
         position_min=r.vec3("position_min", d.position_min),
         position_max=r.vec3("position_max", d.position_max),
-        velocity_min=r.vec3("velocity_min", d.velocity_min),
-        velocity_max=r.vec3("velocity_max", d.velocity_max),
+        velocity_min=r.vec3("velocity_min", d.velocity_min, bound=MAX_SPEED),
+        velocity_max=r.vec3("velocity_max", d.velocity_max, bound=MAX_SPEED),
         mass_min=r.number("mass_min", d.mass_min, gt=0),
         mass_max=r.number("mass_max", d.mass_max, gt=0),
     )
@@ -697,10 +806,7 @@ def _audio(ctx, t, base: Path) -> AudioAnalysis:
     r = _Reader(ctx, t, "audio", ("file", "frame_size", "hop", "bands", "band_edges", "fmin", "fmax", "attack",
                                   "decay", "onset_threshold", "refractory", "compression"))
     d = AudioAnalysis(file=Path())
-    fname = r.string("file")
-    path = (base / fname).resolve()
-    if not path.is_file():
-        ctx.fail("audio.file", f"no such audio file '{fname}'")
+    path = _asset_path(ctx, "audio.file", r.string("file"), base)
     edges = None
     if r.has("band_edges"):
         e = r.array("band_edges", ())
@@ -777,7 +883,7 @@ def _emitters(ctx, entries) -> tuple:
             burst=r.number("burst", d.burst, ge=0, le=1e7),
             count=r.number("count", d.count, ge=1, le=MAX_BLOCK_PARTICLES, integer=True),
             start=start, stop=stop,
-            radius=r.number("radius", d.radius, gt=0),
+            radius=_radius(r, "radius", d.radius),
             density=r.number("density", d.density, gt=0),
             color=color,
         ))
@@ -852,13 +958,26 @@ TOP_KEYS = ("scene", "physics", "domain", "particles", "colliders", "render", "o
             "bindings")
 
 
-def parse_scene(text: str, path: Path) -> Scene:
+def parse_scene(text: str, path: Path, allow_outside_paths: bool = False) -> Scene:
+    """Validate a scene's text (``path`` names it in messages and anchors its relative paths);
+    raises ``SceneError`` with a one-line message."""
     path = Path(path)
-    ctx = _Ctx(path)
+    try:
+        return _parse_scene(text, path, allow_outside_paths)
+    except RecursionError:         # arrays or tables nested hundreds deep (tomllib, numpy recurse)
+        raise SceneError(f"{path.name}: nested too deep (arrays or tables nested hundreds of levels)") from None
+    except MemoryError:
+        raise SceneError(f"{path.name}: too large to hold in memory") from None
+
+
+def _parse_scene(text: str, path: Path, allow_outside_paths: bool) -> Scene:
+    ctx = _Ctx(path, allow_outside_paths)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{path.name}: TOML syntax error: {e}") from None
+        raise SceneError(f"{path.name}: TOML syntax error: {' '.join(str(e).split())}") from None
+    except ValueError as e:        # an integer of thousands of digits (Python's int-string limit)
+        raise SceneError(f"{path.name}: TOML value error: {' '.join(str(e).split())[:120]}") from None
     top = _Reader(ctx, data, "", TOP_KEYS)
     base = path.resolve().parent
     meta = _meta(ctx, top.raw("scene", {}))
@@ -884,13 +1003,25 @@ def parse_scene(text: str, path: Path) -> Scene:
     return scene
 
 
-def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene file; raises ``SceneError`` with a one-line message."""
+MAX_SCENE_BYTES = 64 << 20     # a scene file is text; a bigger one is a mistake (a device, a log)
+
+
+def load_scene(path: str | Path, allow_outside_paths: bool = False) -> Scene:
+    """Read and validate a scene file; raises ``SceneError`` with a one-line message.
+    ``allow_outside_paths``: asset paths may be absolute or leave the scene's folder tree."""
     path = Path(path)
-    if not path.exists():
-        raise SceneError(f"{path.name}: no such scene file ({path})")
-    if path.is_dir():
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise SceneError(f"{path.name}: no such scene file ({path})") from None
+    except OSError as e:
+        raise SceneError(f"{path.name}: cannot read ({e.strerror or e})") from None
+    if stat.S_ISDIR(mode):
         raise SceneError(f"{path.name}: is a directory, not a scene file")
+    if not stat.S_ISREG(mode):
+        raise SceneError(f"{path.name}: is not a regular file (a device, fifo or socket), not a scene file")
+    if os.stat(path).st_size > MAX_SCENE_BYTES:
+        raise SceneError(f"{path.name}: is larger than {MAX_SCENE_BYTES >> 20} MiB: not a scene file")
     try:
         raw = path.read_bytes()
     except OSError as e:
@@ -899,4 +1030,4 @@ def load_scene(path: str | Path) -> Scene:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise SceneError(f"{path.name}: not a UTF-8 text file") from None
-    return parse_scene(text, path)
+    return parse_scene(text, path, allow_outside_paths)

@@ -499,3 +499,32 @@ class World:
             "m": self.model.particle_mass.to_numpy()[:n].astype(np.float64),
             "r": self.model.particle_radius.to_numpy()[:n].astype(np.float64),
         }
+
+
+def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, radius_max: float,
+                      emits: bool) -> dict:
+    """Every value a world derives from its configuration, without allocating it (``sandbox
+    validate`` prints it, run.json records it under ``resolved_config``): the restitution
+    threshold, contact margin, grid cell size, slop, push-out speed cap, contact capacity and
+    the stage plan.  The same formulas as ``World.__init__`` / ``_init_detection``;
+    tests/test_reliability.py checks that a built world holds these values."""
+    plan = build_plan(cfg, particle_count, emits)
+    margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * radius_max
+    return {
+        "dt": float(cfg.dt),
+        "restitution_threshold": float(cfg.auto_threshold()),
+        "restitution_threshold_auto": cfg.restitution_threshold < 0,
+        "contact_margin": float(margin),
+        "cell_size": float(2.0 * radius_max + margin),
+        "contact_slop": float(cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * radius_min),
+        "max_push_speed": float(cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * radius_min / cfg.dt),
+        "contact_capacity": int(cfg.contact_capacity or max(1024, 8 * particle_count)),
+        "ccd": cfg.ccd,
+        "solver_mode": cfg.solver_mode,
+        "solver_iterations": int(cfg.solver_iterations),
+        "deterministic": bool(cfg.deterministic),
+        "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled
+                                                                 for s in plan) and any(cfg.gravity)),
+        "colliders": len(cfg.colliders),
+        "stages": [{"stage": s.name, "enabled": s.enabled, "reason": s.reason} for s in plan],
+    }

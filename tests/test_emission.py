@@ -7,6 +7,7 @@ its predecessor's 2 r after ceil(2 r / (v h)) steps); the numpy ``release_refere
 kernel's decisions; and bitwise repeat across thread counts.
 """
 import math
+import shutil
 
 import numpy as np
 
@@ -31,7 +32,7 @@ gravity = {list(gravity)}
 
 [[particles]]
 kind = "audio"
-file = "{CHORD}"
+file = "chord.wav"
 count = {count}
 frame_size = 1024
 hop = 512
@@ -45,6 +46,9 @@ velocity_max = {list(v)}
 """
     path = tmp_path / f"{name}.toml"
     path.write_text(text)
+    audio = tmp_path / "chord.wav"         # beside the scene: an asset path may not leave its folder
+    if not audio.exists():
+        shutil.copyfile(CHORD, audio)
     return path
 
 

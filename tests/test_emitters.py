@@ -186,7 +186,7 @@ size = 0.1
 def test_bad_emitter_and_binding_keys_name_the_key(tmp_path, extra, key, words):
     audio = (tmp_path / "a.wav")
     audio.write_bytes(b"x")                     # parsing only checks the file exists
-    text = SCENE.format(audio=audio.as_posix(), extra=extra)
+    text = SCENE.format(audio=audio.name, extra=extra)      # beside the scene: relative, as a user writes it
     with pytest.raises(SceneError) as err:
         parse_scene(textwrap.dedent(text), tmp_path / "s.toml")
     msg = str(err.value)
