@@ -328,26 +328,53 @@ def _run(args) -> int:
         if reason is not None:
             raise UsageError(f"sandbox: --window: {reason}")
         return _view_scene(scene, args)
+    resume = getattr(args, "resume", None)
+    every_k = getattr(args, "checkpoint_every", None)
+    if resume is not None:
+        if args.out is not None and args.out.resolve() != resume.resolve():
+            raise UsageError(f"sandbox: --resume: continues the run in {resume}; drop --out {args.out} "
+                             "(or give the same folder)")
+        if args.force:
+            raise UsageError("sandbox: --resume: continues the earlier run; --force would remove it")
+        args.out = resume
     out = _resolve_out(args, scene)
     video = args.video
     if video is None and scene.output.video is not None:
         video = out / scene.output.video
     _check_video_args(args, video)
-    from .export import FolderInUse, check_folder
+    from .export import CHECKPOINT, Checkpoint, CheckpointError, FolderInUse, check_folder
+    checkpoint = None
     try:
-        check_folder(out, args.force)                  # before anything is built: fail fast
-    except FolderInUse as e:
+        if resume is not None:
+            checkpoint = Checkpoint.read(resume)        # before anything is built: fail fast
+            if video is not None and (args.no_png or not scene.output.png):
+                raise UsageError(f"sandbox: --resume: the video is made again from the PNG frames, and this run "
+                                 f"writes none (--no-png); drop the video or the --no-png")
+        else:
+            check_folder(out, args.force)
+    except (FolderInUse, CheckpointError) as e:
         raise UsageError(f"sandbox: {e}") from None
     frames = args.frames or scene.meta.frames
+    if every_k is not None and every_k >= frames:
+        raise UsageError(f"sandbox: --checkpoint-every: {every_k} frames is not less than the run's {frames}: "
+                         f"no checkpoint would be written")
     from .export import run_headless
     from .session import Session
     png = not args.no_png and scene.output.png
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
                       width=args.width, height=args.height, render=png or video is not None)
     session.world.profile = bool(getattr(args, "profile", False))
+    if checkpoint is not None:
+        try:
+            checkpoint.check(session, frames, args.every, png)
+        except CheckpointError as e:
+            raise UsageError(f"sandbox: {e}") from None
+        if checkpoint.meta["frame"] + 1 >= frames:
+            raise UsageError(f"sandbox: --resume: {out / CHECKPOINT} is of frame {checkpoint.meta['frame']}, "
+                             f"the last of {frames}: nothing to continue")
     doc = run_headless(session, frames, out, video, png=png, started=_STARTED, audio=scene.output.audio,
                        every=args.every, video_fps=args.fps or scene.meta.fps / args.every, crf=args.crf,
-                       force=args.force)
+                       force=args.force, checkpoint_every=every_k, resume=checkpoint)
     enc = doc.get("video_encoding")
     clip = (f" + {doc['video']} ({enc['video_codec']}{' + ' + enc['audio_codec'] if enc['audio_codec'] else ''}, "
             f"{enc['frames']} frames at {enc['fps']:g} fps)") if enc else ""

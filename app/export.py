@@ -39,6 +39,7 @@ if TYPE_CHECKING:                     # the session pulls in Taichi; plot and th
 RUN_JSON_VERSION = 2          # 2: complete, status while running, frames_written, stage_ms_series
 TMP_SUFFIX = ".sandbox-tmp"   # every file is written under NAME + TMP_SUFFIX, then renamed
 FRAME_RE = re.compile(r"frame_\d{5,}\.png")
+CHECKPOINT = "checkpoint.npz"  # --checkpoint-every K: the full state of the last checkpointed frame
 PLOT_NAMES = ("clusters.png", "stage_times.png", "energy.png", "momentum.png", "overlap.png")
 
 
@@ -88,7 +89,7 @@ def run_files(out_dir: Path, video: Path | None = None) -> list[Path]:
     if not out_dir.is_dir():
         return []
     found = [p for p in out_dir.iterdir() if p.is_file() and (
-        FRAME_RE.fullmatch(p.name) or p.name in ("run.json", "state.npz", "error.log")
+        FRAME_RE.fullmatch(p.name) or p.name in ("run.json", "state.npz", "error.log", CHECKPOINT)
         or p.name.endswith(TMP_SUFFIX))]
     plots = out_dir / "plots"
     if plots.is_dir():
@@ -113,7 +114,8 @@ def holds_run(out_dir: Path) -> bool:
     """Whether ``out_dir`` holds an earlier run (run.json, state.npz or a frame PNG)."""
     if not out_dir.is_dir():
         return False
-    return any(p.name in ("run.json", "state.npz") or FRAME_RE.fullmatch(p.name) for p in out_dir.iterdir())
+    return any(p.name in ("run.json", "state.npz", CHECKPOINT) or FRAME_RE.fullmatch(p.name)
+               for p in out_dir.iterdir())
 
 
 def check_folder(out_dir: Path, force: bool) -> None:
@@ -465,18 +467,26 @@ class Outcome:
 def run_headless(session: Session, frames: int, out_dir: Path | None, video: Path | None,
                  png: bool = True, progress: bool = True, started: float | None = None,
                  audio: bool | None = None, every: int = 1, video_fps: float | None = None,
-                 crf: int | None = None, force: bool = False) -> dict:
+                 crf: int | None = None, force: bool = False, checkpoint_every: int | None = None,
+                 resume: "Checkpoint | None" = None) -> dict:
     """Simulate ``frames`` frames (frame 0 is the initial state), write every ``every``-th as
     PNG / video frame, keep run.json true to what is on disk, return the final run.json.
 
     Raises, after run.json has been rewritten with the status: ``NumericalError`` (exit 3),
     ``RunStopped`` (SIGINT / SIGTERM: 130 / 143), ``OutputError`` (a write failed); any other
     exception is re-raised with ``sandbox_log_dir`` set to the folder, where the CLI logs the
-    traceback."""
+    traceback.
+
+    ``checkpoint_every`` K: every K-th frame the full state goes to ``DIR/checkpoint.npz``
+    (atomically); ``resume``: a ``Checkpoint`` read from ``out_dir`` — the world continues
+    from it, the earlier frames' PNGs stay (and feed the video again)."""
     started = time.perf_counter() if started is None else started
     export = _Export(session, frames, out_dir, video, png, audio, every, video_fps, crf, started)
+    export.checkpoint_every = checkpoint_every
     with _StopAtFrameBoundary() as stop:        # a signal from here on stops the run cleanly
-        if out_dir is not None:
+        if resume is not None:
+            export.resume_from(resume)
+        elif out_dir is not None:
             check_folder(out_dir, force)
             try:
                 if force:
@@ -522,6 +532,10 @@ class _Export:
         self.render_s = 0.0
         self.meta = {"out": str(out_dir) if out_dir is not None else None, "png": self.png,
                      "started_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "pid": os.getpid()}
+        self.first = 0                  # first frame this process simulates (> 0 after --resume)
+        self.checkpoint_every: int | None = None
+        self.checkpoint_frame: int | None = None
+        self.resumed: dict | None = None
 
     # -- steps of the run
     def start(self, progress: bool) -> None:
@@ -538,12 +552,16 @@ class _Export:
             self.writer = VideoWriter(self.video, r.width, r.height, self.video_fps, track,
                                       frames=math.ceil(self.frames_requested / self.every), crf=self.crf,
                                       files=self.files)
+            if self.first > 0:          # resumed: the frames before the checkpoint, from their PNGs
+                import imageio.v3 as iio
+                for f in range(0, self.first, self.every):
+                    self.writer.add(iio.imread(self.out_dir / f"frame_{f:05d}.png"))
         self.bar = _Progress(self.frames_requested, scene.meta.name, progress)
 
     def loop(self, stop: _StopAtFrameBoundary) -> None:
         session, world = self.session, self.session.world
         self.t_loop = time.perf_counter()
-        for f in range(self.frames_requested):
+        for f in range(self.first, self.frames_requested):
             if stop.signum is not None:
                 return
             before = dict(world.stage_seconds)
@@ -561,7 +579,36 @@ class _Export:
                 render_s = time.perf_counter() - t_r
                 self.frames_written += 1
             self._whole_frame(f, health, before, world.stage_seconds, render_s)
+            if self.checkpoint_every and f % self.checkpoint_every == 0 and f > self.first:
+                self._checkpoint(f)
             self.bar.advance(world.time)
+
+    # -- checkpoints
+    def _checkpoint(self, f: int) -> None:
+        """The full state after frame ``f``, atomically, into DIR/checkpoint.npz."""
+        if self.out_dir is None:
+            return
+        cp = Checkpoint(self.session.world.save_state(), {
+            "frame": f, "frames_written": self.frames_written, "series": self.series,
+            "stage_series": self.stage_series, "cluster_events": self.session.world.cluster_events,
+            "last_momentum": getattr(self.session.world, "_last_momentum", None),
+            "identity": run_identity(self.session, self.frames_requested, self.every, self.png)})
+        self.files.write_bytes(self.out_dir / CHECKPOINT, cp.to_bytes())
+        self.checkpoint_frame = f
+
+    def resume_from(self, cp: "Checkpoint") -> None:
+        """Continue after the checkpoint's frame: the world's state, the frames' records."""
+        session, world, m = self.session, self.session.world, cp.meta
+        world.load_state(cp.arrays)
+        if m["last_momentum"] is not None:
+            world._last_momentum = np.asarray(m["last_momentum"], np.float64)
+        world.cluster_events = {k: list(v) for k, v in m["cluster_events"].items()}
+        session.frame_index = self.last_frame = self.checkpoint_frame = m["frame"]
+        self.first = m["frame"] + 1
+        self.series = list(m["series"])
+        self.stage_series = m["stage_series"]
+        self.frames_written = m["frames_written"]
+        self.resumed = {"frame": m["frame"], "checkpoint": CHECKPOINT}
 
     def _whole_frame(self, f, health, before, after, render_s) -> None:
         """Frame ``f`` is simulated and every file of it written."""
@@ -667,6 +714,9 @@ class _Export:
             "dt": world.h,
             "fps": scene.meta.fps,
             "video": str(self.video) if self.video else None,
+            "resolved_config": resolved_config_report(session),
+            "checkpoint_every": self.checkpoint_every, "checkpoint_frame": self.checkpoint_frame,
+            "resumed_from": self.resumed,
             **self.meta,
         }
 
@@ -677,7 +727,9 @@ class _Export:
                     "exit_code": outcome.exit_code, "failure": outcome.report(),
                     "frames_requested": self.frames_requested, "frames_written": self.frames_written,
                     "last_frame": self.last_frame, "every": self.every, "state_frame": state_frame,
-                    "video_encoding": video_report, "stage_ms_series": self.stage_series, **self.meta})
+                    "video_encoding": video_report, "stage_ms_series": self.stage_series,
+                    "checkpoint_every": self.checkpoint_every, "checkpoint_frame": self.checkpoint_frame,
+                    "resumed_from": self.resumed, **self.meta})
         return doc
 
 
@@ -727,6 +779,7 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "stages": world.plan_report(),
         "stages_run": [s.name for s in world.plan if s.enabled],
         "solver_mode": world.cfg.solver_mode,
+        "resolved_config": resolved_config_report(session),
         "solver_colour_fallbacks": getattr(getattr(world, "solver", None), "colour_fallbacks", 0),
         "clusters": world.cluster_report(),
         "cluster_events": world.cluster_events,
@@ -735,3 +788,71 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "health_series": series,
         "video": str(video) if video else None,
     }
+
+
+# ---------------------------------------------------------------------------- resolved configuration
+
+def resolved_config_report(session: Session) -> dict:
+    """run.json's ``resolved_config``: every value the world derived from the scene
+    (sim.world.resolved_settings, the same figures ``sandbox validate`` prints), as built."""
+    from app.builder import radius_range
+    from sim.world import resolved_settings
+    world = session.world
+    r_min, r_max = radius_range(session.scene)
+    doc = {"arch": session.runtime.arch, "precision": session.runtime.precision, "particles": world.capacity}
+    doc.update(resolved_settings(world.cfg, world.capacity, r_min, r_max, emits="emission" in world.enabled))
+    return doc
+
+
+# ---------------------------------------------------------------------------- checkpoints
+
+class CheckpointError(Exception):
+    """--resume: no usable checkpoint in the folder, or one of another run (exit 2)."""
+
+
+def run_identity(session: Session, frames: int, every: int, png: bool) -> dict:
+    """What must match for a checkpoint to continue this run: the scene's bytes, the arch,
+    precision, threads, frames, the PNG stride and the determinism switch."""
+    import hashlib
+    scene = session.scene
+    try:
+        digest = hashlib.sha256(Path(scene.path).read_bytes()).hexdigest()
+    except OSError:
+        digest = None
+    rt = session.runtime
+    return {"scene": str(Path(scene.path).resolve()), "scene_sha256": digest, "arch": rt.arch,
+            "precision": rt.precision, "threads": rt.threads, "frames": frames, "every": every, "png": png,
+            "deterministic": session.world.cfg.deterministic, "particles": session.world.capacity}
+
+
+@dataclass
+class Checkpoint:
+    arrays: dict                    # sim.world.World.save_state()
+    meta: dict                      # frame, records of the frames so far, identity
+
+    def to_bytes(self) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.frombuffer(json_bytes(self.meta), np.uint8), **self.arrays)
+        return buf.getvalue()
+
+    @classmethod
+    def read(cls, out_dir: Path) -> "Checkpoint":
+        path = out_dir / CHECKPOINT
+        if not path.is_file():
+            raise CheckpointError(f"--resume: {out_dir} holds no {CHECKPOINT} (run with --checkpoint-every K first)")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files if k != "meta"}
+                meta = json.loads(bytes(z["meta"]).decode())
+            meta["frame"], meta["identity"]      # noqa: B018 -- the keys a checkpoint must have
+        except Exception as e:  # noqa: BLE001 -- a truncated or foreign file: zipfile, numpy, json errors
+            raise CheckpointError(f"--resume: {path} is not a readable checkpoint ({type(e).__name__}: {e})") from None
+        return cls(arrays, meta)
+
+    def check(self, session: Session, frames: int, every: int, png: bool) -> None:
+        want = run_identity(session, frames, every, png)
+        got = self.meta["identity"]
+        for key in want:
+            if got.get(key) != want[key]:
+                raise CheckpointError(f"--resume: {CHECKPOINT} is of another run: {key} was {got.get(key)!r}, "
+                                      f"now {want[key]!r} (resume with the same command)")

@@ -447,7 +447,6 @@ MAX_SUBSTEPS = 10_000          # steps per frame
 MIN_STEP, MAX_STEP = 1e-7, 1.0  # [s] step size h: below, f32 time stops advancing; above, nothing is resolved
 MAX_FRAMES = 10_000_000        # frames of a run (46 h of video at 60 fps)
 MAX_SPEED = 1e6                # [m/s] initial speeds: sim.world's blow-up speed (WorldConfig.speed_limit)
-MAX_GRAVITY = 1e6              # [m/s^2]
 MAX_COORDINATE = 1e9           # [m] positions, domain and collider geometry (every 3-vector, every array)
 MAX_MAGNITUDE = 1e15           # any other number without a bound of its own
 MIN_RADIUS = 1e-6              # [m] particle radius (a smaller one has no mass in f32)
@@ -486,7 +485,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         if r.has("ccd") and ccd not in ("auto", want):
             ctx.fail("physics.stages.ccd", f"= {str(stages['ccd']).lower()} contradicts physics.ccd = {ccd!r}")
         ccd = want
-    gravity = r.vec3("gravity", d.gravity, bound=MAX_GRAVITY)
+    gravity = r.vec3("gravity", d.gravity)
     if stages.get("clusters") is False and (stages.get("collision_impulses", True)    # contact impulses are
                                             or stages.get("contact_impulses", any(gravity))):  # on under gravity
         ctx.fail("physics.stages.clusters", "= false is refused: the impulse solvers work cluster by cluster "

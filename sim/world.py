@@ -500,6 +500,63 @@ class World:
             "r": self.model.particle_radius.to_numpy()[:n].astype(np.float64),
         }
 
+    # ------------------------------------------------------------------ checkpoints
+
+    def _checkpoint_fields(self) -> dict:
+        """Every field whose value carries from one step to the next, by name: the state
+        (positions, velocities, impact bookkeeping, live count = the emission cursor) and the
+        warm-start impulses of the contact solver (sim.impulses.ContactImpulses, keyed by
+        contact).  Static data (radius, mass, emission times, spawn points) is rebuilt from the
+        scene.  Fields renamed in sim/ are adjusted here, in one place."""
+        st = self.state
+        fields = {"particle_x": st.particle_x, "particle_v": st.particle_v,
+                  "particle_v_impact": st.particle_v_impact, "particle_impact_toi": st.particle_impact_toi,
+                  "particle_count": st.particle_count}
+        if self.contacts is not None:
+            ci = self.solver.contact_impulses
+            fields.update({"contact_impulse": ci.contact_impulse, "previous_key_start": ci.previous_key_start,
+                           "previous_b": ci.previous_b, "previous_normal": ci.previous_normal,
+                           "previous_impulse": ci.previous_impulse, "previous_particles": ci.previous_particles})
+        return fields
+
+    def save_state(self) -> dict:
+        """The world's full dynamic state as numpy arrays (a checkpoint; ``load_state`` restores
+        it into a world built from the same scene, and the steps that follow are bitwise those
+        of the uninterrupted run in deterministic mode)."""
+        self.flush_events()
+        doc = {f"field/{k}": f.to_numpy() for k, f in self._checkpoint_fields().items()}
+        doc.update({
+            "step_index": np.int64(self.step_index),
+            "contact_capacity": np.int64(self.contacts.capacity if self.contacts is not None else 0),
+            "contact_grows": np.int64(self.contact_grows), "contact_max": np.int64(self.contact_max),
+            "has_previous": np.bool_(self.contacts is not None and self.solver.contact_impulses.has_previous),
+            "gravity": np.asarray(self.gravity, np.float64), "restitution": np.float64(self.restitution),
+            "emit_time": np.asarray(self.emit_time, np.float64),
+        })
+        return doc
+
+    def load_state(self, doc: dict) -> None:
+        """Restore ``save_state``'s arrays (ValueError when they do not fit this world)."""
+        capacity = int(doc["contact_capacity"])
+        if self.contacts is not None and capacity != self.contacts.capacity:
+            self._allocate_contacts(capacity)       # the run had grown its contact buffer
+        for k, f in self._checkpoint_fields().items():
+            a = np.asarray(doc[f"field/{k}"])
+            want = tuple(f.shape) + ((f.n,) if isinstance(f, ti.MatrixField) else ())
+            if a.shape != want:
+                raise ValueError(f"checkpoint field {k} has shape {a.shape}, this world's is {want}")
+            f.from_numpy(a)
+        self.step_index = int(doc["step_index"])
+        self.time = self.step_index * self.h
+        self.contact_grows, self.contact_max = int(doc["contact_grows"]), int(doc["contact_max"])
+        if self.contacts is not None:
+            self.solver.contact_impulses.has_previous = bool(doc["has_previous"])
+        self.set_parameters(gravity=doc["gravity"], restitution=float(doc["restitution"]))
+        self.emit_time[:] = doc["emit_time"]
+        if getattr(self, "emitter", None) is not None:
+            self.emitter.emit_time[:] = doc["emit_time"]
+        self._log_rows, self._log_steps = 0, []
+
 
 def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, radius_max: float,
                       emits: bool) -> dict:

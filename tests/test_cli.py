@@ -63,9 +63,10 @@ def test_frames_change_over_time(tmp_path):
 
 
 def test_numerical_blow_up_exits_3_naming_step_particle_stage(tmp_path):
-    # gravity of 1e37 m/s^2: after one velocity update |v| ~ 1e35 m/s, far past the speed limit
+    # gravity of 1e9 m/s^2 (the largest a scene may give): after one velocity update (h = 1/60 s)
+    # |v| ~ 1.7e7 m/s, past the speed limit of 1e6 m/s
     scene = (SCENES / "test_small.toml").read_text().replace("gravity = [0.0, -9.81, 0.0]",
-                                                             "gravity = [0.0, -1e37, 0.0]")
+                                                             "gravity = [0.0, -1e9, 0.0]")
     scene = scene.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")
     # contacts off: the blow-up is in the dynamics, and detecting 1e33 m displacements is moot
     scene = scene.replace("restitution = 0.5\n", "restitution = 0.5\nstages = { collisions = false }\n")
