@@ -111,6 +111,8 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_cli.py::test_sandbox_without_display_says_headless": "test_video_export webm with a display",
     "test_run_folder.py::test_force_clears_the_earlier_run_and_nothing_else": "test_run_folder refusals",
     "test_world_physics.py::test_free_fall_of_a_touching_lattice_f32": "the f64 lattice free fall",
+    # issue 13 (reliability): each interrupted-and-resumed run is three sandbox processes
+    "test_checkpoint.py::test_resume_after_a_signal_ends_bitwise_equal[SIGINT]": "[SIGTERM+video]",
 }
 
 
@@ -120,3 +122,27 @@ def pytest_collection_modifyitems(config, items):
         key = f"{Path(item.fspath).name}::{item.name}"
         if key in SLOW_IN_DEFAULT_BUDGET:
             item.add_marker(pytest.mark.slow)
+
+
+def signal_mid_run(args: list, ready, sig, seconds: float = 240, before_signal=None):
+    """Start ``sandbox ARGS`` in a subprocess, wait until ``ready()`` (e.g. a frame file
+    exists: the run is mid-way), call ``before_signal()`` if given, send ``sig``; returns
+    (exit status, stderr).  The child is killed if anything fails on the way."""
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + seconds
+        while not ready():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, f"not ready within {seconds} s"
+            time.sleep(0.05)
+        if before_signal is not None:
+            before_signal()
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return proc.returncode, err

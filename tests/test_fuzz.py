@@ -37,6 +37,18 @@ def _settings(n):
                                            HealthCheck.data_too_large, HealthCheck.filter_too_much])
 
 
+def fuzz_pair(check, **strategies):
+    """(default test, slow test) calling ``check(tmp_path_factory, **drawn)``: FUZZ_EXAMPLES
+    examples in the default suite, FUZZ_EXAMPLES_SLOW under -m slow."""
+    def make(n):
+        @settings(parent=_settings(n))
+        @given(**strategies)
+        def test(tmp_path_factory, **drawn):
+            check(tmp_path_factory, **drawn)
+        return test
+    return make(FUZZ_EXAMPLES), pytest.mark.slow(make(FUZZ_EXAMPLES_SLOW))
+
+
 def sandbox_in_process(args: list[str]) -> tuple[int, str, str]:
     from app.cli import main
     out, err = io.StringIO(), io.StringIO()
@@ -183,17 +195,8 @@ def _check_mutations(tmp_path_factory, case):
     assert_clean(rc, err, (src.name, text[:2000]))
 
 
-@settings(parent=_settings(FUZZ_EXAMPLES))
-@given(case=mutated_scene())
-def test_mutated_shipped_scenes_validate_cleanly(tmp_path_factory, case):
-    _check_mutations(tmp_path_factory, case)
-
-
-@pytest.mark.slow
-@settings(parent=_settings(FUZZ_EXAMPLES_SLOW))
-@given(case=mutated_scene())
-def test_mutated_shipped_scenes_validate_cleanly_long(tmp_path_factory, case):
-    _check_mutations(tmp_path_factory, case)
+test_mutated_shipped_scenes_validate_cleanly, test_mutated_shipped_scenes_validate_cleanly_long = \
+    fuzz_pair(_check_mutations, case=mutated_scene())
 
 
 # ---------------------------------------------------------------------------- random documents
@@ -220,17 +223,8 @@ def _check_document(tmp_path_factory, data: bytes):
     assert_clean(rc, err, data[:500])
 
 
-@settings(parent=_settings(FUZZ_EXAMPLES))
-@given(data=random_document())
-def test_random_documents_validate_cleanly(tmp_path_factory, data):
-    _check_document(tmp_path_factory, data)
-
-
-@pytest.mark.slow
-@settings(parent=_settings(FUZZ_EXAMPLES_SLOW))
-@given(data=random_document())
-def test_random_documents_validate_cleanly_long(tmp_path_factory, data):
-    _check_document(tmp_path_factory, data)
+test_random_documents_validate_cleanly, test_random_documents_validate_cleanly_long = \
+    fuzz_pair(_check_document, data=random_document())
 
 
 # ---------------------------------------------------------------------------- CLI arguments
@@ -319,7 +313,8 @@ def audio_file(draw):
     return "a" + ext, raw
 
 
-def _check_audio(tmp_path_factory, name, raw, group):
+def _check_audio(tmp_path_factory, case, group):
+    name, raw = case
     folder = tmp_path_factory.mktemp("aud")
     (folder / name).write_bytes(raw)
     body = (f'[[particles]]\nkind = "audio"\nfile = "{name}"\ncount = 100\n' if group else
@@ -329,17 +324,8 @@ def _check_audio(tmp_path_factory, name, raw, group):
     assert_clean(rc, err, (name, len(raw)))
 
 
-@settings(parent=_settings(FUZZ_EXAMPLES))
-@given(case=audio_file(), group=st.booleans())
-def test_broken_audio_validates_cleanly(tmp_path_factory, case, group):
-    _check_audio(tmp_path_factory, *case, group)
-
-
-@pytest.mark.slow
-@settings(parent=_settings(FUZZ_EXAMPLES_SLOW))
-@given(case=audio_file(), group=st.booleans())
-def test_broken_audio_validates_cleanly_long(tmp_path_factory, case, group):
-    _check_audio(tmp_path_factory, *case, group)
+test_broken_audio_validates_cleanly, test_broken_audio_validates_cleanly_long = \
+    fuzz_pair(_check_audio, case=audio_file(), group=st.booleans())
 
 
 @pytest.mark.parametrize("target", ["/dev/zero", "/dev/null", "/dev/urandom", "/proc/self/mem", "/", "/etc/passwd"])

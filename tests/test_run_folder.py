@@ -8,12 +8,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from tests import media_probe as mp
-from tests.conftest import ROOT, SCENES
+from tests.conftest import ROOT, SCENES, signal_mid_run
 
 SMALL = SCENES / "test_small.toml"
 
@@ -49,24 +48,14 @@ def main_in_process(capsys, *args) -> tuple[int, str]:
 def test_signal_stops_at_a_frame_boundary_with_a_playable_video(tmp_path, sig, code, status, scene, clip):
     out = tmp_path / "o"
     video = out / clip
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "run", str(SCENES / scene), "--frames", "400",
-                             "--out", str(out), "--arch", "cpu", "--video", str(video)], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 240
-        while not (out / "frame_00001.png").exists():         # the first frames exist: mid-run
-            assert proc.poll() is None, proc.communicate()
-            assert time.monotonic() < deadline, "no frame within 240 s"
-            time.sleep(0.05)
+    def mid_run():
         assert run_json(out)["status"] == "running" and run_json(out)["complete"] is False
         assert mp.processes_mentioning(str(video)), "the encoder runs while frames come"
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == code, err
+
+    rc, err = signal_mid_run(["run", SCENES / scene, "--frames", "400", "--out", out, "--arch", "cpu",
+                              "--video", video], lambda: (out / "frame_00001.png").exists(), sig,
+                             before_signal=mid_run)          # the first frames exist: mid-run
+    assert rc == code, err
     line = one_line(err)
     assert status in line and signal.Signals(sig).name in line and "run.json" in line, line
 

@@ -1,0 +1,104 @@
+"""Memory: the estimate (app.memory) against the measured peak RSS, and RSS over a long run.
+
+    python bench/bench_memory.py peak SIDE [--precision f32] [--frames 2]
+        a cubic block of SIDE^3 particles (spacing 2 r) falling in a box, built and run for
+        --frames frames with the renderer (as `sandbox run`); prints one JSON line: particles,
+        the estimate by part, the peak RSS (resource.getrusage ru_maxrss) and their ratio.
+    python bench/bench_memory.py flat SIDE --steps N [--every K]
+        N steps of the same scene (no renderer), RSS (/proc/self/statm) sampled every K steps;
+        prints one JSON line with the samples and the growth from the first sample after
+        warm-up (the first frame compiles the kernels) to the last.
+
+Each measurement runs in its own process (peak RSS is per process).  Results: docs/reliability.md.
+"""
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SCENE = """
+[scene]
+name = "mem_{side}"
+fps = 60
+substeps = 2
+precision = "{precision}"
+[physics]
+gravity = [0.0, -9.81, 0.0]
+[domain]
+min = [-0.05, 0.0, -0.05]
+max = [{box}, {box}, {box}]
+[[particles]]
+kind = "block"
+min = [0.0, 0.02, 0.0]
+max = [{top}, {top_y}, {top}]
+spacing = 0.02
+radius = 0.0095
+[render]
+width = 640
+height = 480
+"""
+
+
+def rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def scene_file(side: int, precision: str) -> Path:
+    top = 0.02 * (side - 1) + 1e-6
+    text = SCENE.format(side=side, precision=precision, top=top, top_y=0.02 + top, box=top + 0.3)
+    path = Path(tempfile.mkdtemp()) / f"mem_{side}.toml"
+    path.write_text(text)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=("peak", "flat"))
+    ap.add_argument("side", type=int)
+    ap.add_argument("--precision", default="f32")
+    ap.add_argument("--frames", type=int, default=2)
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--every", type=int, default=1000)
+    args = ap.parse_args()
+    from app.memory import estimate
+    from app.scene import load_scene
+    from app.session import Session
+    scene = load_scene(scene_file(args.side, args.precision))
+    render = args.mode == "peak"
+    est = estimate(scene, render=render)
+    session = Session(scene, arch="cpu", render=render)
+    if args.mode == "peak":
+        for _ in range(args.frames):
+            session.advance_frame()
+            session.draw()
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        print(json.dumps({"particles": scene.particle_count, "precision": args.precision,
+                          "estimate": est.total, "parts": est.parts, "peak_rss": peak,
+                          "peak_over_estimate": round(peak / est.total, 3)}))
+        return
+    world = session.world
+    samples = []
+    t0 = time.perf_counter()
+    frames = -(-args.steps // scene.meta.substeps)
+    every = max(1, args.every // scene.meta.substeps)
+    for f in range(frames):                 # as `sandbox run --no-png` does, frame by frame
+        session.advance_frame()
+        world.health()
+        world.contact_report()
+        if f % every == 0 or f == frames - 1:
+            samples.append({"step": world.step_index, "rss": rss_bytes(), "seconds": round(time.perf_counter() - t0, 1)})
+    base = samples[1]["rss"] if len(samples) > 1 else samples[0]["rss"]
+    print(json.dumps({"particles": scene.particle_count, "steps": world.step_index, "samples": samples,
+                      "growth_bytes": samples[-1]["rss"] - base,
+                      "cluster_event_rows": len(world.cluster_events["step"])}))
+
+
+if __name__ == "__main__":
+    main()
