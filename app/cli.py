@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 import traceback
+import warnings
 from pathlib import Path
 
 EXIT_OK, EXIT_INPUT, EXIT_NUMERIC = 0, 2, 3
@@ -143,6 +144,16 @@ def _positive(name: str, value: int | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Taichi's Python warnings (SyntaxWarning "You are unrolling more than 32 iterations", one
+    # per compiled colour sweep) stay out of the terminal like its log (sim.runtime):
+    # SANDBOX_TAICHI_LOG=warn shows them.
+    with warnings.catch_warnings():
+        if not os.environ.get("SANDBOX_TAICHI_LOG"):
+            warnings.filterwarnings("ignore", module=r"taichi")
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = ("run", "bench", "validate", "live", "plot", "analyze", "-h", "--help")
     if argv and argv[0] not in commands and not argv[0].startswith("-"):

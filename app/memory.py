@@ -12,8 +12,11 @@
 * host: the numpy arrays the scene and the build hold (positions, velocities, radii, masses,
   emission times, nozzle boxes), and the Taichi runtime itself (``RUNTIME_BYTES``).
 
-The figures are calibrated against the peak RSS (``resource.getrusage``) of real runs;
-docs/reliability.md gives the sizes, the measured peaks and the error.  ``check`` refuses a
+The field counts come from the declarations; the runtime's own share (``RUNTIME_BYTES``) is
+the intercept of the measured peak RSS (``resource.getrusage``) of real runs.  Measured on
+8k, 125k and 512k particles the estimate is 3-6 % above the peak (docs/reliability.md).  It
+assumes the initial contact capacity: a packing with more than 8 contacts per particle grows the
+buffer (``contacts.contact_grows`` in run.json) by ~130 bytes (f32) per extra contact slot.  ``check`` refuses a
 scene whose estimate exceeds the memory the machine has available (``/proc/meminfo``
 ``MemAvailable``) with exit 2, naming the estimate.
 """
@@ -51,8 +54,8 @@ FRAME_BYTES_PER_PIXEL = 12 + 4 + 4 + 3 + 3   # image (3 f32), depth, owner; the 
 HOST_BYTES_PER_PARTICLE = 8 * (3 + 3 + 1 + 1) * 2 + 8 * (1 + 1 + 3 + 3) + 8 * 3 * 2
 """numpy, float64: the scene's x, v, r, m and the build's copies of them; emission time, tag,
 nozzle lo/hi; the final state's x, v as float64 (state.npz)."""
-RUNTIME_BYTES = 450 << 20          # the Taichi runtime, LLVM and the compiled kernels (measured, see docs)
-CALIBRATION = 1.0                  # measured peak / estimate is 0.x - 1.x (docs/reliability.md)
+RUNTIME_BYTES = 260 << 20          # the interpreter, numpy, Taichi, LLVM and the kernels: the intercept of the
+                                   # measured peak RSS over 8k, 125k, 512k particles (docs/reliability.md)
 
 
 def _next_pow2(n: int) -> int:
@@ -113,8 +116,7 @@ def estimate(scene, width: int | None = None, height: int | None = None, precisi
         w = width or scene.render.width
         h = height or scene.render.height
         parts["frames"] = w * h * FRAME_BYTES_PER_PIXEL + n * RENDER_PARTICLE_BYTES
-    parts = {k: int(CALIBRATION * v) if k != "runtime" else v for k, v in parts.items()}
-    return Estimate(n, capacity, parts)
+    return Estimate(n, capacity, {k: int(v) for k, v in parts.items()})
 
 
 def available_bytes() -> int | None:

@@ -308,3 +308,26 @@ def test_resolved_config_is_what_the_world_holds(tmp_path):
     assert doc["cell_size"] == pytest.approx(world.grid.cell_size_min, rel=1e-12)
     assert doc["stages"] == world.plan_report() and doc["deterministic"] == world.cfg.deterministic
     assert doc["shock_propagation"] == (world.shock is not None)
+
+
+def test_taichi_python_warnings_stay_out_of_the_terminal(monkeypatch):
+    """Taichi warns "You are unrolling more than 32 iterations" through the warnings module
+    (module "taichi"), once per compiled colour sweep: kept off stderr unless SANDBOX_TAICHI_LOG."""
+    import warnings
+
+    import app.cli
+
+    def noisy(args):
+        warnings.warn_explicit("You are unrolling more than 32 iterations", SyntaxWarning, "impulses.py", 258,
+                               module="taichi")
+        return 0
+    monkeypatch.setattr(app.cli, "_validate", noisy)
+    for env, shown in ((None, 0), ("warn", 1)):
+        if env is None:
+            monkeypatch.delenv("SANDBOX_TAICHI_LOG", raising=False)
+        else:
+            monkeypatch.setenv("SANDBOX_TAICHI_LOG", env)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            rc, _, err = validate(SCENES / "test_small.toml")
+        assert rc == 0 and err == "" and len(seen) == shown, (env, seen)
