@@ -184,7 +184,7 @@ def _main(argv: list[str] | None) -> int:
         from sim.runtime import ArchUnavailable
         from sim.world import NumericalError
 
-        from .export import FolderInUse, OutputError, RunStopped, VideoFormatError
+        from .export import CheckpointError, FolderInUse, OutputError, RunStopped, VideoFormatError
         from .live import LiveError
         from .scene import SceneError
         if isinstance(e, (SceneError, LiveError)):
@@ -195,7 +195,7 @@ def _main(argv: list[str] | None) -> int:
             return _fail(f"sandbox: {e}", EXIT_NUMERIC)
         if isinstance(e, RunStopped):
             return _fail(str(e), e.exit_code)
-        if isinstance(e, (FolderInUse, OutputError, VideoFormatError)):
+        if isinstance(e, (FolderInUse, OutputError, VideoFormatError, CheckpointError)):
             return _fail(f"sandbox: {e}", EXIT_INPUT)
         return _internal_error(e)
     finally:

@@ -485,7 +485,10 @@ def run_headless(session: Session, frames: int, out_dir: Path | None, video: Pat
     export.checkpoint_every = checkpoint_every
     with _StopAtFrameBoundary() as stop:        # a signal from here on stops the run cleanly
         if resume is not None:
-            export.resume_from(resume)
+            try:
+                export.resume_from(resume)
+            except (KeyError, ValueError, TypeError) as e:      # fields of another version of the sandbox
+                raise CheckpointError(f"--resume: {out_dir / CHECKPOINT} does not fit this world: {e}") from None
         elif out_dir is not None:
             check_folder(out_dir, force)
             try:

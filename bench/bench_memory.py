@@ -6,8 +6,8 @@
         the estimate by part, the peak RSS (resource.getrusage ru_maxrss) and their ratio.
     python bench/bench_memory.py flat SIDE --steps N [--every K]
         N steps of the same scene (no renderer), RSS (/proc/self/statm) sampled every K steps;
-        prints one JSON line with the samples and the growth from the first sample after
-        warm-up (the first frame compiles the kernels) to the last.
+        prints each sample as a JSON line as it is taken, then one line with the growth from
+        the first sample after warm-up (the first frame compiles the kernels) to the last.
 
 Each measurement runs in its own process (peak RSS is per process).  Results: docs/reliability.md.
 """
@@ -93,7 +93,9 @@ def main() -> None:
         world.health()
         world.contact_report()
         if f % every == 0 or f == frames - 1:
-            samples.append({"step": world.step_index, "rss": rss_bytes(), "seconds": round(time.perf_counter() - t0, 1)})
+            samples.append({"step": world.step_index, "rss": rss_bytes(), "seconds": round(time.perf_counter() - t0, 1),
+                            "cluster_event_rows": len(world.cluster_events["step"])})
+            print(json.dumps(samples[-1]), flush=True)      # as it goes: a long run that is cut still says something
     base = samples[1]["rss"] if len(samples) > 1 else samples[0]["rss"]
     print(json.dumps({"particles": scene.particle_count, "steps": world.step_index, "samples": samples,
                       "growth_bytes": samples[-1]["rss"] - base,

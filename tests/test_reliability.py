@@ -331,3 +331,14 @@ def test_taichi_python_warnings_stay_out_of_the_terminal(monkeypatch):
             warnings.simplefilter("always")
             rc, _, err = validate(SCENES / "test_small.toml")
         assert rc == 0 and err == "" and len(seen) == shown, (env, seen)
+
+
+def test_a_wav_header_declaring_a_huge_length_is_read_for_what_it_holds(tmp_path):
+    """RIFF and data sizes of ~4 GB over 0.37 s of samples: libsndfile reads what is there,
+    nothing is allocated for the declared length, and validate answers at once."""
+    raw = bytearray(CHORD.read_bytes()[:44 + 2 * 8192])      # 16-bit mono, 44-byte header
+    raw[4:8] = (0xFFFFFFF0).to_bytes(4, "little")
+    raw[40:44] = (0xFFFFFFC0).to_bytes(4, "little")
+    (tmp_path / "a.wav").write_bytes(bytes(raw))
+    rc, out, err = validate(audio_scene(tmp_path, "a.wav"))
+    assert (rc, err) == (0, "") and "a.wav: 22050 Hz, 0.37" in out, (rc, err, out)
