@@ -119,14 +119,14 @@ def test_save_and_load_state_round_trip_in_process(small):
     scene = load_scene(small)
     runtime_for("cpu", "f32")
     world, _ = build_world(scene, deterministic=True)
-    world.advance(6)
+    world.advance(40)                   # the block has landed (0.28 s of fall): resting contacts
     saved = world.save_state()
     assert saved["has_previous"] and np.any(saved["field/previous_impulse"] != 0)   # warm start in use
-    world.advance(6)
+    world.advance(8)
     want = world.arrays()
     world.load_state(saved)
-    assert world.step_index == 6
-    world.advance(6)
+    assert world.step_index == 40
+    world.advance(8)
     got = world.arrays()
     for k in ("x", "v"):
         assert np.array_equal(got[k], want[k]), k
