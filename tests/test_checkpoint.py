@@ -14,8 +14,8 @@ import pytest
 from tests import media_probe as mp
 from tests.conftest import ROOT, SCENES, signal_mid_run
 
-FRAMES = 24
-EVERY = 5
+FRAMES = 30
+EVERY = 12          # the first checkpoint at frame 12 (t = 0.4 s): the block has landed, warm start in use
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,8 @@ def test_resume_after_a_signal_ends_bitwise_equal(tmp_path, small, uninterrupted
     assert stopped["complete"] is False and stopped["checkpoint_frame"] is not None
     assert stopped["checkpoint_frame"] % EVERY == 0 and stopped["checkpoint_frame"] < FRAMES - 1
     assert not list(out.glob("*.sandbox-tmp"))                   # the checkpoint was written whole
+    with np.load(out / "checkpoint.npz") as cp:                  # it carries resting contacts' impulses
+        assert cp["has_previous"] and np.any(cp["field/previous_impulse"] != 0)
 
     p = sandbox("run", small, "--frames", FRAMES, "--arch", "cpu", "--checkpoint-every", EVERY,
                 "--resume", out, *extra)
