@@ -257,7 +257,7 @@ def _check_limits(args) -> None:
 
 def _load(path: Path, args=None, render: bool = True):
     """The scene, its inputs checked (audio decoded) and its memory estimated against what the
-    machine has available, before anything is allocated: (scene, memory estimate)."""
+    machine has available, before anything is allocated: (scene, memory estimate, audio found)."""
     from .builder import check_inputs
     from .memory import OutOfMemory, check, estimate
     from .scene import load_scene

@@ -100,6 +100,8 @@ def test_resume_refuses_what_it_cannot_continue(tmp_path, small):
     assert p.returncode == 2 and "--force would remove it" in one_line(p.stderr)
     p = sandbox("run", small, "--frames", 8, "--resume", out, "--out", tmp_path / "elsewhere", "--arch", "cpu")
     assert p.returncode == 2 and "--resume" in one_line(p.stderr)
+    p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png", "--video", out / "v.mp4")
+    assert p.returncode == 2 and "the video is made again from the PNG frames" in one_line(p.stderr)
 
     (out / "checkpoint.npz").write_bytes((out / "checkpoint.npz").read_bytes()[:100])   # truncated
     p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png")

@@ -210,6 +210,7 @@ def test_deep_nesting_is_a_one_line_error_not_a_recursion_error(tmp_path):
     (("--frames", str(2 ** 63)), "--frames: must be <= 10000000"),
     (("--frames", "0"), "--frames: must be > 0"),
     (("--checkpoint-every", "0"), "--checkpoint-every: must be > 0"),
+    (("--checkpoint-every", "4"), "--checkpoint-every: 4 frames is not less than the run's 4"),
 ])
 def test_run_flags_are_limited_before_anything_is_built(tmp_path, capsys, args, words):
     from app.cli import main
