@@ -217,7 +217,7 @@ def test_internal_error_is_one_line_and_a_logged_traceback(tmp_path, capsys, mon
 
 
 def test_internal_error_outside_a_run_logs_to_a_temporary_file(capsys, monkeypatch):
-    def boom(path):
+    def boom(path, **options):
         raise RuntimeError("a bug in the loader")
 
     monkeypatch.setattr("app.scene.load_scene", boom)
