@@ -677,7 +677,7 @@ def _particles(ctx, entries, base: Path, seed: int) -> tuple:
         kind = t.get("kind", _MISSING)
         if kind is _MISSING:
             ctx.fail(f"{path}.kind", "missing required key (one of 'list', 'block', 'audio')")
-        if kind not in _PARTICLE_KEYS:
+        if not isinstance(kind, str) or kind not in _PARTICLE_KEYS:     # (a list is unhashable)
             ctx.fail(f"{path}.kind", f"must be one of 'list', 'block', 'audio' (got {_show(kind)})")
         r = _Reader(ctx, t, path, _PARTICLE_KEYS[kind])
         if kind == "list":
@@ -702,7 +702,7 @@ def _colliders(ctx, entries) -> tuple:
     out = []
     for i, path, t in _tables(ctx, entries, "colliders"):
         shape = t.get("shape", _MISSING)
-        if shape not in _COLLIDER_KEYS:
+        if not isinstance(shape, str) or shape not in _COLLIDER_KEYS:   # (a list is unhashable)
             ctx.fail(f"{path}.shape", f"must be one of {', '.join(repr(s) for s in _COLLIDER_KEYS)} (got "
                      f"{'nothing' if shape is _MISSING else _show(shape)})")
         r = _Reader(ctx, t, path, ("shape", "restitution", "static") + _COLLIDER_KEYS[shape])

@@ -343,3 +343,12 @@ def test_a_wav_header_declaring_a_huge_length_is_read_for_what_it_holds(tmp_path
     (tmp_path / "a.wav").write_bytes(bytes(raw))
     rc, out, err = validate(audio_scene(tmp_path, "a.wav"))
     assert (rc, err) == (0, "") and "a.wav: 22050 Hz, 0.37" in out, (rc, err, out)
+
+
+@pytest.mark.parametrize("table", ["[[particles]]\nkind", "[[colliders]]\nshape"])
+def test_a_list_where_a_kind_or_shape_name_goes_is_exit_2(tmp_path, table):
+    """Found by the slow fuzz: `shape = [1]` raised TypeError (unhashable list) out of a dict lookup."""
+    path = tmp_path / "s.toml"
+    path.write_text('[[emitters]]\nname = "e"\nposition = [0, 0, 0]\n' + table + " = [1, 2]\n")
+    rc, _, err = validate(path)
+    assert rc == 2 and "must be one of" in one_line(err)
