@@ -129,7 +129,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(msg: str, code: int) -> int:
-    print(msg, file=sys.stderr)
+    """The one line: a path or value holding a line break or control character is escaped."""
+    from .scene import one_line
+    print(one_line(msg), file=sys.stderr)
     return code
 
 

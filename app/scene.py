@@ -24,7 +24,16 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 
 class SceneError(ValueError):
-    """A scene (or its inputs) is invalid; ``str()`` is one line naming file and key."""
+    """A scene (or its inputs) is invalid; ``str()`` is one line naming file and key (a key or
+    value holding a line break or another control character is shown escaped, e.g. ``\\r``)."""
+
+    def __init__(self, message: str):
+        super().__init__(one_line(message))
+
+
+def one_line(text: str) -> str:
+    """``text`` with every line break and other non-printable character escaped (``\\r``)."""
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in str(text))
 
 
 # ---------------------------------------------------------------------------- dataclasses

@@ -352,3 +352,12 @@ def test_a_list_where_a_kind_or_shape_name_goes_is_exit_2(tmp_path, table):
     path.write_text('[[emitters]]\nname = "e"\nposition = [0, 0, 0]\n' + table + " = [1, 2]\n")
     rc, _, err = validate(path)
     assert rc == 2 and "must be one of" in one_line(err)
+
+
+def test_a_key_holding_a_line_break_is_shown_escaped_on_one_line(tmp_path):
+    """Found by the slow fuzz: an unknown key "\\r" broke the one-line message in two."""
+    path = tmp_path / "s.toml"
+    path.write_text('"a\\rb\\u2028c" = 0\n[[particles]]\nkind = "list"\npositions = [[0, 0, 0]]\nradius = 0.1\nmass = 1\n')
+    rc, _, err = validate(path)
+    line = one_line(err)
+    assert rc == 2 and line.startswith("s.toml: a\\rb\\u2028c: unknown key"), line
