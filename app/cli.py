@@ -23,6 +23,7 @@ import sys
 import tempfile
 import time
 import traceback
+import warnings
 from pathlib import Path
 
 EXIT_OK, EXIT_INPUT, EXIT_NUMERIC = 0, 2, 3
@@ -52,6 +53,11 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--precision", choices=("f32", "f64"), default=None)
         sp.add_argument("--frames", type=int, default=frames_default, help="frames to simulate")
         sp.add_argument("--threads", type=int, default=None, help="CPU threads (cpu arch)")
+        outside(sp)
+
+    def outside(sp):
+        sp.add_argument("--allow-outside-paths", action="store_true",
+                        help="let the scene's asset paths be absolute or leave the scene's folder tree")
 
     r = sub.add_parser("run", help="simulate and export frames (headless unless --window)")
     common(r)
@@ -78,6 +84,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--profile", action="store_true",
                    help="sync after every stage so per-stage times are exact on cuda/vulkan (slower)")
     r.add_argument("--height", type=int, default=None)
+    r.add_argument("--checkpoint-every", type=int, default=None, metavar="K",
+                   help="save the full state every K frames into the output folder (checkpoint.npz)")
+    r.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="continue the run in DIR from its last checkpoint (the same command otherwise)")
 
     b = sub.add_parser("bench", help="time each stage per arch")
     common(b, frames_default=30)
@@ -96,8 +106,12 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--width", type=int, default=None)
     lv.add_argument("--height", type=int, default=None)
 
-    v = sub.add_parser("validate", help="check a scene file only")
+    v = sub.add_parser("validate", help="check a scene and its inputs; print the resolved configuration")
     v.add_argument("scene", type=Path)
+    v.add_argument("--precision", choices=("f32", "f64"), default=None, help="for the memory estimate")
+    v.add_argument("--width", type=int, default=None, help="for the memory estimate")
+    v.add_argument("--height", type=int, default=None, help="for the memory estimate")
+    outside(v)
 
     pl = sub.add_parser("plot", help="draw a run's run.json as PNGs (needs the `plot` extra: matplotlib)")
     pl.add_argument("dir", type=Path, help="a run's output folder (holding run.json)")
@@ -115,7 +129,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _fail(msg: str, code: int) -> int:
-    print(msg, file=sys.stderr)
+    """The one line: a path or value holding a line break or control character is escaped."""
+    from .scene import one_line
+    print(one_line(msg), file=sys.stderr)
     return code
 
 
@@ -130,6 +146,16 @@ def _positive(name: str, value: int | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Taichi's Python warnings (SyntaxWarning "You are unrolling more than 32 iterations", one
+    # per compiled colour sweep) stay out of the terminal like its log (sim.runtime):
+    # SANDBOX_TAICHI_LOG=warn shows them.
+    with warnings.catch_warnings():
+        if not os.environ.get("SANDBOX_TAICHI_LOG"):
+            warnings.filterwarnings("ignore", module=r"taichi")
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     commands = ("run", "bench", "validate", "live", "plot", "analyze", "-h", "--help")
     if argv and argv[0] not in commands and not argv[0].startswith("-"):
@@ -146,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
                 "plot": _plot, "analyze": _analyze}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
+    except BrokenPipeError:        # whoever read our output stopped reading (`sandbox validate x | head`)
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # no second error at exit
+        except (OSError, ValueError):
+            pass
+        return EXIT_OK
     except KeyboardInterrupt:
         return _fail("sandbox: interrupted by SIGINT", 130)
     except _Terminated:
@@ -154,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         from sim.runtime import ArchUnavailable
         from sim.world import NumericalError
 
-        from .export import FolderInUse, OutputError, RunStopped, VideoFormatError
+        from .export import CheckpointError, FolderInUse, OutputError, RunStopped, VideoFormatError
         from .live import LiveError
         from .scene import SceneError
         if isinstance(e, (SceneError, LiveError)):
@@ -165,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(f"sandbox: {e}", EXIT_NUMERIC)
         if isinstance(e, RunStopped):
             return _fail(str(e), e.exit_code)
-        if isinstance(e, (FolderInUse, OutputError, VideoFormatError)):
+        if isinstance(e, (FolderInUse, OutputError, VideoFormatError, CheckpointError)):
             return _fail(f"sandbox: {e}", EXIT_INPUT)
         return _internal_error(e)
     finally:
@@ -205,15 +237,60 @@ def _internal_error(e: BaseException) -> int:
     return _fail(f"sandbox: internal error (a bug), {type(e).__name__}{': ' + detail if detail else ''}; {where}", 1)
 
 
-def _load(path: Path):
+MAX_IMAGE = 8192          # pixels per side, as the scene's render.width / height
+
+
+def _check_limits(args) -> None:
+    """The flags' limits, with the reason, before the scene is read."""
+    from .scene import MAX_FRAMES
+    for flag in ("--frames", "--threads", "--width", "--height", "--checkpoint-every"):
+        _positive(flag, getattr(args, flag[2:].replace("-", "_"), None))
+    frames = getattr(args, "frames", None)
+    if frames is not None and frames > MAX_FRAMES:
+        raise UsageError(f"sandbox: --frames: must be <= {MAX_FRAMES} (got {frames})")
+    for flag in ("--width", "--height"):
+        v = getattr(args, flag[2:], None)
+        if v is not None and not 16 <= v <= MAX_IMAGE:
+            raise UsageError(f"sandbox: {flag}: must be 16 .. {MAX_IMAGE} pixels, as render.{flag[2:]} (got {v})")
+    threads = getattr(args, "threads", None)
+    if threads is not None and threads > 1024:
+        raise UsageError(f"sandbox: --threads: must be <= 1024 (got {threads})")
+
+
+def _load(path: Path, args=None, render: bool = True):
+    """The scene, its inputs checked (audio decoded) and its memory estimated against what the
+    machine has available, before anything is allocated: (scene, memory estimate, audio found)."""
+    from .builder import check_inputs
+    from .memory import OutOfMemory, check, estimate
     from .scene import load_scene
-    return load_scene(path)
+    if args is not None:
+        _check_limits(args)
+    scene = load_scene(path, allow_outside_paths=bool(getattr(args, "allow_outside_paths", False)))
+    audio = check_inputs(scene)
+    est = estimate(scene, getattr(args, "width", None), getattr(args, "height", None),
+                   getattr(args, "precision", None), render=render)
+    try:
+        check(scene, est)
+    except OutOfMemory as e:
+        raise UsageError(str(e)) from None
+    return scene, est, audio
 
 
 def _validate(args) -> int:
-    scene = _load(args.scene)
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")   # validate's output is the report only
+    from .builder import resolved_config
+    scene, est, audio = _load(args.scene, args)
     print(f"{scene.path.name}: ok ({scene.particle_count} particles, {len(scene.colliders)} colliders, "
           f"h = {scene.meta.dt:.6g} s)")
+    for path, a in audio.items():
+        print(f"  audio {Path(path).name}: {a['sample_rate']} Hz, {a['frames'] / a['sample_rate']:.3f} s")
+    print(f"  memory: about {est.line()}")
+    for key, value in resolved_config(scene, precision=args.precision).items():
+        if key == "stages":
+            for st in value:
+                print(f"  stage {st['stage']}: {'on' if st['enabled'] else 'off'} ({st['reason']})")
+        else:
+            print(f"  {key} = {value}")
     return EXIT_OK
 
 
@@ -252,11 +329,7 @@ def _check_video_args(args, video: Path | None) -> None:
 
 def _run(args) -> int:
     _check_arch(args.arch)
-    _positive("--frames", args.frames)
-    _positive("--threads", args.threads)
-    _positive("--width", args.width)
-    _positive("--height", args.height)
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args, render=not args.window and (not args.no_png or args.video is not None))
     if args.window:
         given = [f for f, v in (("--out", args.out), ("--video", args.video), ("--crf", args.crf),
                                 ("--fps", args.fps), ("--every", args.every != 1 or None),
@@ -268,26 +341,53 @@ def _run(args) -> int:
         if reason is not None:
             raise UsageError(f"sandbox: --window: {reason}")
         return _view_scene(scene, args)
+    resume = getattr(args, "resume", None)
+    every_k = getattr(args, "checkpoint_every", None)
+    if resume is not None:
+        if args.out is not None and args.out.resolve() != resume.resolve():
+            raise UsageError(f"sandbox: --resume: continues the run in {resume}; drop --out {args.out} "
+                             "(or give the same folder)")
+        if args.force:
+            raise UsageError("sandbox: --resume: continues the earlier run; --force would remove it")
+        args.out = resume
     out = _resolve_out(args, scene)
     video = args.video
     if video is None and scene.output.video is not None:
         video = out / scene.output.video
     _check_video_args(args, video)
-    from .export import FolderInUse, check_folder
+    from .export import CHECKPOINT, Checkpoint, CheckpointError, FolderInUse, check_folder
+    checkpoint = None
     try:
-        check_folder(out, args.force)                  # before anything is built: fail fast
-    except FolderInUse as e:
+        if resume is not None:
+            checkpoint = Checkpoint.read(resume)        # before anything is built: fail fast
+            if video is not None and (args.no_png or not scene.output.png):
+                raise UsageError(f"sandbox: --resume: the video is made again from the PNG frames, and this run "
+                                 f"writes none (--no-png); drop the video or the --no-png")
+        else:
+            check_folder(out, args.force)
+    except (FolderInUse, CheckpointError) as e:
         raise UsageError(f"sandbox: {e}") from None
     frames = args.frames or scene.meta.frames
+    if every_k is not None and every_k >= frames:
+        raise UsageError(f"sandbox: --checkpoint-every: {every_k} frames is not less than the run's {frames}: "
+                         f"no checkpoint would be written")
     from .export import run_headless
     from .session import Session
     png = not args.no_png and scene.output.png
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
                       width=args.width, height=args.height, render=png or video is not None)
     session.world.profile = bool(getattr(args, "profile", False))
+    if checkpoint is not None:
+        try:
+            checkpoint.check(session, frames, args.every, png)
+        except CheckpointError as e:
+            raise UsageError(f"sandbox: {e}") from None
+        if checkpoint.meta["frame"] + 1 >= frames:
+            raise UsageError(f"sandbox: --resume: {out / CHECKPOINT} is of frame {checkpoint.meta['frame']}, "
+                             f"the last of {frames}: nothing to continue")
     doc = run_headless(session, frames, out, video, png=png, started=_STARTED, audio=scene.output.audio,
                        every=args.every, video_fps=args.fps or scene.meta.fps / args.every, crf=args.crf,
-                       force=args.force)
+                       force=args.force, checkpoint_every=every_k, resume=checkpoint)
     enc = doc.get("video_encoding")
     clip = (f" + {doc['video']} ({enc['video_codec']}{' + ' + enc['audio_codec'] if enc['audio_codec'] else ''}, "
             f"{enc['frames']} frames at {enc['fps']:g} fps)") if enc else ""
@@ -329,9 +429,11 @@ def _view(argv: list[str]) -> int:
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
+    p.add_argument("--allow-outside-paths", action="store_true",
+                   help="let the scene's asset paths be absolute or leave the scene's folder tree")
     args = p.parse_args(argv)
     _check_arch(args.arch)
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     reason = _display_reason()
     if reason is None:
         return _view_scene(scene, args)
@@ -353,11 +455,8 @@ def _live(args) -> int:
     """Live input -> the scene's emitters and bindings (app.live): a window where one can
     open, else (or with --headless) frames into --out."""
     _check_arch(args.arch)
-    _positive("--frames", args.frames)
-    _positive("--width", args.width)
-    _positive("--height", args.height)
     from .live import DeviceSource, FileSource, LiveDriver, LiveError, check_live_scene
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     check_live_scene(scene)
     if args.fast and args.input is None:
         raise UsageError("sandbox: --fast: only with --input FILE (a device arrives in real time)")
@@ -394,9 +493,8 @@ def _live(args) -> int:
 
 
 def _bench(args) -> int:
-    _positive("--frames", args.frames)
     from .bench import run_bench
-    scene = _load(args.scene)
+    scene, _, _ = _load(args.scene, args)
     arches = [a.strip() for a in (args.arch or "cpu").split(",") if a.strip()]
     for a in arches:
         _check_arch(a)

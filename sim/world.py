@@ -539,3 +539,89 @@ class World:
             "m": self.model.particle_mass.to_numpy()[:n].astype(np.float64),
             "r": self.model.particle_radius.to_numpy()[:n].astype(np.float64),
         }
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _checkpoint_fields(self) -> dict:
+        """Every field whose value carries from one step to the next, by name: the state
+        (positions, velocities, impact bookkeeping, live count = the emission cursor) and the
+        warm-start impulses of the contact solver (sim.impulses.ContactImpulses, keyed by
+        contact).  Static data (radius, mass, emission times, spawn points) is rebuilt from the
+        scene.  Fields renamed in sim/ are adjusted here, in one place."""
+        st = self.state
+        fields = {"particle_x": st.particle_x, "particle_v": st.particle_v,
+                  "particle_v_impact": st.particle_v_impact, "particle_impact_toi": st.particle_impact_toi,
+                  "particle_count": st.particle_count}
+        if self.contacts is not None:
+            ci = self.solver.contact_impulses
+            fields.update({"contact_impulse": ci.contact_impulse, "previous_key_start": ci.previous_key_start,
+                           "previous_b": ci.previous_b, "previous_normal": ci.previous_normal,
+                           "previous_impulse": ci.previous_impulse, "previous_particles": ci.previous_particles})
+        return fields
+
+    def save_state(self) -> dict:
+        """The world's full dynamic state as numpy arrays (a checkpoint; ``load_state`` restores
+        it into a world built from the same scene, and the steps that follow are bitwise those
+        of the uninterrupted run in deterministic mode)."""
+        self.flush_events()
+        doc = {f"field/{k}": f.to_numpy() for k, f in self._checkpoint_fields().items()}
+        doc.update({
+            "step_index": np.int64(self.step_index),
+            "contact_capacity": np.int64(self.contacts.capacity if self.contacts is not None else 0),
+            "contact_grows": np.int64(self.contact_grows), "contact_max": np.int64(self.contact_max),
+            "has_previous": np.bool_(self.contacts is not None and self.solver.contact_impulses.has_previous),
+            "gravity": np.asarray(self.gravity, np.float64), "restitution": np.float64(self.restitution),
+            "emit_time": np.asarray(self.emit_time, np.float64),
+        })
+        return doc
+
+    def load_state(self, doc: dict) -> None:
+        """Restore ``save_state``'s arrays (ValueError when they do not fit this world)."""
+        capacity = int(doc["contact_capacity"])
+        if self.contacts is not None and capacity != self.contacts.capacity:
+            self._allocate_contacts(capacity)       # the run had grown its contact buffer
+        for k, f in self._checkpoint_fields().items():
+            a = np.asarray(doc[f"field/{k}"])
+            want = tuple(f.shape) + ((f.n,) if isinstance(f, ti.MatrixField) else ())
+            if a.shape != want:
+                raise ValueError(f"checkpoint field {k} has shape {a.shape}, this world's is {want}")
+            f.from_numpy(a)
+        self.step_index = int(doc["step_index"])
+        self.time = self.step_index * self.h
+        self.contact_grows, self.contact_max = int(doc["contact_grows"]), int(doc["contact_max"])
+        if self.contacts is not None:
+            self.solver.contact_impulses.has_previous = bool(doc["has_previous"])
+        self.set_parameters(gravity=doc["gravity"], restitution=float(doc["restitution"]))
+        self.emit_time[:] = doc["emit_time"]
+        if getattr(self, "emitter", None) is not None:
+            self.emitter.emit_time[:] = doc["emit_time"]
+        self._log_rows, self._log_steps = 0, []
+
+
+def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, radius_max: float,
+                      emits: bool) -> dict:
+    """Every value a world derives from its configuration, without allocating it (``sandbox
+    validate`` prints it, run.json records it under ``resolved_config``): the restitution
+    threshold, contact margin, grid cell size, slop, push-out speed cap, contact capacity and
+    the stage plan.  The same formulas as ``World.__init__`` / ``_init_detection``;
+    tests/test_reliability.py checks that a built world holds these values."""
+    plan = build_plan(cfg, particle_count, emits)
+    margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * radius_max
+    return {
+        "dt": float(cfg.dt),
+        "restitution_threshold": float(cfg.auto_threshold()),
+        "restitution_threshold_auto": cfg.restitution_threshold < 0,
+        "contact_margin": float(margin),
+        "cell_size": float(2.0 * radius_max + margin),
+        "contact_slop": float(cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * radius_min),
+        "max_push_speed": float(cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * radius_min / cfg.dt),
+        "contact_capacity": int(cfg.contact_capacity or max(1024, 8 * particle_count)),
+        "ccd": cfg.ccd,
+        "solver_mode": cfg.solver_mode,
+        "solver_iterations": int(cfg.solver_iterations),
+        "deterministic": bool(cfg.deterministic),
+        "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled
+                                                                 for s in plan) and any(cfg.gravity)),
+        "colliders": len(cfg.colliders),
+        "stages": [{"stage": s.name, "enabled": s.enabled, "reason": s.reason} for s in plan],
+    }
