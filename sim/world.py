@@ -619,6 +619,7 @@ def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, 
         "ccd": cfg.ccd,
         "solver_mode": cfg.solver_mode,
         "solver_iterations": int(cfg.solver_iterations),
+        "collision_passes": cfg.passes(),
         "deterministic": bool(cfg.deterministic),
         "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled
                                                                  for s in plan) and any(cfg.gravity)),
