@@ -1,7 +1,7 @@
 """Contact accuracy through the World on the scenes of the accuracy issue (docs/benchmarks.md).
 
     PYTHONPATH=. python bench/bench_contact_accuracy.py CASE [STEPS] [--precision f32|f64] [--passes N]
-        [--iterations N] [--no-contact-stage]
+        [--iterations N] [--no-contact-stage | --eq11]
 
 CASE: ``gas`` (an elastic gas, no gravity, e = 1, ~0.5 r per step, closed box),
 ``midair`` (two blocks of different density meeting at 6 m/s relative under gravity, far from
@@ -17,7 +17,8 @@ import time
 import numpy as np
 
 ITERATIONS = 8
-CONTACT_STAGE = True       # --no-contact-stage: the gas without Eq. 11 / push-out
+CONTACT_STAGE = None       # gas: None = the World's default (push-out only without gravity);
+                           # --eq11: stages.contact_impulses = true; --no-contact-stage: false
 PASSES = 0                 # --passes N: WorldConfig.collision_passes (0: auto, 1: no recheck)
 
 
@@ -36,7 +37,8 @@ def build(case, precision):
         v -= v.mean(axis=0)
         cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
                           domain_max=(0.6, 0.6, 0.6), domain_restitution=1.0, solver_mode="cluster",
-                          stages={"contact_impulses": CONTACT_STAGE}, collision_passes=PASSES)
+                          stages={} if CONTACT_STAGE is None else {"contact_impulses": CONTACT_STAGE},
+                          collision_passes=PASSES)
         m = np.full(len(x), 1e-3)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "midair":
@@ -68,7 +70,7 @@ def main(argv):
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
     global ITERATIONS, CONTACT_STAGE, PASSES
     PASSES = int(argv[argv.index("--passes") + 1]) if "--passes" in argv else PASSES
-    CONTACT_STAGE = "--no-contact-stage" not in argv
+    CONTACT_STAGE = False if "--no-contact-stage" in argv else (True if "--eq11" in argv else None)
     ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else ITERATIONS
     w = build(case, precision)
     a0 = w.arrays()

@@ -719,7 +719,8 @@ class ImpulseSolver:
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
-                       push_iterations=None, mode: str = "parallel", shock=None) -> None:
+                       push_iterations=None, mode: str = "parallel", shock=None,
+                       velocities: bool = True) -> None:
         """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps,
         then the push-out of penetrations on positions (``push_iterations`` sweeps, default
         ``iterations``; ``max_push_speed`` [m/s] caps it; penetrations up to ``slop`` [m] stay).  Writes ``particle_v`` and, where
@@ -732,10 +733,20 @@ class ImpulseSolver:
         (after the impulses are kept for the warm start), before the push-out; the World
         passes ``sim.shock.ShockPass.velocities`` with this step's h, up and band width
         (under gravity).
+
+        ``velocities=False``: the push-out alone (no Eq. 11, no warm start, no shock pass):
+        positions only, so the kinetic energy and the momentum are untouched (the World's
+        default without gravity).
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES} (got {mode!r})")
         m = clusters.contact_stored
+        if not velocities:
+            mode = self._order(mode, contacts, clusters)
+            self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse, m, float(h))
+            self._push(state, model, contacts, clusters, h, max_push_speed, slop,
+                       int(iterations if push_iterations is None else push_iterations), mode, m)
+            return
         op = self.contact_impulses
         op.set_parameters(h, warm_start)
         if warm_start > 0 and op.has_previous:
@@ -750,11 +761,16 @@ class ImpulseSolver:
         op.warm_start_store(state, contacts, clusters, m)
         op.has_previous = True
         self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0
-        push_iterations = int(iterations if push_iterations is None else push_iterations)
+        self._push(state, model, contacts, clusters, h, max_push_speed, slop,
+                   int(iterations if push_iterations is None else push_iterations), mode, m)
+
+    def _push(self, state, model, contacts, clusters, h, max_push_speed, slop, push_iterations, mode, m) -> None:
+        """The push-out sweeps on positions (``PushOut``), after the clusters were marked live."""
         if max_push_speed > 0 and push_iterations > 0:
             self.push_out.set_parameters(h, max_push_speed, slop)
             self.push_out.begin(state, m)
-            self.gauss_seidel.sweep(self.push_out, mode, push_iterations, state, model, contacts, clusters, dummy)
+            self.gauss_seidel.sweep(self.push_out, mode, push_iterations, state, model, contacts, clusters,
+                                    self.no_collider_restitution)
             self.push_out.finish(state)
 
     def forget(self) -> None:

@@ -61,6 +61,11 @@ class WorldConfig:
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
     collision_passes: int = 0                   # detect + collision solve rounds per step; 0: auto (World.passes)
 
+    def contact_velocities(self) -> bool:
+        """The contact stage solves Eq. 11 on velocities (under gravity, or asked for with
+        ``stages.contact_impulses = true``); else it is the push-out on positions alone."""
+        return float(np.linalg.norm(self.gravity)) > 0 or self.stages.get("contact_impulses") is True
+
     def passes(self) -> int:
         """Collision passes a step may take (``World._stage_collision_impulses``: the recheck).
         Auto (0): 2 without gravity, 1 with.  Measured (docs/benchmarks.md, same runs): an
@@ -109,15 +114,17 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
         Stage("collision_impulses", det and cfg.stages.get("collision_impulses", True),
               why_det if not det else f"Eq. 9-10; up to {cfg.passes()} detect + solve pass(es) a step "
               "(a recheck only after a pass that applied an impulse)"),
-        # Without gravity the stage stays off by default: measured on an elastic gas (e = 1,
-        # f64, bench/bench_contact_accuracy.py gas 300) it halves the mean overlap (0.15 ->
-        # 0.08 r) but loses 0.24 % of the kinetic energy in 300 steps (off: 4e-16), and the
-        # deepest overlap stays ~1 r either way (docs/benchmarks.md).  stages.contact_impulses
-        # = true turns it on.
-        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", g > 0),
+        # Without gravity the stage runs the push-out alone by default (positions only: the
+        # kinetic energy and momentum are untouched).  Eq. 11 there, measured on an elastic
+        # gas (e = 1, f64, bench/bench_contact_accuracy.py gas 300), halved the mean overlap
+        # (0.15 -> 0.08 r) but lost 0.24 % of the kinetic energy in 300 steps (off: 4e-16)
+        # (docs/benchmarks.md); stages.contact_impulses = true turns it on, = false turns the
+        # stage off.
+        Stage("contact_impulses", det and cfg.stages.get("contact_impulses", True),
               why_det if not det else
               ("Eq. 11 non-penetration + push-out; resting contact (shock pass on grounded clusters)"
-               if g > 0 else "no gravity: no resting contact (stages.contact_impulses turns Eq. 11 + push-out on)")),
+               if cfg.contact_velocities() else
+               "no gravity: push-out of overlaps on positions only (stages.contact_impulses = true adds Eq. 11)")),
         Stage("integrate_positions", True,
               "Eq. 4 with domain walls at time of impact" if cfg.has_domain else "Eq. 4 (unbounded)"),
     ]
@@ -357,7 +364,8 @@ class World:
             shock = functools.partial(self.shock.velocities, h=self.h, up=self.up, band_width=self.band_width)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
-                                   slop=self.slop, mode=self.cfg.solver_mode, shock=shock)
+                                   slop=self.slop, mode=self.cfg.solver_mode, shock=shock,
+                                   velocities=self.cfg.contact_velocities())
 
     def _stage_integrate_positions(self):
         if self.cfg.has_domain:

@@ -114,7 +114,8 @@ def test_elastic_gas_keeps_its_energy():
     # Reference: with e = 1 every Eq. 9-10 impulse is an elastic exchange, which keeps the
     # pair's kinetic energy exactly, and the walls reflect with e = 1: sum m v^2 / 2 is
     # constant up to rounding.  Issue 4's bound: within 1 % over 10,000 steps (measured
-    # drift in f32: ~3e-8 over 2,000 steps).  5,000 particles, no gravity (no contact stage).
+    # drift in f32: ~3e-8 over 2,000 steps).  5,000 particles, no gravity (the contact stage is the
+    # push-out on positions alone: it moves no velocity).
     runtime_for("cpu", "f32")
     from sim.world import World, WorldConfig
     rng = np.random.default_rng(7)
@@ -127,7 +128,7 @@ def test_elastic_gas_keeps_its_energy():
     cfg = WorldConfig(dt=1 / 240, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
                       domain_max=(side, side, side))
     w = World(cfg, x, v, np.full(n, r), np.full(n, 0.004))
-    assert "contact_impulses" not in w.enabled
+    assert "contact_impulses" in w.enabled and not cfg.contact_velocities()   # push-out on positions only
     e0 = w.health()["kinetic_energy"]
     worst, contacts = 0.0, 0
     for k in range(10_000):
