@@ -370,6 +370,31 @@ def test_recheck_catches_a_bounce_into_a_neighbour():
     assert abs(gaps1[1] + 1.15 * r) <= tol_x + 1e-12, gaps1 / r     # the overlap the recheck removes
 
 
+def test_no_gravity_pushes_an_overlap_out_on_positions_only():
+    # Two equal balls at rest overlapping by 0.1 r, f64, no gravity, no walls.  Without gravity
+    # the contact stage is the push-out on positions alone (WorldConfig.contact_velocities):
+    # each step the pair separates by the cap h * max_push_speed = 0.01 r (auto) while the
+    # overlap exceeds the slop (0.005 r, auto), the last step by what is left above the slop:
+    #   depth_k = max(slop, 0.1 r - 0.01 r k)
+    # and no velocity changes: exactly 0 (positions only), so momentum and energy stay 0.
+    runtime_for("cpu", "f64")
+    import sim.runtime as rtm
+    from sim.world import WorldConfig
+    r = 0.01
+    x = np.array([[0.0, 0, 0], [1.9 * r, 0, 0]])
+    cfg = WorldConfig(dt=H, gravity=(0.0, 0.0, 0.0), restitution=0.5)
+    w = world(cfg, x, np.zeros_like(x), r, 1.0)
+    assert "contact_impulses" in w.enabled and not cfg.contact_velocities()
+    tol = 64 * rtm.current().eps * 2 * r
+    for k in range(1, 13):
+        w.step()
+        a = w.arrays()
+        depth = 2 * r - (a["x"][1, 0] - a["x"][0, 0])
+        assert abs(depth - max(0.005 * r, 0.1 * r - 0.01 * r * k)) <= tol, (k, depth / r)
+        assert np.all(a["v"] == 0.0)
+        assert abs(a["x"][:, 0].sum() - x[:, 0].sum()) <= tol      # symmetric: the centre stays
+
+
 # ---------------------------------------------------------------------------------------------
 # 6: a small pile settles (f32)
 
