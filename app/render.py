@@ -1,15 +1,23 @@
 """Software renderer: shaded sphere impostors with depth, drawn by Taichi kernels into an
 image field.  Needs no display and no Vulkan, so it works on every arch and headless.
 
-Three passes, each one parallel loop:
-  1. per particle, over its screen-space bounding box: exact ray-sphere depth -> atomic_min
-     into an integer depth buffer;
-  2. per particle again: where its depth equals the buffer, claim the pixel (atomic_max of
-     the index, so ties resolve the same way every run);
-  3. per pixel: shade the claimed sphere (Lambert + ambient + specular), or the static
-     colliders and the inside of the domain box hit by the pixel's ray, or the background.
+Per frame, each step one parallel loop:
+  1. colours (``ParticleColors``): the ``color_by`` palette per particle (app.palettes);
+  2. occlusion (``OcclusionGrid``): particles splat their volume into a coarse voxel grid, and
+     a column pass turns it into the light that reaches each cell from above ("sky"
+     transmittance).  It gives the floor and walls a soft shadow under the particles, and
+     every surface an ambient-occlusion term, without tracing a ray per pixel;
+  3. per particle, over its projected disc: the depth of the sphere's front, packed with the
+     particle index into one 64-bit key -> atomic_min (nearest wins; on a tie the largest index,
+     the same every run);
+  4. per pixel: shade the owning sphere, the colliders and the inside of the domain box, the
+     background gradient, the depth cue (fog toward the background with distance); where the
+     owners of the pixel and its 4 neighbours differ (a silhouette), 4 rotated-grid samples
+     are shaded against those candidates and averaged (supersampled edges); then gamma and
+     8-bit encoding into the final (height, width, 3) layout.
 
-Every frame source (window viewer, PNG/MP4 exporter) takes the frame this produces.
+Every frame source (window viewer, PNG/MP4 exporter) takes the frame a renderer produces; the
+GGUI renderer (app.ggui_render) takes the same colours, camera and occlusion terms.
 """
 
 import math
@@ -17,13 +25,22 @@ import math
 import numpy as np
 import taichi as ti
 
+from . import palettes
+
 MAX_COLLIDERS = 64
 MAX_PALETTE = 128       # colours of color_by = "emitter" (particle groups + emitters)
 DEPTH_SCALE = float(2 ** 30)
+EMPTY_KEY = 2 ** 63 - 1
+INDEX_BASE = 2 ** 31 - 1    # key = depth << 32 | (INDEX_BASE - index): a tie goes to the largest index
 
 # collider kinds in the render table
 K_PLANE, K_BOX, K_SPHERE, K_CAPSULE, K_CONVEX = 0, 1, 2, 3, 4
 MAX_HULL_PLANES = 64
+
+COLOR_MODES = ("speed", "cluster", "mass", "frequency", "emitter")
+LIGHT = (0.32, 0.88, 0.36)          # key light direction (mostly from above: the shadow is cast down)
+SKY_SIGMA = 0.8                     # extinction per cell of full occupancy (3 layers of spheres ~ half light)
+GRID_MAX = 96                       # cells along the grid's longest side
 
 
 def _look_at(eye, target, up):
@@ -109,40 +126,197 @@ def _ray_sphere(o, d, c, r):
     return t
 
 
-@ti.func
-def _colormap(s):
-    """A viridis-like ramp for s in [0, 1]."""
-    s = ti.min(ti.max(s, 0.0), 1.0)
-    c0 = ti.Vector([0.267, 0.005, 0.329])
-    c1 = ti.Vector([0.128, 0.567, 0.551])
-    c2 = ti.Vector([0.993, 0.906, 0.144])
-    col = c0 + (c1 - c0) * (s / 0.5)
-    if s > 0.5:
-        col = c1 + (c2 - c1) * ((s - 0.5) / 0.5)
-    return col
+@ti.data_oriented
+class ParticleColors:
+    """Per-particle linear RGB for one ``color_by`` mode (both renderers draw these)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = int(capacity)
+        self.particle_color = ti.Vector.field(3, ti.f32, self.capacity)   # linear RGB in [0, 1]
+        self.palette = ti.Vector.field(3, ti.f32, MAX_PALETTE)           # color_by = "emitter" (app.emitters)
+
+    @ti.kernel
+    def _color_scalar(self, state: ti.template(), model: ti.template(), mode: ti.i32, lo: ti.f32, hi: ti.f32):
+        for i in range(state.particle_count[None]):
+            s = 0.0
+            if mode == 0:
+                s = ti.cast(state.particle_v[i].norm(), ti.f32)
+            elif mode == 1:
+                s = ti.cast(model.particle_mass[i], ti.f32)
+            elif mode == 3:
+                s = ti.log(ti.max(model.particle_tag[i], 1e-6))   # frequency: log scale, like pitch
+            else:
+                s = model.particle_tag[i]
+            u = (s - lo) / ti.max(hi - lo, 1e-12)
+            c = palettes.viridis(u)
+            if mode == 1:
+                c = palettes.magma(u)
+            elif mode == 3:
+                c = palettes.plasma(u)
+            self.particle_color[i] = palettes.srgb_to_linear(c)
+
+    def set_palette(self, colors) -> None:
+        """Linear RGB per palette index (app.emitters.palette); rows beyond MAX_PALETTE wrap."""
+        colors = np.asarray(colors, np.float32).reshape(-1, 3)
+        table = colors[np.arange(MAX_PALETTE) % len(colors)] if len(colors) else np.ones((MAX_PALETTE, 3), np.float32)
+        self.palette.from_numpy(np.ascontiguousarray(table, np.float32))
+
+    @ti.kernel
+    def _color_palette(self, state: ti.template(), model: ti.template()):
+        """tag = palette index + (1 - brightness) / 2  (app.emitters): colour times brightness,
+        smoothed (smoothstep) and with a floor so a dark particle still reads as its emitter's hue."""
+        for i in range(state.particle_count[None]):
+            tag = model.particle_tag[i]
+            k = ti.cast(ti.floor(tag), ti.i32)
+            b = ti.min(ti.max(1.0 - 2.0 * (tag - ti.cast(k, ti.f32)), 0.0), 1.0)
+            b = b * b * (3.0 - 2.0 * b)
+            k = ti.min(ti.max(k, 0), MAX_PALETTE - 1)
+            self.particle_color[i] = self.palette[k] * (0.18 + 0.82 * b)
+
+    @ti.kernel
+    def _color_label(self, state: ti.template(), label: ti.template()):
+        for i in range(state.particle_count[None]):
+            self.particle_color[i] = palettes.srgb_to_linear(palettes.sinebow(label[i]))
+
+    def color(self, state, model, color_by: str, scale: tuple[float, float], labels=None) -> None:
+        if color_by == "cluster" and labels is not None:
+            self._color_label(state, labels)
+            return
+        if color_by == "emitter":
+            self._color_palette(state, model)
+            return
+        mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
+        self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))
 
 
-@ti.func
-def _hash_color(k):
-    h = ti.cast(k, ti.u32) * ti.u32(2654435761)
-    r = ti.cast((h >> 8) & ti.u32(255), ti.f32) / 255.0
-    g = ti.cast((h >> 16) & ti.u32(255), ti.f32) / 255.0
-    b = ti.cast((h >> 24) & ti.u32(255), ti.f32) / 255.0
-    return 0.25 + 0.75 * ti.Vector([r, g, b])
+def grid_box(domain_min, domain_max, points: np.ndarray):
+    """The box the occlusion grid covers: the domain, else the particles' box grown by half."""
+    if domain_min is not None:
+        return np.asarray(domain_min, float), np.asarray(domain_max, float)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    pad = 0.5 * (hi - lo) + 1e-3
+    return lo - pad, hi + pad
+
+
+@ti.data_oriented
+class OcclusionGrid:
+    """A coarse voxel grid of particle occupancy (fraction of a cell's volume) and of the
+    light that reaches each cell from straight above: T = exp(-SKY_SIGMA * sum of occupancy
+    above, half of the own cell).  Allocated once; two kernels per frame."""
+
+    def __init__(self, capacity: int, lo, hi, radius: float):
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        ext = np.maximum(hi - lo, 1e-6)
+        cell = max(float(ext.max()) / GRID_MAX, 2.5 * float(radius))
+        self.dims = tuple(int(max(1, min(GRID_MAX, math.ceil(e / cell)))) for e in ext)
+        self.lo = tuple(map(float, lo))
+        self.cell = cell
+        self.occupancy = ti.field(ti.f32, self.dims)   # [-] sphere volume / cell volume
+        self.sky = ti.field(ti.f32, self.dims)         # [-] light from above, 0..1
+        self.particle_light = ti.Vector.field(3, ti.f32, capacity)   # (sky at top, sky at centre, ao)
+
+    @ti.kernel
+    def _clear(self):
+        for I in ti.grouped(self.occupancy):
+            self.occupancy[I] = 0.0
+
+    @ti.kernel
+    def _splat(self, state: ti.template(), model: ti.template()):
+        """Trilinear splat of each sphere's volume (so the terms move smoothly)."""
+        lo = ti.Vector(self.lo)
+        inv = 1.0 / self.cell
+        for i in range(state.particle_count[None]):
+            g = (ti.cast(state.particle_x[i], ti.f32) - lo) * inv - 0.5
+            r = ti.cast(model.particle_radius[i], ti.f32) * inv
+            vol = 4.18879 * r * r * r
+            base = ti.cast(ti.floor(g), ti.i32)
+            f = g - ti.cast(base, ti.f32)
+            for o in ti.static(ti.grouped(ti.ndrange(2, 2, 2))):
+                c = base + o
+                w = 1.0
+                for a in ti.static(range(3)):
+                    w *= f[a] if o[a] == 1 else 1.0 - f[a]
+                if 0 <= c[0] < self.dims[0] and 0 <= c[1] < self.dims[1] and 0 <= c[2] < self.dims[2]:
+                    ti.atomic_add(self.occupancy[c], w * vol)
+
+    @ti.kernel
+    def _sky(self):
+        for ix, iz in ti.ndrange(self.dims[0], self.dims[2]):
+            acc = 0.0
+            for k in range(self.dims[1]):           # serial down the column
+                iy = self.dims[1] - 1 - k
+                occ = self.occupancy[ix, iy, iz]
+                self.sky[ix, iy, iz] = ti.exp(-SKY_SIGMA * (acc + 0.5 * occ))
+                acc += occ
+
+    def update(self, state, model) -> None:
+        self._clear()
+        self._splat(state, model)
+        self._sky()
+        self._particle_terms(state)
+
+    @ti.func
+    def sample(self, field: ti.template(), p, outside):
+        """Trilinear value of ``field`` at world point p (``outside`` beyond the grid)."""
+        g = (p - ti.Vector(self.lo)) / self.cell - 0.5
+        val = outside
+        hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
+        if (g[0] > -1.0 and g[1] > -1.0 and g[2] > -1.0 and g[0] < hi[0] and g[1] < hi[1]
+                and g[2] < hi[2]):
+            gc = ti.min(ti.max(g, 0.0), ti.cast(hi - 1, ti.f32))
+            base = ti.min(ti.cast(ti.floor(gc), ti.i32), hi - 2)
+            base = ti.max(base, 0)
+            f = ti.min(ti.max(gc - ti.cast(base, ti.f32), 0.0), 1.0)
+            val = 0.0
+            for o in ti.static(ti.grouped(ti.ndrange(2, 2, 2))):
+                c = ti.min(base + o, hi - 1)
+                w = 1.0
+                for a in ti.static(range(3)):
+                    w *= f[a] if o[a] == 1 else 1.0 - f[a]
+                val += w * field[c]
+        return val
+
+    @ti.func
+    def light_terms(self, p, n):
+        """(sky, ao) at a surface point p with normal n: light from above reaching p, and
+        1 - the occupancy half a cell out along n (ambient occlusion)."""
+        q = p + n * (0.6 * self.cell)
+        sky = self.sample(self.sky, q, 1.0)
+        occ = self.sample(self.occupancy, q, 0.0)
+        return sky, 1.0 - 0.7 * ti.min(occ / 0.6, 1.0)
+
+    @ti.kernel
+    def _particle_terms(self, state: ti.template()):
+        """Per particle: sky light at its top and at its centre, and its ambient occlusion (the
+        occupancy around it beyond its own share)."""
+        for i in range(state.particle_count[None]):
+            p = ti.cast(state.particle_x[i], ti.f32)
+            top = self.sample(self.sky, p + ti.Vector([0.0, 0.6 * self.cell, 0.0]), 1.0)
+            mid = self.sample(self.sky, p, 1.0)
+            occ = self.sample(self.occupancy, p, 0.0)
+            self.particle_light[i] = ti.Vector([top, mid, 1.0 - 0.55 * ti.min(ti.max(occ - 0.25, 0.0) / 0.45, 1.0)])
+
+    @ti.kernel
+    def shade_particles(self, state: ti.template(), colors: ti.template(), out: ti.template()):
+        """Per-particle colour times its occlusion terms (for GGUI, which draws no shadows)."""
+        for i in range(state.particle_count[None]):
+            t = self.particle_light[i]
+            out[i] = colors[i] * (0.3 + 0.7 * (0.5 * t[0] + 0.5 * t[1])) * t[2]
 
 
 @ti.data_oriented
 class Renderer:
-    """Allocated once per world: image, depth and id buffers, per-particle colours."""
+    """Allocated once per world: image, depth-and-owner keys, 8-bit frame, occlusion grid."""
 
-    def __init__(self, capacity: int, width: int, height: int, background=(0.08, 0.09, 0.11)):
+    def __init__(self, capacity: int, width: int, height: int, background=(0.08, 0.09, 0.11),
+                 colors: ParticleColors | None = None, grid: OcclusionGrid | None = None):
         self.width, self.height = int(width), int(height)
         self.capacity = int(capacity)
-        self.image = ti.Vector.field(3, ti.f32, (self.width, self.height))   # linear RGB in [0,1]
-        self.depth = ti.field(ti.i32, (self.width, self.height))             # quantised ray t
-        self.pixel_owner = ti.field(ti.i32, (self.width, self.height))       # particle index or -1
-        self.particle_color = ti.Vector.field(3, ti.f32, self.capacity)
-        self.palette = ti.Vector.field(3, ti.f32, MAX_PALETTE)   # color_by = "emitter" (app.emitters)
+        self.colors = colors if colors is not None else ParticleColors(capacity)
+        self.grid = grid
+        self.has_grid = grid is not None
+        self.pixel_key = ti.field(ti.i64, (self.width, self.height))         # depth << 32 | owner
+        self.frame = ti.Vector.field(3, ti.u8, (self.height, self.width))    # sRGB, row 0 at the top
         self.collider_kind = ti.field(ti.i32, MAX_COLLIDERS)
         self.collider_param = ti.Vector.field(16, ti.f32, MAX_COLLIDERS)
         self.hull_plane = ti.Vector.field(4, ti.f32, (MAX_COLLIDERS, MAX_HULL_PLANES))
@@ -155,6 +329,17 @@ class Renderer:
         self.has_domain = 0
         self.domain_lo = (0.0, 0.0, 0.0)
         self.domain_hi = (0.0, 0.0, 0.0)
+        self.colliders = ()
+
+    @property
+    def particle_color(self):
+        return self.colors.particle_color
+
+    def set_palette(self, colors) -> None:
+        self.colors.set_palette(colors)
+
+    def color(self, state, model, color_by: str, scale, labels=None) -> None:
+        self.colors.color(state, model, color_by, scale, labels)
 
     # ------------------------------------------------------------------ setup
 
@@ -166,6 +351,7 @@ class Renderer:
             self.domain_lo_f[None] = self.domain_lo
             self.domain_hi_f[None] = self.domain_hi
         colliders = list(colliders)[:MAX_COLLIDERS]
+        self.colliders = tuple(colliders)
         kinds = np.zeros(MAX_COLLIDERS, np.int32)
         params = np.zeros((MAX_COLLIDERS, 16), np.float32)
         planes = np.zeros((MAX_COLLIDERS, MAX_HULL_PLANES, 4), np.float32)
@@ -197,68 +383,18 @@ class Renderer:
         self.collider_count = len(colliders)
         self.collider_count_f[None] = len(colliders)
 
-    # ------------------------------------------------------------------ colours
-
-    @ti.kernel
-    def _color_scalar(self, state: ti.template(), model: ti.template(), mode: ti.i32, lo: ti.f32, hi: ti.f32):
-        for i in range(state.particle_count[None]):
-            s = 0.0
-            if mode == 0:
-                s = ti.cast(state.particle_v[i].norm(), ti.f32)
-            elif mode == 1:
-                s = ti.cast(model.particle_mass[i], ti.f32)
-            elif mode == 3:
-                s = ti.log(ti.max(model.particle_tag[i], 1e-6))   # frequency: log scale, like pitch
-            else:
-                s = model.particle_tag[i]
-            self.particle_color[i] = _colormap((s - lo) / ti.max(hi - lo, 1e-12))
-
-    def set_palette(self, colors) -> None:
-        """Linear RGB per palette index (app.emitters.palette); rows beyond MAX_PALETTE wrap."""
-        table = np.zeros((MAX_PALETTE, 3), np.float32)
-        colors = np.asarray(colors, np.float32).reshape(-1, 3)
-        for i in range(MAX_PALETTE):
-            table[i] = colors[i % len(colors)] if len(colors) else 1.0
-        self.palette.from_numpy(table)
-
-    @ti.kernel
-    def _color_palette(self, state: ti.template(), model: ti.template()):
-        """tag = palette index + (1 - brightness) / 2  (app.emitters): colour times brightness,
-        with a floor so a dark particle still reads as its emitter's hue."""
-        for i in range(state.particle_count[None]):
-            tag = model.particle_tag[i]
-            k = ti.cast(ti.floor(tag), ti.i32)
-            brightness = 1.0 - 2.0 * (tag - ti.cast(k, ti.f32))
-            k = ti.min(ti.max(k, 0), MAX_PALETTE - 1)
-            self.particle_color[i] = self.palette[k] * (0.2 + 0.8 * ti.min(ti.max(brightness, 0.0), 1.0))
-
-    @ti.kernel
-    def _color_label(self, state: ti.template(), label: ti.template()):
-        for i in range(state.particle_count[None]):
-            self.particle_color[i] = _hash_color(label[i])
-
-    def color(self, state, model, color_by: str, scale: tuple[float, float], labels=None) -> None:
-        if color_by == "cluster" and labels is not None:
-            self._color_label(state, labels)
-            return
-        if color_by == "emitter":
-            self._color_palette(state, model)
-            return
-        mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
-        self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))
-
     # ------------------------------------------------------------------ passes
 
     @ti.kernel
     def _clear(self):
-        for i, j in self.depth:
-            self.depth[i, j] = 2 ** 31 - 1
-            self.pixel_owner[i, j] = -1
+        for i, j in self.pixel_key:
+            self.pixel_key[i, j] = ti.i64(EMPTY_KEY)
 
     @ti.func
     def _pixel_ray(self, px, py, eye, fwd, right, up, tan_half, aspect):
-        sx = (2.0 * (px + 0.5) / self.width - 1.0) * tan_half * aspect
-        sy = (2.0 * (py + 0.5) / self.height - 1.0) * tan_half
+        """Unit ray through image point (px, py) in pixels (pixel centres at + 0.5)."""
+        sx = (2.0 * px / self.width - 1.0) * tan_half * aspect
+        sy = (2.0 * py / self.height - 1.0) * tan_half
         return (fwd + sx * right + sy * up).normalized()
 
     @ti.func
@@ -283,25 +419,39 @@ class Renderer:
     @ti.kernel
     def _splat(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
-               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32,
-               claim: ti.template()):
-        """Pass 1 (claim=False): nearest quantised depth per pixel.  Pass 2 (claim=True): the
-        particles at that depth claim the pixel (largest index wins, the same every run)."""
+               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32):
+        """Nearest sphere per pixel centre: atomic_min of (depth of the sphere's front, INDEX_BASE -
+        index) over the pixels inside its projected disc.  One depth per sphere, not per pixel: it
+        only decides ownership, and where two spheres' images meet (their pixels and neighbours
+        own different spheres) the shading pass intersects the candidates exactly."""
+        sx = 0.5 * self.width / (tan_half * aspect)     # pixels per unit of x / z
+        sy = 0.5 * self.height / tan_half
         for i in range(state.particle_count[None]):
             c = ti.cast(state.particle_x[i], ti.f32)
             r = ti.cast(model.particle_radius[i], ti.f32)
             x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
+            d = c - eye
+            z = d.dot(fwd)
+            cx = 0.5 * self.width + d.dot(right) / z * sx
+            cy = 0.5 * self.height + d.dot(up) / z * sy
+            rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy) + 0.5   # disc radius [px], padded
+            q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
+            key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
             for px in range(x0, x1 + 1):
                 for py in range(y0, y1 + 1):
-                    d = self._pixel_ray(px, py, eye, fwd, right, up, tan_half, aspect)
-                    t = _ray_sphere(eye, d, c, r)
-                    if t > 0:
-                        q = ti.cast(ti.min(t / far, 1.0) * DEPTH_SCALE, ti.i32)
-                        if ti.static(claim):
-                            if q == self.depth[px, py]:
-                                ti.atomic_max(self.pixel_owner[px, py], i)
-                        else:
-                            ti.atomic_min(self.depth[px, py], q)
+                    ex = px + 0.5 - cx
+                    ey = py + 0.5 - cy
+                    if ex * ex + ey * ey <= rr * rr and key < self.pixel_key[px, py]:
+                        ti.atomic_min(self.pixel_key[px, py], key)
+
+    @ti.func
+    def _owner(self, px, py):
+        owner = -1
+        if 0 <= px < self.width and 0 <= py < self.height:
+            k = self.pixel_key[px, py]
+            if k != ti.i64(EMPTY_KEY):
+                owner = INDEX_BASE - ti.cast(k & ti.i64(0xFFFFFFFF), ti.i32)
+        return owner
 
     @ti.func
     def _ray_colliders(self, o, d):
@@ -409,86 +559,196 @@ class Renderer:
                     best_n = n
         return best_t, best_n
 
-    @ti.kernel
-    def _shade(self, state: ti.template(), eye: ti.types.vector(3, ti.f32), fwd: ti.types.vector(3, ti.f32),
-               right: ti.types.vector(3, ti.f32), up: ti.types.vector(3, ti.f32), tan_half: ti.f32,
-               aspect: ti.f32, model: ti.template(), bg: ti.types.vector(3, ti.f32),
-               dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32), has_domain: ti.template(),
-               has_colliders: ti.template()):
-        light = ti.Vector([0.4, 0.8, 0.45]).normalized()
-        for px, py in self.image:
-            d = self._pixel_ray(px, py, eye, fwd, right, up, tan_half, aspect)
-            col = bg * (0.85 + 0.3 * ti.cast(py, ti.f32) / self.height)
-            t_best = 1e30
-            owner = self.pixel_owner[px, py]
-            if owner >= 0:
-                c = ti.cast(state.particle_x[owner], ti.f32)
-                r = ti.cast(model.particle_radius[owner], ti.f32)
-                t = _ray_sphere(eye, d, c, r)
-                if t > 0:
-                    t_best = t
-                    n = (eye + t * d - c).normalized()
-                    base = self.particle_color[owner]
-                    diff = ti.max(n.dot(light), 0.0)
-                    hv = (light - d).normalized()
-                    spec = ti.pow(ti.max(n.dot(hv), 0.0), 40.0)
-                    col = base * (0.28 + 0.72 * diff) + 0.25 * spec
-            if ti.static(has_colliders):  # compiled only for scenes with colliders
-                tc, nc = self._ray_colliders(eye, d)
-                if tc > 0 and tc < t_best:
-                    t_best = tc
-                    diff = ti.abs(nc.dot(light))
-                    col = ti.Vector([0.62, 0.64, 0.70]) * (0.35 + 0.65 * diff)
-            if ti.static(has_domain) and t_best > 1e29:
+    @ti.func
+    def _background(self, px, py, bg):
+        """Vertical gradient (darker below, lighter and a little bluer above) with a vignette."""
+        v = (ti.cast(py, ti.f32) + 0.5) / self.height
+        u = (ti.cast(px, ti.f32) + 0.5) / self.width - 0.5
+        top = bg * 1.55 + ti.Vector([0.010, 0.016, 0.030])
+        bottom = bg * 0.45
+        s = v * v * (3.0 - 2.0 * v)
+        return (bottom + (top - bottom) * s) * (1.0 - 0.45 * (u * u + (v - 0.5) * (v - 0.5)))
+
+    @ti.func
+    def _surface_terms(self, p, n):
+        sky, ao = 1.0, 1.0
+        if ti.static(self.has_grid):
+            sky, ao = self.grid.light_terms(p, n)
+        return sky, ao
+
+    @ti.func
+    def _lit(self, n, d, base, shininess, spec_k, sky, ao):
+        """Lambert + hemisphere ambient + Blinn specular, times the occlusion grid's sky and AO terms."""
+        light = ti.Vector(LIGHT).normalized()
+        diff = ti.max(n.dot(light), 0.0)
+        hv = (light - d).normalized()
+        spec = ti.pow(ti.max(n.dot(hv), 0.0), shininess)
+        vis = 0.22 + 0.78 * sky
+        amb = (0.21 + 0.09 * n[1]) * ao
+        return base * (amb + 0.82 * diff * vis) + spec_k * spec * vis
+
+    @ti.func
+    def _fog(self, col, t, bgc, fog_near, fog_span):
+        """Depth cue: fade toward the background with distance from the camera."""
+        f = 0.55 * ti.min(ti.max((t - fog_near) / fog_span, 0.0), 1.0)
+        return col * (1.0 - f) + bgc * f
+
+    @ti.func
+    def _sphere_color(self, state: ti.template(), model: ti.template(), i, eye, d, t):
+        c = ti.cast(state.particle_x[i], ti.f32)
+        p = eye + t * d
+        n = (p - c).normalized()
+        sky, ao = 1.0, 1.0
+        if ti.static(self.has_grid):      # per particle (OcclusionGrid._particle_terms), along n.y
+            t3 = self.grid.particle_light[i]
+            sky = t3[1] + (t3[0] - t3[1]) * ti.max(n[1], 0.0)
+            ao = t3[2]
+        col = self._lit(n, d, self.colors.particle_color[i], 48.0, 0.22, sky, ao)
+        rim = ti.pow(1.0 - ti.max(-d.dot(n), 0.0), 4.0)
+        return col + 0.06 * rim * ti.Vector([0.7, 0.8, 1.0])
+
+    @ti.func
+    def _environment(self, d, eye, bgc, dlo, dhi, has_domain: ti.template(), has_colliders: ti.template(),
+                     fog_near, fog_span):
+        """(t, colour) of what a ray meets behind the particles: a collider, the inside of the
+        domain box (its far walls, checkered; the floor carries the particles' shadow) or the
+        background (t = 1e30)."""
+        col = bgc
+        t_best = 1e30
+        if ti.static(has_colliders):  # compiled only for scenes with colliders
+            tc, nc = self._ray_colliders(eye, d)
+            if tc > 0:
+                t_best = tc
+                nn = nc if nc.dot(d) < 0 else -nc
+                sky, ao = self._surface_terms(eye + tc * d, nn)
+                col = self._fog(self._lit(nn, d, ti.Vector([0.50, 0.52, 0.58]), 24.0, 0.08, sky, ao),
+                                tc, bgc, fog_near, fog_span)
+        if ti.static(has_domain):
+            if t_best > 1e29:
                 # inside of the domain box: the far walls, where the ray leaves the box
                 t_exit = 1e30
                 ax = 0
-                for a in ti.static(range(3)):
-                    if ti.abs(d[a]) > 1e-9:
-                        t1 = (dlo[a] - eye[a]) / d[a]
-                        t2 = (dhi[a] - eye[a]) / d[a]
-                        tf = ti.max(t1, t2)
-                        if tf < t_exit:
-                            t_exit = tf
-                            ax = a
                 t_enter = -1e30
                 for a in ti.static(range(3)):
                     if ti.abs(d[a]) > 1e-9:
                         t1 = (dlo[a] - eye[a]) / d[a]
                         t2 = (dhi[a] - eye[a]) / d[a]
+                        tf = ti.max(t1, t2)
                         t_enter = ti.max(t_enter, ti.min(t1, t2))
+                        if tf < t_exit:
+                            t_exit = tf
+                            ax = a
                 if t_exit > 0 and t_enter <= t_exit:
                     p = eye + t_exit * d
-                    ext = dhi - dlo
-                    u = (p - dlo) / ext
+                    u = (p - dlo) / (dhi - dlo)
                     chk = 0
+                    n = ti.Vector([0.0, 0.0, 0.0])
                     for a in ti.static(range(3)):
                         if a != ax:
                             chk += ti.cast(ti.floor(u[a] * 8.0), ti.i32)
-                    shade = 0.17 if ax == 1 else 0.13
+                        else:
+                            n[a] = -1.0 if d[a] > 0 else 1.0
+                    shade = 0.15 if ax == 1 else 0.10
                     if chk % 2 == 0:
-                        shade += 0.03
-                    col = ti.Vector([shade, shade, shade * 1.1])
-            self.image[px, py] = ti.min(ti.max(col, 0.0), 1.0)
+                        shade *= 1.15
+                    base = ti.Vector([shade, shade, shade * 1.08])
+                    t_best = t_exit
+                    sky, ao = self._surface_terms(p, n)
+                    col = self._fog(self._lit(n, d, base, 16.0, 0.03, sky, ao), t_exit, bgc, fog_near, fog_span)
+        return t_best, col
+
+    @ti.kernel
+    def _shade(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+               fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
+               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32,
+               bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32),
+               fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(), has_colliders: ti.template()):
+        for px, py in self.pixel_key:
+            bgc = self._background(px, py, bg)
+            dc = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
+            cand = ti.Vector([self._owner(px, py), self._owner(px - 1, py), self._owner(px + 1, py),
+                              self._owner(px, py - 1), self._owner(px, py + 1)])
+            t_env, env = 1e30, bgc
+            need_env = cand[0] < 0 or cand[1] < 0 or cand[2] < 0 or cand[3] < 0 or cand[4] < 0
+            if ti.static(has_colliders):
+                need_env = True
+            if need_env:
+                # what lies behind: needed where a ray may miss every candidate (particles lie
+                # inside the domain box, so in front of its far walls; colliders may be nearer)
+                t_env, env = self._environment(dc, eye, bgc, dlo, dhi, has_domain, has_colliders, fog_near,
+                                               fog_span)
+            # inside one sphere's image (all 5 owners equal): one sample at the centre;
+            # a silhouette: 4 rotated-grid samples, each against the 5 candidates
+            edge = not (cand[0] == cand[1] and cand[0] == cand[2] and cand[0] == cand[3] and cand[0] == cand[4])
+            col = env
+            if not edge:
+                if cand[0] >= 0:
+                    i = cand[0]
+                    t = _ray_sphere(eye, dc, ti.cast(state.particle_x[i], ti.f32),
+                                    ti.cast(model.particle_radius[i], ti.f32))
+                    if t > 0 and t < t_env:
+                        col = self._fog(self._sphere_color(state, model, i, eye, dc, t), t, bgc, fog_near, fog_span)
+            else:
+                # which candidate each sample ray meets first (-1: none); then each distinct hit
+                # sphere is shaded once, along its first sample ray, and weighted by its samples
+                hit = ti.Vector([-1, -1, -1, -1])
+                hit_t = ti.Vector([0.0, 0.0, 0.0, 0.0])
+                for s in ti.static(range(4)):
+                    ox = (-0.125, -0.375, 0.375, 0.125)[s]
+                    oy = (-0.375, -0.125, 0.125, 0.375)[s]
+                    d = self._pixel_ray(px + 0.5 + ox, py + 0.5 + oy, eye, fwd, right, up, tan_half, aspect)
+                    best_t = t_env
+                    for k in ti.static(range(5)):
+                        i = cand[k]
+                        if i >= 0:
+                            t = _ray_sphere(eye, d, ti.cast(state.particle_x[i], ti.f32),
+                                            ti.cast(model.particle_radius[i], ti.f32))
+                            if t > 0 and t < best_t:
+                                best_t = t
+                                hit[s] = i
+                    hit_t[s] = best_t
+                acc = ti.Vector([0.0, 0.0, 0.0])
+                for s in range(4):
+                    i = hit[s]
+                    first = True
+                    w = 0
+                    for k in range(4):
+                        if hit[k] == i:
+                            w += 1
+                            if k < s:
+                                first = False
+                    if first:
+                        sample = env
+                        if i >= 0:
+                            ox = ti.cast((s * 3 + 1) % 4, ti.f32) * 0.25 - 0.375
+                            oy = ti.cast(s, ti.f32) * 0.25 - 0.375
+                            d = self._pixel_ray(px + 0.5 + ox, py + 0.5 + oy, eye, fwd, right, up, tan_half, aspect)
+                            sample = self._fog(self._sphere_color(state, model, i, eye, d, hit_t[s]), hit_t[s], bgc,
+                                               fog_near, fog_span)
+                        acc += ti.cast(w, ti.f32) * sample
+                col = 0.25 * acc
+            # linear [0, 1] -> sRGB-ish gamma 1/2.2, 8 bits, row 0 at the top
+            c8 = ti.pow(ti.min(ti.max(col, 0.0), 1.0), 1.0 / 2.2) * 255.0 + 0.5
+            self.frame[self.height - 1 - py, px] = ti.cast(c8, ti.u8)
 
     # ------------------------------------------------------------------ frame
 
     def render(self, state, model, camera, scene_radius: float) -> None:
-        """camera = (eye, target, up, fov_deg); scene_radius bounds the depth range."""
+        """camera = (eye, target, up, fov_deg); scene_radius bounds the depth range.  Colours
+        (``color``) and the occlusion grid (``grid.update``) are the caller's, done before."""
         eye, target, up_hint, fov = camera
         fwd, right, up = _look_at(eye, target, up_hint)
         tan_half = math.tan(math.radians(fov) / 2)
         aspect = self.width / self.height
-        far = 2.0 * (float(np.linalg.norm(np.subtract(eye, target))) + scene_radius) + 1e-6
+        dist = float(np.linalg.norm(np.subtract(eye, target)))
+        far = 2.0 * (dist + scene_radius) + 1e-6
         args = (tuple(map(float, eye)), tuple(fwd), tuple(right), tuple(up), tan_half, aspect)
         self._clear()
-        self._splat(state, model, *args, far, False)
-        self._splat(state, model, *args, far, True)
-        self._shade(state, *args, model, self.background, self.domain_lo, self.domain_hi, bool(self.has_domain),
-                    self.collider_count > 0)
+        self._splat(state, model, *args, far)
+        fog_near = max(dist - 0.25 * scene_radius, 0.0)
+        self._shade(state, model, *args, self.background, self.domain_lo, self.domain_hi, fog_near,
+                    max(1.0 * scene_radius, 1e-6), bool(self.has_domain), self.collider_count > 0)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma."""
-        img = self.image.to_numpy()               # (w, h, 3), y up
-        img = np.transpose(img, (1, 0, 2))[::-1]
-        return (np.clip(img, 0, 1) ** (1 / 2.2) * 255 + 0.5).astype(np.uint8)
+        return self.frame.to_numpy()

@@ -10,14 +10,18 @@ import time
 import numpy as np
 
 from .builder import build_world
-from .render import Renderer, default_camera
+from .render import OcclusionGrid, ParticleColors, Renderer, default_camera, grid_box
 from .scene import Scene
 
 
 class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
-                 width: int | None = None, height: int | None = None, live: bool = False):
+                 width: int | None = None, height: int | None = None, live: bool = False,
+                 renderer: str = "software", window=None):
+        """``renderer``: "software" (app.render, any arch, no display), "ggui" (app.ggui_render:
+        Taichi GGUI, needs Vulkan; offscreen unless ``window``, a ti.ui.Window, is given) or
+        "auto" (ggui where Vulkan starts, else software)."""
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
@@ -27,10 +31,11 @@ class Session:
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
         self.renderer = None
+        self.colors = self.grid = self.renderer_kind = None
         r = scene.render
+        self.color_by = r.color_by            # the window's panel may change it
         if render:
-            self.renderer = Renderer(self.world.capacity, width or r.width, height or r.height, r.background)
-            self.renderer.set_scene(self.world.cfg.domain_min, self.world.cfg.domain_max, self.world.cfg.colliders)
+            self.renderer = self._make_renderer(renderer, width or r.width, height or r.height, window)
         cam = r.camera
         eye, target = cam.eye, cam.target
         if eye is None or target is None:
@@ -40,17 +45,36 @@ class Session:
             target = target if target is not None else d_target
         self.camera = (tuple(eye), tuple(target), tuple(cam.up), cam.fov)
         self._color_scale = self._initial_color_scale()
-        if self.renderer is not None and r.color_by == "emitter":
+        if self.colors is not None and r.color_by == "emitter":
             from .emitters import palette
-            self.renderer.set_palette(palette(scene))
+            self.colors.set_palette(palette(scene))
         self._physics_series = self._bound_physics()
         lo = self.world.cfg.domain_min
         pts = self.initial.x if lo is None else np.array([lo, self.world.cfg.domain_max])
         self.scene_radius = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) + 1.0
 
+    def _make_renderer(self, kind: str, width: int, height: int, window):
+        w, r = self.world, self.scene.render
+        self.colors = ParticleColors(w.capacity)
+        lo, hi = grid_box(w.cfg.domain_min, w.cfg.domain_max, self.initial.x)
+        self.grid = OcclusionGrid(w.capacity, lo, hi, float(np.median(self.initial.radius)))
+        if kind == "auto":
+            from .viewer import vulkan_available
+            kind = "ggui" if vulkan_available() else "software"
+        self.renderer_kind = kind
+        if kind == "ggui":
+            from .ggui_render import GGUIRenderer
+            out = GGUIRenderer(w.capacity, width, height, r.background, self.colors, self.grid, window=window)
+        elif kind == "software":
+            out = Renderer(w.capacity, width, height, r.background, self.colors, self.grid)
+        else:
+            raise ValueError(f"renderer must be ggui, software or auto (got {kind!r})")
+        out.set_scene(w.cfg.domain_min, w.cfg.domain_max, w.cfg.colliders)
+        return out
+
     def _initial_color_scale(self) -> tuple[float, float]:
         """Fixed per scene, so colours mean the same in every frame."""
-        by = self.scene.render.color_by
+        by = self.color_by
         init = self.initial
         if by == "mass":
             return float(init.mass.min()), float(init.mass.max())
@@ -97,10 +121,23 @@ class Session:
         if self.live is not None:
             self.live.after_frame(self)
 
-    def draw(self) -> np.ndarray:
-        """Render the current state; returns (height, width, 3) uint8."""
+    def set_color_by(self, mode: str) -> None:
+        """Change the colour mode (the window's panel); the scale of each mode is fixed per scene."""
+        if mode == "emitter":
+            from .emitters import palette
+            self.colors.set_palette(palette(self.scene))
+        self.color_by = mode
+        self._color_scale = self._initial_color_scale()
+
+    def draw_frame(self) -> None:
+        """Colour, occlusion and render the current state into the renderer (no host copy)."""
         w = self.world
         labels = getattr(w, "particle_cluster", None)
-        self.renderer.color(w.state, w.model, self.scene.render.color_by, self._color_scale, labels)
+        self.colors.color(w.state, w.model, self.color_by, self._color_scale, labels)
+        self.grid.update(w.state, w.model)
         self.renderer.render(w.state, w.model, self.camera, self.scene_radius)
+
+    def draw(self) -> np.ndarray:
+        """Render the current state; returns (height, width, 3) uint8."""
+        self.draw_frame()
         return self.renderer.to_uint8()
