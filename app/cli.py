@@ -78,6 +78,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--profile", action="store_true",
                    help="sync after every stage so per-stage times are exact on cuda/vulkan (slower)")
     r.add_argument("--height", type=int, default=None)
+    r.add_argument("--renderer", default="auto",
+                   help="ggui (Taichi GGUI offscreen, needs Vulkan) | software (Taichi kernels, any arch) | auto "
+                        "(default: ggui on a Vulkan GPU, else software)")
 
     b = sub.add_parser("bench", help="time each stage per arch")
     common(b, frames_default=30)
@@ -256,6 +259,14 @@ def _run(args) -> int:
     _positive("--threads", args.threads)
     _positive("--width", args.width)
     _positive("--height", args.height)
+    renderer = getattr(args, "renderer", "auto")
+    if renderer not in ("ggui", "software", "auto"):
+        raise UsageError(f"sandbox: --renderer: must be ggui, software or auto (got {renderer!r})")
+    if renderer == "ggui" and not args.window:
+        from .viewer import vulkan_available
+        if not vulkan_available():
+            raise UsageError("sandbox: --renderer: ggui needs Vulkan, which does not start here "
+                             "(--renderer software or auto)")
     scene = _load(args.scene)
     if args.window:
         given = [f for f, v in (("--out", args.out), ("--video", args.video), ("--crf", args.crf),
@@ -283,7 +294,8 @@ def _run(args) -> int:
     from .session import Session
     png = not args.no_png and scene.output.png
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      width=args.width, height=args.height, render=png or video is not None)
+                      width=args.width, height=args.height, render=png or video is not None,
+                      renderer=renderer)
     session.world.profile = bool(getattr(args, "profile", False))
     doc = run_headless(session, frames, out, video, png=png, started=_STARTED, audio=scene.output.audio,
                        every=args.every, video_fps=args.fps or scene.meta.fps / args.every, crf=args.crf,
@@ -345,8 +357,9 @@ def _view(argv: list[str]) -> int:
 
 def _view_scene(scene, args) -> int:
     from .viewer import run_viewer
+    out = _resolve_out(args, scene) if getattr(args, "out", None) is not None else None
     return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      frames=args.frames)
+                      frames=args.frames, out_dir=out, width=args.width, height=args.height)
 
 
 def _live(args) -> int:
@@ -371,7 +384,7 @@ def _live(args) -> int:
     source = FileSource(args.input, realtime=not args.fast) if args.input is not None else DeviceSource()
     from .session import Session
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      width=args.width, height=args.height, live=True)
+                      width=args.width, height=args.height, live=True, render=headless)
     try:
         session.live = LiveDriver(session, source)
     except LiveError:

@@ -202,6 +202,8 @@ class GGUIRenderer:
         self.capacity = int(capacity)
         self.colors, self.grid = colors, grid
         self.background = tuple(float(c) for c in background)
+        self.own_window = window is None    # offscreen: this renderer ends each frame itself
+        self._unshown = False
         self.window = window if window is not None else ti.ui.Window(
             "particle-sandbox (offscreen)", (self.width, self.height), show_window=False, vsync=False)
         self.canvas = self.window.get_canvas()
@@ -255,15 +257,15 @@ class GGUIRenderer:
 
     @ti.kernel
     def _prepare(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
-                 bg: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32):
+                 bg: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32, radius_scale: ti.f32):
         """f32 position / radius, and the colour: linear colour x occlusion terms, fogged toward
         the background with distance (app.render's depth cue), gamma-encoded.  Slots beyond the
-        live count are parked with radius 0."""
+        live count are parked with radius 0.  ``radius_scale``: see ``render``."""
         for i in range(self.capacity):
             if i < state.particle_count[None]:
                 p = ti.cast(state.particle_x[i], ti.f32)
                 self.position[i] = p
-                self.radius[i] = ti.cast(model.particle_radius[i], ti.f32)
+                self.radius[i] = ti.cast(model.particle_radius[i], ti.f32) * radius_scale
                 t = self.grid.particle_light[i]
                 sky = 0.5 * (t[0] + t[1])
                 col = self.colors.particle_color[i] * (0.22 + 0.78 * sky) * t[2]
@@ -285,11 +287,16 @@ class GGUIRenderer:
             out[k] = ti.pow(ti.min(ti.max(base[k] * (0.3 + 0.7 * sky) * ao, 0.0), 1.0), 1.0 / 2.2)
 
     def render(self, state, model, camera, scene_radius: float) -> None:
+        if self._unshown:   # offscreen, the last frame was never read: reading ends it (GGUI would
+            self.window.get_image_buffer_as_numpy()    # draw both; show() is for a shown window only)
         eye, target, up, fov = camera
         dist = float(np.linalg.norm(np.subtract(eye, target)))
         fog_near = max(dist - 0.25 * scene_radius, 0.0)
         bg = tuple(float(c) for c in self.background)
-        self._prepare(state, model, tuple(map(float, eye)), bg, fog_near, max(scene_radius, 1e-6))
+        # GGUI 1.7.4 draws a particle's sprite (width / height) times too large (measured: a sphere
+        # of radius r spans 2 r (W / H) of the image's height units), so the radius goes in scaled
+        self._prepare(state, model, tuple(map(float, eye)), bg, fog_near, max(scene_radius, 1e-6),
+                      self.height / self.width)
         cam = self.camera
         cam.position(*map(float, eye))
         cam.lookat(*map(float, target))
@@ -300,9 +307,11 @@ class GGUIRenderer:
         cam.z_far(4.0 * (dist + scene_radius))
         sc = self.scene
         sc.set_camera(cam)
-        sc.ambient_light((0.30, 0.30, 0.30))
+        # GGUI lights gamma-encoded colours: light L there is app.render's L ** (1 / 2.2), so its
+        # ambient ~0.3 becomes ~0.5 and a lit side (~1) stays ~1
+        sc.ambient_light((0.47, 0.47, 0.47))
         light = np.asarray(LIGHT) / np.linalg.norm(LIGHT)
-        sc.point_light(tuple(map(float, np.asarray(target) + light * 50.0 * (dist + scene_radius))), (0.82, 0.82, 0.82))
+        sc.point_light(tuple(map(float, np.asarray(target) + light * 50.0 * (dist + scene_radius))), (0.58, 0.58, 0.58))
         self.canvas.set_image(self.backdrop)
         for w in self.walls:                      # the far walls: their inner side faces the eye
             if float(np.dot(np.asarray(eye) - w["point"], w["normal"])) > 0:
@@ -314,8 +323,10 @@ class GGUIRenderer:
         sc.particles(self.position, radius=0.0, per_vertex_color=self.shaded, per_vertex_radius=self.radius,
                      index_count=int(state.count()))
         self.canvas.scene(sc)
+        self._unshown = self.own_window
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top (a host read of the frame)."""
         img = self.window.get_image_buffer_as_numpy()      # (width, height, 4) in [0, 1], y up
+        self._unshown = False
         return (np.clip(np.transpose(img[:, :, :3], (1, 0, 2))[::-1], 0, 1) * 255 + 0.5).astype(np.uint8)

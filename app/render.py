@@ -434,7 +434,7 @@ class Renderer:
             z = d.dot(fwd)
             cx = 0.5 * self.width + d.dot(right) / z * sx
             cy = 0.5 * self.height + d.dot(up) / z * sy
-            rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy) + 0.5   # disc radius [px], padded
+            rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy)   # disc radius [px]
             q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
             key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
             for px in range(x0, x1 + 1):

@@ -18,18 +18,23 @@ class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
                  width: int | None = None, height: int | None = None, live: bool = False,
-                 renderer: str = "software", window=None):
+                 renderer: str = "software", window=None, reuse_runtime: bool = False):
         """``renderer``: "software" (app.render, any arch, no display), "ggui" (app.ggui_render:
         Taichi GGUI, needs Vulkan; offscreen unless ``window``, a ti.ui.Window, is given) or
-        "auto" (ggui where Vulkan starts, else software)."""
+        "auto" (ggui on a hardware Vulkan device, else software: on lavapipe, Vulkan on the CPU,
+        GGUI is the slower of the two).  ``reuse_runtime``: build in the running
+        Taichi runtime instead of starting one (the window reloads a scene so: ``ti.init`` would
+        drop the window's fields)."""
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
-        self.runtime = runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads)
+        self.runtime = (runtime.current() if reuse_runtime else
+                        runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads))
         self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
         self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
+        self.steps_per_frame = scene.meta.substeps   # the window's panel may change it (h stays)
         self.renderer = None
         self.colors = self.grid = self.renderer_kind = None
         r = scene.render
@@ -58,9 +63,9 @@ class Session:
         self.colors = ParticleColors(w.capacity)
         lo, hi = grid_box(w.cfg.domain_min, w.cfg.domain_max, self.initial.x)
         self.grid = OcclusionGrid(w.capacity, lo, hi, float(np.median(self.initial.radius)))
-        if kind == "auto":
-            from .viewer import vulkan_available
-            kind = "ggui" if vulkan_available() else "software"
+        if kind == "auto":        # GGUI on a Vulkan GPU; on lavapipe it is ~10x slower (docs/benchmarks.md)
+            from .viewer import gpu_device_nodes, vulkan_device
+            kind = "ggui" if gpu_device_nodes() and vulkan_device() == "gpu" else "software"
         self.renderer_kind = kind
         if kind == "ggui":
             from .ggui_render import GGUIRenderer
@@ -109,7 +114,15 @@ class Session:
 
     @property
     def substeps(self) -> int:
-        return self.scene.meta.substeps
+        return self.steps_per_frame
+
+    def attach_renderer(self, kind: str, window=None) -> None:
+        """Replace the renderer (the window attaches its own GGUI one to a session built elsewhere)."""
+        r = self.scene.render
+        w, h = (window.get_window_shape() if window is not None else (r.width, r.height))
+        self.renderer = self._make_renderer(kind, w, h, window)
+        if self.color_by == "emitter":
+            self.set_color_by("emitter")
 
     def advance_frame(self) -> None:
         if self.live is not None:

@@ -1,61 +1,277 @@
-"""Interactive GGUI window.  It shows the frames of the same software renderer the exporter
-writes (``Session.draw``), so what you see is what you export.
+"""Interactive GGUI window: the sandbox.
 
-Keys: space pause/resume, n single frame while paused, s screenshot, escape or q quit.
+GGUI draws the particles from the device fields (app.ggui_render: ``scene.particles`` with
+per-particle radius and colour), no host copy of the frame.  Input goes through the plain
+objects of app.controls (orbit camera, key / mouse mapping, scene file watcher), which the tests
+drive with synthetic events; this module only translates GGUI's events and draws the panel.
+
+Keys and mouse: app.controls.HELP (press h in the window).  The panel shows fps, simulated time,
+particle / contact / cluster counts, per-stage milliseconds and the health figures, and changes
+live: restitution and gravity (World.set_parameters: kernel arguments), solver iterations (a
+launch argument), steps per frame (the step h stays the scene's: more steps per frame run the
+simulation faster than real time), the colour mode, the push strength and the stages the plan
+built (switching one off skips its launcher; a stage the plan left out has no buffers and needs
+the scene file's ``physics.stages`` and a reload).  Saving the scene file reloads it in place;
+a bad edit shows the exit-2 message and keeps the last good scene running.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import subprocess
 import sys
+import time
 from pathlib import Path
+
+import numpy as np
+
+from .controls import HELP, InputState, OrbitCamera, SceneWatcher, screenshot_path, try_reload
+from .render import COLOR_MODES
+
+PANEL = (0.005, 0.01, 0.34, 0.80)       # x, y, width, height as window fractions (y down)
+TOGGLEABLE = ("collision_impulses", "contact_impulses", "integrate_velocities")
+HELD_KEYS = ("w", "a", "s", "d", "q", "e", "LMB", "MMB", "RMB", "Shift", "Control", "Alt")
+STATS_PERIOD_S = 0.25                   # host reads of the figures, at most this often
+
+
+_PROBE = ("import taichi as ti, sys; ti.init(arch=ti.vulkan, log_level=ti.ERROR)\n"
+          "if ti.lang.impl.current_cfg().arch != ti.vulkan: sys.exit(7)\n"
+          "maps = open('/proc/self/maps').read() if sys.platform.startswith('linux') else ''\n"
+          "sys.exit(8 if 'libvulkan_lvp' in maps else 0)")
 
 
 @functools.lru_cache(maxsize=None)
-def vulkan_available() -> bool:
-    """Whether a Vulkan device starts here (probed in a subprocess: a broken driver can abort)."""
-    code = ("import taichi as ti; ti.init(arch=ti.vulkan, log_level=ti.ERROR);"
-            "import sys; sys.exit(0 if ti.lang.impl.current_cfg().arch == ti.vulkan else 7)")
+def vulkan_device() -> str | None:
+    """"gpu" where a hardware Vulkan device starts here, "cpu" where only Mesa's lavapipe (Vulkan
+    on the CPU) does, None where none does (probed in a subprocess: a broken driver can abort)."""
     try:
-        return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120).returncode == 0
+        rc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, timeout=120).returncode
     except (OSError, subprocess.TimeoutExpired):
-        return False
+        return None
+    return {0: "gpu", 8: "cpu"}.get(rc)
 
 
-def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None) -> int:
+def gpu_device_nodes() -> bool:
+    """Whether this machine has a GPU device node at all (/dev/dri/renderD*, /dev/nvidia*): without
+    one, Vulkan can only be lavapipe, and ``auto`` skips the probe's subprocess."""
+    import glob
+    return bool(glob.glob("/dev/dri/renderD*") or glob.glob("/dev/nvidia[0-9]*"))
+
+
+def vulkan_available() -> bool:
+    """Whether a Vulkan device (lavapipe included) starts here."""
+    return vulkan_device() is not None
+
+
+def over_panel(cursor, panel=PANEL) -> bool:
+    """Whether window point (u, v) (v up) lies on the panel (placed with y down)."""
+    x, y, w, h = panel
+    u, v = cursor
+    return x <= u <= x + w and y <= 1.0 - v <= y + h
+
+
+class Viewer:
+    """One window, the session it shows and the state of its controls."""
+
+    def __init__(self, scene, window, session, out_dir: Path, load):
+        self.scene, self.window, self.session = scene, window, session
+        self.out_dir = Path(out_dir)
+        self.load = load
+        self.gui = window.get_gui()
+        self.paused = False
+        self.help = False
+        self.message = ""              # the last reload / numerical error, shown in red
+        self.note = ""                 # the last screenshot / reload, shown in the panel
+        self.push_speed = 1.0          # [m/s per frame at the cursor]
+        self.watcher = SceneWatcher(scene.path)
+        self.stats = {}
+        self._stats_at = -1.0
+        self._frame_t = time.perf_counter()
+        self.draw_ms = 0.0
+        self.sim_ms = 0.0
+        self.fps = 0.0
+        self._attach(session, keep_camera=False)
+
+    # ------------------------------------------------------------------ session
+
+    def _attach(self, session, keep_camera: bool) -> None:
+        self.session = session
+        session.attach_renderer("ggui", self.window)
+        w, h = self.window.get_window_shape()
+        if not keep_camera:
+            self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],
+                                                                fov=session.camera[3]), aspect=w / h)
+        self.input.aspect = w / h
+        self.stats, self._stats_at = {}, -1.0
+
+    def rebuild(self, scene) -> None:
+        """A new session for ``scene`` in the running runtime (reload, reset); the camera stays."""
+        from .session import Session
+        old = self.session
+        session = Session(scene, render=False, reuse_runtime=True)
+        session.steps_per_frame = old.steps_per_frame if scene is self.scene else session.steps_per_frame
+        self.scene = scene
+        self._attach(session, keep_camera=True)
+
+    def reload_if_saved(self, now: float) -> bool:
+        if not self.watcher.changed(now):
+            return False
+        t0 = time.perf_counter()
+        scene, error = try_reload(self.scene.path, self.load)
+        if scene is None:
+            self.message = f"reload refused, last good scene kept: {error}"
+            print(f"sandbox: {error}", file=sys.stderr)
+            return False
+        self.rebuild(scene)
+        self.message = ""
+        self.note = f"reloaded {scene.path.name} in {time.perf_counter() - t0:.2f} s"
+        print(f"sandbox: {self.note}", file=sys.stderr)
+        return True
+
+    # ------------------------------------------------------------------ a frame
+
+    def events(self):
+        import taichi as ti
+        presses = [e.key for e in self.window.get_events(ti.ui.PRESS)]
+        held = {k for k in HELD_KEYS if self.window.is_pressed(k)}
+        return presses, held, tuple(self.window.get_cursor_pos())
+
+    def frame(self, presses, held, cursor, dt) -> bool:
+        """One frame: input, reload, simulation, drawing.  False when the window should close."""
+        from sim.interaction import push_particles
+        from sim.world import NumericalError
+        act = self.input.frame(presses, held, cursor, dt, over_panel(cursor))
+        if act.quit:
+            return False
+        if act.toggle_pause:
+            self.paused = not self.paused
+        if act.toggle_help:
+            self.help = not self.help
+        if act.next_color:
+            s = self.session
+            s.set_color_by(COLOR_MODES[(COLOR_MODES.index(s.color_by) + 1) % len(COLOR_MODES)])
+        if act.reset:
+            self.rebuild(self.scene)
+            self.note = "reset"
+        self.reload_if_saved(time.monotonic())
+        s = self.session
+        s.camera = self.input.camera.as_tuple()
+        if act.push:
+            o, d = self.input.camera.ray(*act.cursor, self.input.aspect)
+            push_particles(s.world.state, o, d, 0.06 * s.scene_radius, act.push * self.push_speed)
+        if (not self.paused or act.step) and not self.message.startswith("numerical"):
+            t0 = time.perf_counter()
+            try:
+                s.advance_frame()
+            except NumericalError as e:
+                self.message = f"numerical failure, paused (r resets): {e}"
+                self.paused = True
+            self.sim_ms = 1e3 * (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        s.draw_frame()
+        self.panel()
+        self.draw_ms = 1e3 * (time.perf_counter() - t0)
+        if act.screenshot:
+            self.screenshot()
+        return True
+
+    def screenshot(self) -> Path:
+        from .export import png_bytes
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        path = Path(screenshot_path(self.out_dir, self.scene.path.stem, self.session.frame_index))
+        path.write_bytes(png_bytes(self.session.renderer.to_uint8()))
+        self.note = f"saved {path}"
+        print(f"sandbox: {self.note}", file=sys.stderr)
+        return path
+
+    # ------------------------------------------------------------------ panel
+
+    def _read_stats(self) -> dict:
+        now = time.monotonic()
+        if now - self._stats_at >= STATS_PERIOD_S or not self.stats:
+            w = self.session.world
+            self.stats = {"health": w.health(), "contacts": w.contact_report(), "clusters": w.cluster_report(),
+                          "stage_ms": w.stage_ms(), "count": w.state.count()}
+            self._stats_at = now
+        return self.stats
+
+    def panel(self) -> None:
+        s, w = self.session, self.session.world
+        st = self._read_stats()
+        h, c, cl = st["health"], st["contacts"], st["clusters"]
+        with self.gui.sub_window("particle-sandbox", *PANEL) as g:
+            g.text(f"{self.scene.meta.name}: frame {s.frame_index}, t = {w.time:.3f} s"
+                   f"{'  [paused]' if self.paused else ''}")
+            g.text(f"{self.fps:5.1f} fps   draw {self.draw_ms:6.1f} ms   sim {self.sim_ms:6.1f} ms")
+            g.text(f"particles {st['count']}   contacts {c['contacts']}")
+            g.text(f"clusters {cl['cluster_count']}   largest {cl['cluster_largest']}")
+            g.text(f"overlap max {100 * c['penetration_frame_max']:.2f} %r   mean {100 * c['penetration_frame_mean']:.2f} %r")
+            g.text(f"E kin {h['kinetic_energy']:.4g}  pot {h['potential_energy']:.4g}  total {h['total_energy']:.4g} J")
+            p = h["linear_momentum"]
+            g.text(f"momentum ({p[0]:.3g}, {p[1]:.3g}, {p[2]:.3g})  max |v| {h['max_speed']:.3g}")
+            g.text(f"outside walls {h['outside_domain']}   NaN/Inf {h['nonfinite_count']}")
+            for name, ms in st["stage_ms"].items():
+                g.text(f"  {name:<22s}{ms:8.3f} ms/step")
+            e = g.slider_float("restitution", w.restitution, 0.0, 1.0)
+            gy = g.slider_float("gravity y", w.gravity[1], -30.0, 30.0)
+            if abs(e - w.restitution) > 1e-6 or abs(gy - w.gravity[1]) > 1e-5:   # the slider is f32
+                w.set_parameters(gravity=(w.gravity[0], gy, w.gravity[2]), restitution=e)
+            it = g.slider_int("solver iterations", w.cfg.solver_iterations, 1, 64)
+            if it != w.cfg.solver_iterations:
+                w.cfg = dataclasses.replace(w.cfg, solver_iterations=int(it))
+            s.steps_per_frame = int(g.slider_int("steps / frame (h fixed)", s.steps_per_frame, 1, 32))
+            self.push_speed = g.slider_float("push [m/s]", self.push_speed, 0.0, 10.0)
+            g.text(f"colour: {s.color_by} (c cycles)")
+            for mode in COLOR_MODES:
+                if mode != s.color_by and g.button(mode):
+                    s.set_color_by(mode)
+            built = {x.name for x in w.plan if x.enabled}
+            for name in TOGGLEABLE:
+                if name not in built:
+                    g.text(f"  {name}: off in the plan (physics.stages + save)")
+                    continue
+                on = g.checkbox(name, name in w.enabled)
+                if on != (name in w.enabled):
+                    (w.enabled.add if on else w.enabled.discard)(name)
+            if self.note:
+                g.text(self.note)
+            if self.message:
+                g.text(self.message, color=(1.0, 0.45, 0.4))
+        if self.help:
+            with self.gui.sub_window("keys and mouse", 0.62, 0.01, 0.37, 0.62) as g:
+                for key, what in HELP:
+                    g.text(f"{key:<24s}{what}")
+
+    def tick(self) -> None:
+        now = time.perf_counter()
+        dt = now - self._frame_t
+        self._frame_t = now
+        self.fps = 0.9 * self.fps + 0.1 * (1.0 / max(dt, 1e-6)) if self.fps else 1.0 / max(dt, 1e-6)
+
+
+def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None, out_dir=None,
+               width=None, height=None) -> int:
     import taichi as ti
 
+    from .scene import load_scene
     from .session import Session
     if session is None:       # ``session``: one already built (sandbox live attaches its driver first)
-        session = Session(scene, arch=arch, precision=precision, threads=threads)
-    r = session.renderer
-    window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", (r.width, r.height), vsync=True)
-    canvas = window.get_canvas()
-    paused = False
-    shot = 0
+        session = Session(scene, arch=arch, precision=precision, threads=threads, render=False)
+    r = scene.render
+    size = (int(width or r.width), int(height or r.height))
+    window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", size, vsync=False, fps_limit=120)
+    out = Path(out_dir) if out_dir is not None else (scene.output.dir or Path("out") / scene.path.stem)
+    viewer = Viewer(scene, window, session, out, load_scene)
+    last = time.perf_counter()
     while window.running:
-        step_once = False
-        for e in window.get_events(ti.ui.PRESS):
-            if e.key in (ti.ui.ESCAPE, "q"):
-                window.running = False
-            elif e.key == ti.ui.SPACE:
-                paused = not paused
-            elif e.key == "n":
-                step_once = True
-            elif e.key == "s":
-                out = Path(f"{scene.path.stem}_shot_{shot:03d}.png")
-                import imageio.v3 as iio
-                iio.imwrite(out, session.draw())
-                print(f"saved {out}", file=sys.stderr)
-                shot += 1
-        if not window.running:
+        now = time.perf_counter()
+        presses, held, cursor = viewer.events()
+        if not viewer.frame(presses, held, cursor, now - last):
             break
-        if not paused or step_once:
-            session.advance_frame()
-        session.draw()
-        canvas.set_image(r.image)
+        last = now
         window.show()
-        if frames is not None and session.frame_index >= frames:
+        viewer.tick()
+        if frames is not None and viewer.session.frame_index >= frames:
             break
     window.destroy()
     return 0
