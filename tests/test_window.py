@@ -1,7 +1,8 @@
 """The interactive viewer in a real GGUI window under Xvfb, driven by xdotool.
 
-Reference behaviour (README): the window opens titled "particle-sandbox - <scene>", `s`
-saves a screenshot of the current frame, escape closes it and the command exits 0.
+Reference behaviour (README): the window opens titled "particle-sandbox - <scene>", `p`
+saves a screenshot into the output folder named by scene and frame, space pauses, a left drag
+orbits, `r` resets, escape closes it and the command exits 0.  The screenshots show each change.
 """
 import os
 import shutil
@@ -9,6 +10,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from tests.conftest import ROOT, SCENES, require_arch
@@ -36,33 +38,116 @@ def xvfb():
     proc.wait(timeout=10)
 
 
-def test_window_opens_takes_screenshot_and_closes_on_escape(xvfb, tmp_path):
-    env = dict(os.environ, DISPLAY=xvfb, PYTHONPATH=str(ROOT))
-    viewer = subprocess.Popen([sys.executable, "-m", "app.cli", str(SCENES / "test_small.toml"), "--arch", "cpu",
-                               "--frames", "100000"], cwd=tmp_path, env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True)
-    try:
-        found = subprocess.run(["xdotool", "search", "--sync", "--name", "particle-sandbox"], env=env,
+class Window:
+    """The viewer in a subprocess and xdotool driving its window."""
+
+    def __init__(self, display, tmp_path, size=(320, 240)):
+        self.env = dict(os.environ, DISPLAY=display, PYTHONPATH=str(ROOT))
+        self.out = tmp_path / "shots"
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", str(SCENES / "test_small.toml"), "--arch", "cpu",
+                                      "--frames", "100000", "--out", str(self.out), "--width", str(size[0]),
+                                      "--height", str(size[1])], cwd=tmp_path, env=self.env,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        found = subprocess.run(["xdotool", "search", "--sync", "--name", "particle-sandbox"], env=self.env,
                                capture_output=True, text=True, timeout=120)
-        assert found.returncode == 0, viewer.stderr.read() if viewer.poll() is not None else found.stderr
-        win = found.stdout.split()[0]
+        assert found.returncode == 0, self.proc.stderr.read() if self.proc.poll() is not None else found.stderr
+        self.win = found.stdout.split()[0]
         time.sleep(1.0)
-        subprocess.run(["xdotool", "windowactivate", "--sync", win], env=env, timeout=30)
-        shot = tmp_path / "test_small_shot_000.png"
-        # the first frame compiles the pipeline (a minute with a cold kernel cache): keep asking
-        deadline = time.monotonic() + 240
-        while not shot.exists() and time.monotonic() < deadline and viewer.poll() is None:
-            subprocess.run(["xdotool", "key", "--window", win, "s"], env=env, timeout=30)
-            for _ in range(10):
-                time.sleep(0.2)
-                if shot.exists():
-                    break
-        assert shot.exists(), "the s key did not save a screenshot"
-        subprocess.run(["xdotool", "key", "--window", win, "Escape"], env=env, timeout=30)
-        assert viewer.wait(timeout=60) == 0, viewer.stderr.read()
+        self.xdo("windowactivate", "--sync", self.win)
+
+    def xdo(self, *args):
+        subprocess.run(["xdotool", *args], env=self.env, timeout=30)
+
+    def key(self, name):
+        self.xdo("key", "--window", self.win, name)
+
+    def shots(self):
+        return set(self.out.glob("*.png")) if self.out.exists() else set()
+
+    def shot(self, timeout=240):
+        """Press p until a new screenshot appears (the first frames compile the pipeline)."""
+        before = self.shots()
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            self.key("p")
+            for _ in range(20):
+                time.sleep(0.25)
+                new = self.shots() - before
+                if new:
+                    time.sleep(0.3)              # written whole (one write_bytes)
+                    return new.pop()
+        raise AssertionError("the p key did not save a screenshot: " + (self.proc.stderr.read()
+                                                                         if self.proc.poll() is not None else ""))
+
+    def drag(self, x0, y0, dx, steps=8):
+        self.xdo("mousemove", "--window", self.win, str(x0), str(y0))
+        time.sleep(0.5)
+        self.xdo("mousedown", "1")
+        time.sleep(0.5)
+        for k in range(1, steps + 1):
+            self.xdo("mousemove", "--window", self.win, str(x0 + dx * k // steps), str(y0))
+            time.sleep(0.25)
+        time.sleep(0.5)
+        self.xdo("mouseup", "1")
+        time.sleep(0.5)
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.key("Escape")
+        try:
+            return self.proc.wait(timeout=120)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+
+
+def scene_part(path):
+    """The screenshot right of the panel (the panel's figures change every frame)."""
+    import imageio.v3 as iio
+    img = iio.imread(path).astype(np.int32)
+    return img[:, int(img.shape[1] * 0.36):]
+
+
+def frame_of(path) -> int:
+    return int(path.stem.split("_frame_")[1].split("_")[0])
+
+
+@pytest.mark.slow
+def test_orbit_pause_reset_and_screenshots_show_each_change(xvfb, tmp_path):
+    w = Window(xvfb, tmp_path)
+    try:
+        w.shot()                                   # running: the pipeline is compiled
+        w.key("space")                             # pause
+        time.sleep(1.0)
+        paused_a = w.shot()
+        time.sleep(1.5)
+        paused_b = w.shot()
+        assert frame_of(paused_a) == frame_of(paused_b) > 0, (paused_a, paused_b)
+        assert np.abs(scene_part(paused_a) - scene_part(paused_b)).max() <= 1      # nothing moved
+        w.drag(200, 120, 80)                       # orbit
+        orbited = w.shot()
+        assert frame_of(orbited) == frame_of(paused_b)
+        assert np.abs(scene_part(orbited) - scene_part(paused_b)).mean() > 2.0
+        w.key("r")                                 # reset: frame 0 again, the camera stays
+        deadline = time.monotonic() + 300
+        reset = w.shot(timeout=300)
+        while frame_of(reset) != 0 and time.monotonic() < deadline:
+            reset = w.shot(timeout=300)
+        assert frame_of(reset) == 0
+        assert np.abs(scene_part(reset) - scene_part(orbited)).mean() > 0.5   # the block back up
+        assert w.close() == 0, w.proc.stderr.read()
     finally:
-        if viewer.poll() is None:
-            viewer.kill()
+        w.close()
+
+
+def test_window_opens_takes_screenshot_and_closes_on_escape(xvfb, tmp_path):
+    w = Window(xvfb, tmp_path, size=(96, 72))
+    try:
+        shot = w.shot()
+        assert shot.parent == tmp_path / "shots" and shot.name.startswith("test_small_frame_")
+        assert w.close() == 0, w.proc.stderr.read()
+    finally:
+        w.close()
     import imageio.v3 as iio
     img = iio.imread(shot)
     assert img.shape == (72, 96, 3)
