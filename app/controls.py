@@ -7,6 +7,7 @@ pushes the particles under the cursor away, Ctrl + left attracts them.  Keys: se
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from dataclasses import dataclass, field
@@ -224,6 +225,37 @@ class SceneWatcher:
             return False
         self._seen = sig
         return True
+
+
+LIVE_PHYSICS = ("gravity", "restitution", "solver_iterations")   # what a running world takes
+LIVE_RENDER = ("color_by", "camera")
+
+
+def reload_plan(old, new) -> str:
+    """"live" when ``new`` differs from ``old`` only in what the running world and renderer take
+    without new fields (physics.gravity / restitution / solver_iterations, render.color_by /
+    camera): applied in place in milliseconds.  "rebuild" otherwise: a new World, whose kernels
+    Taichi compiles again for its new fields (tens of seconds, docs/benchmarks.md)."""
+    physics = dataclasses.replace(new.physics, **{k: getattr(old.physics, k) for k in LIVE_PHYSICS})
+    render = dataclasses.replace(new.render, **{k: getattr(old.render, k) for k in LIVE_RENDER})
+    rest = dataclasses.replace(new, physics=old.physics, render=old.render)
+    return "live" if same_value(physics, old.physics) and same_value(render, old.render) and \
+        same_value(rest, old) else "rebuild"
+
+
+def same_value(a, b) -> bool:
+    """Deep equality of scene values: dataclasses field by field, sequences item by item, numpy
+    arrays by value (``==`` on a dataclass holding arrays is ambiguous)."""
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(same_value(getattr(a, f.name), getattr(b, f.name))
+                                          for f in dataclasses.fields(a))
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.shape(a) == np.shape(b) and bool(np.array_equal(a, b))
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(same_value(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same_value(a[k], b[k]) for k in a)
+    return bool(a == b)
 
 
 def try_reload(path, load):

@@ -184,9 +184,24 @@ def _write_tmp(tmp: Path, data: bytes) -> None:
         f.write(data)
 
 
-def png_bytes(img: np.ndarray) -> bytes:
-    import imageio.v3 as iio
-    return iio.imwrite("<bytes>", img, extension=".png")
+def png_bytes(img: np.ndarray, level: int = 1) -> bytes:
+    """8-bit RGB PNG of (h, w, 3) ``img``: every row filtered "Up" (numpy) and deflated at zlib
+    ``level`` 1: 2-3x faster than imageio's adaptive filters at level 6 for ~25 % more bytes
+    (measured on a 960 x 540 frame of 100k particles, docs/benchmarks.md)."""
+    import struct
+    import zlib
+    img = np.ascontiguousarray(img, np.uint8)
+    h, w, c = img.shape
+    raw = np.empty((h, 1 + w * c), np.uint8)
+    raw[:, 0] = 2                                  # filter type 2: Up (byte minus the byte above)
+    raw[0, 0] = 0                                  # the first row: none
+    raw[0, 1:] = img[0].reshape(-1)
+    raw[1:, 1:] = (img[1:] - img[:-1]).reshape(h - 1, w * c)   # uint8 wraps mod 256, as PNG wants
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + chunk(b"IEND", b""))
 
 
 def state_bytes(arrays: dict) -> bytes:

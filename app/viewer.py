@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .controls import HELP, InputState, OrbitCamera, SceneWatcher, screenshot_path, try_reload
+from .controls import HELP, InputState, OrbitCamera, SceneWatcher, reload_plan, screenshot_path, try_reload
 from .render import COLOR_MODES
 
 PANEL = (0.005, 0.01, 0.34, 0.80)       # x, y, width, height as window fractions (y down)
@@ -113,6 +113,19 @@ class Viewer:
         self.scene = scene
         self._attach(session, keep_camera=True)
 
+    def apply_live(self, scene) -> None:
+        """A reload that changes only live parameters (app.controls.reload_plan): into the running world."""
+        s, w, old = self.session, self.session.world, self.scene
+        w.set_parameters(gravity=scene.physics.gravity, restitution=scene.physics.restitution)
+        w.cfg = dataclasses.replace(w.cfg, solver_iterations=scene.physics.solver_iterations)
+        if scene.render.color_by != old.render.color_by:
+            s.set_color_by(scene.render.color_by)
+        if scene.render.camera != old.render.camera and scene.render.camera.eye is not None \
+                and scene.render.camera.target is not None:
+            c = scene.render.camera
+            self.input.camera = OrbitCamera.from_eye_target(c.eye, c.target, up=c.up, fov=c.fov)
+        self.scene = s.scene = scene
+
     def reload_if_saved(self, now: float) -> bool:
         if not self.watcher.changed(now):
             return False
@@ -122,9 +135,13 @@ class Viewer:
             self.message = f"reload refused, last good scene kept: {error}"
             print(f"sandbox: {error}", file=sys.stderr)
             return False
-        self.rebuild(scene)
+        how = reload_plan(self.scene, scene)
+        if how == "live":
+            self.apply_live(scene)
+        else:
+            self.rebuild(scene)
         self.message = ""
-        self.note = f"reloaded {scene.path.name} in {time.perf_counter() - t0:.2f} s"
+        self.note = f"reloaded {scene.path.name} ({how}) in {time.perf_counter() - t0:.2f} s"
         print(f"sandbox: {self.note}", file=sys.stderr)
         return True
 

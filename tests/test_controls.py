@@ -159,3 +159,19 @@ def test_screenshot_names_follow_scene_and_frame_and_never_overwrite(tmp_path):
     assert os.path.basename(p) == "drop_frame_00042.png"
     open(p, "wb").close()
     assert os.path.basename(screenshot_path(tmp_path, "drop", 42)) == "drop_frame_00042_2.png"
+
+
+def test_reload_plan_applies_parameter_edits_live_and_rebuilds_otherwise(tmp_path):
+    from app.controls import reload_plan
+    from app.scene import load_scene
+    text = (SCENES / "test_small.toml").read_text()
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    old = load_scene(path)
+    path.write_text(text.replace("restitution = 0.5", "restitution = 0.9").replace('color_by = "speed"',
+                                                                                   'color_by = "mass"'))
+    assert reload_plan(old, load_scene(path)) == "live"
+    path.write_text(text.replace("spacing = 0.05", "spacing = 0.06"))     # other particles: new fields
+    assert reload_plan(old, load_scene(path)) == "rebuild"
+    path.write_text(text.replace("width = 96", "width = 100"))
+    assert reload_plan(old, load_scene(path)) == "rebuild"

@@ -220,3 +220,13 @@ def test_floor_shadow_supersampled_edges_and_depth_cue(tmp_path):
     bg = img[2, 100]
     assert np.abs(far - bg).sum() < np.abs(near - bg).sum()
     iio.imwrite(tmp_path / "seen.png", img.astype(np.uint8))
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 3), (72, 96, 3), (540, 960, 3)])
+def test_png_encoder_round_trips(shape):
+    import imageio.v3 as iio
+
+    from app.export import png_bytes
+    img = np.random.default_rng(shape[0]).integers(0, 256, shape, dtype=np.uint8)
+    img[: shape[0] // 2] //= 7                       # smooth and noisy parts (the Up filter wraps)
+    assert np.array_equal(iio.imread(png_bytes(img)), img)

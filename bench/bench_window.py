@@ -1,0 +1,117 @@
+"""Window and renderer figures (docs/benchmarks.md, "Window and renderers"):
+
+  export   software renderer at W x H on a scene (block_100k: 108k particles): ms per frame for
+           colours + occlusion grid + draw + 8-bit frame + PNG encoding (simulation excluded)
+  window   the viewer's drawing loop with the simulation paused, GGUI in a real window (run it
+           under Xvfb: xvfb-run -a python bench/bench_window.py window); fps of whole frames
+  reload   the viewer's reload on save: from the save to the new scene drawn (warm cache)
+
+    PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
+    PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE]
+    PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild]
+"""
+import argparse
+import os
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def load(path):
+    from app.scene import load_scene
+    return load_scene(path)
+
+
+def export(args):
+    from app.export import png_bytes
+    from app.session import Session
+    s = Session(load(args.scene), arch="cpu", width=args.width, height=args.height, renderer="software")
+    s.draw()                                       # compile
+    parts = {"draw": [], "png": []}
+    for _ in range(args.frames):
+        t0 = time.perf_counter()
+        img = s.draw()
+        t1 = time.perf_counter()
+        png_bytes(img)
+        t2 = time.perf_counter()
+        parts["draw"].append(1e3 * (t1 - t0))
+        parts["png"].append(1e3 * (t2 - t1))
+    total = [a + b for a, b in zip(parts["draw"], parts["png"])]
+    print(f"export {s.world.state.count()} particles {args.width}x{args.height}: median {statistics.median(total):.1f} "
+          f"ms/frame (draw {statistics.median(parts['draw']):.1f}, png {statistics.median(parts['png']):.1f}), "
+          f"min {min(total):.1f}; load {os.getloadavg()[0]:.2f}")
+
+
+def _viewer(scene_path, width, height):
+    import taichi as ti
+
+    from app.session import Session
+    from app.viewer import Viewer
+    scene = load(scene_path)
+    session = Session(scene, arch="cpu", render=False)
+    window = ti.ui.Window("particle-sandbox - bench", (width, height), vsync=False, fps_limit=1000)
+    return Viewer(scene, window, session, tempfile.mkdtemp(), load), window
+
+
+def window(args):
+    v, win = _viewer(args.scene, args.width, args.height)
+    v.paused = True
+    for _ in range(3):                             # compile
+        v.frame([], set(), (0.5, 0.5), 1 / 60)
+        win.show()
+    times = []
+    for _ in range(args.frames):
+        t0 = time.perf_counter()
+        v.frame([], set(), (0.5, 0.5), 1 / 60)
+        win.show()
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    print(f"window {v.session.world.state.count()} particles {args.width}x{args.height}, paused: "
+          f"{1 / med:.2f} fps (median {1e3 * med:.0f} ms/frame, draw_frame+panel {v.draw_ms:.0f} ms); "
+          f"load {os.getloadavg()[0]:.2f}")
+
+
+def reload(args):
+    tmp = Path(tempfile.mkdtemp())
+    path = tmp / Path(args.scene).name
+    shutil.copy(args.scene, path)
+    v, win = _viewer(path, args.width, args.height)
+    for _ in range(2):
+        v.frame([], set(), (0.5, 0.5), 1 / 60)
+        win.show()
+    text = path.read_text()
+    for k in range(args.frames):
+        time.sleep(0.3)
+        edit = text.replace("restitution = ", f"restitution = 0.{k + 1}0 #", 1)   # live: a parameter
+        if args.rebuild:                                                          # new particles
+            edit = edit.replace("seed = ", f"seed = {k + 100} #", 1)
+        path.write_text(edit)
+        t_save = time.perf_counter()
+        while not v.reload_if_saved(time.monotonic()):
+            time.sleep(0.01)
+        v.frame([], set(), (0.5, 0.5), 1 / 60)
+        win.show()
+        print(f"reload {k} ({v.note}): {time.perf_counter() - t_save:.3f} s from the save to the new scene drawn "
+              f"(poll {v.watcher.poll_s} s); load {os.getloadavg()[0]:.2f}")
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("what", choices=("export", "window", "reload"))
+    p.add_argument("scene", nargs="?", default=str(ROOT / "scenes" / "bench" / "block_100k.toml"))
+    p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--width", type=int, default=960)
+    p.add_argument("--height", type=int, default=540)
+    p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
+    args = p.parse_args()
+    {"export": export, "window": window, "reload": reload}[args.what](args)
+
+
+if __name__ == "__main__":
+    main()
