@@ -17,7 +17,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from .render import LIGHT, _look_at, euler_matrix, hull_planes
+from .render import LIGHT, _look_at, background_gradient, euler_matrix, hull_planes
 
 CHECKER = 8              # checker squares per wall side (as app.render)
 FLOOR_SUB = 6            # floor quads per checker square (vertex colours carry the shadow)
@@ -221,12 +221,8 @@ class GGUIRenderer:
     def _fill_backdrop(self, bg: ti.types.vector(3, ti.f32)):
         """app.render's background gradient and vignette, gamma-encoded."""
         for px, py in self.backdrop:
-            v = (ti.cast(py, ti.f32) + 0.5) / self.height
-            u = (ti.cast(px, ti.f32) + 0.5) / self.width - 0.5
-            top = bg * 1.55 + ti.Vector([0.010, 0.016, 0.030])
-            bottom = bg * 0.45
-            s = v * v * (3.0 - 2.0 * v)
-            col = (bottom + (top - bottom) * s) * (1.0 - 0.45 * (u * u + (v - 0.5) * (v - 0.5)))
+            col = background_gradient((ti.cast(px, ti.f32) + 0.5) / self.width,
+                                      (ti.cast(py, ti.f32) + 0.5) / self.height, bg)
             self.backdrop[px, py] = ti.pow(ti.min(ti.max(col, 0.0), 1.0), 1.0 / 2.2)
 
     def _mesh_fields(self, verts, normals, colors, idx):

@@ -126,6 +126,16 @@ def _ray_sphere(o, d, c, r):
     return t
 
 
+@ti.func
+def background_gradient(u, v, bg):
+    """Linear background at image point (u, v) in [0, 1]^2 (v up): a vertical gradient, darker
+    below and lighter, a little bluer above, with a vignette (both renderers)."""
+    top = bg * 1.55 + ti.Vector([0.010, 0.016, 0.030])
+    bottom = bg * 0.45
+    s = v * v * (3.0 - 2.0 * v)
+    return (bottom + (top - bottom) * s) * (1.0 - 0.45 * ((u - 0.5) * (u - 0.5) + (v - 0.5) * (v - 0.5)))
+
+
 @ti.data_oriented
 class ParticleColors:
     """Per-particle linear RGB for one ``color_by`` mode (both renderers draw these)."""
@@ -561,13 +571,8 @@ class Renderer:
 
     @ti.func
     def _background(self, px, py, bg):
-        """Vertical gradient (darker below, lighter and a little bluer above) with a vignette."""
-        v = (ti.cast(py, ti.f32) + 0.5) / self.height
-        u = (ti.cast(px, ti.f32) + 0.5) / self.width - 0.5
-        top = bg * 1.55 + ti.Vector([0.010, 0.016, 0.030])
-        bottom = bg * 0.45
-        s = v * v * (3.0 - 2.0 * v)
-        return (bottom + (top - bottom) * s) * (1.0 - 0.45 * (u * u + (v - 0.5) * (v - 0.5)))
+        return background_gradient((ti.cast(px, ti.f32) + 0.5) / self.width,
+                                   (ti.cast(py, ti.f32) + 0.5) / self.height, bg)
 
     @ti.func
     def _surface_terms(self, p, n):
