@@ -111,6 +111,9 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_cli.py::test_sandbox_without_display_says_headless": "test_video_export webm with a display",
     "test_run_folder.py::test_force_clears_the_earlier_run_and_nothing_else": "test_run_folder refusals",
     "test_world_physics.py::test_free_fall_of_a_touching_lattice_f32": "the f64 lattice free fall",
+    "test_window.py::test_orbit_pause_reset_and_screenshots_show_each_change":
+        "test_window::test_window_opens_takes_screenshot_and_closes_on_escape, test_controls (its reset "
+        "rebuilds the World: minutes of kernel compiles under load)",
 }
 
 

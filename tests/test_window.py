@@ -112,7 +112,6 @@ def frame_of(path) -> int:
     return int(path.stem.split("_frame_")[1].split("_")[0])
 
 
-@pytest.mark.slow
 def test_orbit_pause_reset_and_screenshots_show_each_change(xvfb, tmp_path):
     w = Window(xvfb, tmp_path)
     try:
