@@ -88,6 +88,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="save the full state every K frames into the output folder (checkpoint.npz)")
     r.add_argument("--resume", type=Path, default=None, metavar="DIR",
                    help="continue the run in DIR from its last checkpoint (the same command otherwise)")
+    r.add_argument("--renderer", default="auto",
+                   help="ggui (Taichi GGUI offscreen, needs Vulkan) | software (Taichi kernels, any arch) | auto "
+                        "(default: ggui on a Vulkan GPU, else software)")
 
     b = sub.add_parser("bench", help="time each stage per arch")
     common(b, frames_default=30)
@@ -329,6 +332,14 @@ def _check_video_args(args, video: Path | None) -> None:
 
 def _run(args) -> int:
     _check_arch(args.arch)
+    renderer = getattr(args, "renderer", "auto")
+    if renderer not in ("ggui", "software", "auto"):
+        raise UsageError(f"sandbox: --renderer: must be ggui, software or auto (got {renderer!r})")
+    if renderer == "ggui" and not args.window:
+        from .viewer import vulkan_available
+        if not vulkan_available():
+            raise UsageError("sandbox: --renderer: ggui needs Vulkan, which does not start here "
+                             "(--renderer software or auto)")
     scene, _, _ = _load(args.scene, args, render=not args.window and (not args.no_png or args.video is not None))
     if args.window:
         given = [f for f, v in (("--out", args.out), ("--video", args.video), ("--crf", args.crf),
@@ -375,7 +386,8 @@ def _run(args) -> int:
     from .session import Session
     png = not args.no_png and scene.output.png
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      width=args.width, height=args.height, render=png or video is not None)
+                      width=args.width, height=args.height, render=png or video is not None,
+                      renderer=renderer)
     session.world.profile = bool(getattr(args, "profile", False))
     if checkpoint is not None:
         try:
@@ -447,8 +459,9 @@ def _view(argv: list[str]) -> int:
 
 def _view_scene(scene, args) -> int:
     from .viewer import run_viewer
+    out = _resolve_out(args, scene) if getattr(args, "out", None) is not None else None
     return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      frames=args.frames)
+                      frames=args.frames, out_dir=out, width=args.width, height=args.height)
 
 
 def _live(args) -> int:
@@ -470,7 +483,7 @@ def _live(args) -> int:
     source = FileSource(args.input, realtime=not args.fast) if args.input is not None else DeviceSource()
     from .session import Session
     session = Session(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      width=args.width, height=args.height, live=True)
+                      width=args.width, height=args.height, live=True, render=headless)
     try:
         session.live = LiveDriver(session, source)
     except LiveError:
