@@ -339,7 +339,6 @@ class World:
         rest = self.colliders.collider_restitution if self.colliders is not None else None
         passes = self.cfg.passes()
         iterations = self.cfg.solver_iterations
-        self.collision_passes_run = 0
         for p in range(passes):
             if p > 0:
                 self._stage_broad_phase()
@@ -349,7 +348,6 @@ class World:
                 self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
                 iterations=iterations, restitution=self.restitution, threshold=self.threshold,
                 mode=self.cfg.solver_mode, first=p == 0, last=False)
-            self.collision_passes_run += 1
             if p == 0:
                 self.collision_sweeps = sweeps
             # a sweep that hit nothing ends the sweeps: fewer than 2 sweeps = no impulse (with
