@@ -118,6 +118,11 @@ class Actions:
     cursor: tuple = (0.5, 0.5)
 
 
+# key -> the Actions flag it sets
+ACTION_KEYS = {"Escape": "quit", " ": "toggle_pause", ".": "step", "r": "reset", "p": "screenshot",
+               "h": "toggle_help", "c": "next_color"}
+
+
 @dataclass
 class InputState:
     """Turns key presses, held keys and the cursor into camera moves and ``Actions``.
@@ -139,20 +144,8 @@ class InputState:
         held = set(held)
         for key in presses:
             k = key.lower() if len(key) == 1 else key
-            if k == "Escape":
-                act.quit = True
-            elif k == " ":
-                act.toggle_pause = True
-            elif k == ".":
-                act.step = True
-            elif k == "r":
-                act.reset = True
-            elif k == "p":
-                act.screenshot = True
-            elif k == "h":
-                act.toggle_help = True
-            elif k == "c":
-                act.next_color = True
+            if k in ACTION_KEYS:
+                setattr(act, ACTION_KEYS[k], True)
             elif k == "-":
                 self.camera.zoom(self.zoom_step)
             elif k in ("=", "+"):
