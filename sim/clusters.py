@@ -341,6 +341,23 @@ class Clusters:
         self._cluster_ranges(src[0], src[1], m)
         self._cluster_statistics(n)
 
+    @ti.kernel
+    def _clear_statistics(self):
+        self.cluster_count[None] = 0
+        self.cluster_largest[None] = 0
+        self.cluster_start[0] = 0
+        for b in range(HISTOGRAM_BINS):
+            self.cluster_size_histogram[b] = 0
+
+    def clear(self, particle_count: int) -> None:
+        """No clusters: every particle its own label, no incident contacts, statistics zero
+        (the World's inert step, where nothing touches or approaches: ``sim.world``)."""
+        n = int(particle_count)
+        self.contact_stored = 0
+        self.build_serial += 1
+        self._reset(n)
+        self._clear_statistics()
+
     # ---------------------------------------------------------------- host views
     def statistics(self) -> dict:
         """The paper's "cluster events" for ``run.json``: count, largest, log2 size histogram."""

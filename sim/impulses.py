@@ -420,6 +420,12 @@ class CollisionImpulses:
         return hit
 
     @ti.kernel
+    def no_impact(self, state: ti.template()):
+        """Impact times of a step without collisions (the World's inert step): 0, no split."""
+        for i in range(state.particle_count[None]):
+            state.particle_impact_toi[i] = 0.0
+
+    @ti.kernel
     def begin(self, state: ti.template(), first: ti.template()):
         """Sweep counters and flags to zero; in a step's first pass the impact times to the
         sentinel."""
@@ -477,6 +483,7 @@ class ContactImpulses:
         self.previous_normal = ti.Vector.field(3, real, C)     # contact_normal by last key rank
         self.previous_impulse = ti.field(real, C)              # [N s] by last key rank
         self.previous_particles = ti.field(ti.i32, ())         # particles of the last stored step
+        self.held = ti.field(ti.i32, ())                       # 1: a stored impulse is > 0 (World's inert gate)
         self.has_previous = False                              # host: a step was stored since forget()
 
     def set_parameters(self, h, warm_start) -> None:
@@ -555,11 +562,14 @@ class ContactImpulses:
                          m: ti.i32):
         n = state.particle_count[None]
         self.previous_particles[None] = n
+        self.held[None] = 0
         for k in range(m):
             r = clusters.contact_key_rank[k]
             self.previous_b[r] = contacts.contact_b[k]
             self.previous_normal[r] = contacts.contact_normal[k]
             self.previous_impulse[r] = self.contact_impulse[k]
+            if self.contact_impulse[k] > 0:
+                self.held[None] = 1                 # every writer stores 1
         for i in range(n + 1):
             self.previous_key_start[i] = clusters.particle_key_start[i]
 
@@ -776,3 +786,4 @@ class ImpulseSolver:
     def forget(self) -> None:
         """Drop the warm-start impulses (new scene, reloaded or reordered particles)."""
         self.contact_impulses.has_previous = False
+        self.contact_impulses.held[None] = 0

@@ -60,6 +60,7 @@ class WorldConfig:
     speculative_shell: float = 0.5              # [-] pairs closer than shell * r_min are contacts
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
     collision_passes: int = 0                   # detect + collision solve rounds per step; 0: auto (World.passes)
+    skip_inert_steps: bool = True               # no cluster build or solve in a step with no live contact (World._gate)
 
     def contact_velocities(self) -> bool:
         """The contact stage solves Eq. 11 on velocities (under gravity, or asked for with
@@ -157,6 +158,28 @@ def _penetration(contacts: ti.template(), model: ti.template(), step: ti.templat
 
 
 @ti.kernel
+def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.template(), h: ti.f64,
+                 gate: ti.template()):
+    """gate[0] = contacts found by the detection (may exceed the capacity: overflow);
+    gate[1] = 1 when the step has anything to solve: a stored contact is *live* under the
+    step's velocities, ``gap + h min(v_ab.n, 0) < 0`` (it closes within the step or already
+    overlaps: ``GaussSeidel.mark_live``'s test), or the last stored contact impulses are not
+    all zero (``held``: they would warm-start this step).  Every writer of gate[1] stores 1."""
+    gate[0] = contacts.contact_count[None]
+    gate[1] = held[None]
+    hh = ti.cast(h, contacts.contact_gap.dtype)
+    for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        n = contacts.contact_normal[k]
+        vn = state.particle_v[a].dot(n)
+        if b >= 0:
+            vn -= state.particle_v[b].dot(n)
+        if contacts.contact_gap[k] + hh * ti.min(vn, 0.0) < 0:
+            gate[1] = 1
+
+
+@ti.kernel
 def _log_clusters(clusters: ti.template(), log: ti.template(), row: ti.i32):
     """Row ``row`` of the device-side cluster event log: count, largest, log2 size histogram."""
     log[row, 0] = clusters.cluster_count[None]
@@ -249,11 +272,18 @@ class World:
         self.colliders = Colliders(specs, real) if specs else None
         r_max = float(radius.max())
         self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
-        self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=2.0 * r_max + self.margin)
+        self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max,
+                         cell_size_hint=smallest_cell(cfg, r_max, self.margin, self.enabled))
         self.narrow = NarrowPhase(real, n)
         self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step
         self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
         self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 2 + HISTOGRAM_BINS))
+        self._gate = ti.field(ti.i32, 2)               # contacts found, live (``_gate_kernel``)
+        self.inert = False                             # this step has nothing to solve (``_detect``)
+        self.inert_steps = 0                           # steps whose clusters and solves were skipped
+        # the gate applies where a solve would follow (clusters alone, e.g. for their
+        # statistics, are built every step)
+        self._gated = cfg.skip_inert_steps and bool({"collision_impulses", "contact_impulses"} & self.enabled)
         r_min = float(radius.min())
         # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
         # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
@@ -307,23 +337,44 @@ class World:
                            self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach,
                            shell=self.cfg.speculative_shell)
 
+    def _found(self) -> tuple:
+        """Contacts the last detection found, and whether the step is inert, in one host read.
+
+        *Inert*: no stored contact closes within the step or overlaps, and the last stored
+        contact impulses are all zero.  Then every operation of the clusters, collision and
+        contact stages is a no-op (``GaussSeidel.mark_live``: collisions, Eq. 11, the shock
+        pass and the push-out all act only through a live contact), so the World skips them:
+        the same bits, and a block in free fall pays for detection only.  The skipped
+        stages leave no clusters (``cluster_count`` 0: no particle touches or approaches
+        another), every impact time 0, and last stored impulses as they were (all zero)."""
+        held = self.solver.contact_impulses.held
+        _gate_kernel(self.contacts, self.state, held, self.h, self._gate)
+        found, live = (int(c) for c in self._gate.to_numpy())      # the step's one read here
+        return found, live
+
     def _stage_narrow_phase(self, report: bool = True):
         self._detect()
-        pushed = self.contacts.pushed()
+        pushed, live = self._found()
         if pushed > self.contacts.capacity:
             # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
             self.contact_grows += 1
             self._allocate_contacts(2 * pushed)
             self._detect()
-            pushed = self.contacts.pushed()
+            pushed, live = self._found()
             if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
+        if report:      # the step's first detection decides; a recheck pass never makes it inert
+            self.inert = self._gated and live == 0
         self.contact_max = max(self.contact_max, pushed)
         self.contact_last = pushed
         if report:      # a recheck pass sees the same positions: counted once
             _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
 
     def _stage_clusters(self):
+        if self.inert:
+            self.inert_steps += 1
+            self.clusters.clear(self.state.count())
+            return
         self.clusters.build(self.contacts, self.state.count(), stored=min(self.contact_last, self.contacts.capacity))
 
     def _stage_collision_impulses(self):
@@ -336,6 +387,10 @@ class World:
         pass applies nothing or the passes are used up.  The recheck's time counts here.
 
         How many passes: ``WorldConfig.passes`` (what each costs and buys, measured)."""
+        if self.inert:
+            self.collision_sweeps = 0
+            self.solver.collision_impulses.no_impact(self.state)
+            return
         rest = self.colliders.collider_restitution if self.colliders is not None else None
         passes = self.cfg.passes()
         iterations = self.cfg.solver_iterations
@@ -357,6 +412,8 @@ class World:
         self.solver.collision_impulses.finish(self.state, self.clusters)
 
     def _stage_contact_impulses(self):
+        if self.inert:
+            return
         shock = None
         if self.shock is not None:
             shock = functools.partial(self.shock.velocities, h=self.h, up=self.up, band_width=self.band_width)
@@ -562,7 +619,8 @@ class World:
             ci = self.solver.contact_impulses
             fields.update({"contact_impulse": ci.contact_impulse, "previous_key_start": ci.previous_key_start,
                            "previous_b": ci.previous_b, "previous_normal": ci.previous_normal,
-                           "previous_impulse": ci.previous_impulse, "previous_particles": ci.previous_particles})
+                           "previous_impulse": ci.previous_impulse, "previous_particles": ci.previous_particles,
+                           "previous_held": ci.held})
         return fields
 
     def save_state(self) -> dict:
@@ -604,6 +662,16 @@ class World:
         self._log_rows, self._log_steps = 0, []
 
 
+def smallest_cell(cfg: WorldConfig, radius_max: float, margin: float, enabled) -> float:
+    """[m] The grid's cell-size floor: twice the extent every particle of the largest radius
+    has at rest, ``r (1 + shell / 2) + margin / 2`` (``sim.broad_phase``; the first-shell
+    reach adds ``shell r / 2``).  The grid is dense where the domain box at this size fits its
+    cell budget: with the floor at ``2 r + margin`` the 100k block's box did not fit by 2 %,
+    went hashed, and its pair scan took 5.7x as long (docs/benchmarks.md)."""
+    shell = cfg.speculative_shell if "narrow_phase" in enabled else 0.0
+    return 2.0 * radius_max * (1.0 + 0.5 * shell) + margin
+
+
 def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, radius_max: float,
                       emits: bool) -> dict:
     """Every value a world derives from its configuration, without allocating it (``sandbox
@@ -618,7 +686,7 @@ def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, 
         "restitution_threshold": float(cfg.auto_threshold()),
         "restitution_threshold_auto": cfg.restitution_threshold < 0,
         "contact_margin": float(margin),
-        "cell_size": float(2.0 * radius_max + margin),
+        "cell_size": float(smallest_cell(cfg, radius_max, margin, {s.name for s in plan if s.enabled})),
         "contact_slop": float(cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * radius_min),
         "max_push_speed": float(cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * radius_min / cfg.dt),
         "contact_capacity": int(cfg.contact_capacity or max(1024, 8 * particle_count)),

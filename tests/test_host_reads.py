@@ -15,7 +15,7 @@ from tests.conftest import SCENES, runtime_for
 
 # The reads a step still makes (each a single scalar), with where they are:
 REMAINING = {
-    "contact count after the narrow phase (overflow check, grows the buffer)": 1,
+    "contact count and the inert gate after the narrow phase (overflow check; World._found)": 1,
     "live particle count (emission decides it on the device)": 1,
     "hook-and-jump fixed point, once per batch of rounds (sim/clusters.py)": 1,
     "collision sweeps used (the return value of solve_collisions)": 1,

@@ -438,3 +438,62 @@ def test_small_pile_settles():
     assert speed[-1] <= 1e-3
     assert ke[late].max() <= 1e-5 * ke.max()
     assert w.health()["outside_domain"] == 0
+
+
+# ---------------------------------------------------------------------------------------------
+# 5c: inert steps (WorldConfig.skip_inert_steps): skipped stages, the same bits
+
+def _lockstep(cfg, x, v, r, m, steps):
+    """Two Worlds of the same scene, one skipping inert steps and one not, stepped together:
+    the steps at which one of them is inert, and any difference in x or v (bitwise)."""
+    import dataclasses
+    worlds = [world(dataclasses.replace(cfg, skip_inert_steps=skip), x, v, r, m) for skip in (True, False)]
+    inert = []
+    for s in range(steps):
+        for w in worlds:
+            w.step()
+        inert.append(worlds[0].inert)
+        a, b = (w.arrays() for w in worlds)
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {s}: inert {inert[-1]}"
+    assert worlds[1].inert_steps == 0
+    worlds[0].flush_events()
+    return np.array(inert), worlds[0]
+
+
+def test_inert_steps_are_skipped_with_the_same_bits():
+    # Reference: the same World with every stage run (skip_inert_steps = False); exactness is
+    # the claim (``World._found``: in a step where no contact closes, overlaps or carries a
+    # warm-start impulse, every operation of the clusters, collision and contact stages is a
+    # no-op), so the test is bitwise.  A 5x5x5 cubic block (spacing 2.06 r: every neighbour in
+    # the first shell, so ~300 speculative contacts) 1.5 r above the floor, f32, falls
+    # (inert), lands (impacts) and settles (resting contact with warm start) in 60 steps.
+    runtime_for("cpu", "f32")
+    from sim.world import WorldConfig
+    r, h = 0.01, 1.0 / 120.0
+    x = lattice((5, 5, 5), 2.06 * r, (0.0, 2.5 * r, 0.0))
+    cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1,
+                      domain_min=(-0.2, 0.0, -0.2), domain_max=(0.3, 0.4, 0.3))
+    inert, w = _lockstep(cfg, x, np.zeros_like(x), r, 1.0, 60)
+    # falling 1.5 r from rest takes sqrt(2 * 1.5 r / g) = 0.055 s = 6.6 steps; the first steps
+    # are inert, a resting pile never is (gravity closes its contacts every step)
+    assert inert[:4].all() and not inert[-10:].any(), inert.astype(int)
+    assert w.inert_steps == inert.sum()
+    ev = w.cluster_events
+    counts = np.asarray(ev["cluster_count"])
+    assert (counts[inert] == 0).all() and (counts[~inert] > 0).all()   # inert: no clusters formed
+
+
+def test_inert_gate_keeps_the_recheck_exact_in_a_gas():
+    # Without gravity (push-out on positions, 2 collision passes): a sparse elastic gas, 27
+    # particles 5 r apart at ~0.2 m/s (0.17 r a step per axis) in a box 1 m wide: pairs
+    # meet every few steps (the recheck runs), and between meetings nothing approaches (inert).
+    runtime_for("cpu", "f64")
+    from sim.world import WorldConfig
+    rng = np.random.default_rng(5)
+    r = 0.01
+    x = lattice((3, 3, 3), 5.0 * r, (0.0, 0.0, 0.0)) + rng.uniform(-0.5 * r, 0.5 * r, (27, 3))
+    v = rng.normal(0.0, 0.2, (27, 3))
+    cfg = WorldConfig(dt=1.0 / 120.0, gravity=(0.0, 0.0, 0.0), restitution=1.0,
+                      domain_min=(-0.5, -0.5, -0.5), domain_max=(0.5, 0.5, 0.5))
+    inert, _ = _lockstep(cfg, x, v, r, 1.0, 80)
+    assert inert.any() and not inert.all(), inert.astype(int)
