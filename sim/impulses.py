@@ -558,6 +558,24 @@ class ContactImpulses:
             state.particle_v[i] += model.particle_inv_mass[i] * dv
 
     @ti.kernel
+    def _copy_previous(self, other: ti.template(), m: ti.i32, n: ti.i32):
+        self.previous_particles[None] = other.previous_particles[None]
+        self.held[None] = other.held[None]
+        for r in range(m):
+            self.previous_b[r] = other.previous_b[r]
+            self.previous_normal[r] = other.previous_normal[r]
+            self.previous_impulse[r] = other.previous_impulse[r]
+        for i in range(n):
+            self.previous_key_start[i] = other.previous_key_start[i]
+
+    def take_previous(self, other: "ContactImpulses") -> None:
+        """Last step's impulses from ``other`` (a smaller buffer this one replaces: the World
+        grows its contact buffer), so the warm start survives the growth."""
+        self._copy_previous(other, min(other.previous_b.shape[0], self.previous_b.shape[0]),
+                            min(other.previous_key_start.shape[0], self.previous_key_start.shape[0]))
+        self.has_previous = other.has_previous
+
+    @ti.kernel
     def warm_start_store(self, state: ti.template(), contacts: ti.template(), clusters: ti.template(),
                          m: ti.i32):
         n = state.particle_count[None]

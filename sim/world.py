@@ -94,6 +94,7 @@ class Stage:
     reason: str
 
 
+GATED = ("clusters", "collision_impulses", "contact_impulses")   # skipped in an inert step (World._found)
 PIPELINE = ("emission", "integrate_velocities", "broad_phase", "narrow_phase", "clusters",
             "collision_impulses", "contact_impulses", "integrate_positions")
 
@@ -304,9 +305,12 @@ class World:
         from .impulses import ImpulseSolver
         real = self.runtime.real
         capacity = int(capacity)
+        old = getattr(self, "solver", None)
         self.contacts = Contacts(capacity, real)
         self.clusters = Clusters(self.capacity, capacity, deterministic=self.cfg.deterministic)
         self.solver = ImpulseSolver(self.capacity, capacity, real)
+        if old is not None:     # a grown buffer: last step's impulses still warm-start the next
+            self.solver.contact_impulses.take_previous(old.contact_impulses)
 
     @property
     def particle_cluster(self):
@@ -467,7 +471,9 @@ class World:
             if self.profile:
                 ti.sync()
             dt = time.perf_counter() - t0
-            if name in self.stage_first_call_s:
+            if self.inert and name in GATED and name not in self.stage_first_call_s:
+                pass            # skipped before it ever ran: its first real call (compiles) is to come
+            elif name in self.stage_first_call_s:
                 self.stage_seconds[name] += dt
                 self.stage_counts[name] += 1
             else:
@@ -572,7 +578,8 @@ class World:
         if self.contacts is None:
             return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
                     "contact_grows": 0, "penetration_max": 0.0, "penetration_mean": 0.0,
-                    "penetration_frame_max": 0.0, "penetration_frame_mean": 0.0, "overlapping_contacts": 0}
+                    "penetration_frame_max": 0.0, "penetration_frame_mean": 0.0, "overlapping_contacts": 0,
+                    "inert_steps": 0}
         p = self.penetration_step.to_numpy()
         f = self.penetration_frame.to_numpy()
         self.penetration_frame.fill(0)
@@ -582,7 +589,8 @@ class World:
                "contact_grows": self.contact_grows,
                "penetration_max": float(p[0]), "penetration_mean": float(p[1] / p[2]) if p[2] > 0 else 0.0,
                "penetration_frame_max": float(f[0]), "penetration_frame_mean": float(f[1] / f[2]) if f[2] > 0 else 0.0,
-               "overlapping_contacts": int(p[2])}
+               "overlapping_contacts": int(p[2]),
+               "inert_steps": int(self.inert_steps)}    # steps without clusters or solves (_found)
         return doc
 
     def cluster_report(self) -> dict:

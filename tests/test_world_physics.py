@@ -497,3 +497,34 @@ def test_inert_gate_keeps_the_recheck_exact_in_a_gas():
                       domain_min=(-0.5, -0.5, -0.5), domain_max=(0.5, 0.5, 0.5))
     inert, _ = _lockstep(cfg, x, v, r, 1.0, 80)
     assert inert.any() and not inert.all(), inert.astype(int)
+
+
+def test_a_grown_contact_buffer_keeps_the_warm_start():
+    # Reference: the same scene with a contact buffer big enough from the start.  The contact
+    # order does not depend on the capacity (sim.narrow_phase: by owner), so a World that
+    # outgrows its buffer mid-run (it detects again into a doubled one) and carries last
+    # step's impulses over must give the same bits; a cold start after the growth would not.
+    # A 4x4x4 block resting on the floor (warm-started resting contacts every step) and one
+    # ball dropped onto it from 6 r above: the small World's buffer holds exactly the resting
+    # block's contacts, so it grows when the ball arrives, with impulses held.  f32.
+    import dataclasses
+    runtime_for("cpu", "f32")
+    from sim.world import WorldConfig
+    r, h = 0.01, 1.0 / 120.0
+    s = 2.06 * r
+    block = lattice((4, 4, 4), s, (0.0, r, 0.0))
+    x = np.concatenate([block, [[1.5 * s, r + 3 * s + 8 * r, 1.5 * s]]])
+    cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1,
+                      domain_min=(-0.2, 0.0, -0.2), domain_max=(0.3, 0.4, 0.3))
+    probe = world(cfg, x, np.zeros_like(x), r, 1.0)
+    probe.step()
+    resting = probe.contact_last                  # the block's contacts; the ball is far
+    small, big = (world(dataclasses.replace(cfg, contact_capacity=c), x, np.zeros_like(x), r, 1.0)
+                  for c in (resting, 8 * resting))
+    for step in range(40):
+        small.step()
+        big.step()
+        a, b = small.arrays(), big.arrays()
+        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {step}"
+    assert small.contact_grows == 1 and big.contact_grows == 0
+    assert small.solver.contact_impulses.has_previous
