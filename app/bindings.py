@@ -10,7 +10,10 @@ For a binding ``feature -> target`` and video frame k at time t_k = k / fps:
 Bindings on the same target add.  Targets: ``<emitter>.rate|speed|spread|burst|brightness``
 set that emitter parameter (app.emitters); ``physics.gravity`` multiplies the scene's gravity
 vector, ``physics.gravity.x|y|z`` sets one component, ``physics.restitution`` sets the
-particle restitution (clamped to [0, 1]) — applied by the session before each frame's steps.
+particle restitution (clamped to [0, 1]) — applied by the session before each frame's steps;
+``render.color`` multiplies the colour of every particle drawn in the frame (1: its palette's
+colour; at most 0 below) and ``render.color.hue`` turns its hue round the grey axis by the value
+in turns (app.palettes.color_grade) — applied by the session when it draws the frame.
 
 Offline the whole series is computed once at build (``BindingSet.series``); live, ``Live``
 keeps the same recursion one frame at a time from the features known so far.
@@ -21,7 +24,7 @@ import math
 
 import numpy as np
 
-from .scene import PHYSICS_TARGETS  # noqa: F401 -- the targets a scene may bind, re-exported for the session
+from .scene import PHYSICS_TARGETS, RENDER_TARGETS  # noqa: F401 -- the targets a scene may bind, re-exported
 
 
 def smoothing_factor(smoothing: float, fps: float) -> float:
@@ -139,3 +142,12 @@ def physics_parameters(scene, values: dict) -> dict:
     if "physics.restitution" in values:
         out["restitution"] = float(min(1.0, max(0.0, values["physics.restitution"])))
     return out
+
+
+def render_grade(values: dict):
+    """The colour matrix of one frame from the bound values (app.palettes.color_grade); None when
+    neither ``render.color`` nor ``render.color.hue`` is bound (nothing to apply)."""
+    if not any(t in values for t in RENDER_TARGETS):
+        return None
+    from .palettes import color_grade
+    return color_grade(gain=values.get("render.color", 1.0), hue=values.get("render.color.hue", 0.0))

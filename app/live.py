@@ -10,7 +10,7 @@ Per video frame k (t_k = k / fps) ``LiveDriver.before_frame``:
    ``sim.features.FeatureStream`` per channel the scene reads — the same kernels as the
    offline ``analyze`` (bitwise equal rows);
 2. evaluates the bindings on the newest feature values (``app.bindings.LiveBindings``) and
-   sets gravity / restitution for the frame;
+   sets gravity / restitution for the frame and the colour grade (``render.color``) it is drawn with;
 3. runs every emitter's ``sim.nozzles.EmitterClock`` for [t_k, t_(k+1)) with this frame's
    parameters and the onsets decided in it, each fired at the instant it was decided, and
    writes the new particles into the world's free slots (``sim.emission.Emitter.schedule``,
@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from .audio import AudioError, load_audio_channels
-from .bindings import PHYSICS_TARGETS, LiveBindings, physics_parameters
+from .bindings import PHYSICS_TARGETS, LiveBindings, physics_parameters, render_grade
 from .emitters import PARAMETERS, live_triggers, particles_for, scene_value
 from .scene import SceneError
 
@@ -189,6 +189,7 @@ class LiveDriver:
         world = session.world
         if any(t in PHYSICS_TARGETS for t in values):
             world.set_parameters(**physics_parameters(self.scene, values))
+        session.color_grade = render_grade(values)        # for the frame drawn after these steps
         made = []
         for spec, clock, rng in zip(self.scene.emitters, self.clocks, self.rngs):
             params = {p: np.array([values.get(f"{spec.name}.{p}", scene_value(spec, p))]) for p in PARAMETERS}

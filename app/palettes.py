@@ -90,3 +90,21 @@ def sinebow(label):
 @ti.func
 def srgb_to_linear(c):
     return ti.pow(ti.max(c, 0.0), 2.2)
+
+
+def color_grade(gain: float = 1.0, hue: float = 0.0) -> np.ndarray:
+    """(3, 3) matrix of the per-frame colour grade (bindings ``render.color`` = ``gain``,
+    ``render.color.hue`` = ``hue`` [turns]): gain * R(2 pi hue), R the rotation of linear RGB
+    about the grey axis k = (1, 1, 1) / sqrt(3) (Rodrigues: cos t I + sin t [k]x + (1 - cos t) k k^T).
+    Grey stays grey and r + g + b is kept (only the hue turns); a third of a turn sends red to
+    green, green to blue and blue to red exactly.  The renderers clamp the result to [0, 1]."""
+    t = 2.0 * np.pi * float(hue)
+    k = np.full(3, 1.0 / np.sqrt(3.0))
+    cross = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    rot = np.cos(t) * np.eye(3) + np.sin(t) * cross + (1.0 - np.cos(t)) * np.outer(k, k)
+    return max(float(gain), 0.0) * rot
+
+
+def grade_numpy(rgb, matrix) -> np.ndarray:
+    """The grade applied to linear RGB (..., 3), as the kernel does it (clamped to [0, 1])."""
+    return np.clip(np.asarray(rgb, np.float64) @ np.asarray(matrix, np.float64).T, 0.0, 1.0)

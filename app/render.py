@@ -188,15 +188,23 @@ class ParticleColors:
         for i in range(state.particle_count[None]):
             self.particle_color[i] = palettes.srgb_to_linear(palettes.sinebow(label[i]))
 
-    def color(self, state, model, color_by: str, scale: tuple[float, float], labels=None) -> None:
+    @ti.kernel
+    def _grade(self, state: ti.template(), m: ti.types.matrix(3, 3, ti.f32)):
+        for i in range(state.particle_count[None]):
+            self.particle_color[i] = ti.min(ti.max(m @ self.particle_color[i], 0.0), 1.0)
+
+    def color(self, state, model, color_by: str, scale: tuple[float, float], labels=None, grade=None) -> None:
+        """``grade``: a (3, 3) colour matrix applied after the palette (app.palettes.color_grade:
+        the bindings' ``render.color`` / ``render.color.hue``); None: none, no launch."""
         if color_by == "cluster" and labels is not None:
             self._color_label(state, labels)
-            return
-        if color_by == "emitter":
+        elif color_by == "emitter":
             self._color_palette(state, model)
-            return
-        mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
-        self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))
+        else:
+            mode = {"speed": 0, "mass": 1, "frequency": 3, "cluster": 2}[color_by]
+            self._color_scalar(state, model, mode, float(scale[0]), float(scale[1]))
+        if grade is not None:
+            self._grade(state, ti.Matrix(np.asarray(grade, np.float32).tolist(), ti.f32))
 
 
 def grid_box(domain_min, domain_max, points: np.ndarray):
@@ -348,8 +356,8 @@ class Renderer:
     def set_palette(self, colors) -> None:
         self.colors.set_palette(colors)
 
-    def color(self, state, model, color_by: str, scale, labels=None) -> None:
-        self.colors.color(state, model, color_by, scale, labels)
+    def color(self, state, model, color_by: str, scale, labels=None, grade=None) -> None:
+        self.colors.color(state, model, color_by, scale, labels, grade)
 
     # ------------------------------------------------------------------ setup
 

@@ -130,6 +130,9 @@ CHANNELS = ("mix", "left", "right")
 EMITTER_PARAMETERS = ("rate", "speed", "spread", "burst", "brightness")   # "<emitter>.<parameter>"
 PHYSICS_TARGETS = ("physics.gravity", "physics.gravity.x", "physics.gravity.y", "physics.gravity.z",
                    "physics.restitution")
+# the colour of every drawn particle, per frame (app.palettes.color_grade): render.color multiplies
+# it (1: as its palette draws it), render.color.hue turns its hue round the grey axis [turns]
+RENDER_TARGETS = ("render.color", "render.color.hue")
 NOZZLES = ("point", "disc", "box")
 EMITTER_MODES = ("start", "stream", "onset", "beat")
 
@@ -916,10 +919,10 @@ def _bindings(ctx, entries, emitters) -> tuple:
     for i, path, t in _tables(ctx, entries, "bindings"):
         r = _Reader(ctx, t, path, ("feature", "target", "scale", "offset", "smoothing", "channel", "normalize"))
         target = r.string("target")
-        if target not in PHYSICS_TARGETS:
+        if target not in PHYSICS_TARGETS + RENDER_TARGETS:
             head, _, tail = target.partition(".")
             if head not in names or tail not in EMITTER_PARAMETERS:
-                known = ", ".join(PHYSICS_TARGETS + tuple(f"{n}.{p}" for n in sorted(names) for p in EMITTER_PARAMETERS))
+                known = ", ".join(PHYSICS_TARGETS + RENDER_TARGETS + tuple(f"{n}.{p}" for n in sorted(names) for p in EMITTER_PARAMETERS))
                 ctx.fail(r.key("target"), f"unknown target {target!r} (known: {known})")
         out.append(Binding(index=i, feature=r.string("feature"), target=target,
                            scale=r.number("scale", 1.0), offset=r.number("offset", 0.0),

@@ -53,7 +53,11 @@ class Session:
         if self.colors is not None and r.color_by == "emitter":
             from .emitters import palette
             self.colors.set_palette(palette(scene))
-        self._physics_series = self._bound_physics()
+        self._bound_series = self._bound_targets()
+        from .bindings import PHYSICS_TARGETS
+        self._physics_bound = any(t in PHYSICS_TARGETS for t in self._bound_series)
+        # the colour matrix of the frame drawn (render.color*; None: none); live: app.live sets it
+        self.color_grade = None if live else self.grade_at(0)
         lo = self.world.cfg.domain_min
         pts = self.initial.x if lo is None else np.array([lo, self.world.cfg.domain_max])
         self.scene_radius = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) + 1.0
@@ -94,23 +98,33 @@ class Session:
         v0 = float(np.linalg.norm(init.v, axis=1).max())
         return 0.0, max(v0, float(np.sqrt(2 * g * max(height, 0.0))), 1e-6)
 
-    def _bound_physics(self) -> dict:
-        """Per-frame series of the bound physics targets (app.bindings), empty without any."""
-        from .bindings import PHYSICS_TARGETS, BindingSet
+    def _bound_targets(self) -> dict:
+        """Per-frame series of the bound physics and render targets (app.bindings), empty without any
+        (emitter targets are scheduled at build)."""
+        from .bindings import PHYSICS_TARGETS, RENDER_TARGETS, BindingSet
         from .emitters import schedule_frames
         scene = self.scene
-        if self.initial.features is None or not any(b.target in PHYSICS_TARGETS for b in scene.bindings):
+        wanted = PHYSICS_TARGETS + RENDER_TARGETS
+        if self.initial.features is None or not any(b.target in wanted for b in scene.bindings):
             return {}
         features = self.initial.features
         frames = schedule_frames(scene, features, scene.meta.fps)
         bindings = BindingSet(scene.bindings, features, scene.meta.fps)
-        return {t: bindings.series(t, frames) for t in bindings.targets if t in PHYSICS_TARGETS}
+        return {t: bindings.series(t, frames) for t in bindings.targets if t in wanted}
+
+    def _bound_at(self, frame: int, targets) -> dict:
+        """The bound values of ``targets`` at frame ``frame`` (after the sound: the last value)."""
+        return {t: float(v[min(frame, v.size - 1)]) for t, v in self._bound_series.items() if t in targets}
 
     def physics_at(self, frame: int) -> dict:
-        """Gravity and restitution the bindings give frame ``frame`` (after the sound: its last value)."""
-        from .bindings import physics_parameters
-        values = {t: float(v[min(frame, v.size - 1)]) for t, v in self._physics_series.items()}
-        return physics_parameters(self.scene, values)
+        """Gravity and restitution the bindings give frame ``frame``."""
+        from .bindings import PHYSICS_TARGETS, physics_parameters
+        return physics_parameters(self.scene, self._bound_at(frame, PHYSICS_TARGETS))
+
+    def grade_at(self, frame: int):
+        """The colour matrix the bindings give frame ``frame`` (None: render.color is not bound)."""
+        from .bindings import RENDER_TARGETS, render_grade
+        return render_grade(self._bound_at(frame, RENDER_TARGETS))
 
     @property
     def substeps(self) -> int:
@@ -127,12 +141,14 @@ class Session:
     def advance_frame(self) -> None:
         if self.live is not None:
             self.live.before_frame(self)      # sound so far -> bindings, emitters (app.live)
-        elif self._physics_series:
+        elif self._physics_bound:
             self.world.set_parameters(**self.physics_at(self.frame_index))
         self.world.advance(self.substeps)
         self.frame_index += 1
         if self.live is not None:
             self.live.after_frame(self)
+        elif self._bound_series:
+            self.color_grade = self.grade_at(self.frame_index)     # the frame drawn next: t = k / fps
 
     def set_color_by(self, mode: str) -> None:
         """Change the colour mode (the window's panel); the scale of each mode is fixed per scene."""
@@ -146,7 +162,7 @@ class Session:
         """Colour, occlusion and render the current state into the renderer (no host copy)."""
         w = self.world
         labels = getattr(w, "particle_cluster", None)
-        self.colors.color(w.state, w.model, self.color_by, self._color_scale, labels)
+        self.colors.color(w.state, w.model, self.color_by, self._color_scale, labels, self.color_grade)
         self.grid.update(w.state, w.model)
         self.renderer.render(w.state, w.model, self.camera, self.scene_radius)
 

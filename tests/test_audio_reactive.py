@@ -142,6 +142,73 @@ def test_brightness_binding_sets_the_colour_key_of_each_particle(tmp_path):
     assert np.all((tag >= 0) & (tag <= 0.5)) and np.ptp(tag) > 0.01
 
 
+COLOR_BINDINGS = """
+[[bindings]]
+feature = "rms"
+target = "render.color"
+scale = 0.8
+offset = 0.2
+[[bindings]]
+feature = "centroid"
+target = "render.color.hue"
+scale = 0.5
+"""
+
+
+def test_render_color_bindings_grade_every_particle_colour_each_frame(tmp_path):
+    # Reference: the colour drawn at frame k is clamp(M_k c) with c the palette's colour and
+    # M_k = app.palettes.color_grade(gain_k, hue_k), gain_k and hue_k app.bindings' series of
+    # render.color and render.color.hue at frame k.  f32 kernel: |error| <= a few ulp of 1.
+    runtime_for("cpu", "f32")
+    from app.bindings import BindingSet
+    from app.palettes import color_grade, grade_numpy
+    from app.session import Session
+    body = ONSET_EMITTER.replace('name = "pop"', 'name = "pop"\ncolor = [0.9, 0.3, 0.1]') + COLOR_BINDINGS
+    body += '[render]\nwidth = 32\nheight = 24\ncolor_by = "emitter"\n'
+    scene = write_scene(tmp_path, body, click_track(tmp_path / "clicks.wav"))
+    session = Session(scene, width=32, height=24)
+    bindings = BindingSet(scene.bindings, session.initial.features, scene.meta.fps)
+    gain, hue = bindings.series("render.color", 40), bindings.series("render.color.hue", 40)
+    w, colors, drawn = session.world, session.colors, 0
+    for k in range(1, 40):
+        session.advance_frame()
+        session.draw_frame()
+        n = w.state.count()
+        if n == 0:
+            continue
+        graded = colors.particle_color.to_numpy()[:n]
+        colors.color(w.state, w.model, "emitter", session._color_scale)       # the palette alone
+        plain = colors.particle_color.to_numpy()[:n]
+        np.testing.assert_allclose(graded, grade_numpy(plain, color_grade(gain[k], hue[k])), atol=4e-7)
+        drawn += 1
+    assert drawn > 10
+    assert np.ptp(gain) > 0.5 and np.ptp(hue) > 0.1        # the clicks move both
+
+
+def test_live_render_color_follows_the_sound_as_it_arrives(tmp_path):
+    # Reference: live, a normalised binding divides by the peak so far (app.bindings.LiveBindings):
+    # before the first click (0.30 s) rms is 0, so the gain is the offset exactly; in the frame
+    # whose hops first hold the click the rms is its own peak, so the gain is offset + scale.
+    runtime_for("cpu", "f32")
+    from app.live import FileSource, LiveDriver
+    from app.palettes import color_grade
+    from app.session import Session
+    body = ONSET_EMITTER + COLOR_BINDINGS[: COLOR_BINDINGS.index("[[bindings]]", 5)]     # render.color only
+    audio = click_track(tmp_path / "clicks.wav")
+    scene = write_scene(tmp_path, body, audio)
+    session = Session(scene, render=False, live=True)
+    session.live = LiveDriver(session, FileSource(audio, realtime=False))
+    assert session.color_grade is None                  # nothing heard yet: nothing to apply
+    gains = []
+    for _ in range(12):
+        session.advance_frame()
+        gains.append(session.color_grade[0, 0])           # hue unbound: the grade is gain * I
+    first = int(np.ceil(0.30 * scene.meta.fps))        # frames 0 .. first-2 end before the click
+    assert np.allclose(gains[: first - 1], 0.2, atol=1e-12)
+    assert any(np.isclose(g, 1.0, atol=1e-12) for g in gains[first - 1: first + 2]), gains
+    np.testing.assert_allclose(session.color_grade, color_grade(gains[-1]), atol=1e-12)
+
+
 def test_audio_group_emits_its_spectrum_on_onsets(tmp_path):
     runtime_for("cpu", "f32")
     from app.builder import initial_state

@@ -175,6 +175,8 @@ size = 0.1
     ('[[bindings]]\nfeature = "loudness"\ntarget = "kick.rate"', "bindings[0].feature", "unknown feature"),
     ('[[bindings]]\nfeature = "rms"\ntarget = "snare.rate"', "bindings[0].target", "unknown target"),
     ('[[bindings]]\nfeature = "rms"\ntarget = "kick.colour"', "bindings[0].target", "unknown target"),
+    ('[[bindings]]\nfeature = "rms"\ntarget = "render.colour"', "bindings[0].target", "render.color.hue"),
+    ('[[bindings]]\nfeature = "rms"\ntarget = "render.background"', "bindings[0].target", "unknown target"),
     ('[[bindings]]\nfeature = "rms"\ntarget = "kick.rate"\nchannel = "centre"', "bindings[0].channel", "must be one of"),
     ('[[emitters]]\nname = "kick"\nposition = [0, 0.5, 0]', "emitters[1].name", "already used"),
     ('[[emitters]]\nname = "hat"\nposition = [0, 0.5, 0]\nnozzle = "cone"', "emitters[1].nozzle", "must be one of"),

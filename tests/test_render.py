@@ -123,6 +123,25 @@ def test_kernel_palettes_equal_their_numpy_twins():
     assert np.linalg.norm(np.diff(got[3], axis=0), axis=1).min() > 0.1
 
 
+def test_color_grade_turns_hue_about_the_grey_axis_and_scales_brightness():
+    # Reference: Rodrigues' rotation about k = (1, 1, 1)/sqrt(3).  A third of a turn is the cyclic
+    # permutation r -> g -> b -> r (exact up to float64 rounding); any angle keeps grey and r + g + b.
+    from app.palettes import color_grade, grade_numpy
+    eps = 1e-12
+    np.testing.assert_allclose(color_grade(), np.eye(3), atol=eps)
+    np.testing.assert_allclose(color_grade(hue=1.0), np.eye(3), atol=eps)        # a full turn
+    third = color_grade(hue=1 / 3)
+    np.testing.assert_allclose(third @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=eps)
+    np.testing.assert_allclose(third @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], atol=eps)
+    rng = np.random.default_rng(3)
+    c = rng.random((50, 3))
+    m = color_grade(gain=0.7, hue=rng.random())
+    np.testing.assert_allclose((c @ m.T).sum(axis=1), 0.7 * c.sum(axis=1), rtol=eps)
+    np.testing.assert_allclose(m @ [0.4, 0.4, 0.4], [0.28, 0.28, 0.28], atol=eps)
+    assert np.array_equal(grade_numpy(c, color_grade(gain=-2.0)), np.zeros_like(c))  # a negative gain: black
+    assert grade_numpy([[0.9, 0.9, 0.9]], color_grade(gain=3.0)).max() == 1.0         # clamped to [0, 1]
+
+
 # ---------------------------------------------------------------------------- golden frames
 
 def test_software_frame_matches_its_golden(tmp_path):
