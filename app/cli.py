@@ -103,7 +103,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="play this audio file as the live input (default: the input device, via sounddevice)")
     lv.add_argument("--fast", action="store_true", help="with --input: do not wait for real time")
     lv.add_argument("--headless", action="store_true", help="no window: write frames to --out")
-    lv.add_argument("--out", type=Path, default=None, help="output directory when headless")
+    lv.add_argument("--out", type=Path, default=None,
+                    help="output directory: the frames when headless, the screenshots (p) in the window")
     lv.add_argument("--video", type=Path, default=None, help="also write a video when headless")
     lv.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     lv.add_argument("--width", type=int, default=None)
@@ -491,15 +492,20 @@ def _live(args) -> int:
         raise
     try:
         if not headless:
+            from .live import load_live_scene, summary
             from .viewer import run_viewer
-            return run_viewer(scene, frames=args.frames, session=session)
+
+            def report(viewer):          # the window's session (a reset or reload makes a new one)
+                s = viewer.session
+                print(summary(s.scene, s.frame_index, s.world.state.count(), s.live))
+            return run_viewer(scene, frames=args.frames, session=session, out_dir=args.out, width=args.width,
+                              height=args.height, load=load_live_scene, on_close=report)
         from .export import run_headless
+        from .live import summary
         frames = args.frames or scene.meta.frames
         doc = run_headless(session, frames, out, args.video, png=True, started=_STARTED, audio=False,
                            force=args.force)
-        lat = session.live.latencies()
-        worst = f", burst latency <= {1000 * lat.max():.0f} ms" if lat.size else ""
-        print(f"{scene.path.name}: live, {doc['frames']} frames, {doc['live_particles']} particles{worst} -> {out}")
+        print(summary(scene, doc["frames"], doc["live_particles"], session.live, out))
         return EXIT_OK
     finally:
         session.live.close()

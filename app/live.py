@@ -116,6 +116,21 @@ def check_live_scene(scene) -> None:
         raise SceneError(f"{scene.path.name}: emitters: live input drives [[emitters]] and [[bindings]]; the scene has neither")
 
 
+def load_live_scene(path):
+    """A scene read for live input (the window's reload on save reads it so): one live can drive."""
+    from .scene import load_scene
+    scene = load_scene(path)
+    check_live_scene(scene)
+    return scene
+
+
+def summary(scene, frames: int, particles: int, driver, out=None) -> str:
+    """The line ``sandbox live`` prints at the end: frames, particles, the worst burst latency."""
+    lat = driver.latencies()
+    worst = f", burst latency <= {1000 * lat.max():.0f} ms" if lat.size else ""
+    return f"{scene.path.name}: live, {frames} frames, {particles} particles{worst}" + (f" -> {out}" if out else "")
+
+
 class LiveDriver:
     """Feeds the source into the feature streams and the world, one video frame at a time."""
 

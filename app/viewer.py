@@ -105,10 +105,14 @@ class Viewer:
         self.stats, self._stats_at = {}, -1.0
 
     def rebuild(self, scene) -> None:
-        """A new session for ``scene`` in the running runtime (reload, reset); the camera stays."""
+        """A new session for ``scene`` in the running runtime (reload, reset); the camera stays.
+        A live session stays live: a new driver (app.live) reads on from the same source."""
         from .session import Session
         old = self.session
-        session = Session(scene, render=False, reuse_runtime=True)
+        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None)
+        if old.live is not None:
+            from .live import LiveDriver
+            session.live = LiveDriver(session, old.live.source)
         session.steps_per_frame = old.steps_per_frame if scene is self.scene else session.steps_per_frame
         self.scene = scene
         self._attach(session, keep_camera=True)
@@ -267,18 +271,21 @@ class Viewer:
 
 
 def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None, out_dir=None,
-               width=None, height=None) -> int:
+               width=None, height=None, load=None, on_close=None) -> int:
+    """The window until escape (or ``frames``).  ``session``: one already built (sandbox live
+    attaches its driver first); ``load``: how a saved scene is read again (default
+    app.scene.load_scene); ``on_close(viewer)``: called before the window goes."""
     import taichi as ti
 
     from .scene import load_scene
     from .session import Session
-    if session is None:       # ``session``: one already built (sandbox live attaches its driver first)
+    if session is None:
         session = Session(scene, arch=arch, precision=precision, threads=threads, render=False)
     r = scene.render
     size = (int(width or r.width), int(height or r.height))
     window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", size, vsync=False, fps_limit=120)
     out = Path(out_dir) if out_dir is not None else (scene.output.dir or Path("out") / scene.path.stem)
-    viewer = Viewer(scene, window, session, out, load_scene)
+    viewer = Viewer(scene, window, session, out, load or load_scene)
     last = time.perf_counter()
     while window.running:
         now = time.perf_counter()
@@ -290,5 +297,7 @@ def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, sess
         viewer.tick()
         if frames is not None and viewer.session.frame_index >= frames:
             break
+    if on_close is not None:
+        on_close(viewer)
     window.destroy()
     return 0

@@ -3,6 +3,8 @@
 Reference behaviour (README): the window opens titled "particle-sandbox - <scene>", `p`
 saves a screenshot into the output folder named by scene and frame, space pauses, a left drag
 orbits, `r` resets, escape closes it and the command exits 0.  The screenshots show each change.
+`sandbox live SCENE --input FILE` drives the same window from sound arriving hop by hop
+(app.live's file source at real-time pace): each click fires a burst that appears in it.
 """
 import os
 import shutil
@@ -41,10 +43,10 @@ def xvfb():
 class Window:
     """The viewer in a subprocess and xdotool driving its window."""
 
-    def __init__(self, display, tmp_path, size=(320, 240)):
+    def __init__(self, display, tmp_path, size=(320, 240), command=(str(SCENES / "test_small.toml"),)):
         self.env = dict(os.environ, DISPLAY=display, PYTHONPATH=str(ROOT))
         self.out = tmp_path / "shots"
-        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", str(SCENES / "test_small.toml"), "--arch", "cpu",
+        self.proc = subprocess.Popen([sys.executable, "-m", "app.cli", *command, "--arch", "cpu",
                                       "--frames", "100000", "--out", str(self.out), "--width", str(size[0]),
                                       "--height", str(size[1])], cwd=tmp_path, env=self.env,
                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -151,3 +153,38 @@ def test_window_opens_takes_screenshot_and_closes_on_escape(xvfb, tmp_path):
     img = iio.imread(shot)
     assert img.shape == (72, 96, 3)
     assert img.reshape(-1, 3).astype(float).var(axis=0).sum() > 50.0
+
+
+def test_live_input_drives_the_window(xvfb, tmp_path):
+    # Reference: the clicks at 1.0, 1.4 and 1.8 s of the file each fire a burst of the onset
+    # emitter (tests/test_audio_reactive.py: within 2 hops + one frame of the hop holding it);
+    # before the first click the window shows no particle, after the last the bursts are on screen.
+    import re
+
+    from tests.test_audio_reactive import ONSET_EMITTER, SR, click_track, write_scene
+    clicks = np.array([1.0, 1.4, 1.8])
+    audio = click_track(tmp_path / "clicks.wav", times=clicks, seconds=3.0)
+    scene = write_scene(tmp_path, ONSET_EMITTER, audio)
+    w = Window(xvfb, tmp_path, command=("live", str(scene.path), "--input", str(audio)))
+    try:
+        w.key("space")                 # pause at once: the sound is read only while frames advance
+        before = w.shot()
+        first_click_frame = int(clicks[0] * scene.meta.fps)
+        assert frame_of(before) < first_click_frame, before
+        w.key("space")
+        after = w.shot()
+        deadline = time.monotonic() + 300
+        while frame_of(after) < (clicks[-1] + 0.5) * scene.meta.fps and time.monotonic() < deadline:
+            time.sleep(1.0)
+            after = w.shot()
+        assert frame_of(after) >= (clicks[-1] + 0.5) * scene.meta.fps, after
+        changed = np.abs(scene_part(after) - scene_part(before)).max(axis=-1) > 40
+        assert changed.sum() > 30, changed.sum()          # the bursts' particles, not noise
+        assert w.close() == 0, w.proc.stderr.read()
+    finally:
+        w.close()
+    line = w.proc.stdout.read()
+    m = re.search(r"live, (\d+) frames, (\d+) particles, burst latency <= (\d+) ms", line)
+    assert m, line
+    bound_ms = 1e3 * (2 * scene.audio.hop / SR + 1 / scene.meta.fps)
+    assert int(m.group(2)) >= clicks.size and int(m.group(3)) <= bound_ms + 0.5, (line, bound_ms)
