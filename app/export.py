@@ -286,7 +286,10 @@ class VideoWriter:
             cmd += ["-i", str(self.audio), "-map", "0:v:0", "-map", "1:a:0"]
         even = "pad=ceil(iw/2)*2:ceil(ih/2)*2"        # 4:2:0 needs even sizes
         if fmt.video_encoder == "libx264":
-            cmd += ["-c:v", "libx264", "-pix_fmt", "yuv420p", "-crf", str(self.crf), "-vf", even]
+            # preset veryfast: half the encoder's CPU of the default (medium) for ~1 dB PSNR at the
+            # same crf and a file within 5 % (measured on drumloop frames, docs/benchmarks.md)
+            cmd += ["-c:v", "libx264", "-preset", "veryfast", "-pix_fmt", "yuv420p", "-crf", str(self.crf),
+                    "-vf", even]
         elif fmt.video_encoder == "libvpx-vp9":       # constant quality: -crf with -b:v 0
             cmd += ["-c:v", "libvpx-vp9", "-pix_fmt", "yuv420p", "-crf", str(self.crf), "-b:v", "0",
                     "-deadline", "good", "-cpu-used", "4", "-row-mt", "1", "-vf", even]

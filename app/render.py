@@ -38,6 +38,7 @@ K_PLANE, K_BOX, K_SPHERE, K_CAPSULE, K_CONVEX = 0, 1, 2, 3, 4
 MAX_HULL_PLANES = 64
 
 COLOR_MODES = ("speed", "cluster", "mass", "frequency", "emitter")
+GAMMA_TABLE = 4096                  # entries of the 8-bit gamma table (Renderer._gamma_255)
 LIGHT = (0.32, 0.88, 0.36)          # key light direction (mostly from above: the shadow is cast down)
 SKY_SIGMA = 0.8                     # extinction per cell of full occupancy (3 layers of spheres ~ half light)
 GRID_MAX = 96                       # cells along the grid's longest side
@@ -124,6 +125,15 @@ def _ray_sphere(o, d, c, r):
         elif t1 > 1e-6:
             t = t1
     return t
+
+
+def gamma_table() -> np.ndarray:
+    """255 * x^(1/2.2) at x = (j / GAMMA_TABLE)^2, j = 0 .. GAMMA_TABLE: indexed by sqrt(x), where
+    the curve s^(1/1.1) is nearly straight (its slope stays finite at 0, unlike x^(1/2.2)), so
+    linear interpolation between entries is within 0.02 of a level of the exact value (the second
+    derivative bound h^2/8 |g''| beyond the first entry, g(h)/10 inside it; tests/test_render.py)."""
+    s = np.arange(GAMMA_TABLE + 1, dtype=np.float64) / GAMMA_TABLE
+    return (255.0 * (s * s) ** (1.0 / 2.2)).astype(np.float32)
 
 
 @ti.func
@@ -334,7 +344,11 @@ class Renderer:
         self.grid = grid
         self.has_grid = grid is not None
         self.pixel_key = ti.field(ti.i64, (self.width, self.height))         # depth << 32 | owner
-        self.frame = ti.Vector.field(3, ti.u8, (self.height, self.width))    # sRGB, row 0 at the top
+        # the 8-bit sRGB frame, row 0 at the top: host memory the shading kernel writes into (on the
+        # cpu arch in place; on a GPU Taichi copies it back after the launch), so no field -> numpy pass
+        self.frame = np.zeros((self.height, self.width, 3), np.uint8)
+        self.gamma_table = ti.field(ti.f32, GAMMA_TABLE + 1)
+        self.gamma_table.from_numpy(gamma_table())
         self.collider_kind = ti.field(ti.i32, MAX_COLLIDERS)
         self.collider_param = ti.Vector.field(16, ti.f32, MAX_COLLIDERS)
         self.hull_plane = ti.Vector.field(4, ti.f32, (MAX_COLLIDERS, MAX_HULL_PLANES))
@@ -675,7 +689,8 @@ class Renderer:
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
                up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32,
                bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32),
-               fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(), has_colliders: ti.template()):
+               fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(), has_colliders: ti.template(),
+               frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         for px, py in self.pixel_key:
             bgc = self._background(px, py, bg)
             dc = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
@@ -741,8 +756,20 @@ class Renderer:
                         acc += ti.cast(w, ti.f32) * sample
                 col = 0.25 * acc
             # linear [0, 1] -> sRGB-ish gamma 1/2.2, 8 bits, row 0 at the top
-            c8 = ti.pow(ti.min(ti.max(col, 0.0), 1.0), 1.0 / 2.2) * 255.0 + 0.5
-            self.frame[self.height - 1 - py, px] = ti.cast(c8, ti.u8)
+            c8 = self._gamma_255(col)
+            for a in ti.static(range(3)):
+                frame[self.height - 1 - py, px, a] = ti.cast(c8[a] + 0.5, ti.u8)
+
+    @ti.func
+    def _gamma_255(self, col):
+        """255 * clamp(col, 0, 1)^(1/2.2) per channel, from ``gamma_table`` (see gamma_table)."""
+        s = ti.sqrt(ti.min(ti.max(col, 0.0), 1.0)) * GAMMA_TABLE
+        out = ti.Vector([0.0, 0.0, 0.0])
+        for a in ti.static(range(3)):
+            j = ti.min(ti.max(ti.cast(s[a], ti.i32), 0), GAMMA_TABLE - 1)
+            f = s[a] - ti.cast(j, ti.f32)
+            out[a] = self.gamma_table[j] + f * (self.gamma_table[j + 1] - self.gamma_table[j])
+        return out
 
     # ------------------------------------------------------------------ frame
 
@@ -760,8 +787,9 @@ class Renderer:
         self._splat(state, model, *args, far)
         fog_near = max(dist - 0.25 * scene_radius, 0.0)
         self._shade(state, model, *args, self.background, self.domain_lo, self.domain_hi, fog_near,
-                    max(1.0 * scene_radius, 1e-6), bool(self.has_domain), self.collider_count > 0)
+                    max(1.0 * scene_radius, 1e-6), bool(self.has_domain), self.collider_count > 0, self.frame)
 
     def to_uint8(self) -> np.ndarray:
-        """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma."""
-        return self.frame.to_numpy()
+        """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma (a copy: the next frame
+        overwrites ``frame``)."""
+        return self.frame.copy()

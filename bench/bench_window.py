@@ -12,6 +12,7 @@
 """
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -29,23 +30,60 @@ def load(path):
 
 
 def export(args):
-    from app.export import png_bytes
+    """Per frame, each part timed on its own (ti.sync between: the cpu arch launches asynchronously
+    only across the kernel boundary, so a sync charges each kernel to its part): colours, occlusion
+    grid, the renderer's kernels (clear + splat + shade), the host copy of the 8-bit frame, PNG
+    encoding, and (--video) the write of the frame into ffmpeg's pipe (H.264, as `run --video`)."""
+    import taichi as ti
+
+    from app.export import VideoWriter, png_bytes
     from app.session import Session
     s = Session(load(args.scene), arch="cpu", width=args.width, height=args.height, renderer="software")
     s.draw()                                       # compile
-    parts = {"draw": [], "png": []}
+    writer = None
+    if args.video:
+        writer = VideoWriter(Path(tempfile.mkdtemp()) / "bench.mp4", s.renderer.width, s.renderer.height, 30.0)
+    names = ("colors", "grid", "render", "host copy", "png", "video")
+    parts = {k: [] for k in names}
+    totals, cpu = [], []
+    w = s.world
+    labels = getattr(w, "particle_cluster", None)
+    t_start = time.perf_counter()
     for _ in range(args.frames):
-        t0 = time.perf_counter()
-        img = s.draw()
-        t1 = time.perf_counter()
+        c0 = time.process_time()
+        t = [time.perf_counter()]
+        s.colors.color(w.state, w.model, s.color_by, s._color_scale, labels)
+        ti.sync()
+        t.append(time.perf_counter())
+        s.grid.update(w.state, w.model)
+        ti.sync()
+        t.append(time.perf_counter())
+        s.renderer.render(w.state, w.model, s.camera, s.scene_radius)
+        ti.sync()
+        t.append(time.perf_counter())
+        img = s.renderer.to_uint8()
+        t.append(time.perf_counter())
         png_bytes(img)
-        t2 = time.perf_counter()
-        parts["draw"].append(1e3 * (t1 - t0))
-        parts["png"].append(1e3 * (t2 - t1))
-    total = [a + b for a, b in zip(parts["draw"], parts["png"])]
-    print(f"export {s.world.state.count()} particles {args.width}x{args.height}: median {statistics.median(total):.1f} "
-          f"ms/frame (draw {statistics.median(parts['draw']):.1f}, png {statistics.median(parts['png']):.1f}), "
-          f"min {min(total):.1f}; load {os.getloadavg()[0]:.2f}")
+        t.append(time.perf_counter())
+        if writer is not None:
+            writer.add(img)
+        t.append(time.perf_counter())
+        for k, a, b in zip(names, t, t[1:]):
+            parts[k].append(1e3 * (b - a))
+        totals.append(1e3 * (t[-1] - t[0]))
+        cpu.append(1e3 * (time.process_time() - c0))
+    encoder = ""
+    if writer is not None:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        writer.close()                                 # ffmpeg exits: its CPU time is ours to read
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        spent = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        encoder = (f"; ffmpeg CPU {1e3 * spent / args.frames:.1f} ms/frame beside it; whole loop until the "
+                   f"video is closed {1e3 * (time.perf_counter() - t_start) / args.frames:.1f} ms/frame")
+    detail = ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in parts.items() if k != "video" or writer)
+    print(f"export {w.state.count()} particles {args.width}x{args.height}: median {statistics.median(totals):.1f} "
+          f"ms/frame ({detail}), min {min(totals):.1f}; our CPU {statistics.median(cpu):.1f} ms/frame{encoder}; "
+          f"load {os.getloadavg()[0]:.2f}")
 
 
 def _viewer(scene_path, width, height):
@@ -108,6 +146,7 @@ def main():
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--width", type=int, default=960)
     p.add_argument("--height", type=int, default=540)
+    p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
     args = p.parse_args()
     {"export": export, "window": window, "reload": reload}[args.what](args)

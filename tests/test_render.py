@@ -142,6 +142,29 @@ def test_color_grade_turns_hue_about_the_grey_axis_and_scales_brightness():
     assert grade_numpy([[0.9, 0.9, 0.9]], color_grade(gain=3.0)).max() == 1.0         # clamped to [0, 1]
 
 
+def test_gamma_table_matches_the_exact_curve():
+    # Reference: 255 x^(1/2.2) in float64.  The table's interpolation error is bounded by 0.02 of
+    # a level (app.render.gamma_table); f32 arithmetic adds ~255 * 2^-23 * a few.
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app.render import Renderer
+    x = np.concatenate([np.linspace(0.0, 1.0, 20001), np.geomspace(1e-9, 1e-2, 2000), [-0.5, 1.5]])
+    r = Renderer(4, 16, 16)
+    lin = ti.Vector.field(3, ti.f32, x.size)
+    out = ti.Vector.field(3, ti.f32, x.size)
+    lin.from_numpy(np.repeat(x[:, None], 3, axis=1).astype(np.float32))
+
+    @ti.kernel
+    def fill():
+        for i in range(x.size):
+            out[i] = r._gamma_255(lin[i])
+    fill()
+    xf = np.clip(x.astype(np.float32).astype(np.float64), 0.0, 1.0)
+    assert np.abs(out.to_numpy() - 255.0 * xf[:, None] ** (1.0 / 2.2)).max() < 0.02 + 255 * 2.0 ** -20
+
+
 # ---------------------------------------------------------------------------- golden frames
 
 def test_software_frame_matches_its_golden(tmp_path):
