@@ -5,10 +5,12 @@
   window   the viewer's drawing loop with the simulation paused, GGUI in a real window (run it
            under Xvfb: xvfb-run -a python bench/bench_window.py window); fps of whole frames
   reload   the viewer's reload on save: from the save to the new scene drawn (warm cache)
+  rebuild  what a reload that rebuilds costs, part by part (world build, first step, first draw)
 
     PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild]
+    PYTHONPATH=. python bench/bench_window.py rebuild scenes/test_small.toml --width 320 --height 200
 """
 import argparse
 import os
@@ -139,9 +141,34 @@ def reload(args):
               f"(poll {v.watcher.poll_s} s); load {os.getloadavg()[0]:.2f}")
 
 
+def rebuild(args):
+    """What a reload that rebuilds costs, part by part, without a window: a second Session in the
+    running runtime (as app.viewer.Viewer.rebuild does), software renderer, the world's first two
+    frames and the renderer's first two draws, each synced."""
+    import taichi as ti
+
+    from app.session import Session
+    scene = load(args.scene)
+
+    def timed(label, f):
+        t = time.perf_counter()
+        out = f()
+        ti.sync()
+        print(f"{label}: {time.perf_counter() - t:.2f} s; load {os.getloadavg()[0]:.1f}", flush=True)
+        return out
+    for k in range(2):
+        make = (lambda: Session(scene, arch="cpu", width=args.width, height=args.height)) if k == 0 else \
+            (lambda: Session(scene, width=args.width, height=args.height, reuse_runtime=True))
+        s = timed(f"world {k + 1}: Session ({'runtime start + ' if k == 0 else ''}build)", make)
+        timed(f"world {k + 1}: frame 1 (the step kernels for its fields)", s.advance_frame)
+        timed(f"world {k + 1}: frame 2", s.advance_frame)
+        timed(f"world {k + 1}: first draw (the renderer's kernels)", s.draw)
+        timed(f"world {k + 1}: second draw", s.draw)
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("what", choices=("export", "window", "reload"))
+    p.add_argument("what", choices=("export", "window", "reload", "rebuild"))
     p.add_argument("scene", nargs="?", default=str(ROOT / "scenes" / "bench" / "block_100k.toml"))
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--width", type=int, default=960)
@@ -149,7 +176,7 @@ def main():
     p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
     args = p.parse_args()
-    {"export": export, "window": window, "reload": reload}[args.what](args)
+    {"export": export, "window": window, "reload": reload, "rebuild": rebuild}[args.what](args)
 
 
 if __name__ == "__main__":
