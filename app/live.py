@@ -127,7 +127,7 @@ def load_live_scene(path):
 def summary(scene, frames: int, particles: int, driver, out=None) -> str:
     """The line ``sandbox live`` prints at the end: frames, particles, the worst burst latency."""
     lat = driver.latencies()
-    worst = f", burst latency <= {1000 * lat.max():.0f} ms" if lat.size else ""
+    worst = f", burst latency <= {1000 * lat.max():.1f} ms" if lat.size else ""
     return f"{scene.path.name}: live, {frames} frames, {particles} particles{worst}" + (f" -> {out}" if out else "")
 
 

@@ -184,7 +184,7 @@ def test_live_input_drives_the_window(xvfb, tmp_path):
     finally:
         w.close()
     line = w.proc.stdout.read()
-    m = re.search(r"live, (\d+) frames, (\d+) particles, burst latency <= (\d+) ms", line)
+    m = re.search(r"live, (\d+) frames, (\d+) particles, burst latency <= ([\d.]+) ms", line)
     assert m, line
     bound_ms = 1e3 * (2 * scene.audio.hop / SR + 1 / scene.meta.fps)
-    assert int(m.group(2)) >= clicks.size and int(m.group(3)) <= bound_ms + 0.5, (line, bound_ms)
+    assert int(m.group(2)) >= clicks.size and float(m.group(3)) <= bound_ms + 0.05, (line, bound_ms)   # printed to 0.1 ms
