@@ -113,6 +113,8 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_world_physics.py::test_free_fall_of_a_touching_lattice_f32": "the f64 lattice free fall",
     # issue 13 (reliability): each interrupted-and-resumed run is three sandbox processes
     "test_checkpoint.py::test_resume_after_a_signal_ends_bitwise_equal[SIGINT]": "[SIGTERM+video]",
+    "test_window.py::test_a_reset_in_the_live_window_keeps_reading_the_same_source":
+        "test_window::test_live_input_drives_the_window (the reset builds a second World: its kernels compile again)",
     "test_window.py::test_orbit_pause_reset_and_screenshots_show_each_change":
         "test_window::test_window_opens_takes_screenshot_and_closes_on_escape, test_controls (its reset "
         "rebuilds the World: minutes of kernel compiles under load)",

@@ -188,3 +188,34 @@ def test_live_input_drives_the_window(xvfb, tmp_path):
     assert m, line
     bound_ms = 1e3 * (2 * scene.audio.hop / SR + 1 / scene.meta.fps)
     assert int(m.group(2)) >= clicks.size and float(m.group(3)) <= bound_ms + 0.05, (line, bound_ms)   # printed to 0.1 ms
+
+
+def test_a_reset_in_the_live_window_keeps_reading_the_same_source(tmp_path):
+    # Reference: `r` rebuilds the scene (app.viewer.Viewer.rebuild); a live session stays live,
+    # its new driver reading on from where the source was, so the sound does not stop at a reset.
+    # Offscreen GGUI window (show_window=False): Vulkan (lavapipe here), no display needed.
+    require_arch("vulkan")
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app.live import FileSource, LiveDriver, load_live_scene
+    from app.session import Session
+    from app.viewer import Viewer
+    from tests.test_audio_reactive import ONSET_EMITTER, click_track, write_scene
+    audio = click_track(tmp_path / "clicks.wav")
+    scene = write_scene(tmp_path, ONSET_EMITTER, audio)
+    session = Session(scene, render=False, live=True)
+    source = FileSource(audio, realtime=False)
+    session.live = LiveDriver(session, source)
+    window = ti.ui.Window("live reset", (64, 48), show_window=False, vsync=False)
+    viewer = Viewer(scene, window, session, tmp_path / "shots", load_live_scene)
+    for _ in range(3):
+        assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
+    read = source.position
+    assert read == round(3 / scene.meta.fps * source.sample_rate)       # 3 frames of sound
+    assert viewer.frame(["r"], set(), (0.9, 0.5), 1 / 30)                 # reset, then one frame
+    assert viewer.session is not session and viewer.session.frame_index == 1
+    assert viewer.session.live is not None and viewer.session.live.source is source
+    assert source.position == read + round(1 / scene.meta.fps * source.sample_rate)
+    window.destroy()
