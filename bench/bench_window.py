@@ -5,13 +5,16 @@
   window   the viewer's drawing loop with the simulation paused, GGUI in a real window (run it
            under Xvfb: xvfb-run -a python bench/bench_window.py window); fps of whole frames
   reload   the viewer's reload on save: from the save to the new scene drawn (warm cache)
+  rebuild  what a reload that rebuilds costs, part by part (world build, first step, first draw)
 
     PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild]
+    PYTHONPATH=. python bench/bench_window.py rebuild scenes/test_small.toml --width 320 --height 200
 """
 import argparse
 import os
+import resource
 import shutil
 import statistics
 import sys
@@ -29,23 +32,60 @@ def load(path):
 
 
 def export(args):
-    from app.export import png_bytes
+    """Per frame, each part timed on its own (ti.sync between: the cpu arch launches asynchronously
+    only across the kernel boundary, so a sync charges each kernel to its part): colours, occlusion
+    grid, the renderer's kernels (clear + splat + shade), the host copy of the 8-bit frame, PNG
+    encoding, and (--video) the write of the frame into ffmpeg's pipe (H.264, as `run --video`)."""
+    import taichi as ti
+
+    from app.export import VideoWriter, png_bytes
     from app.session import Session
     s = Session(load(args.scene), arch="cpu", width=args.width, height=args.height, renderer="software")
     s.draw()                                       # compile
-    parts = {"draw": [], "png": []}
+    writer = None
+    if args.video:
+        writer = VideoWriter(Path(tempfile.mkdtemp()) / "bench.mp4", s.renderer.width, s.renderer.height, 30.0)
+    names = ("colors", "grid", "render", "host copy", "png", "video")
+    parts = {k: [] for k in names}
+    totals, cpu = [], []
+    w = s.world
+    labels = getattr(w, "particle_cluster", None)
+    t_start = time.perf_counter()
     for _ in range(args.frames):
-        t0 = time.perf_counter()
-        img = s.draw()
-        t1 = time.perf_counter()
+        c0 = time.process_time()
+        t = [time.perf_counter()]
+        s.colors.color(w.state, w.model, s.color_by, s._color_scale, labels)
+        ti.sync()
+        t.append(time.perf_counter())
+        s.grid.update(w.state, w.model)
+        ti.sync()
+        t.append(time.perf_counter())
+        s.renderer.render(w.state, w.model, s.camera, s.scene_radius)
+        ti.sync()
+        t.append(time.perf_counter())
+        img = s.renderer.to_uint8()
+        t.append(time.perf_counter())
         png_bytes(img)
-        t2 = time.perf_counter()
-        parts["draw"].append(1e3 * (t1 - t0))
-        parts["png"].append(1e3 * (t2 - t1))
-    total = [a + b for a, b in zip(parts["draw"], parts["png"])]
-    print(f"export {s.world.state.count()} particles {args.width}x{args.height}: median {statistics.median(total):.1f} "
-          f"ms/frame (draw {statistics.median(parts['draw']):.1f}, png {statistics.median(parts['png']):.1f}), "
-          f"min {min(total):.1f}; load {os.getloadavg()[0]:.2f}")
+        t.append(time.perf_counter())
+        if writer is not None:
+            writer.add(img)
+        t.append(time.perf_counter())
+        for k, a, b in zip(names, t, t[1:]):
+            parts[k].append(1e3 * (b - a))
+        totals.append(1e3 * (t[-1] - t[0]))
+        cpu.append(1e3 * (time.process_time() - c0))
+    encoder = ""
+    if writer is not None:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        writer.close()                                 # ffmpeg exits: its CPU time is ours to read
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        spent = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+        encoder = (f"; ffmpeg CPU {1e3 * spent / args.frames:.1f} ms/frame beside it; whole loop until the "
+                   f"video is closed {1e3 * (time.perf_counter() - t_start) / args.frames:.1f} ms/frame")
+    detail = ", ".join(f"{k} {statistics.median(v):.1f}" for k, v in parts.items() if k != "video" or writer)
+    print(f"export {w.state.count()} particles {args.width}x{args.height}: median {statistics.median(totals):.1f} "
+          f"ms/frame ({detail}), min {min(totals):.1f}; our CPU {statistics.median(cpu):.1f} ms/frame{encoder}; "
+          f"load {os.getloadavg()[0]:.2f}")
 
 
 def _viewer(scene_path, width, height):
@@ -101,16 +141,42 @@ def reload(args):
               f"(poll {v.watcher.poll_s} s); load {os.getloadavg()[0]:.2f}")
 
 
+def rebuild(args):
+    """What a reload that rebuilds costs, part by part, without a window: a second Session in the
+    running runtime (as app.viewer.Viewer.rebuild does), software renderer, the world's first two
+    frames and the renderer's first two draws, each synced."""
+    import taichi as ti
+
+    from app.session import Session
+    scene = load(args.scene)
+
+    def timed(label, f):
+        t = time.perf_counter()
+        out = f()
+        ti.sync()
+        print(f"{label}: {time.perf_counter() - t:.2f} s; load {os.getloadavg()[0]:.1f}", flush=True)
+        return out
+    for k in range(2):
+        make = (lambda: Session(scene, arch="cpu", width=args.width, height=args.height)) if k == 0 else \
+            (lambda: Session(scene, width=args.width, height=args.height, reuse_runtime=True))
+        s = timed(f"world {k + 1}: Session ({'runtime start + ' if k == 0 else ''}build)", make)
+        timed(f"world {k + 1}: frame 1 (the step kernels for its fields)", s.advance_frame)
+        timed(f"world {k + 1}: frame 2", s.advance_frame)
+        timed(f"world {k + 1}: first draw (the renderer's kernels)", s.draw)
+        timed(f"world {k + 1}: second draw", s.draw)
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("what", choices=("export", "window", "reload"))
+    p.add_argument("what", choices=("export", "window", "reload", "rebuild"))
     p.add_argument("scene", nargs="?", default=str(ROOT / "scenes" / "bench" / "block_100k.toml"))
     p.add_argument("--frames", type=int, default=10)
     p.add_argument("--width", type=int, default=960)
     p.add_argument("--height", type=int, default=540)
+    p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
     args = p.parse_args()
-    {"export": export, "window": window, "reload": reload}[args.what](args)
+    {"export": export, "window": window, "reload": reload, "rebuild": rebuild}[args.what](args)
 
 
 if __name__ == "__main__":
