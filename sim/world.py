@@ -10,6 +10,7 @@ The plan is derived from the configuration: a stage the scene does not need is n
 compiled nor run, and ``plan`` records why each stage is on or off.
 """
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass, field
@@ -390,6 +391,45 @@ class World:
             if not 0.0 <= e <= 1.0:
                 raise ValueError(f"restitution must lie in [0, 1] (got {restitution!r})")
             self.restitution = e
+
+    # Settings a built world takes between runs: all are kernel arguments, so no field is
+    # allocated and nothing recompiles (a solver mode compiles its own kernels on first use).
+    # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
+    # what a sweep over settings cannot afford (app.bench_sweep).
+    RECONFIGURABLE = ("dt", "solver_iterations", "solver_mode", "ccd", "speculative_reach",
+                      "speculative_shell", "collision_passes")
+
+    def reconfigure(self, **changes) -> None:
+        """Replace the settings in ``RECONFIGURABLE`` (ValueError for any other key); the values
+        derived from them when the scene left them on auto follow: the restitution threshold
+        (2 |g| h) and the push-out speed cap (0.01 r_min / h)."""
+        bad = sorted(set(changes) - set(self.RECONFIGURABLE))
+        if bad:
+            raise ValueError(f"not reconfigurable without a new world: {', '.join(bad)}")
+        self.cfg = dataclasses.replace(self.cfg, **changes)
+        self.h = float(self.cfg.dt)
+        self.threshold = self.cfg.auto_threshold()
+        self.time = self.step_index * self.h
+        if self.contacts is not None and self.cfg.max_push_speed < 0:
+            r_min = float(self.model.particle_radius.to_numpy()[: self.capacity].min())
+            self.max_push_speed = 0.01 * r_min / self.h
+
+    def rewind(self, x, v) -> None:
+        """Start again at step 0 from positions ``x`` and velocities ``v`` (every particle live),
+        without warm-start impulses, recorded cluster events or timings."""
+        self.flush_events()
+        self.state.load(x, v, self.capacity)
+        self.state.particle_v_impact.fill(0)
+        self.state.particle_impact_toi.fill(0)
+        self.step_index, self.time = 0, 0.0
+        for column in self.cluster_events.values():
+            column.clear()
+        if self.contacts is not None:
+            self.solver.forget()
+            self.penetration_frame.fill(0)
+            self.contact_max = 0
+        self._last_momentum = None
+        self.reset_timers()
 
     # ------------------------------------------------------------------ stepping
 
