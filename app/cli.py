@@ -4,6 +4,8 @@
     sandbox run SCENE.toml --frames N --out DIR [--arch A] [--video FILE.mp4|.webm|.gif] [--force]
     sandbox plot DIR [--out PLOTDIR]
     sandbox bench SCENE.toml --arch cpu,vulkan --frames N --json FILE
+    sandbox bench --suite [--quick] [--out DIR] [--docs docs]
+    sandbox stress [--case NAME ...] [--full] [--json FILE]
     sandbox validate SCENE.toml
     sandbox analyze AUDIO [--json FILE] [--plot FILE.png] [--bands N] [--hop N] [--frame-size N]
     sandbox live SCENE.toml [--input FILE [--fast]] [--headless --out DIR]
@@ -47,8 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sandbox", description="Audio-driven rigid-sphere particle fluid sandbox.")
     sub = p.add_subparsers(dest="command")
 
-    def common(sp, frames_default=None):
-        sp.add_argument("scene", type=Path, help="scene TOML file")
+    def common(sp, frames_default=None, scene_optional=False):
+        sp.add_argument("scene", type=Path, help="scene TOML file", nargs="?" if scene_optional else None)
         sp.add_argument("--arch", default=None, help="cpu | cuda | vulkan | auto (default: the scene's)")
         sp.add_argument("--precision", choices=("f32", "f64"), default=None)
         sp.add_argument("--frames", type=int, default=frames_default, help="frames to simulate")
@@ -92,10 +94,27 @@ def _parser() -> argparse.ArgumentParser:
                    help="ggui (Taichi GGUI offscreen, needs Vulkan) | software (Taichi kernels, any arch) | auto "
                         "(default: ggui on a Vulkan GPU, else software)")
 
-    b = sub.add_parser("bench", help="time each stage per arch")
-    common(b, frames_default=30)
+    b = sub.add_parser("bench", help="time each stage per arch; --suite: scaling, run time against error, stress")
+    common(b, frames_default=30, scene_optional=True)
     b.add_argument("--json", type=Path, default=None, help="write the timings here")
     b.add_argument("--repeats", type=int, default=3, help="repeats per arch (median reported)")
+    b.add_argument("--suite", action="store_true",
+                   help="no scene: run the benchmark suite (scaling 1k-1M, run time against error, stress)")
+    b.add_argument("--quick", action="store_true", help="with --suite: the smallest cases only (a shape check, < 2 min)")
+    b.add_argument("--out", type=Path, default=Path("out/bench_suite"),
+                   help="with --suite: where suite.json, the report and its plots go (default out/bench_suite)")
+    b.add_argument("--docs", type=Path, default=None,
+                   help="with --suite: also write the report (benchmarks_suite.md) and plots into this folder")
+    b.add_argument("--jobs", type=int, default=None,
+                   help="with --suite: worker processes for the sweep and stress parts (default 1; --quick 2)")
+
+    st = sub.add_parser("stress", help="the stress cases: NaN count, deepest overlap, energy growth, peak memory")
+    st.add_argument("--case", action="append", default=None,
+                    help="a case (repeatable; default all): " + ", ".join(_stress_cases()))
+    st.add_argument("--full", action="store_true",
+                    help="the issue's sizes: 1M pile, 100,000 elastic steps, an emitter for 60 s (hours here)")
+    st.add_argument("--json", type=Path, default=None, help="write the figures here")
+    st.add_argument("--jobs", type=int, default=1, help="cases run side by side (default 1)")
 
     lv = sub.add_parser("live", help="drive a scene's emitters and bindings from live sound")
     common(lv)
@@ -131,6 +150,11 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _stress_cases() -> tuple:
+    from .bench_cases import STRESS_CASES
+    return STRESS_CASES
+
+
 def _fail(msg: str, code: int) -> int:
     """The one line: a path or value holding a line break or control character is escaped."""
     from .scene import one_line
@@ -160,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = ("run", "bench", "validate", "live", "plot", "analyze", "-h", "--help")
+    commands = ("run", "bench", "stress", "validate", "live", "plot", "analyze", "-h", "--help")
     if argv and argv[0] not in commands and not argv[0].startswith("-"):
         argv = ["view"] + argv
     old_term = _on_sigterm()
@@ -171,7 +195,7 @@ def _main(argv: list[str] | None) -> int:
         if args.command is None:
             _parser().print_help()
             return EXIT_INPUT
-        return {"run": _run, "bench": _bench, "validate": _validate, "live": _live,
+        return {"run": _run, "bench": _bench, "stress": _stress, "validate": _validate, "live": _live,
                 "plot": _plot, "analyze": _analyze}[args.command](args)
     except UsageError as e:
         return _fail(str(e), EXIT_INPUT)
@@ -506,12 +530,35 @@ def _live(args) -> int:
 
 
 def _bench(args) -> int:
+    if args.suite:
+        if args.scene is not None:
+            raise UsageError("sandbox bench: --suite takes no scene (it runs scenes/bench/ and its own cases)")
+        _positive("--jobs", args.jobs)
+        arches = [a.strip() for a in (args.arch or "cpu").split(",") if a.strip()]
+        for a in arches:
+            _check_arch(a)
+        from .bench_suite import run_suite
+        return run_suite(args.out, quick=args.quick, docs=args.docs, arches=arches, jobs=args.jobs)
+    if args.scene is None:
+        raise UsageError("sandbox bench: a scene is required (or --suite)")
+    if args.quick:
+        raise UsageError("sandbox bench: --quick needs --suite")
     from .bench import run_bench
     scene, _, _ = _load(args.scene, args)
     arches = [a.strip() for a in (args.arch or "cpu").split(",") if a.strip()]
     for a in arches:
         _check_arch(a)
     return run_bench(scene, arches, args.frames, args.json, args.repeats, args.precision, args.threads)
+
+
+def _stress(args) -> int:
+    cases = args.case or list(_stress_cases())
+    for c in cases:
+        if c not in _stress_cases():
+            raise UsageError(f"sandbox stress: --case: must be one of {', '.join(_stress_cases())} (got {c!r})")
+    _positive("--jobs", args.jobs)
+    from .bench_suite import run_stress_command
+    return run_stress_command(cases, args.full, args.json, args.jobs)
 
 
 def _analyze(args) -> int:

@@ -1,0 +1,175 @@
+"""The benchmark suite (app.bench_suite, app.bench_report, app.bench_cases) and `sandbox stress`.
+
+Default suite: the report's shape from `sandbox bench --suite --quick` (never its speeds), the
+Pareto logic on hand-made points, the analytic two-body answer, the shipped scaling scenes
+against their generator, and World.rewind / reconfigure (what the sweep relies on).
+``-m slow``: every stress case at the report's size, with the assertions of issue 12 (no
+NaN/Inf, no particle through a wall, energy growth <= 1 % of the peak kinetic energy for
+e <= 1, memory flat to 5 % over the long elastic run).
+"""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.bench_cases import PRIMARY_ERROR, STRESS_CASES, SWEEP_CASES, two_body_answer
+from app.bench_report import STAGES, dominators, pareto_front
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def sandbox(*args, timeout=600):
+    return subprocess.run([sys.executable, "-m", "app.cli", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout)
+
+
+# ------------------------------------------------------------------ pure logic
+
+def test_pareto_front_keeps_exactly_the_undominated_points():
+    pts = [(1.0, 1.0), (2.0, 0.5), (3.0, 0.5), (0.5, 2.0), (2.5, 2.5), (1.0, 1.0)]
+    # (3, .5) is beaten by (2, .5); (2.5, 2.5) by (1, 1); the two (1, 1) tie and dominate neither
+    assert pareto_front(pts) == [0, 1, 3, 5]
+
+
+def test_dominators_ignore_differences_inside_the_timing_noise():
+    pts = [(1.0, 1e-3), (0.95, 1e-3), (0.5, 1e-3), (1.0, 0.95e-3), (1.0, 0.5e-3)]
+    # 5 % faster or 5 % less error is noise (TIME_MARGIN = 0.9); twice as fast or half the error is not
+    assert dominators(pts, 0) == [2, 4]
+
+
+def test_two_body_answer_keeps_momentum_and_follows_newtons_restitution_law():
+    m, v, e = (1e-3, 4e-3), (1.5, -0.5), 0.5
+    v1, v2 = two_body_answer(m, v, e)
+    assert m[0] * v1 + m[1] * v2 == pytest.approx(m[0] * v[0] + m[1] * v[1], rel=1e-15)
+    assert v2 - v1 == pytest.approx(e * (v[0] - v[1]), rel=1e-15)
+
+
+def test_every_sweep_case_names_its_pareto_error():
+    assert set(PRIMARY_ERROR) == set(SWEEP_CASES)
+
+
+def test_scaling_scenes_are_the_generators_output_at_their_nominal_sizes():
+    p = subprocess.run([sys.executable, "bench/make_bench_scenes.py", "--check"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=120)
+    assert p.returncode == 0, p.stderr
+    counts = {line.split(":")[0]: int(line.split(": ")[1].split()[0].replace(",", "")) for line in p.stdout.splitlines()}
+    nominal = {"1k": 1_000, "10k": 10_000, "100k": 100_000, "1m": 1_000_000}
+    for name, n in counts.items():
+        want = nominal[name.split("_")[1].split(".")[0]]
+        assert abs(n - want) / want < 0.15, (name, n)      # a lattice rounds its side to whole particles
+
+
+# ------------------------------------------------------------------ World.rewind / reconfigure
+
+def _small_world():
+    from sim import runtime
+    from sim.world import World, WorldConfig
+    runtime.init("cpu", "f64")
+    r = 0.01
+    g = np.arange(4) * 2.06 * r
+    x = np.array([[a, 0.03 + b, c] for a in g for b in g for c in g])
+    cfg = WorldConfig(dt=1 / 240, restitution=0.3, domain_min=(-0.1, 0, -0.1), domain_max=(0.2, 0.5, 0.2),
+                      solver_mode="cluster")
+    return World(cfg, x, np.zeros_like(x), np.full(len(x), r), np.full(len(x), 1e-3)), x
+
+
+def _run(w, steps):
+    for _ in range(steps):
+        w.step()
+    return w.arrays()["x"]
+
+
+def test_rewind_and_reconfigure_round_trip_reproduce_a_run_bitwise():
+    """The sweep runs every setting on one world: after other settings ran, rewinding and setting the
+    first ones back must give the first run's bits (cpu, deterministic)."""
+    w, x0 = _small_world()
+    first = _run(w, 30)                    # lands on the floor at step ~15: contacts, warm start, shock pass
+    base = {k: getattr(w.cfg, k) for k in w.RECONFIGURABLE}
+    w.reconfigure(dt=1 / 480, solver_iterations=3, speculative_shell=0.25)
+    w.rewind(x0, np.zeros_like(x0))
+    other = _run(w, 30)
+    assert w.h == 1 / 480 and not np.array_equal(other, first)
+    w.reconfigure(**base)
+    w.rewind(x0, np.zeros_like(x0))
+    assert w.step_index == 0 and w.cluster_events["step"] == []
+    assert np.array_equal(_run(w, 30), first)
+    with pytest.raises(ValueError, match="restitution"):
+        w.reconfigure(restitution=0.5)
+
+
+@pytest.mark.slow
+def test_reconfigured_world_steps_as_a_world_built_with_those_settings():
+    from sim.world import World
+    w, x0 = _small_world()
+    w.reconfigure(dt=1 / 480, solver_iterations=3)
+    w.rewind(x0, np.zeros_like(x0))
+    got = _run(w, 40)
+    import dataclasses
+    fresh = World(dataclasses.replace(w.cfg), x0, np.zeros_like(x0), np.full(len(x0), 0.01), np.full(len(x0), 1e-3))
+    assert np.array_equal(_run(fresh, 40), got)
+
+
+# ------------------------------------------------------------------ the quick suite: shape, not speed
+
+def test_quick_suite_writes_the_report_with_every_part(tmp_path):
+    p = sandbox("bench", "--suite", "--quick", "--out", tmp_path, timeout=900)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((tmp_path / "suite.json").read_text())
+    m = doc["machine"]
+    assert m["cores"] >= 1 and m["cpu_model"] and m["commit"] and m["date"].endswith("UTC")
+    scenes = {r["scene"]: r for r in doc["scaling"]}
+    assert set(scenes) == {"fall_1k", "dam_1k"}
+    for r in scenes.values():
+        assert r["steps"] == 4 * r["frames"] and r["ms_per_step"] > 0 and r["peak_rss"] > 0
+        assert set(r["stage_ms"]) <= set(STAGES) and {"narrow_phase", "contact_impulses"} <= set(r["stage_ms"])
+        assert r["particle_steps_per_s"] == pytest.approx(r["particles"] * r["steps"] / (r["ms_per_step"] * 1e-3 * r["steps"]))
+    (sweep,) = doc["sweep"]
+    assert sweep["case"] == "two_body" and {row["setting"] for row in sweep["rows"]} == {"default", "iterations 4",
+                                                                                          "iterations 16"}
+    for row in sweep["rows"]:
+        assert row["cpu_s_per_simulated_s"] > 0 and row["errors"]["nonfinite"] == 0
+        # two spheres, one contact: the impulse is exact to f32 rounding of the velocities (2^-23 relative)
+        assert row["errors"]["velocity_error"] < 1e-6 and row["errors"]["momentum_error"] < 1e-6
+    (stress,) = doc["stress"]
+    assert stress["case"] == "coincident" and stress["nonfinite"] == 0 and stress["failure"] is None
+    report = (tmp_path / "benchmarks_suite.md").read_text()
+    for heading in ("## Scaling", "## Run time against error", "## Stress", "Machine: "):
+        assert heading in report
+    assert report.count("| fall_1k |") == 1 and "default:" in report
+    for png in ("bench_scaling.png", "bench_pareto.png"):
+        assert (tmp_path / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_without_a_scene_or_suite_exits_2_with_one_line():
+    p = sandbox("bench", timeout=60)
+    assert p.returncode == 2 and p.stderr.strip() == "sandbox bench: a scene is required (or --suite)"
+    p = sandbox("stress", "--case", "nope", timeout=60)
+    assert p.returncode == 2 and p.stderr.strip().startswith("sandbox stress: --case: must be one of")
+
+
+# ------------------------------------------------------------------ stress (slow)
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", STRESS_CASES)
+def test_stress_case_finishes_without_nan_energy_or_memory_growth(case):
+    from app.bench_suite import run_worker
+    r = run_worker("stress", case=case, full=False)
+    assert "error" not in r, r.get("error")
+    assert r["failure"] is None, r["failure"]
+    assert r["nonfinite"] == 0 and r["outside_domain"] == 0
+    if r["energy_growth"] is not None and r["restitution"] <= 1.0:
+        # impulses with e <= 1 take energy out or keep it; the issue's bound is 1 % (of the peak KE here)
+        assert r["energy_growth"] <= 0.01, r["energy_growth"]
+    if case == "elastic_long":
+        assert abs(r["rss_growth"]) <= 0.05, r["rss_samples"]          # the issue's ±5 %
+    if case == "fast":
+        assert r["checks"]["bullet_x_over_r"] < 0.0                     # bounced off the wall of particles at x = 0
+    if case == "mass_ratio":
+        assert r["checks"]["heavy_y_over_r"] > 1.5                      # still on the layer (centres at 1 r)
+    if case in ("coincident", "one_cell"):
+        assert r["final_deepest_overlap_r"] < r["deepest_overlap_r"]    # pushed apart, if slowly (0.01 r a step)
+    if case == "emitter":
+        assert r["live_particles"] > 0
