@@ -7,7 +7,7 @@ PY      = $(VENV)/bin/python
 DEMO_SCENE ?= scenes/drumloop.toml
 DEMO_FRAMES ?= 150
 
-.PHONY: demo test test-slow bench clean
+.PHONY: demo test test-slow bench bench-quick stress clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,8 +24,16 @@ test: $(VENV)/.installed
 test-slow: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 -m slow
 
+# The benchmark suite: scaling 1k-1M, run time against error, stress; regenerates
+# docs/benchmarks_suite.md and its plots (~40 min on the 2-core VM).  bench-quick: a shape check (< 2 min).
 bench: $(VENV)/.installed
-	$(VENV)/bin/sandbox bench scenes/drop.toml --arch cpu,vulkan --frames 30 --json out/bench_drop.json
+	$(VENV)/bin/sandbox bench --suite --out out/bench_suite --docs docs
+
+bench-quick: $(VENV)/.installed
+	$(VENV)/bin/sandbox bench --suite --quick --out out/bench_quick
+
+stress: $(VENV)/.installed
+	$(VENV)/bin/sandbox stress --json out/stress.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
