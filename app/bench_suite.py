@@ -264,7 +264,9 @@ def machine() -> dict:
         dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
                                     text=True, cwd=ROOT).stdout.strip())
     except OSError:
-        commit, dirty = "unknown", False
+        commit, dirty = "", False
+    if not commit:     # a tree outside git (git archive): the caller says which commit it is
+        commit = os.environ.get("SANDBOX_BENCH_COMMIT", "unknown")
     import taichi
     return {"cores": os.cpu_count(), "cpu_model": model, "machine": platform.machine(),
             "python": platform.python_version(), "taichi": ".".join(map(str, taichi.__version__)),
