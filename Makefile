@@ -25,9 +25,11 @@ test-slow: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2 -m slow
 
 # The benchmark suite: scaling 1k-1M, run time against error, stress; regenerates
-# docs/benchmarks_suite.md and its plots (~40 min on the 2-core VM).  bench-quick: a shape check (< 2 min).
+# docs/benchmarks_suite.md and its plots (about an hour on the 2-core VM; the peers need the `bench`
+# extra, installed here).  bench-quick: a shape check (< 2 min).
 bench: $(VENV)/.installed
-	$(VENV)/bin/sandbox bench --suite --out out/bench_suite --docs docs
+	$(PY) -m pip install -q -e '.[test,bench]'
+	$(VENV)/bin/sandbox bench --suite --parts scaling,sweep,stress,paper,peers --out out/bench_suite --docs docs
 
 bench-quick: $(VENV)/.installed
 	$(VENV)/bin/sandbox bench --suite --quick --out out/bench_quick

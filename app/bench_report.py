@@ -250,8 +250,17 @@ def write_report(doc, out: Path, docs: Path | None) -> Path:
         lines += ["## Stress", "", "`sandbox stress` (report sizes; `--full` for the issue's sizes). Energy growth = "
                   "largest rise of the total energy over its start, per peak kinetic energy; RSS growth from the "
                   "second sample (after the compiling first frame) to the last.", ""] + stress_table(doc["stress"])
-    lines += ["", "## Peers", "",
-              "LAMMPS, Warp and MuJoCo are not measured by this suite (see docs/benchmarks.md, \"Benchmark suite\")."]
+    for part, heading in (("paper", "The paper's tables, from the same machine"), ("peers", "Peers")):
+        if not doc.get(part):
+            lines += ["", f"## {heading}", "", f"Not run (`--parts {part}`; `make bench` runs it)."]
+            continue
+        lines += ["", f"## {heading}", ""]
+        for r in doc[part]:
+            lines += [f"### {r['title']}", "", f"`{r['command']}` ({r['seconds']:.0f} s)"
+                      + (f" — **failed**: {r['error']}" if "error" in r else ""), "", r["stdout"].strip(), ""]
+    if doc.get("kept_from"):
+        lines += ["", "Parts kept from an earlier run: "
+                  + ", ".join(f"{k} ({v})" for k, v in doc["kept_from"].items()) + "."]
     text = "\n".join(lines) + "\n"
     (out / "benchmarks_suite.md").write_text(text)
     targets = [out] + ([docs] if docs is not None else [])

@@ -323,8 +323,45 @@ def run_stress(cases, full: bool, jobs: int, log) -> list[dict]:
         return list(pool.map(one, cases))
 
 
+PAPER_COMMANDS = (
+    ("Fourier: the 1024-sample transform against the paper's sequential 6966.87 ms and its C·F product",
+     ["bench/bench_fourier.py", "--precision", "f32", "--repeats", "3"]),
+    ("Detection at 1,024 and 10,000 particles, with the paper's swap-NStack and its OpenMP / sequential figures",
+     ["bench/bench_detection.py", "--sizes", "1024,10000", "--configs", "pile", "--repeats", "3"]),
+    ("The paper's 600 particles x 200 frames per stage, sequential vs parallel (it reports 5.37x overall)",
+     ["bench/bench_solver.py", "--quick"]),
+)
+"""The existing scripts that print the paper's tables beside ours (docs/benchmarks.md has the
+longer runs); the suite keeps their output verbatim."""
+PEER_COMMANDS = (
+    ("Peers on fall_1k (1,000 particles, 0.4 s from rest): Warp's DEM example on cpu calibrated to our deepest "
+     "overlap, MuJoCo at its defaults", ["bench/bench_peers.py", "--scene", "scenes/bench/fall_1k.toml"]),
+)
+
+
+def run_scripts(commands, log) -> list[dict]:
+    """Each (title, script args) in a process of its own; its stdout kept verbatim."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    rows = []
+    for title, args in commands:
+        log(" ".join(args))
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=env)
+        row = {"title": title, "command": "PYTHONPATH=. python " + " ".join(args), "seconds": time.perf_counter() - t0,
+               "stdout": p.stdout}
+        if p.returncode != 0:
+            row["error"] = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]
+        rows.append(row)
+    return rows
+
+
+PARTS = ("scaling", "sweep", "stress", "paper", "peers")
+
+
 def run_suite(out: Path, quick: bool = False, docs: Path | None = None, arches=("cpu",), jobs: int | None = None,
               parts=("scaling", "sweep", "stress")) -> int:
+    """``parts`` other than every part: the others are kept from ``out/suite.json`` if it holds
+    them (rerun one part of an earlier suite).  ``paper`` and ``peers`` run only when asked for."""
     from .bench_cases import QUICK_STRESS, STRESS_CASES
     from .bench_report import write_report
     out.mkdir(parents=True, exist_ok=True)
@@ -334,18 +371,32 @@ def run_suite(out: Path, quick: bool = False, docs: Path | None = None, arches=(
         print(f"[{time.perf_counter() - t0:6.0f} s] {msg}", file=sys.stderr, flush=True)
 
     jobs = jobs or (2 if quick else 1)
-    doc = {"quick": quick, "machine": machine(), "scaling": [], "sweep": [], "stress": []}
+    doc = {"quick": quick, "machine": machine(), **{part: [] for part in PARTS}}
+    earlier = out / "suite.json"
+    kept_seconds = 0.0
+    if earlier.exists() and not set(PARTS) <= set(parts):
+        old = json.loads(earlier.read_text())
+        if old.get("quick") == quick:
+            kept_seconds = old.get("seconds", 0.0)
+            for part in PARTS:
+                if part not in parts and old.get(part):
+                    doc[part] = old[part]
+                    doc.setdefault("kept_from", {})[part] = old.get("machine", {}).get("date")
     if "scaling" in parts:
         doc["scaling"] = run_scaling(quick, list(arches), jobs if quick else 1, log)
     if "sweep" in parts:
         doc["sweep"] = run_sweep(quick, out, jobs, log)
     if "stress" in parts:
         doc["stress"] = run_stress(QUICK_STRESS if quick else STRESS_CASES, False, jobs, log)
+    if "paper" in parts:
+        doc["paper"] = run_scripts(PAPER_COMMANDS, log)
+    if "peers" in parts:
+        doc["peers"] = run_scripts(PEER_COMMANDS, log)
     doc["machine"]["load_average_end"] = list(os.getloadavg())
-    doc["seconds"] = time.perf_counter() - t0
+    doc["seconds"] = time.perf_counter() - t0 + kept_seconds     # the kept parts' time included
     (out / "suite.json").write_text(json.dumps(doc, indent=1) + "\n")
     write_report(doc, out, docs)
-    errors = [r for part in ("scaling", "sweep", "stress") for r in doc[part] if "error" in r]
+    errors = [r for part in PARTS for r in doc[part] if "error" in r]
     for r in errors:
         print(f"sandbox bench --suite: {r['error']}", file=sys.stderr)
     log(f"done: {out / 'suite.json'}" + (f", {docs / 'benchmarks_suite.md'}" if docs else ""))

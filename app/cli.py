@@ -105,6 +105,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="with --suite: where suite.json, the report and its plots go (default out/bench_suite)")
     b.add_argument("--docs", type=Path, default=None,
                    help="with --suite: also write the report (benchmarks_suite.md) and plots into this folder")
+    b.add_argument("--parts", default=None,
+                   help="with --suite: comma-separated parts (scaling, sweep, stress, paper, peers; default the first "
+                        "three); "
+                        "parts left out are kept from an earlier suite.json in --out")
     b.add_argument("--jobs", type=int, default=None,
                    help="with --suite: worker processes for the sweep and stress parts (default 1; --quick 2)")
 
@@ -537,8 +541,12 @@ def _bench(args) -> int:
         arches = [a.strip() for a in (args.arch or "cpu").split(",") if a.strip()]
         for a in arches:
             _check_arch(a)
-        from .bench_suite import run_suite
-        return run_suite(args.out, quick=args.quick, docs=args.docs, arches=arches, jobs=args.jobs)
+        from .bench_suite import PARTS, run_suite
+        parts = [p.strip() for p in (args.parts or "scaling,sweep,stress").split(",") if p.strip()]
+        bad = [p for p in parts if p not in PARTS]
+        if bad or not parts:
+            raise UsageError(f"sandbox bench: --parts: must be some of {', '.join(PARTS)} (got {args.parts!r})")
+        return run_suite(args.out, quick=args.quick, docs=args.docs, arches=arches, jobs=args.jobs, parts=parts)
     if args.scene is None:
         raise UsageError("sandbox bench: a scene is required (or --suite)")
     if args.quick:
