@@ -347,8 +347,9 @@ def run_scripts(commands, log) -> list[dict]:
         log(" ".join(args))
         t0 = time.perf_counter()
         p = subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=ROOT, env=env)
+        banner = ("[Taichi]", "Warp ", "   ", "Module ")       # runtime start-up lines, not results
         row = {"title": title, "command": "PYTHONPATH=. python " + " ".join(args), "seconds": time.perf_counter() - t0,
-               "stdout": p.stdout}
+               "stdout": "\n".join(ln for ln in p.stdout.splitlines() if not ln.startswith(banner))}
         if p.returncode != 0:
             row["error"] = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1]
         rows.append(row)

@@ -8,8 +8,8 @@ Each engine simulates the scene's block (positions, radius, mass from the scene)
 per second and the deepest overlap it reached (fraction of r).  Peers are optional
 (``pip install 'particle-sandbox[bench]'``); one that is not installed is skipped with the reason.
 
-* **ours**: the scene as it ships (h = 1/120 s, 8 iterations, f32), the first frame (compile)
-  excluded.
+* **ours**: the scene as it ships (h = 1/120 s, 8 iterations, f32), run once to compile, rewound
+  and run again, only ``World.step`` timed.
 * **warp**: ``warp.examples.core.example_dem``'s contact model (its ``contact_force``:
   spring ``k_n`` + dashpot ``k_d``, Coulomb friction, here 0: our spheres are frictionless) and its
   explicit integrator, on ``wp.HashGrid``, device ``cpu``; its hard-coded cohesion (lengths for its
@@ -35,20 +35,24 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def ours(scene, seconds: float) -> dict:
+    """The run twice: the first compiles every kernel the landing needs (a kernel first called at
+    the impact would otherwise compile inside the timed window), the second, rewound, is timed."""
     from app.session import Session
     s = Session(scene, arch="cpu", render=False)
     w = s.world
     steps = round(seconds / w.h)
-    deep = 0.0
-    for k in range(steps):
-        if k == s.substeps:                 # the first frame's steps compile the kernels
-            t0, k0 = time.perf_counter(), k
+    x0, v0 = s.initial.x.copy(), s.initial.v.copy()
+    for _ in range(steps):
         w.step()
+    w.rewind(x0, v0)
+    deep, wall = 0.0, 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        w.step()
+        wall += time.perf_counter() - t0
         deep = max(deep, w.contact_report()["penetration_max"])
-    wall = time.perf_counter() - t0
-    sim = (steps - k0) * w.h
     return {"engine": "ours (cpu, f32)", "particles": w.capacity, "dt": w.h, "steps": steps,
-            "simulated_s_per_wall_s": sim / wall, "particle_steps_per_s": w.capacity * (steps - k0) / wall,
+            "simulated_s_per_wall_s": steps * w.h / wall, "particle_steps_per_s": w.capacity * steps / wall,
             "deepest_overlap_r": deep}
 
 
