@@ -123,17 +123,19 @@ def sweep_tables(doc) -> list[str]:
 
 
 def stress_table(rows) -> list[str]:
-    lines = ["| case | particles (live) | steps | simulated s | NaN/Inf | outside walls | deepest overlap r (final) "
+    lines = ["| case | particles (live) | steps | simulated s | NaN/Inf | centres beyond a wall | surfaces > slop into a wall "
+             "| deepest overlap r (final) "
              "| energy growth / peak KE | peak RSS MiB | RSS growth after warm-up | wall s | result |",
-             "|" + "---|" * 12]
+             "|" + "---|" * 13]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r.get('case')} | | | | | | | | | | | error: {r['error']} |")
+            lines.append(f"| {r.get('case')} | | | | | | | | | | | | error: {r['error']} |")
             continue
         eg = "— (particles enter)" if r["energy_growth"] is None else f"{r['energy_growth']:.2e}"
         ok = "FAILED: " + r["failure"]["message"] if r.get("failure") else "finished"
         lines.append(f"| {r['case']}{' (full)' if r['full'] else ''} | {r['particles']:,} ({r['live_particles']:,}) | "
-                     f"{r['steps']:,} | {r['simulated_s']:.2f} | {r['nonfinite']} | {r['outside_domain']} | "
+                     f"{r['steps']:,} | {r['simulated_s']:.2f} | {r['nonfinite']} | {r.get('escaped', '—')} | "
+                     f"{r['outside_domain']} | "
                      f"{r['deepest_overlap_r']:.3g} ({r['final_deepest_overlap_r']:.3g}) | {eg} | "
                      f"{_mib(r['peak_rss'])} | {100 * r['rss_growth']:+.1f} % | {r['wall_s']:.0f} | {ok} |")
     return lines

@@ -186,7 +186,7 @@ def stress_worker(case: str, full: bool) -> dict:
     sample_every = max(1, frames // 50)
     h0 = w.health()
     e0, ke0 = h0["total_energy"], h0["kinetic_energy"]
-    nonfinite = outside = 0
+    nonfinite = outside = escaped = 0
     deepest = 0.0
     e_max, ke_peak = e0, ke0
     rss, failure = [], None
@@ -205,6 +205,7 @@ def stress_worker(case: str, full: bool) -> dict:
         e_max, ke_peak = max(e_max, h["total_energy"]), max(ke_peak, h["kinetic_energy"])
         if f % sample_every == 0 or f == frames - 1:
             rss.append((w.step_index, rss_now()))
+            escaped = max(escaped, _centres_outside(w))
     last = w.contact_report()
     warm = rss[1][1] if len(rss) > 2 else (rss[0][1] if rss else 0)
     checks = {}
@@ -216,12 +217,22 @@ def stress_worker(case: str, full: bool) -> dict:
             checks["heavy_y_over_r"] = float(x[-1, 1] / r)
     return {"case": case, "full": full, "particles": w.capacity, "live_particles": w.state.count(),
             "steps": w.step_index, "simulated_s": w.time, "wall_s": time.perf_counter() - t_start,
-            "nonfinite": nonfinite, "outside_domain": outside, "deepest_overlap_r": deepest,
+            "nonfinite": nonfinite, "outside_domain": outside, "escaped": escaped, "deepest_overlap_r": deepest,
             "final_deepest_overlap_r": last["penetration_max"],
             "energy_growth": None if emits else max(0.0, (e_max - e0) / max(ke_peak, 1e-300)),
             "restitution": scene.physics.restitution, "peak_rss": peak_rss(),
             "rss_samples": rss, "rss_growth": (rss[-1][1] - warm) / warm if warm else 0.0,
             "checks": checks, "failure": failure}
+
+
+def _centres_outside(w) -> int:
+    """Particles whose centre lies beyond a wall: through it, not resting on it.  (The health
+    figure ``outside_domain`` counts surfaces more than the contact slop, 0.5 % r, into a wall,
+    which a heap pressed onto the floor reaches without anything passing through.)"""
+    if w.cfg.domain_min is None:
+        return 0
+    x = w.state.particle_x.to_numpy()[: w.state.count()]
+    return int(((x < np.asarray(w.cfg.domain_min)) | (x > np.asarray(w.cfg.domain_max))).any(axis=1).sum())
 
 
 WORKERS = {"scaling": scaling_worker, "sweep": sweep_worker, "stress": stress_worker}

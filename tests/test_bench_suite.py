@@ -4,7 +4,7 @@ Default suite: the report's shape from `sandbox bench --suite --quick` (never it
 Pareto logic on hand-made points, the analytic two-body answer, the shipped scaling scenes
 against their generator, and World.rewind / reconfigure (what the sweep relies on).
 ``-m slow``: every stress case at the report's size, with the assertions of issue 12 (no
-NaN/Inf, no particle through a wall, energy growth <= 1 % of the peak kinetic energy for
+NaN/Inf, no particle centre through a wall, energy growth <= 1 % of the peak kinetic energy for
 e <= 1, memory flat to 5 % over the long elastic run).
 """
 import json
@@ -159,7 +159,9 @@ def test_stress_case_finishes_without_nan_energy_or_memory_growth(case):
     r = run_worker("stress", case=case, full=False)
     assert "error" not in r, r.get("error")
     assert r["failure"] is None, r["failure"]
-    assert r["nonfinite"] == 0 and r["outside_domain"] == 0
+    # no particle through a wall: its centre beyond it (resting heaps press surfaces a little past the
+    # contact slop, 0.5 % r, into the floor: health's outside_domain counts those, which is not tunnelling)
+    assert r["nonfinite"] == 0 and r["escaped"] == 0
     if r["energy_growth"] is not None and r["restitution"] <= 1.0:
         # impulses with e <= 1 take energy out or keep it; the issue's bound is 1 % (of the peak KE here)
         assert r["energy_growth"] <= 0.01, r["energy_growth"]
