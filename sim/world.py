@@ -483,6 +483,7 @@ class World:
         self.state.particle_v_impact.fill(0)
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
+        self.inert_steps = 0
         for column in self.cluster_events.values():
             column.clear()
         if self.contacts is not None:
