@@ -33,6 +33,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim.records import Column, Rows
+
 if TYPE_CHECKING:                     # the session pulls in Taichi; plot and the CLI's checks do not need it
     from .session import Session
 
@@ -221,7 +223,7 @@ def _json_default(o):
         return int(o)
     if isinstance(o, (np.floating,)):
         return float(o)
-    if isinstance(o, (np.ndarray,)):
+    if isinstance(o, (np.ndarray, Column)):
         return o.tolist()
     if isinstance(o, Path):
         return str(o)
@@ -540,8 +542,8 @@ class _Export:
         self.audio = audio
         self.writer: VideoWriter | None = None
         self.bar: _Progress | None = None
-        self.series: list[dict] = []
-        self.stage_series: dict = {"frame": [], "ms": {}, "render_ms": []}
+        self.series = Rows()            # health per frame, in typed columns (sim.records): flat memory
+        self.stage_series = _stage_series()
         self.frames_written = 0
         self.last_frame: int | None = None
         self.first_frame_s = None
@@ -607,8 +609,8 @@ class _Export:
         if self.out_dir is None:
             return
         cp = Checkpoint(self.session.world.save_state(), {
-            "frame": f, "frames_written": self.frames_written, "series": self.series,
-            "stage_series": self.stage_series, "cluster_events": self.session.world.cluster_events,
+            "frame": f, "frames_written": self.frames_written, "series": self.series.rows(),
+            "stage_series": self.stage_series, "cluster_events": self.session.world.cluster_events.to_dict(),
             "last_momentum": getattr(self.session.world, "_last_momentum", None),
             "identity": run_identity(self.session, self.frames_requested, self.every, self.png)})
         self.files.write_bytes(self.out_dir / CHECKPOINT, cp.to_bytes())
@@ -620,11 +622,12 @@ class _Export:
         world.load_state(cp.arrays)
         if m["last_momentum"] is not None:
             world._last_momentum = np.asarray(m["last_momentum"], np.float64)
-        world.cluster_events = {k: list(v) for k, v in m["cluster_events"].items()}
+        from sim.clusters import ClusterEvents
+        world.cluster_events = ClusterEvents.from_dict(world.capacity, m["cluster_events"])
         session.frame_index = self.last_frame = self.checkpoint_frame = m["frame"]
         self.first = m["frame"] + 1
-        self.series = list(m["series"])
-        self.stage_series = m["stage_series"]
+        self.series = Rows(m["series"])
+        self.stage_series = _stage_series(m["stage_series"])
         self.frames_written = m["frames_written"]
         self.resumed = {"frame": m["frame"], "checkpoint": CHECKPOINT}
 
@@ -639,7 +642,7 @@ class _Export:
             s = self.stage_series
             s["frame"].append(f)
             for k, v in after.items():
-                s["ms"].setdefault(k, []).append(1e3 * (v - before.get(k, 0.0)))
+                s["ms"].setdefault(k, Column(np.float64)).append(1e3 * (v - before.get(k, 0.0)))
             s["render_ms"].append(1e3 * render_s)
 
     def signal_outcome(self, signum: int) -> Outcome:
@@ -740,7 +743,7 @@ class _Export:
 
     def _final_report(self, outcome: Outcome, video_report, state_frame) -> dict:
         doc = run_report(self.session, frames=len(self.series), wall_s=self.wall_s, render_s=self.render_s,
-                         series=self.series, first_frame_s=self.first_frame_s, video=self.video)
+                         series=self.series.rows(), first_frame_s=self.first_frame_s, video=self.video)
         doc.update({"complete": outcome.status == "ok", "status": outcome.status,
                     "exit_code": outcome.exit_code, "failure": outcome.report(),
                     "frames_requested": self.frames_requested, "frames_written": self.frames_written,
@@ -749,6 +752,15 @@ class _Export:
                     "checkpoint_every": self.checkpoint_every, "checkpoint_frame": self.checkpoint_frame,
                     "resumed_from": self.resumed, **self.meta})
         return doc
+
+
+def _stage_series(doc: dict | None = None) -> dict:
+    """run.json's ``stage_ms_series`` (frame, ms per stage, render ms), each a typed column;
+    ``doc``: the lists of a checkpoint."""
+    doc = doc or {"frame": [], "ms": {}, "render_ms": []}
+    return {"frame": Column(np.int64, values=doc["frame"]),
+            "ms": {k: Column(np.float64, values=v) for k, v in doc["ms"].items()},
+            "render_ms": Column(np.float64, values=doc["render_ms"])}
 
 
 def _frame_health(session: Session) -> dict:
@@ -800,7 +812,7 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "resolved_config": resolved_config_report(session),
         "solver_colour_fallbacks": getattr(getattr(world, "solver", None), "colour_fallbacks", 0),
         "clusters": world.cluster_report(),
-        "cluster_events": world.cluster_events,
+        "cluster_events": world.cluster_events.to_dict(),
         "contacts": world.contact_report(),
         "health": {k: v for k, v in final.items() if k not in ("frame", "time")},
         "health_series": series,

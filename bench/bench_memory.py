@@ -94,12 +94,12 @@ def main() -> None:
         world.contact_report()
         if f % every == 0 or f == frames - 1:
             samples.append({"step": world.step_index, "rss": rss_bytes(), "seconds": round(time.perf_counter() - t0, 1),
-                            "cluster_event_rows": len(world.cluster_events["step"])})
+                            "cluster_event_rows": len(world.cluster_events)})
             print(json.dumps(samples[-1]), flush=True)      # as it goes: a long run that is cut still says something
     base = samples[1]["rss"] if len(samples) > 1 else samples[0]["rss"]
     print(json.dumps({"particles": scene.particle_count, "steps": world.step_index, "samples": samples,
                       "growth_bytes": samples[-1]["rss"] - base,
-                      "cluster_event_rows": len(world.cluster_events["step"])}))
+                      "cluster_event_rows": len(world.cluster_events)}))
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ Every field is allocated once in the constructor, sized from the capacities.
 import numpy as np
 import taichi as ti
 
+from .records import Column
 from .scan import PrefixScan
 
 BLOCK = 256          # elements per block of the parallel scan and the radix sort
@@ -45,6 +46,62 @@ def histogram_list(hist) -> list:
     """A log2 size histogram as a list of ints without its trailing empty bins (run.json)."""
     nz = np.nonzero(hist)[0]
     return [int(c) for c in hist[: int(nz[-1]) + 1]] if len(nz) else []
+
+
+class ClusterEvents:
+    """The paper's cluster events, one row per step (run.json's ``cluster_events``), in typed
+    columns (sim.records): step (i64), count and largest (i32), and the log2 size histogram
+    (i32) cut to the bins a world of ``particles`` can fill (a cluster of ``s <= particles``
+    lands in bin ``floor(log2 s) < particles.bit_length()``): 56 bytes a step for a thousand
+    particles, where lists of Python ints took ~280."""
+
+    KEYS = ("step", "cluster_count", "cluster_largest", "cluster_size_histogram_log2")
+
+    def __init__(self, particles: int):
+        self.bins = min(HISTOGRAM_BINS, max(1, int(particles).bit_length()))
+        self.step, self.cluster_count, self.cluster_largest = Column(np.int64), Column(np.int32), Column(np.int32)
+        self.histogram = Column(np.int32, self.bins)
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+    def extend(self, steps, rows) -> None:
+        """Rows of the device log: (count, largest, HISTOGRAM_BINS bins) per step in ``steps``."""
+        rows = np.asarray(rows)
+        if np.any(rows[:, 2 + self.bins:]):
+            raise ValueError(f"a cluster larger than the world's capacity (bins beyond {self.bins})")
+        self.step.extend(steps)
+        self.cluster_count.extend(rows[:, 0])
+        self.cluster_largest.extend(rows[:, 1])
+        self.histogram.extend(rows[:, 2: 2 + self.bins])
+
+    def keep_before(self, step: int) -> None:
+        """Drop the rows of ``step`` and later (a replayed frame logs them again)."""
+        keep = int(np.searchsorted(self.step.values, step))
+        for column in (self.step, self.cluster_count, self.cluster_largest, self.histogram):
+            column.truncate(keep)
+
+    def histograms(self) -> list:
+        """The histograms as run.json holds them: each without its trailing empty bins."""
+        hist = self.histogram.values
+        last = np.where(hist.any(axis=1), self.bins - np.argmax(hist[:, ::-1] != 0, axis=1), 0)
+        return [row[:k] for row, k in zip(hist.tolist(), last.tolist())]
+
+    def to_dict(self) -> dict:
+        """run.json's ``cluster_events``: columns of equal length, as lists."""
+        return {"step": self.step.tolist(), "cluster_count": self.cluster_count.tolist(),
+                "cluster_largest": self.cluster_largest.tolist(), "cluster_size_histogram_log2": self.histograms()}
+
+    @classmethod
+    def from_dict(cls, particles: int, doc: dict) -> "ClusterEvents":
+        """Back from ``to_dict`` (a checkpoint's record)."""
+        ev = cls(particles)
+        hist = np.zeros((len(doc["step"]), 2 + HISTOGRAM_BINS), np.int32)
+        hist[:, 0], hist[:, 1] = doc["cluster_count"], doc["cluster_largest"]
+        for i, h in enumerate(doc["cluster_size_histogram_log2"]):
+            hist[i, 2: 2 + len(h)] = h
+        ev.extend(np.asarray(doc["step"], np.int64), hist)
+        return ev
 
 
 def _blocks(n: int) -> int:

@@ -20,7 +20,7 @@ import taichi as ti
 from . import dynamics
 from .health import HealthProbe
 from .model import Model, State
-from .clusters import HISTOGRAM_BINS, histogram_list
+from .clusters import HISTOGRAM_BINS, ClusterEvents
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
@@ -210,8 +210,7 @@ class World:
         self.stage_counts = {s: 0 for s in self.stage_seconds}
         self.stage_first_call_s = {}   # first call of each stage: kernel compile / cache load
         # the paper's "cluster events" (Fig. 2), one entry per step (columns of equal length)
-        self.cluster_events = {"step": [], "cluster_count": [], "cluster_largest": [],
-                               "cluster_size_histogram_log2": []}
+        self.cluster_events = ClusterEvents(n)
         self._log_rows = 0          # rows of cluster_log not yet copied to cluster_events
         self._log_steps = []
         self.profile = False        # sync after every stage (sandbox bench, run --profile)
@@ -431,13 +430,7 @@ class World:
         ``cluster_events`` (one host read; ``advance`` calls it once per frame)."""
         if not self._log_rows:
             return
-        rows = self.cluster_log.to_numpy()[: self._log_rows]
-        ev = self.cluster_events
-        for step, row in zip(self._log_steps, rows):
-            ev["step"].append(int(step))
-            ev["cluster_count"].append(int(row[0]))
-            ev["cluster_largest"].append(int(row[1]))
-            ev["cluster_size_histogram_log2"].append(histogram_list(row[2:]))
+        self.cluster_events.extend(self._log_steps, self.cluster_log.to_numpy()[: self._log_rows])
         self._log_rows = 0
         self._log_steps = []
 
@@ -477,9 +470,7 @@ class World:
         self.step_index = step
         self.time = step * self.h
         self._log_rows, self._log_steps = 0, []                            # pending rows: replayed
-        keep = int(np.searchsorted(self.cluster_events["step"], step))   # replayed steps log again
-        for column in self.cluster_events.values():
-            del column[keep:]
+        self.cluster_events.keep_before(step)                              # replayed steps log again
 
     # ------------------------------------------------------------------ reporting
 

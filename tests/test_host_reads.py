@@ -73,5 +73,5 @@ def test_default_step_host_reads():
     with count_reads() as calls:
         w.flush_events()
     assert len(calls) == 1
-    assert len(w.cluster_events["step"]) == w.step_index
-    assert np.all(np.diff(w.cluster_events["step"]) == 1)
+    assert len(w.cluster_events) == w.step_index
+    assert np.all(np.diff(w.cluster_events.step.values) == 1)
