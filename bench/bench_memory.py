@@ -8,6 +8,12 @@
         N steps of the same scene (no renderer), RSS (/proc/self/statm) sampled every K steps;
         prints each sample as a JSON line as it is taken, then one line with the growth from
         the first sample after warm-up (the first frame compiles the kernels) to the last.
+    python bench/bench_memory.py run SIDE --steps N [--every K] [--out DIR]
+        the same scene through `sandbox run` (a child process: the frame loop, its per-frame
+        health and stage records, the renderer, run.json) with a PNG every K steps; the child's
+        VmRSS / VmHWM (/proc/PID/status) are sampled as each PNG appears, printed as JSON lines;
+        then one line: RSS at the first PNG after warm-up, at the last PNG, the peak in the loop
+        and the peak overall (writing run.json at the end included), the exit status.
 
 Each measurement runs in its own process (peak RSS is per process).  Results: docs/reliability.md.
 """
@@ -60,13 +66,16 @@ def scene_file(side: int, precision: str) -> Path:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=("peak", "flat"))
+    ap.add_argument("mode", choices=("peak", "flat", "run"))
     ap.add_argument("side", type=int)
     ap.add_argument("--precision", default="f32")
     ap.add_argument("--frames", type=int, default=2)
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--every", type=int, default=1000)
+    ap.add_argument("--out", type=Path, default=None, help="run: the output folder (default: a temporary one)")
     args = ap.parse_args()
+    if args.mode == "run":
+        return through_sandbox_run(args)
     from app.memory import estimate
     from app.scene import load_scene
     from app.session import Session
@@ -100,6 +109,61 @@ def main() -> None:
     print(json.dumps({"particles": scene.particle_count, "steps": world.step_index, "samples": samples,
                       "growth_bytes": samples[-1]["rss"] - base,
                       "cluster_event_rows": len(world.cluster_events)}))
+
+
+def _status(pid: int) -> dict:
+    """VmRSS and VmHWM of a live process, in bytes (empty once it has ended)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return {k: int(v.split()[0]) * 1024 for k, v in (line.split(":", 1) for line in f)
+                    if k in ("VmRSS", "VmHWM")}
+    except (OSError, ValueError):
+        return {}
+
+
+def through_sandbox_run(args) -> None:
+    import subprocess
+    scene = scene_file(args.side, args.precision)
+    substeps = 2
+    frames = -(-args.steps // substeps) + 1            # frame 0 is the initial state: no step
+    every = max(1, args.every // substeps)
+    out = args.out or Path(tempfile.mkdtemp()) / "run"
+    cmd = [sys.executable, "-m", "app.cli", "run", str(scene), "--frames", str(frames), "--every", str(every),
+           "--out", str(out), "--force", "--arch", "cpu"]
+    print(json.dumps({"command": " ".join(cmd), "frames": frames, "png_every_frames": every}), flush=True)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen(cmd, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples, seen, last = [], set(), {}
+    t0 = time.perf_counter()
+    while proc.poll() is None:
+        st = _status(proc.pid)
+        last = st or last
+        new = sorted(p.name for p in out.glob("frame_*.png")) if out.is_dir() else []
+        for name in new:
+            if name not in seen and st:
+                seen.add(name)
+                frame = int(name[6:-4])
+                samples.append({"frame": frame, "step": frame * substeps, "rss": st["VmRSS"], "hwm": st["VmHWM"],
+                                "seconds": round(time.perf_counter() - t0, 1)})
+                print(json.dumps(samples[-1]), flush=True)
+        time.sleep(0.2)
+    stdout, stderr = proc.communicate()
+    doc = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+    warm = samples[1] if len(samples) > 1 else (samples[0] if samples else None)
+    end = samples[-1] if samples else None
+    print(json.dumps({
+        "exit_code": proc.returncode, "stdout": stdout.strip()[-300:], "stderr": stderr.strip()[-300:],
+        "particles": doc.get("particle_count"), "steps": doc.get("steps"), "frames": doc.get("frames"),
+        "wall_s": round(time.perf_counter() - t0, 1),
+        "rss_start": warm and warm["rss"], "rss_start_step": warm and warm["step"],
+        "rss_end": end and end["rss"], "rss_end_step": end and end["step"],
+        "growth_fraction": warm and end and round((end["rss"] - warm["rss"]) / warm["rss"], 4),
+        "growth_bytes_per_step": warm and end and end["step"] > warm["step"] and
+        round((end["rss"] - warm["rss"]) / (end["step"] - warm["step"]), 2),
+        "peak_in_loop": end and end["hwm"], "peak_overall": last.get("VmHWM"),
+        "cluster_event_rows": len((doc.get("cluster_events") or {}).get("step") or []),
+        "health_rows": len(doc.get("health_series") or [])}), flush=True)
 
 
 if __name__ == "__main__":
