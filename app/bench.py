@@ -9,6 +9,7 @@ difference over the smallest radius.
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -67,6 +68,8 @@ def run_bench(scene, arches, frames, json_path, repeats, precision, threads) -> 
             cmd = [sys.executable, "-m", "app.bench", str(scene.path), arch, str(frames), str(repeats),
                    precision or "", str(threads or 0), state]
             p = subprocess.run(cmd, capture_output=True, text=True)
+            if os.environ.get("SANDBOX_TAICHI_LOG"):       # --verbose: the child's Taichi output, as it came
+                sys.stderr.write("".join(line + "\n" for line in p.stdout.splitlines()[:-1]) + p.stderr)
             if p.returncode != 0:
                 msg = (p.stderr.strip().splitlines() or ["failed"])[-1]
                 print(f"sandbox bench: {arch}: {msg}", file=sys.stderr)
@@ -99,6 +102,9 @@ def run_bench(scene, arches, frames, json_path, repeats, precision, threads) -> 
 
 
 if __name__ == "__main__":
+    if not os.environ.get("SANDBOX_TAICHI_LOG"):           # as app.cli: Taichi's warnings only with --verbose
+        import warnings
+        warnings.filterwarnings("ignore", module=r"taichi")
     path, arch, frames, repeats, precision, threads, state = sys.argv[1:8]
     out = bench_one(path, arch, int(frames), int(repeats), precision or None, int(threads) or None, state)
     print(json.dumps(out))

@@ -54,6 +54,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--frames", type=int, default=frames_default, help="frames to simulate")
         sp.add_argument("--threads", type=int, default=None, help="CPU threads (cpu arch)")
         outside(sp)
+        verbose(sp)
 
     def outside(sp):
         sp.add_argument("--allow-outside-paths", action="store_true",
@@ -115,6 +116,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--width", type=int, default=None, help="for the memory estimate")
     v.add_argument("--height", type=int, default=None, help="for the memory estimate")
     outside(v)
+    verbose(v)
 
     pl = sub.add_parser("plot", help="draw a run's run.json as PNGs (needs the `plot` extra: matplotlib)")
     pl.add_argument("dir", type=Path, help="a run's output folder (holding run.json)")
@@ -128,7 +130,14 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--hop", type=int, default=None, help="samples between frames (default 512)")
     a.add_argument("--frame-size", type=int, default=None, help="STFT frame (default 1024)")
     a.add_argument("--arch", default=None, help="cpu | cuda | vulkan | auto (default cpu)")
+    verbose(a)
     return p
+
+
+def verbose(sp) -> None:
+    sp.add_argument("--verbose", action="store_true",
+                    help="show Taichi's own output: its banner, its warnings (CUDA fallback of auto, loop unrolling), "
+                         "its log at level warn (SANDBOX_TAICHI_LOG=info|debug picks another)")
 
 
 def _fail(msg: str, code: int) -> int:
@@ -148,14 +157,36 @@ def _positive(name: str, value: int | None) -> None:
         raise UsageError(f"sandbox: {name}: must be > 0 (got {value})")
 
 
+_TAICHI_ENV = ("SANDBOX_TAICHI_LOG", "ENABLE_TAICHI_HEADER_PRINT")
+
+
 def main(argv: list[str] | None = None) -> int:
-    # Taichi's Python warnings (SyntaxWarning "You are unrolling more than 32 iterations", one
-    # per compiled colour sweep) stay out of the terminal like its log (sim.runtime):
-    # SANDBOX_TAICHI_LOG=warn shows them.
-    with warnings.catch_warnings():
-        if not os.environ.get("SANDBOX_TAICHI_LOG"):
-            warnings.filterwarnings("ignore", module=r"taichi")
-        return _main(argv)
+    saved = {k: os.environ.get(k) for k in _TAICHI_ENV}
+    with warnings.catch_warnings():            # _taichi_output's filter ends with the command
+        try:
+            return _main(argv)
+        finally:                               # the environment as it was (main is called in-process too)
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+
+def _taichi_output(verbose: bool) -> None:
+    """Taichi's own output stays out of the terminal unless ``--verbose``: its banner (printed
+    when taichi is imported), its "Starting on arch" line and its log (sim.runtime: the CUDA
+    fallback of ``auto``, the offline cache's lock contention), its Python warnings
+    (SyntaxWarning "You are unrolling more than 32 iterations", one per compiled colour sweep).
+    A line of Taichi's breaks the one-line contract of an error.  The environment carries the
+    choice to sim.runtime and to child processes (bench's per-arch runs);
+    SANDBOX_TAICHI_LOG=warn|info|debug|trace is the same as ``--verbose`` with that log level."""
+    if verbose:
+        os.environ.setdefault("SANDBOX_TAICHI_LOG", "warn")
+    if os.environ.get("SANDBOX_TAICHI_LOG"):
+        return
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+    warnings.filterwarnings("ignore", module=r"taichi")
 
 
 def _main(argv: list[str] | None) -> int:
@@ -168,6 +199,7 @@ def _main(argv: list[str] | None) -> int:
         if argv and argv[0] == "view":
             return _view(argv[1:])
         args = _parser().parse_args(argv)
+        _taichi_output(getattr(args, "verbose", False))
         if args.command is None:
             _parser().print_help()
             return EXIT_INPUT
@@ -280,7 +312,6 @@ def _load(path: Path, args=None, render: bool = True):
 
 
 def _validate(args) -> int:
-    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")   # validate's output is the report only
     from .builder import resolved_config
     scene, est, audio = _load(args.scene, args)
     print(f"{scene.path.name}: ok ({scene.particle_count} particles, {len(scene.colliders)} colliders, "
@@ -443,7 +474,9 @@ def _view(argv: list[str]) -> int:
     p.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     p.add_argument("--allow-outside-paths", action="store_true",
                    help="let the scene's asset paths be absolute or leave the scene's folder tree")
+    verbose(p)
     args = p.parse_args(argv)
+    _taichi_output(args.verbose)
     _check_arch(args.arch)
     scene, _, _ = _load(args.scene, args)
     reason = _display_reason()

@@ -5,6 +5,8 @@ field and kernel of the process, so a ``World`` must be built after it.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass
 
@@ -61,17 +63,20 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
     threads = int(threads or os.cpu_count() or 1)
     fp = ti.f64 if precision == "f64" else ti.f32
-    # Taichi's own warnings (the offline cache's lock contention when two processes share it,
-    # loop unrolling, the CUDA fallback of "auto") stay out of the user's terminal: a message
-    # there breaks the one-line error contract.  SANDBOX_TAICHI_LOG=warn|info|debug shows them.
+    # Taichi's own output (its log: the offline cache's lock contention when two processes share
+    # it, the CUDA fallback of "auto"; its "[Taichi] Starting on arch=..." line) stays out of the
+    # user's terminal: a message there breaks the one-line error contract.
+    # SANDBOX_TAICHI_LOG=warn|info|debug|trace (what `sandbox --verbose` sets) shows it.
     level = {"warn": ti.WARN, "info": ti.INFO, "debug": ti.DEBUG, "trace": ti.TRACE}.get(
         os.environ.get("SANDBOX_TAICHI_LOG", "").lower(), ti.ERROR)
+    quiet = contextlib.redirect_stdout(io.StringIO()) if level == ti.ERROR else contextlib.nullcontext()
     kwargs = dict(default_fp=fp, default_ip=ti.i32, offline_cache=True, debug=debug,
                   log_level=level, random_seed=0,
                   # SANDBOX_KERNEL_PROFILER=1: Taichi's per-kernel timings (bench/profile_kernels.py)
                   kernel_profiler=os.environ.get("SANDBOX_KERNEL_PROFILER", "") not in ("", "0"))
     want = "cuda" if arch == "auto" else arch
-    ti.init(arch=_TI_ARCH[want], cpu_max_num_threads=threads, **kwargs)
+    with quiet:
+        ti.init(arch=_TI_ARCH[want], cpu_max_num_threads=threads, **kwargs)
     got = _arch_name(ti.lang.impl.current_cfg().arch)
     if got != want:
         if arch != "auto":

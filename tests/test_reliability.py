@@ -313,25 +313,58 @@ def test_resolved_config_is_what_the_world_holds(tmp_path):
 
 def test_taichi_python_warnings_stay_out_of_the_terminal(monkeypatch):
     """Taichi warns "You are unrolling more than 32 iterations" through the warnings module
-    (module "taichi"), once per compiled colour sweep: kept off stderr unless SANDBOX_TAICHI_LOG."""
+    (module "taichi"), once per compiled colour sweep: kept off stderr unless --verbose or
+    SANDBOX_TAICHI_LOG; the environment is as it was after the command."""
     import warnings
 
     import app.cli
 
     def noisy(args):
+        seen_env.append(os.environ.get("SANDBOX_TAICHI_LOG"))
         warnings.warn_explicit("You are unrolling more than 32 iterations", SyntaxWarning, "impulses.py", 258,
                                module="taichi")
         return 0
     monkeypatch.setattr(app.cli, "_validate", noisy)
-    for env, shown in ((None, 0), ("warn", 1)):
+    for env, flag, shown in ((None, [], 0), ("warn", [], 1), (None, ["--verbose"], 1)):
+        seen_env = []
         if env is None:
             monkeypatch.delenv("SANDBOX_TAICHI_LOG", raising=False)
         else:
             monkeypatch.setenv("SANDBOX_TAICHI_LOG", env)
         with warnings.catch_warnings(record=True) as seen:
             warnings.simplefilter("always")
-            rc, _, err = validate(SCENES / "test_small.toml")
-        assert rc == 0 and err == "" and len(seen) == shown, (env, seen)
+            rc, _, err = validate(SCENES / "test_small.toml", *flag)
+        assert rc == 0 and err == "" and len(seen) == shown, (env, flag, seen)
+        assert seen_env == [env or ("warn" if flag else None)] and os.environ.get("SANDBOX_TAICHI_LOG") == env
+
+
+TAICHI_LINE = ("[Taichi]", "[W ", "[I ", "unrolling more than", "falling back")
+
+
+def test_taichi_output_is_shown_only_with_verbose(tmp_path):
+    """A run of the audio fixture on ``auto`` (on a machine without CUDA: the fallback warning;
+    a kernel compile may add "Assign may lose precision"): without --verbose neither
+    stream holds a line of Taichi's (banner, "Starting on arch", log, warnings); with it they
+    are there.  (The "unrolling" SyntaxWarnings come with a kernel compile, not a cache hit:
+    the in-process test above holds them.)"""
+    import subprocess
+    import sys
+
+    def run(*flag):
+        out = tmp_path / f"o{len(flag)}"
+        p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_audio.toml"), "--arch", "auto",
+                            "--frames", "2", "--no-png", "--out", str(out), *flag], cwd=ROOT, capture_output=True,
+                           text=True, timeout=600, env={k: v for k, v in os.environ.items()
+                                                        if k not in ("SANDBOX_TAICHI_LOG", "ENABLE_TAICHI_HEADER_PRINT")})
+        assert p.returncode == 0, p.stderr
+        return p.stdout, p.stderr
+    out, err = run()
+    assert [ln for ln in (out + err).splitlines() if any(t in ln for t in TAICHI_LINE)] == [], (out, err)
+    assert err == "" and len(out.splitlines()) == 1 and "test_audio.toml: 2 frames" in out, (out, err)
+    out, err = run("--verbose")
+    assert "[Taichi] version" in out and "[Taichi] Starting on arch=" in out, out
+    if " on cpu in " in out:                             # auto fell back: Taichi says so, at level warn
+        assert "falling back to CPU" in err, err
 
 
 def test_a_wav_header_declaring_a_huge_length_is_read_for_what_it_holds(tmp_path):
