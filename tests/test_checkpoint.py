@@ -3,6 +3,8 @@
 counters) atomically into the output folder; after SIGINT / SIGTERM the same command with
 ``--resume DIR`` continues from the last checkpoint and, in deterministic mode (cpu), ends
 with a state.npz bitwise equal to the uninterrupted run's."""
+import contextlib
+import io
 import json
 import signal
 import subprocess
@@ -31,6 +33,16 @@ def small(tmp_path_factory):
 def sandbox(*args, **kw):
     return subprocess.run([sys.executable, "-m", "app.cli", *map(str, args)], cwd=ROOT, capture_output=True,
                           text=True, timeout=600, **kw)
+
+
+def refused_here(*args) -> tuple[int, str]:
+    """``sandbox ARGS`` in this process, for a refusal that comes before anything is built (no
+    Taichi runtime, no interpreter to start): (exit status, stderr)."""
+    from app.cli import main
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main([str(a) for a in args])
+    return rc, err.getvalue()
 
 
 def one_line(err: str) -> str:
@@ -88,24 +100,26 @@ def test_resume_refuses_what_it_cannot_continue(tmp_path, small):
     out = tmp_path / "o"
     p = sandbox("run", small, "--frames", 8, "--out", out, "--arch", "cpu", "--no-png")
     assert p.returncode == 0, p.stderr
-    p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu")
-    assert p.returncode == 2 and "holds no checkpoint.npz" in one_line(p.stderr)
+    rc, err = refused_here("run", small, "--frames", 8, "--resume", out, "--arch", "cpu")
+    assert rc == 2 and "holds no checkpoint.npz" in one_line(err)
 
     p = sandbox("run", small, "--frames", 8, "--out", out, "--force", "--arch", "cpu", "--no-png",
                 "--checkpoint-every", 3)
     assert p.returncode == 0 and (out / "checkpoint.npz").is_file(), p.stderr
     p = sandbox("run", small, "--frames", 9, "--resume", out, "--arch", "cpu", "--no-png")
     assert p.returncode == 2 and "of another run: frames was 8, now 9" in one_line(p.stderr)
-    p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png", "--force")
-    assert p.returncode == 2 and "--force would remove it" in one_line(p.stderr)
-    p = sandbox("run", small, "--frames", 8, "--resume", out, "--out", tmp_path / "elsewhere", "--arch", "cpu")
-    assert p.returncode == 2 and "--resume" in one_line(p.stderr)
-    p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png", "--video", out / "v.mp4")
-    assert p.returncode == 2 and "the video is made again from the PNG frames" in one_line(p.stderr)
+    rc, err = refused_here("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png", "--force")
+    assert rc == 2 and "--force would remove it" in one_line(err)
+    rc, err = refused_here("run", small, "--frames", 8, "--resume", out, "--out", tmp_path / "elsewhere",
+                           "--arch", "cpu")
+    assert rc == 2 and "--resume" in one_line(err)
+    rc, err = refused_here("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png",
+                           "--video", out / "v.mp4")
+    assert rc == 2 and "the video is made again from the PNG frames" in one_line(err)
 
     (out / "checkpoint.npz").write_bytes((out / "checkpoint.npz").read_bytes()[:100])   # truncated
-    p = sandbox("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png")
-    assert p.returncode == 2 and "is not a readable checkpoint" in one_line(p.stderr)
+    rc, err = refused_here("run", small, "--frames", 8, "--resume", out, "--arch", "cpu", "--no-png")
+    assert rc == 2 and "is not a readable checkpoint" in one_line(err)
 
 
 def test_force_removes_a_checkpoint_and_a_checkpoint_marks_the_folder(tmp_path):
