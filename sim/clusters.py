@@ -53,7 +53,7 @@ class ClusterEvents:
     columns (sim.records): step (i64), count and largest (i32), and the log2 size histogram
     (i32) cut to the bins a world of ``particles`` can fill (a cluster of ``s <= particles``
     lands in bin ``floor(log2 s) < particles.bit_length()``): 56 bytes a step for a thousand
-    particles, where lists of Python ints took ~280."""
+    particles, where lists of Python ints took ~280, and on disk past the newest few thousand."""
 
     KEYS = ("step", "cluster_count", "cluster_largest", "cluster_size_histogram_log2")
 

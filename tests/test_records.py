@@ -64,6 +64,29 @@ def test_a_column_grows_by_doubling_and_truncates():
     assert len(c) == 5 and c.values[-1].tolist() == [4, -4, 8]
 
 
+def test_a_column_spills_to_a_file_and_reads_back_the_same_rows():
+    """Past ``spill_rows`` rows a column's older rows go to a temporary file: the buffer stays
+    that size, and values, row, truncate and extend see every row as appended."""
+    rng = np.random.default_rng(2)
+    want = rng.integers(-2 ** 40, 2 ** 40, (1000, 3))
+    c = Column(np.int64, 3, spill_rows=64)
+    for i in range(300):
+        c.append(want[i])
+    c.extend(want[300:])
+    assert len(c) == 1000 and c._data.shape == (64, 3) and c._spilled == 960
+    assert np.array_equal(c.values, want) and c.tolist() == want.tolist()
+    assert all(np.array_equal(c.row(i), want[i]) for i in (0, 63, 64, 500, 959, 960, 999))
+    c.truncate(970)                                   # within the buffer
+    assert np.array_equal(c.values, want[:970])
+    c.truncate(100)                                   # into the file
+    c.extend(want[100:200])
+    assert len(c) == 200 and np.array_equal(c.values, want[:200])
+    rows = [{"a": float(i), "b": [i, -i], "c": i % 3 == 0} for i in range(100)]
+    r = Rows(rows, spill_rows=8)
+    assert r._shape_of._spilled == 96 and r._columns["a"].column._data.shape == (8,)
+    assert r.rows() == rows and r[3] == rows[3] and r[-1] == rows[-1] and r[95] == rows[95]
+
+
 def test_cluster_events_match_the_device_rows_and_round_trip():
     from sim.clusters import HISTOGRAM_BINS, ClusterEvents, histogram_list
     rng = np.random.default_rng(5)
