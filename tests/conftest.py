@@ -73,7 +73,6 @@ def arch(request) -> str:
 SLOW_IN_DEFAULT_BUDGET = {
     "test_colliders.py::test_toi_matches_reference": "test_ccd thin box [auto], test_tunnelling",
     "test_cli.py::test_bench_writes_json_per_arch": "sandbox bench is benchmark code; test_cli run tests",
-    "test_cli.py::test_frames_change_over_time": "test_cli::test_run_writes_frames_run_json_and_state",
     "test_cli.py::test_audio_shorter_than_the_video_is_muxed_whole": "test_video_export audio cut",
     "test_cli.py::test_video_export_has_every_frame": "test_video_export container matrix",
     "test_run_folder.py::test_signal_stops_at_a_frame_boundary_with_a_playable_video[SIGINT]": "[SIGTERM]",
@@ -125,6 +124,23 @@ def pytest_collection_modifyitems(config, items):
         key = f"{Path(item.fspath).name}::{item.name}"
         if key in SLOW_IN_DEFAULT_BUDGET:
             item.add_marker(pytest.mark.slow)
+
+
+SMALL_RUN_FRAMES = 4
+
+
+@pytest.fixture(scope="session")
+def small_cpu_run(tmp_path_factory) -> Path:
+    """One `sandbox run test_small.toml --frames 4 --arch cpu --threads 2` (PNGs, run.json,
+    state.npz) shared by the tests that read a finished run: each `sandbox run` process spends
+    tens of seconds loading kernels, whatever it then simulates.  Read it, never write into it
+    (copy it first)."""
+    out = tmp_path_factory.mktemp("small_cpu_run") / "o"
+    p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_small.toml"), "--frames",
+                        str(SMALL_RUN_FRAMES), "--out", str(out), "--arch", "cpu", "--threads", "2"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return out
 
 
 def signal_mid_run(args: list, ready, sig, seconds: float = 240, before_signal=None):

@@ -9,23 +9,17 @@ import json
 import numpy as np
 import pytest
 
-from tests.conftest import ARCH_MATRIX, SCENES, require_arch
+from tests.conftest import ARCH_MATRIX, SCENES, SMALL_RUN_FRAMES, require_arch
 from tests.test_cli import sandbox
 
 
-@pytest.fixture(scope="module")
-def cpu_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("cpu")
-    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", "cpu")
-    assert p.returncode == 0, p.stderr
-    return out
-
-
 @pytest.mark.parametrize("other", [a for a in ARCH_MATRIX if a != "cpu"])
-def test_other_arch_matches_cpu(cpu_run, tmp_path, other):
+def test_other_arch_matches_cpu(small_cpu_run, tmp_path, other):
     require_arch(other)
+    cpu_run = small_cpu_run
     out = tmp_path / other
-    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out, "--arch", other)
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", SMALL_RUN_FRAMES, "--out", out,
+                "--arch", other)
     assert p.returncode == 0, p.stderr
     doc = json.loads((out / "run.json").read_text())
     assert doc["arch"] == other

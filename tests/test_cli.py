@@ -6,7 +6,7 @@ import sys
 
 import numpy as np
 
-from tests.conftest import ROOT, SCENES
+from tests.conftest import ROOT, SCENES, SMALL_RUN_FRAMES
 
 RUN_FIELDS = ("scene", "arch", "precision", "particle_count", "frames", "steps", "wall_time_s", "stage_ms",
               "stages_run", "clusters", "contacts", "health", "time_to_first_frame_s")
@@ -19,13 +19,11 @@ def sandbox(*args, timeout=300):
                           cwd=ROOT, timeout=timeout)
 
 
-def test_run_writes_frames_run_json_and_state(tmp_path):
-    out = tmp_path / "out"
-    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 3, "--out", out, "--arch", "cpu")
-    assert p.returncode == 0, p.stderr
+def test_run_writes_frames_run_json_and_state(small_cpu_run):
+    out = small_cpu_run                     # `sandbox run test_small.toml --frames 4 --arch cpu` (conftest)
     import imageio.v3 as iio
     frames = sorted(out.glob("frame_*.png"))
-    assert [f.name for f in frames] == ["frame_00000.png", "frame_00001.png", "frame_00002.png"]
+    assert [f.name for f in frames] == [f"frame_{i:05d}.png" for i in range(SMALL_RUN_FRAMES)]
     for f in frames:
         img = iio.imread(f)
         assert img.shape == (72, 96, 3) and img.dtype == np.uint8
@@ -40,7 +38,7 @@ def test_run_writes_frames_run_json_and_state(tmp_path):
         assert k in doc, k
     for k in HEALTH_FIELDS:
         assert k in doc["health"], k
-    assert doc["arch"] == "cpu" and doc["frames"] == 3 and doc["steps"] == 2 * 2
+    assert doc["arch"] == "cpu" and doc["frames"] == SMALL_RUN_FRAMES and doc["steps"] == 2 * (SMALL_RUN_FRAMES - 1)
     assert doc["particle_count"] == 9 * 9 * 9
     assert "integrate_velocities" in doc["stages_run"] and "integrate_positions" in doc["stages_run"]
     assert "emission" not in doc["stages_run"]          # nothing is emitted later: stage skipped
@@ -53,12 +51,9 @@ def test_run_writes_frames_run_json_and_state(tmp_path):
         assert 1 <= largest and count >= 1 and sum(hist) == count
 
 
-def test_frames_change_over_time(tmp_path):
-    out = tmp_path / "o"
-    assert sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 4, "--out", out,
-                   "--arch", "cpu").returncode == 0
+def test_frames_change_over_time(small_cpu_run):
     import imageio.v3 as iio
-    a, b = iio.imread(out / "frame_00000.png"), iio.imread(out / "frame_00003.png")
+    a, b = iio.imread(small_cpu_run / "frame_00000.png"), iio.imread(small_cpu_run / "frame_00003.png")
     assert np.abs(a.astype(int) - b.astype(int)).sum() > 0
 
 

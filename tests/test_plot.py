@@ -15,11 +15,10 @@ SIZE = (650, 1000)        # app/plot.py: 10 x 6.5 inches at 100 dpi
 
 
 @pytest.fixture(scope="module")
-def small_run(tmp_path_factory):
+def small_run(tmp_path_factory, small_cpu_run):
+    """A copy of the shared test_small run (plot writes DIR/plots)."""
     out = tmp_path_factory.mktemp("plot") / "run"
-    p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_small.toml"), "--frames", "4",
-                        "--out", str(out), "--arch", "cpu"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert p.returncode == 0, p.stderr
+    shutil.copytree(small_cpu_run, out)
     return out
 
 

@@ -11,7 +11,7 @@ import pytest
 
 from app.builder import build_world
 from app.scene import load_scene
-from tests.conftest import SCENES, runtime_for
+from tests.conftest import SCENES, SMALL_RUN_FRAMES, runtime_for
 from tests.test_cli import sandbox
 
 
@@ -62,20 +62,22 @@ def test_momentum_conserved_by_particle_collisions(precision, rtol):
     assert np.all(np.abs(p - p0) <= rtol * scale), (p - p0) / scale
 
 
-def _run(tmp_path, name, *extra):
+def _run(tmp_path, name, frames, *extra):
     out = tmp_path / name
-    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", 6, "--out", out, "--no-png", *extra)
+    p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", frames, "--out", out, "--no-png", *extra)
     assert p.returncode == 0, p.stderr
     return np.load(out / "state.npz"), json.loads((out / "run.json").read_text())
 
 
-def test_deterministic_across_runs_and_thread_counts(tmp_path):
+def test_deterministic_across_runs_and_thread_counts(tmp_path, small_cpu_run):
     # Reference: deterministic mode (default on cpu) sorts contacts by key and never lets a
     # float atomic's commit order reach the state, so the bytes of state.npz repeat exactly:
     # two separate runs (processes), at 2 threads and at 1.  (More runs, with the contact
     # push order shuffled: tests/test_impulses.py, slow.)
-    a, doc = _run(tmp_path, "a", "--arch", "cpu", "--threads", "2")
-    c, _ = _run(tmp_path, "c", "--arch", "cpu", "--threads", "1")
+    a = np.load(small_cpu_run / "state.npz")                   # --threads 2 (conftest)
+    doc = json.loads((small_cpu_run / "run.json").read_text())
+    c, _ = _run(tmp_path, "c", SMALL_RUN_FRAMES, "--arch", "cpu", "--threads", "1")
+    assert doc["threads"] == 2 and doc["frames"] == SMALL_RUN_FRAMES
     assert doc["contacts"]["contacts_max"] > 0
     for k in ("x", "v", "m", "r"):
         assert a[k].tobytes() == c[k].tobytes(), k
