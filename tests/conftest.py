@@ -79,7 +79,7 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_run_folder.py::test_disk_full_mid_run_says_what_failed_and_leaves_no_temporary":
         "test_run_folder internal error (same exit path)",
     "test_emission.py::test_emission_repeats_bitwise_across_thread_counts": "test_world_solver determinism",
-    "test_emission.py::test_run_json_reports_particles_waiting": "test_emission fountain overlap",
+    "test_emission.py::test_run_json_reports_particles_waiting": "test_emission stream at one point (the queue)",
     "test_ccd.py::test_fast_particle_through_thin_box[on]": "[auto]",
     "test_ccd.py::test_fast_particle_through_thin_box[off]": "[auto]",
     "test_dynamics.py::test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step[0.0]": "[0.5]",
@@ -112,6 +112,13 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_world_physics.py::test_free_fall_of_a_touching_lattice_f32": "the f64 lattice free fall",
     # issue 13 (reliability): each interrupted-and-resumed run is three sandbox processes
     "test_checkpoint.py::test_resume_after_a_signal_ends_bitwise_equal[SIGINT]": "[SIGTERM+video]",
+    # third pass, from `pytest -n 2 --durations=80` on the default suite (47.9 min under a load of 6-15,
+    # 2026-12-17): the two longest calls that a cheaper default test covers
+    "test_emission.py::test_fountain_newly_emitted_particles_do_not_overlap":
+        "test_emission stream at one point never overlaps (brute force every step), release kernel vs "
+        "reference (268 s: 48 steps of the shipped fountain, all particles read back every step)",
+    "test_checkpoint.py::test_save_and_load_state_round_trip_in_process":
+        "test_checkpoint resume [SIGTERM+video] (save_state / load_state end to end, bitwise; 194 s)",
     "test_window.py::test_orbit_pause_reset_and_screenshots_show_each_change":
         "test_window::test_window_opens_takes_screenshot_and_closes_on_escape, test_controls (its reset "
         "rebuilds the World: minutes of kernel compiles under load)",
