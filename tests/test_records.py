@@ -31,7 +31,10 @@ def test_rows_give_back_what_was_appended_types_and_key_order_included():
     assert [list(b) for b in back] == [list(a) for a in rows]
     assert [[type(v) for v in b.values()] for b in back] == [[type(v) for v in a.values()] for a in rows]
     assert r[-1] == rows[-1] and json.dumps(r[11]) == json.dumps(rows[11])      # (NaN != NaN)
-    assert json.dumps(Rows(json.loads(json.dumps(back))).rows()) == json.dumps(rows)
+    # a checkpoint's rows come back through json.loads: compared with what the parser gave (in a
+    # process where Taichi set flush-to-zero, strtod may read the subnormal 1e-308 as 0.0)
+    loaded = json.loads(json.dumps(back))
+    assert json.dumps(Rows(loaded).rows()) == json.dumps(loaded)
 
 
 def test_rows_cost_numbers_not_python_objects():
