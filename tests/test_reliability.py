@@ -342,7 +342,7 @@ TAICHI_LINE = ("[Taichi]", "[W ", "[I ", "unrolling more than", "falling back")
 
 
 def test_taichi_output_is_shown_only_with_verbose(tmp_path):
-    """A run of the audio fixture on ``auto`` (on a machine without CUDA: the fallback warning;
+    """A run of the small fixture on ``auto`` (on a machine without CUDA: the fallback warning;
     a kernel compile may add "Assign may lose precision"): without --verbose neither
     stream holds a line of Taichi's (banner, "Starting on arch", log, warnings); with it they
     are there.  (The "unrolling" SyntaxWarnings come with a kernel compile, not a cache hit:
@@ -352,7 +352,7 @@ def test_taichi_output_is_shown_only_with_verbose(tmp_path):
 
     def run(*flag):
         out = tmp_path / f"o{len(flag)}"
-        p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_audio.toml"), "--arch", "auto",
+        p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_small.toml"), "--arch", "auto",
                             "--frames", "2", "--no-png", "--out", str(out), *flag], cwd=ROOT, capture_output=True,
                            text=True, timeout=600, env={k: v for k, v in os.environ.items()
                                                         if k not in ("SANDBOX_TAICHI_LOG", "ENABLE_TAICHI_HEADER_PRINT")})
@@ -360,7 +360,7 @@ def test_taichi_output_is_shown_only_with_verbose(tmp_path):
         return p.stdout, p.stderr
     out, err = run()
     assert [ln for ln in (out + err).splitlines() if any(t in ln for t in TAICHI_LINE)] == [], (out, err)
-    assert err == "" and len(out.splitlines()) == 1 and "test_audio.toml: 2 frames" in out, (out, err)
+    assert err == "" and len(out.splitlines()) == 1 and "test_small.toml: 2 frames" in out, (out, err)
     out, err = run("--verbose")
     assert "[Taichi] version" in out and "[Taichi] Starting on arch=" in out, out
     if " on cpu in " in out:                             # auto fell back: Taichi says so, at level warn
