@@ -73,14 +73,13 @@ def arch(request) -> str:
 SLOW_IN_DEFAULT_BUDGET = {
     "test_colliders.py::test_toi_matches_reference": "test_ccd thin box [auto], test_tunnelling",
     "test_cli.py::test_bench_writes_json_per_arch": "sandbox bench is benchmark code; test_cli run tests",
-    "test_cli.py::test_frames_change_over_time": "test_cli::test_run_writes_frames_run_json_and_state",
     "test_cli.py::test_audio_shorter_than_the_video_is_muxed_whole": "test_video_export audio cut",
     "test_cli.py::test_video_export_has_every_frame": "test_video_export container matrix",
     "test_run_folder.py::test_signal_stops_at_a_frame_boundary_with_a_playable_video[SIGINT]": "[SIGTERM]",
     "test_run_folder.py::test_disk_full_mid_run_says_what_failed_and_leaves_no_temporary":
         "test_run_folder internal error (same exit path)",
     "test_emission.py::test_emission_repeats_bitwise_across_thread_counts": "test_world_solver determinism",
-    "test_emission.py::test_run_json_reports_particles_waiting": "test_emission fountain overlap",
+    "test_emission.py::test_run_json_reports_particles_waiting": "test_emission stream at one point (the queue)",
     "test_ccd.py::test_fast_particle_through_thin_box[on]": "[auto]",
     "test_ccd.py::test_fast_particle_through_thin_box[off]": "[auto]",
     "test_dynamics.py::test_wall_bounce_keeps_e_times_speed_at_50_radii_per_step[0.0]": "[0.5]",
@@ -115,6 +114,13 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_checkpoint.py::test_resume_after_a_signal_ends_bitwise_equal[SIGINT]": "[SIGTERM+video]",
     "test_window.py::test_a_reset_in_the_live_window_keeps_reading_the_same_source":
         "test_window::test_live_input_drives_the_window (the reset builds a second World: its kernels compile again)",
+    # third pass, from `pytest -n 2 --durations=80` on the default suite (47.9 min under a load of 6-15,
+    # 2026-12-17): the two longest calls that a cheaper default test covers
+    "test_emission.py::test_fountain_newly_emitted_particles_do_not_overlap":
+        "test_emission stream at one point never overlaps (brute force every step), release kernel vs "
+        "reference (268 s: 48 steps of the shipped fountain, all particles read back every step)",
+    "test_checkpoint.py::test_save_and_load_state_round_trip_in_process":
+        "test_checkpoint resume [SIGTERM+video] (save_state / load_state end to end, bitwise; 194 s)",
     "test_window.py::test_orbit_pause_reset_and_screenshots_show_each_change":
         "test_window::test_window_opens_takes_screenshot_and_closes_on_escape, test_controls (its reset "
         "rebuilds the World: minutes of kernel compiles under load)",
@@ -127,6 +133,23 @@ def pytest_collection_modifyitems(config, items):
         key = f"{Path(item.fspath).name}::{item.name}"
         if key in SLOW_IN_DEFAULT_BUDGET:
             item.add_marker(pytest.mark.slow)
+
+
+SMALL_RUN_FRAMES = 4
+
+
+@pytest.fixture(scope="session")
+def small_cpu_run(tmp_path_factory) -> Path:
+    """One `sandbox run test_small.toml --frames 4 --arch cpu --threads 2` (PNGs, run.json,
+    state.npz) shared by the tests that read a finished run: each `sandbox run` process spends
+    tens of seconds loading kernels, whatever it then simulates.  Read it, never write into it
+    (copy it first)."""
+    out = tmp_path_factory.mktemp("small_cpu_run") / "o"
+    p = subprocess.run([sys.executable, "-m", "app.cli", "run", str(SCENES / "test_small.toml"), "--frames",
+                        str(SMALL_RUN_FRAMES), "--out", str(out), "--arch", "cpu", "--threads", "2"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr
+    return out
 
 
 def signal_mid_run(args: list, ready, sig, seconds: float = 240, before_signal=None):
