@@ -184,6 +184,8 @@ def plot_pareto(doc, path: Path) -> None:
 
     from .bench_cases import PRIMARY_ERROR
     cases = sweep_points(doc)
+    if not cases:               # no sweep point survived (every case failed): nothing to draw
+        return
     cols = min(3, max(1, len(cases)))
     rows_n = -(-len(cases) // cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(5.6 * cols, 4.4 * rows_n), squeeze=False)

@@ -240,6 +240,9 @@ class World:
         self._log_steps = []
         self.profile = False        # sync after every stage (sandbox bench, run --profile)
         self.max_radius = float(np.max(radius))
+        self.inert = False          # this step has nothing to solve (``_found``)
+        self.inert_steps = 0        # steps whose clusters and solves were skipped
+        self._gated = False         # the inert gate applies (``_init_detection``)
         self._init_detection(n, np.asarray(radius, np.float64))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
             float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
@@ -280,8 +283,6 @@ class World:
         self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
         self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 2 + HISTOGRAM_BINS))
         self._gate = ti.field(ti.i32, 2)               # contacts found, live (``_gate_kernel``)
-        self.inert = False                             # this step has nothing to solve (``_detect``)
-        self.inert_steps = 0                           # steps whose clusters and solves were skipped
         # the gate applies where a solve would follow (clusters alone, e.g. for their
         # statistics, are built every step)
         self._gated = cfg.skip_inert_steps and bool({"collision_impulses", "contact_impulses"} & self.enabled)
@@ -483,8 +484,7 @@ class World:
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
         self.inert_steps = 0
-        for column in self.cluster_events.values():
-            column.clear()
+        self.cluster_events.keep_before(0)
         if self.contacts is not None:
             self.solver.forget()
             self.penetration_frame.fill(0)

@@ -94,7 +94,7 @@ def test_rewind_and_reconfigure_round_trip_reproduce_a_run_bitwise():
     assert w.h == 1 / 480 and not np.array_equal(other, first)
     w.reconfigure(**base)
     w.rewind(x0, np.zeros_like(x0))
-    assert w.step_index == 0 and w.cluster_events["step"] == []
+    assert w.step_index == 0 and len(w.cluster_events) == 0
     assert np.array_equal(_run(w, 30), first)
     with pytest.raises(ValueError, match="restitution"):
         w.reconfigure(restitution=0.5)

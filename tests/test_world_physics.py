@@ -478,8 +478,7 @@ def test_inert_steps_are_skipped_with_the_same_bits():
     # are inert, a resting pile never is (gravity closes its contacts every step)
     assert inert[:4].all() and not inert[-10:].any(), inert.astype(int)
     assert w.inert_steps == inert.sum()
-    ev = w.cluster_events
-    counts = np.asarray(ev["cluster_count"])
+    counts = np.asarray(w.cluster_events.to_dict()["cluster_count"])
     assert (counts[inert] == 0).all() and (counts[~inert] > 0).all()   # inert: no clusters formed
 
 
