@@ -74,6 +74,19 @@ COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 1
 COLOUR_ROUND_BATCH = 4  # Jones-Plassmann rounds per host check of "all coloured" (then doubling)
 MODES = ("parallel", "cluster", "sequential")
 _NOT_HIT = 2.0        # impact toi sentinel while solving (> 1: no impact yet)
+
+
+@ti.func
+def closes_or_overlaps(state, contacts, k, h):
+    """Contact k's gap closes within the step under the current velocities or it already
+    overlaps: ``gap + h min(v_ab.n, 0) < 0`` (the liveness test of ``GaussSeidel.mark_live``
+    and of the World's inert gate; ``h`` in the contacts' precision)."""
+    a = contacts.contact_a[k]
+    b = contacts.contact_b[k]
+    vn = state.particle_v[a].dot(contacts.contact_normal[k])
+    if b >= 0:
+        vn -= state.particle_v[b].dot(contacts.contact_normal[k])
+    return contacts.contact_gap[k] + h * ti.min(vn, 0.0) < 0
 # ContactColouring.status entries (one vector: one host read per check)
 _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
@@ -273,13 +286,8 @@ class GaussSeidel:
             self.label_live[i] = 0
         hh = ti.cast(h, contacts.contact_gap.dtype)
         for k in range(m):
-            a = contacts.contact_a[k]
-            b = contacts.contact_b[k]
-            vn = state.particle_v[a].dot(contacts.contact_normal[k])
-            if b >= 0:
-                vn -= state.particle_v[b].dot(contacts.contact_normal[k])
-            if contacts.contact_gap[k] + hh * ti.min(vn, 0.0) < 0 or impulse[k] > 0:
-                self.label_live[clusters.particle_cluster[a]] = 1   # every writer stores 1
+            if closes_or_overlaps(state, contacts, k, hh) or impulse[k] > 0:
+                self.label_live[clusters.particle_cluster[contacts.contact_a[k]]] = 1   # every writer stores 1
 
     @ti.kernel
     def sweep_colours(self, op: ti.template(), colours: ti.template(), state: ti.template(),

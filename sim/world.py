@@ -22,6 +22,7 @@ from . import dynamics
 from .health import HealthProbe
 from .model import Model, State
 from .clusters import HISTOGRAM_BINS, ClusterEvents
+from .impulses import closes_or_overlaps
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
@@ -171,13 +172,7 @@ def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.templat
     gate[1] = held[None]
     hh = ti.cast(h, contacts.contact_gap.dtype)
     for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
-        a = contacts.contact_a[k]
-        b = contacts.contact_b[k]
-        n = contacts.contact_normal[k]
-        vn = state.particle_v[a].dot(n)
-        if b >= 0:
-            vn -= state.particle_v[b].dot(n)
-        if contacts.contact_gap[k] + hh * ti.min(vn, 0.0) < 0:
+        if closes_or_overlaps(state, contacts, k, hh):
             gate[1] = 1
 
 
@@ -343,7 +338,8 @@ class World:
                            shell=self.cfg.speculative_shell)
 
     def _found(self) -> tuple:
-        """Contacts the last detection found, and whether the step is inert, in one host read.
+        """Contacts the last detection found, and whether any is live (1) or the step is
+        inert (0), in one host read.
 
         *Inert*: no stored contact closes within the step or overlaps, and the last stored
         contact impulses are all zero.  Then every operation of the clusters, collision and
@@ -368,11 +364,11 @@ class World:
             pushed, live = self._found()
             if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
-        if report:      # the step's first detection decides; a recheck pass never makes it inert
-            self.inert = self._gated and live == 0
         self.contact_max = max(self.contact_max, pushed)
         self.contact_last = pushed
-        if report:      # a recheck pass sees the same positions: counted once
+        if report:      # the step's first detection: a recheck pass never makes it inert, and
+            # it sees the same positions (its penetration is counted once)
+            self.inert = self._gated and live == 0
             _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
 
     def _stage_clusters(self):
