@@ -73,7 +73,7 @@ class Physics:
     speculative_reach: float = 1.0        # [-] f: near a collider, pairs within f h (s_a + s_b) are contacts
     speculative_shell: float = 0.5        # [-] pairs with a gap under shell * r_min are contacts (first shell)
     shock_propagation: bool = True        # bottom-up support pass after the contact sweeps (sim.shock)
-    collision_passes: int = 0             # detect + collision solve rounds per step; 0: auto (2 without gravity, else 1)
+    collision_passes: int = 0             # detect + collision solve rounds per step; 0: auto (8 without gravity, else 1)
     contact_slop: float = -1.0            # [m] overlap left alone by the push-out; <0: auto (0.5 % r)
     stages: dict = field(default_factory=dict)   # explicit on/off per stage
 

@@ -1,7 +1,7 @@
 """Contact accuracy through the World on the scenes of the accuracy issue (docs/benchmarks.md).
 
     PYTHONPATH=. python bench/bench_contact_accuracy.py CASE [STEPS] [--precision f32|f64] [--passes N]
-        [--iterations N] [--no-contact-stage | --eq11]
+        [--iterations N] [--push F] [--no-shock] [--no-contact-stage | --eq11]
 
 CASE: ``gas`` (an elastic gas, no gravity, e = 1, ~0.5 r per step, closed box),
 ``midair`` (two blocks of different density meeting at 6 m/s relative under gravity, far from
@@ -20,6 +20,12 @@ ITERATIONS = 8
 CONTACT_STAGE = None       # gas: None = the World's default (push-out only without gravity);
                            # --eq11: stages.contact_impulses = true; --no-contact-stage: false
 PASSES = 0                 # --passes N: WorldConfig.collision_passes (0: auto, 1: no recheck)
+SHOCK = True               # --no-shock: WorldConfig.shock_propagation = False
+PUSH = -1.0                # --push F: push-out cap, F r_min per step (WorldConfig.max_push_speed; <0: auto)
+
+
+def push_speed(r, h):
+    return -1.0 if PUSH < 0 else PUSH * r / h
 
 
 def build(case, precision):
@@ -38,7 +44,7 @@ def build(case, precision):
         cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
                           domain_max=(0.6, 0.6, 0.6), domain_restitution=1.0, solver_mode="cluster",
                           stages={} if CONTACT_STAGE is None else {"contact_impulses": CONTACT_STAGE},
-                          collision_passes=PASSES)
+                          collision_passes=PASSES, max_push_speed=push_speed(r, h))
         m = np.full(len(x), 1e-3)
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "midair":
@@ -51,7 +57,8 @@ def build(case, precision):
         v = np.concatenate([np.tile([3.0, 0, 0], (len(a), 1)), np.tile([-3.0, 0, 0], (len(a), 1))])
         m = np.concatenate([np.full(len(a), 4e-3), np.full(len(a), 1e-3)])     # density ratio 4
         cfg = WorldConfig(dt=1 / 240, restitution=0.2, domain_min=(-3, -20, -3), domain_max=(3, 4, 3),
-                          solver_mode="cluster", solver_iterations=ITERATIONS, collision_passes=PASSES)
+                          solver_mode="cluster", solver_iterations=ITERATIONS, collision_passes=PASSES,
+                          max_push_speed=push_speed(r, 1 / 240))
         return World(cfg, x, v, np.full(len(x), r), m)
     if case == "block":
         r = 0.01
@@ -59,7 +66,8 @@ def build(case, precision):
         a = np.stack(np.meshgrid(*(np.arange(13) * s,) * 3, indexing="ij"), -1).reshape(-1, 3)
         x = a + [-6 * s, 0.1, -6 * s]
         cfg = WorldConfig(dt=1 / 240, restitution=0.1, domain_min=(-0.16, 0, -0.16), domain_max=(0.16, 1.0, 0.16),
-                          solver_mode="cluster", solver_iterations=16, collision_passes=PASSES)
+                          solver_mode="cluster", solver_iterations=ITERATIONS, collision_passes=PASSES,
+                          max_push_speed=push_speed(r, 1 / 240), shock_propagation=SHOCK)
         return World(cfg, x, np.zeros_like(x), np.full(len(x), r), np.full(len(x), 4e-3))
     raise SystemExit(f"unknown case {case}")
 
@@ -68,10 +76,13 @@ def main(argv):
     case = argv[0]
     steps = int(argv[1]) if len(argv) > 1 and not argv[1].startswith("--") else 600
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
-    global ITERATIONS, CONTACT_STAGE, PASSES
+    global ITERATIONS, CONTACT_STAGE, PASSES, PUSH, SHOCK
+    SHOCK = "--no-shock" not in argv
     PASSES = int(argv[argv.index("--passes") + 1]) if "--passes" in argv else PASSES
     CONTACT_STAGE = False if "--no-contact-stage" in argv else (True if "--eq11" in argv else None)
-    ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else ITERATIONS
+    ITERATIONS = int(argv[argv.index("--iterations") + 1]) if "--iterations" in argv else \
+        (16 if case == "block" else ITERATIONS)
+    PUSH = float(argv[argv.index("--push") + 1]) if "--push" in argv else PUSH
     w = build(case, precision)
     a0 = w.arrays()
     ke0 = 0.5 * np.sum(a0["m"] * np.sum(a0["v"] ** 2, axis=1))
@@ -98,6 +109,7 @@ def main(argv):
           f"(from step 2), passes {PASSES}; "
           f"deepest overlap {max(deep):.4f} r (after the first third {max(deep[after:]):.4f} r, median "
           f"{np.median(deep):.4f}), mean overlap {np.mean(mean):.5f} r, steps over 10 % r: {over10}")
+    print(f"  collision passes per step {w.contact_report()['collision_passes'] / steps:.2f}")
     if case == "gas":
         print(f"  kinetic energy drift {(ke - ke0) / ke0:.3e}")
     if case == "midair":

@@ -375,6 +375,7 @@ class CollisionImpulses:
         self.real = real
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self.label_toi = ti.field(real, int(particle_capacity))   # earliest impact of each cluster label
+        self.x_saved = ti.Vector.field(3, real, int(particle_capacity))  # step-start positions during a recheck
         self.parameter = ti.field(real, 4)        # h, restitution, threshold, record toi (a field: compiled once)
         self.hits = ti.field(ti.i32, ())          # 1: the current colour-order sweep applied an impulse
         self.settled = ti.field(ti.i32, ())       # 1: a colour-order sweep applied none (the rest skip)
@@ -426,6 +427,40 @@ class CollisionImpulses:
                     state.particle_impact_toi[b] = ti.min(state.particle_impact_toi[b], toi)
             hit = 1
         return hit
+
+    @ti.kernel
+    def shift_to_effective(self, state: ti.template(), clusters: ti.template(), start: ti.template(), h: ti.f64):
+        """Positions to the *effective start* of the step's second leg, for a recheck's
+        detection: ``x' = x + s h (v_impact - v)``, with s the impact time the position update
+        would use if the step ended now (the cluster's earliest, as ``finish``).  Then
+        ``x' + t h v`` is the particle's true path for t >= s and ends where the step ends it,
+        so a recheck finds the contacts that the solved velocities close after the impacts
+        (from the step-start positions with the solved velocities it would see a path the
+        particle never takes: it flies at v_impact until s).  Before s the effective path is
+        fictitious (two particles that bounced off each other pass through each other on
+        it), so ``start`` (the narrow phase's ``particle_start``) gets s: a pair is tested
+        from the later of its two s on.  ``restore`` puts x back, bit for bit, and start to 0."""
+        n = state.particle_count[None]
+        for i in range(n):
+            self.label_toi[i] = _NOT_HIT
+        for i in range(n):
+            s = state.particle_impact_toi[i]
+            if s <= 1.0:
+                ti.atomic_min(self.label_toi[clusters.particle_cluster[i]], s)
+        for i in range(n):
+            x = state.particle_x[i]
+            self.x_saved[i] = x
+            start[i] = 0.0
+            if state.particle_impact_toi[i] <= 1.0:
+                s = self.label_toi[clusters.particle_cluster[i]]
+                start[i] = s
+                state.particle_x[i] = x + (s * ti.cast(h, self.real)) * (state.particle_v_impact[i] - state.particle_v[i])
+
+    @ti.kernel
+    def restore(self, state: ti.template(), start: ti.template()):
+        for i in range(state.particle_count[None]):
+            state.particle_x[i] = self.x_saved[i]
+            start[i] = 0.0
 
     @ti.kernel
     def no_impact(self, state: ti.template()):

@@ -143,6 +143,27 @@ class _PairVisitor:
                        self.narrow.step_reach[None] * h * (ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))))
         gap = dist - R
         d = h * (self.v[a] - self.v[b])                   # relative displacement in the step
+        # A recheck pass (``particle_start`` > 0, x the effective start): a particle's path is
+        # true from its impact time on.  Two particles of one cluster share it, t: they are
+        # tested from t over the rest of the step (before t their effective paths are
+        # fictitious: two that bounced off each other would pass through each other there),
+        # with the gap stored carried back to t = 0 along the normal, so that ``gap + h v_ab.n``
+        # is the gap at the step's end.  Other pairs are tested over the whole step from the
+        # effective starts (measured against testing from the earlier or the later of two
+        # different impact times: docs/benchmarks.md).  t = 0 leaves every value as it was.
+        ta = self.narrow.particle_start[a]
+        t = ta * 0.0
+        if ta == self.narrow.particle_start[b]:
+            t = ta
+        back = t * d
+        if t > 0:
+            d = (1.0 - t) * d
+            p = p + back
+            n, dist = _unit(p, n)
+            gap = dist - R
+            sa_n = ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))
+            reach = ti.max(self.narrow.step_shell[None] * ti.min(self.radius[a], self.radius[b]),
+                           self.narrow.step_reach[None] * h * sa_n)
         hit = False
         normal = n
         toi = gap * 0.0
@@ -162,6 +183,8 @@ class _PairVisitor:
             elif ti.static(self.mode == _ON):
                 toi = ccd.sphere_sphere_toi(p, d, R, gap)
                 hit = toi <= 1.0
+        if t > 0:
+            gap -= back.dot(normal)                       # carried back to t = 0
         return hit, a, b, normal, gap, toi
 
     @ti.func
@@ -216,12 +239,14 @@ def _pair_write_kernel(grid: ti.template(), x: ti.template(), visitor: ti.templa
 
 @ti.func
 def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i, x, radius, n, gap, d,
-                      margin, reach, tol, mode: ti.template(), is_wall: ti.template()):
-    """Speculative particle–collider test for one (possibly wall) surface with normal n."""
+                      margin, reach, tol, mode: ti.template(), is_wall: ti.template(), back):
+    """Speculative particle–collider test for one (possibly wall) surface with normal n.
+    ``back``: the displacement from the effective start to x in a recheck pass (0 else); the
+    stored gap is carried back by it along the normal, as a pair's."""
     b = -(c + 1)
     if ti.static(mode == _OFF):
         if gap <= margin:
-            _emit(contacts, owners, o, write, i, b, n, gap, 0.0)
+            _emit(contacts, owners, o, write, i, b, n, gap - back.dot(n), 0.0)
         else:
             gap_e = gap + d.dot(n)
             ne = n
@@ -229,7 +254,7 @@ def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i
                 phi_e, ne = colliders.distance(c, x + d)
                 gap_e = phi_e - radius
             if gap_e <= margin:
-                _emit(contacts, owners, o, write, i, b, ne, gap, 0.0)
+                _emit(contacts, owners, o, write, i, b, ne, gap - back.dot(ne), 0.0)
     else:
         rate = d.dot(n)
         passes = gap + ti.min(0.0, rate) - reach <= margin
@@ -243,9 +268,9 @@ def _collider_contact(contacts, owners, o, write: ti.template(), colliders, c, i
                 else:
                     toi = colliders.sphere_toi(c, x, radius, d, gap, tol)
             if passes:
-                _emit(contacts, owners, o, write, i, b, n, gap, ti.min(toi, 1.0))
+                _emit(contacts, owners, o, write, i, b, n, gap - back.dot(n), ti.min(toi, 1.0))
             elif toi <= 1.0:
-                _emit(contacts, owners, o, write, i, b, n, gap, toi)
+                _emit(contacts, owners, o, write, i, b, n, gap - back.dot(n), toi)
 
 
 @ti.func
@@ -285,7 +310,8 @@ def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
 @ti.kernel
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
-                     h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), write: ti.template()):
+                     h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), start: ti.template(),
+                     write: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
     sh = ti.cast(shell, colliders.real)
@@ -298,6 +324,12 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         xi = x[i]
         ri = radius[i]
         d = hh * v[i]
+        # a recheck pass: tested from the particle's impact time t on (see _PairVisitor.test)
+        t = start[i]
+        back = t * d
+        if t > 0:
+            xi = xi + back
+            d = (1.0 - t) * d
         reach = sh * ri                                  # first shell (module docstring)
         tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
         for c in range(colliders.count):
@@ -305,11 +337,11 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
                 for w in ti.static(range(6)):
                     phi, nw = colliders.wall_distance(c, w, xi)
                     _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nw, phi - ri, d,
-                                      mm, reach, tol, mode, True)
+                                      mm, reach, tol, mode, True, back)
             else:
                 phi, nc = colliders.distance(c, xi)
                 _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nc, phi - ri, d,
-                                  mm, reach, tol, mode, False)
+                                  mm, reach, tol, mode, False, back)
 
 
 @ti.data_oriented
@@ -343,6 +375,7 @@ class NarrowPhase:
         self.owner_end = ti.field(ti.i32, capacity)  # pass 1: count of owner i; pass 2: end index
         self.particle_approach = ti.Vector.field(3, self.real, capacity)   # [m/s] S_i (module docstring)
         self.particle_reach = ti.field(self.real, capacity)      # [m] extra grid extent shell r/2 + f h s
+        self.particle_start = ti.field(self.real, capacity)      # [-] recheck: impact time t, paths true from t on (0: whole step)
 
     def _visitor(self, state, model, contacts, mode: int, write: bool):
         key = (id(state), id(model), id(contacts), mode, write)
@@ -385,7 +418,7 @@ class NarrowPhase:
         self.step_shell[None] = shell
         with_colliders = colliders is not None and colliders.count > 0
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
-                contacts, self.owners, float(h), float(margin), float(shell), mode)
+                contacts, self.owners, float(h), float(margin), float(shell), mode, self.particle_start)
         # pass 1: contacts per owner
         _pair_count_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
         if with_colliders:

@@ -70,15 +70,20 @@ class WorldConfig:
         return float(np.linalg.norm(self.gravity)) > 0 or self.stages.get("contact_impulses") is True
 
     def passes(self) -> int:
-        """Collision passes a step may take (``World._stage_collision_impulses``: the recheck).
-        Auto (0): 2 without gravity, 1 with.  Measured (docs/benchmarks.md, same runs): an
-        elastic gas (no gravity, no contact stage to catch what a pass misses) gets its median
-        deepest overlap 0.61 -> 0.37 r for 1.13x the step; under gravity a dam break's collapse
-        paid 1.77x and the fountain 1.34x for the recheck, and the mid-air impact 1.7x for
-        0.46 -> 0.31 r, so scenes with gravity ask for it with ``physics.collision_passes``."""
+        """Collision passes a step may take (``World._stage_collision_impulses``: the recheck;
+        a step stops at the first pass that applies no impulse).  Auto (0): 8 without gravity,
+        1 with.  Measured (docs/benchmarks.md "Recheck from the effective start", same VM, f64):
+        an elastic gas at ~0.5 r a step (no gravity, and no contact stage to catch what a pass
+        misses) takes ~6 passes a step: its steps over 10 % r overlap go 299 -> 4 of 300 (2 ->
+        8 passes; deepest 1.10 -> 0.28 r) for 3.5x the step.  Under gravity a pass re-detects the whole
+        scene: a dam break's collapse paid 2.25x for 8 passes and gained nothing (its overlaps
+        are the contact solve's, not missed collisions), while the mid-air impact of two blocks
+        went 0.46 -> 0.087 r at the same cost per step and the fountain 1.35 -> 0.51 r deepest
+        per frame for 1.5x: scenes with sparse fast impacts ask for it with
+        ``physics.collision_passes``."""
         if self.collision_passes > 0:
             return int(self.collision_passes)
-        return 1 if float(np.linalg.norm(self.gravity)) > 0 else 2
+        return 1 if float(np.linalg.norm(self.gravity)) > 0 else 8
 
     @property
     def has_domain(self) -> bool:
@@ -237,6 +242,7 @@ class World:
         self.max_radius = float(np.max(radius))
         self.inert = False          # this step has nothing to solve (``_found``)
         self.inert_steps = 0        # steps whose clusters and solves were skipped
+        self.collision_passes_run = 0   # collision passes solved (a step's first + its rechecks)
         self._gated = False         # the inert gate applies (``_init_detection``)
         self._init_detection(n, np.asarray(radius, np.float64))
         span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
@@ -397,9 +403,14 @@ class World:
         iterations = self.cfg.solver_iterations
         for p in range(passes):
             if p > 0:
+                # detect from where each particle's second leg starts (CollisionImpulses.shift_to_effective)
+                self.solver.collision_impulses.shift_to_effective(self.state, self.clusters, self.narrow.particle_start,
+                                                                  self.h)
                 self._stage_broad_phase()
                 self._stage_narrow_phase(report=False)
                 self._stage_clusters()
+                self.solver.collision_impulses.restore(self.state, self.narrow.particle_start)
+            self.collision_passes_run += 1
             sweeps = self.solver.solve_collisions(
                 self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
                 iterations=iterations, restitution=self.restitution, threshold=self.threshold,
@@ -480,6 +491,7 @@ class World:
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
         self.inert_steps = 0
+        self.collision_passes_run = 0
         self.cluster_events.keep_before(0)
         if self.contacts is not None:
             self.solver.forget()
@@ -607,7 +619,7 @@ class World:
             return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
                     "contact_grows": 0, "penetration_max": 0.0, "penetration_mean": 0.0,
                     "penetration_frame_max": 0.0, "penetration_frame_mean": 0.0, "overlapping_contacts": 0,
-                    "inert_steps": 0}
+                    "inert_steps": 0, "collision_passes": 0}
         p = self.penetration_step.to_numpy()
         f = self.penetration_frame.to_numpy()
         self.penetration_frame.fill(0)
@@ -618,7 +630,8 @@ class World:
                "penetration_max": float(p[0]), "penetration_mean": float(p[1] / p[2]) if p[2] > 0 else 0.0,
                "penetration_frame_max": float(f[0]), "penetration_frame_mean": float(f[1] / f[2]) if f[2] > 0 else 0.0,
                "overlapping_contacts": int(p[2]),
-               "inert_steps": int(self.inert_steps)}    # steps without clusters or solves (_found)
+               "inert_steps": int(self.inert_steps),    # steps without clusters or solves (_found)
+               "collision_passes": int(self.collision_passes_run)}   # the steps' passes (first + rechecks)
         return doc
 
     def cluster_report(self) -> dict:
