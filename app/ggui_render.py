@@ -215,6 +215,12 @@ class GGUIRenderer:
         self.backdrop = ti.Vector.field(3, ti.f32, (self.width, self.height))   # gradient, drawn once
         self.walls, self.meshes = [], []
         self.colliders = ()
+        # GGUI 1.7.4's mesh vertex shader always reads a model matrix from its instance buffer and
+        # blends it in with weight has_attribute (0 for a plain scene.mesh): that buffer is left
+        # uninitialised, and a NaN there (0 * NaN = NaN) drops the whole mesh from the frame.
+        # Every mesh therefore goes in as one instance with this identity transform.
+        self.identity = ti.Matrix.field(4, 4, ti.f32, 1)
+        self.identity.from_numpy(np.eye(4, dtype=np.float32)[None])
         self._fill_backdrop(ti.Vector(self.background))
 
     @ti.kernel
@@ -313,13 +319,17 @@ class GGUIRenderer:
             if float(np.dot(np.asarray(eye) - w["point"], w["normal"])) > 0:
                 if w["floor"]:
                     self._floor_shadow(w["v"], w["base"], w["c"], 0.3 * self.grid.cell)
-                sc.mesh(w["v"], indices=w["i"], normals=w["nrm"], per_vertex_color=w["c"], two_sided=True)
+                self._mesh(w)
         for m in self.meshes:
-            sc.mesh(m["v"], indices=m["i"], normals=m["nrm"], per_vertex_color=m["c"], two_sided=True)
+            self._mesh(m)
         sc.particles(self.position, radius=0.0, per_vertex_color=self.shaded, per_vertex_radius=self.radius,
                      index_count=int(state.count()))
         self.canvas.scene(sc)
         self._unshown = self.own_window
+
+    def _mesh(self, m) -> None:
+        self.scene.mesh_instance(m["v"], indices=m["i"], normals=m["nrm"], per_vertex_color=m["c"], two_sided=True,
+                                 transforms=self.identity)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top (a host read of the frame)."""
