@@ -4,6 +4,7 @@ Data flows one way: TOML -> ``app.scene`` dataclasses -> here -> ``sim.world.Wor
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -214,15 +215,19 @@ def _trigger_frames(scene: Scene, g, features: dict, n_samples: int, rate: int):
     return weight, frame_time
 
 
+def _deterministic(scene: Scene, deterministic: bool | None, arch: str) -> bool:
+    if deterministic is not None:
+        return deterministic
+    return scene.physics.deterministic if scene.physics.deterministic is not None else (arch == "cpu")
+
+
 def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
     ``live``: emitters get free slots that app.live fills as the sound arrives."""
     from sim.runtime import current
     from sim.world import World
     rt = current()
-    det = scene.physics.deterministic if scene.physics.deterministic is not None else (rt.arch == "cpu")
-    if deterministic is not None:
-        det = deterministic
+    det = _deterministic(scene, deterministic, rt.arch)
     init = initial_state(scene, live=live)
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
     if "emission" in world.enabled:
@@ -234,6 +239,75 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
                                           recheck_from=int(first_streamed[0]) if first_streamed.size else None)
         world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init
+
+
+def load_into_world(world, built: InitialState, scene: Scene, deterministic: bool | None = None,
+                    live: bool = False) -> InitialState | None:
+    """Load ``scene`` into ``world`` (built from ``built``) in place of a new World, when the new
+    world would hold nothing but other values in the same fields: returns the scene's initial
+    state once loaded, None (``world`` untouched) when it needs a new World.  A new World
+    allocates new fields, for which Taichi compiles every kernel again (~12 s on the 2-core VM
+    with a warm cache, docs/benchmarks.md); loading takes field writes.
+
+    What a World derives at build from more than plain field values, and so must not change:
+    the particle count (every capacity), the radii (the grid's cell, the contact margin, the
+    push-out cap and slop, the shock band), the emission schedule and the configuration (the
+    stage plan, the colliders' shapes, the shock pass) apart from the settings it takes between
+    runs (``World.RECONFIGURABLE``) and the restitution.  Mass, colour tags, positions,
+    velocities and the restitution (a kernel argument, the walls' and colliders' values in their
+    field) are plain writes.  Gravity and restitution go back to the scene's values (the panel
+    may have moved them), as does the set of enabled stages (the panel may have toggled some)."""
+    from sim.runtime import current
+    from sim.world import World
+
+    from .controls import same_value
+    rt = current()
+    cfg = world_config(scene, _deterministic(scene, deterministic, rt.arch), rt.arch)
+    kept = {k: getattr(world.cfg, k) for k in World.RECONFIGURABLE + ("restitution",)}
+    if not same_value(dataclasses.replace(cfg, **kept), world.cfg):
+        return None
+    if any(s.name == "emission" and s.enabled for s in world.plan) or scene.emitters or live:
+        return None        # emission keeps an emitter with nozzles and a release schedule: a new World
+    init = initial_state(scene, live=live)
+    n = world.capacity
+    if init.x.shape[0] != n or not np.array_equal(init.radius, built.radius) \
+            or not np.array_equal(init.emit_time, built.emit_time) or np.any(init.emit_time > 0):
+        return None
+    world.model.load(init.radius, init.mass, init.emit_time, init.tag)
+    world.rewind(init.x, init.v)
+    changes = {k: getattr(cfg, k) for k in World.RECONFIGURABLE if getattr(cfg, k) != kept[k]}
+    if changes:
+        world.reconfigure(**changes)
+    world.cfg = cfg
+    world.set_parameters(gravity=cfg.gravity, restitution=cfg.restitution)
+    _load_restitution(world, cfg)
+    world.enabled = {s.name for s in world.plan if s.enabled}
+    world.inert = False
+    world.position_limit = position_limit(cfg, init.x)
+    return init
+
+
+def _load_restitution(world, cfg) -> None:
+    """The walls' and colliders' restitution as a World takes them from ``cfg`` at build
+    (``World.__init__`` and ``World._init_detection``): the walls' is the domain's own or the
+    particles', a collider's its own or the particles'; in the colliders' field, the domain first."""
+    world.wall_restitution = float(cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution)
+    if world.colliders is None:
+        return
+    values = [world.wall_restitution] if cfg.has_domain else []
+    values += [float(cfg.restitution if c.get("restitution") is None else c["restitution"]) for c in cfg.colliders]
+    field = world.colliders.collider_restitution
+    held = field.to_numpy()
+    held[:len(values)] = values
+    field.from_numpy(held)
+
+
+def position_limit(cfg, x: np.ndarray) -> float:
+    """[m] beyond this |x| a step is a blow-up: as ``World.__init__`` sets it (tests/test_builder.py
+    checks the two agree)."""
+    span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
+        float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
+    return 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
 
 
 MIN_SAMPLE_RATE = 1000    # [Hz] below this a file holds no sound the spectrum or the features can use

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from .builder import build_world
+from .builder import build_world, load_into_world
 from .render import OcclusionGrid, ParticleColors, Renderer, default_camera, grid_box
 from .scene import Scene
 
@@ -18,19 +18,29 @@ class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
                  width: int | None = None, height: int | None = None, live: bool = False,
-                 renderer: str = "software", window=None, reuse_runtime: bool = False):
+                 renderer: str = "software", window=None, reuse_runtime: bool = False, reuse=None):
         """``renderer``: "software" (app.render, any arch, no display), "ggui" (app.ggui_render:
         Taichi GGUI, needs Vulkan; offscreen unless ``window``, a ti.ui.Window, is given) or
         "auto" (ggui on a hardware Vulkan device, else software: on lavapipe, Vulkan on the CPU,
         GGUI is the slower of the two).  ``reuse_runtime``: build in the running
         Taichi runtime instead of starting one (the window reloads a scene so: ``ti.init`` would
-        drop the window's fields)."""
+        drop the window's fields).  ``reuse``: a Session of this runtime whose World takes this
+        scene by field writes where it can (app.builder.load_into_world: same particle count,
+        radii and structure), so no kernel compiles again; ``reused`` says whether it did.
+        The old session must not step after that: the world is this one's now."""
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
-        self.runtime = (runtime.current() if reuse_runtime else
+        self.runtime = (runtime.current() if reuse_runtime or reuse is not None else
                         runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads))
-        self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
+        init = None
+        if reuse is not None:
+            init = load_into_world(reuse.world, reuse.initial, scene, deterministic=deterministic, live=live)
+        self.reused = init is not None
+        if self.reused:
+            self.world, self.initial = reuse.world, init
+        else:
+            self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
         self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
@@ -62,11 +72,17 @@ class Session:
         pts = self.initial.x if lo is None else np.array([lo, self.world.cfg.domain_max])
         self.scene_radius = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))) + 1.0
 
+    def _grid_box(self) -> tuple:
+        """What the occlusion grid is built from: its box and the particles' median radius."""
+        w = self.world
+        lo, hi = grid_box(w.cfg.domain_min, w.cfg.domain_max, self.initial.x)
+        return tuple(lo), tuple(hi), float(np.median(self.initial.radius))
+
     def _make_renderer(self, kind: str, width: int, height: int, window):
         w, r = self.world, self.scene.render
         self.colors = ParticleColors(w.capacity)
-        lo, hi = grid_box(w.cfg.domain_min, w.cfg.domain_max, self.initial.x)
-        self.grid = OcclusionGrid(w.capacity, lo, hi, float(np.median(self.initial.radius)))
+        lo, hi, radius = self._grid_box()
+        self.grid = OcclusionGrid(w.capacity, lo, hi, radius)
         if kind == "auto":        # GGUI on a Vulkan GPU; on lavapipe it is ~10x slower (docs/benchmarks.md)
             from .viewer import gpu_device_nodes, vulkan_device
             kind = "ggui" if gpu_device_nodes() and vulkan_device() == "gpu" else "software"
@@ -130,11 +146,21 @@ class Session:
     def substeps(self) -> int:
         return self.steps_per_frame
 
-    def attach_renderer(self, kind: str, window=None) -> None:
-        """Replace the renderer (the window attaches its own GGUI one to a session built elsewhere)."""
+    def attach_renderer(self, kind: str, window=None, reuse=None) -> None:
+        """Replace the renderer (the window attaches its own GGUI one to a session built elsewhere).
+        ``reuse``: the session this one reused the world of (``Session(reuse=...)``): its renderer,
+        colours and occlusion grid are taken over when they would be built the same (same world,
+        kind, window or size, background and grid box), so their kernels do not compile again."""
         r = self.scene.render
         w, h = (window.get_window_shape() if window is not None else (r.width, r.height))
-        self.renderer = self._make_renderer(kind, w, h, window)
+        old = reuse.renderer if reuse is not None else None
+        if old is not None and reuse.world is self.world and reuse.renderer_kind == kind \
+                and getattr(old, "window", None) is window and (old.width, old.height) == (w, h) \
+                and tuple(reuse.scene.render.background) == tuple(r.background) \
+                and reuse._grid_box() == self._grid_box():
+            self.renderer, self.colors, self.grid, self.renderer_kind = old, reuse.colors, reuse.grid, kind
+        else:
+            self.renderer = self._make_renderer(kind, w, h, window)
         if self.color_by == "emitter":
             self.set_color_by("emitter")
 

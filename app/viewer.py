@@ -94,9 +94,9 @@ class Viewer:
 
     # ------------------------------------------------------------------ session
 
-    def _attach(self, session, keep_camera: bool) -> None:
+    def _attach(self, session, keep_camera: bool, old=None) -> None:
         self.session = session
-        session.attach_renderer("ggui", self.window)
+        session.attach_renderer("ggui", self.window, reuse=old if session.reused else None)
         w, h = self.window.get_window_shape()
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],
@@ -106,16 +106,19 @@ class Viewer:
 
     def rebuild(self, scene) -> None:
         """A new session for ``scene`` in the running runtime (reload, reset); the camera stays.
-        A live session stays live: a new driver (app.live) reads on from the same source."""
+        Where the running World takes the scene by field writes (same particle count, radii and
+        structure: app.builder.load_into_world) it is reused, with the renderer, so nothing
+        compiles again; else a new World is built.  A live session stays live: a new driver
+        (app.live) reads on from the same source."""
         from .session import Session
         old = self.session
-        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None)
+        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None, reuse=old)
         if old.live is not None:
             from .live import LiveDriver
             session.live = LiveDriver(session, old.live.source)
         session.steps_per_frame = old.steps_per_frame if scene is self.scene else session.steps_per_frame
         self.scene = scene
-        self._attach(session, keep_camera=True)
+        self._attach(session, keep_camera=True, old=old)
 
     def apply_live(self, scene) -> None:
         """A reload that changes only live parameters (app.controls.reload_plan): into the running world."""
@@ -144,6 +147,7 @@ class Viewer:
             self.apply_live(scene)
         else:
             self.rebuild(scene)
+            how = "same world" if self.session.reused else "new world"
         self.message = ""
         self.note = f"reloaded {scene.path.name} ({how}) in {time.perf_counter() - t0:.2f} s"
         print(f"sandbox: {self.note}", file=sys.stderr)
