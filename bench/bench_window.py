@@ -9,7 +9,7 @@
 
     PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE]
-    PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild]
+    PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild | --reset]
     PYTHONPATH=. python bench/bench_window.py rebuild scenes/test_small.toml --width 320 --height 200
 """
 import argparse
@@ -126,6 +126,14 @@ def reload(args):
         v.frame([], set(), (0.5, 0.5), 1 / 60)
         win.show()
     text = path.read_text()
+    if args.reset:
+        for k in range(args.frames):
+            t0 = time.perf_counter()
+            v.frame(["r"], set(), (0.5, 0.5), 1 / 60)        # r: the scene again from frame 0
+            win.show()
+            print(f"reset {k} ({'same world' if v.session.reused else 'new world'}): {time.perf_counter() - t0:.3f} s "
+                  f"from the key to the scene drawn; load {os.getloadavg()[0]:.2f}")
+        return
     for k in range(args.frames):
         time.sleep(0.3)
         edit = text.replace("restitution = ", f"restitution = 0.{k + 1}0 #", 1)   # live: a parameter
@@ -175,6 +183,7 @@ def main():
     p.add_argument("--height", type=int, default=540)
     p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
+    p.add_argument("--reset", action="store_true", help="reload: press r instead of editing the file")
     args = p.parse_args()
     {"export": export, "window": window, "reload": reload, "rebuild": rebuild}[args.what](args)
 
