@@ -345,8 +345,14 @@ PAPER_COMMANDS = (
 """The existing scripts that print the paper's tables beside ours (docs/benchmarks.md has the
 longer runs); the suite keeps their output verbatim."""
 PEER_COMMANDS = (
-    ("Peers on fall_1k (1,000 particles, 0.4 s from rest): Warp's DEM example on cpu calibrated to our deepest "
-     "overlap, MuJoCo at its defaults", ["bench/bench_peers.py", "--scene", "scenes/bench/fall_1k.toml"]),
+    ("Peers on fall_1k (1,000 particles, 0.4 s from rest): LAMMPS's granular DEM and Warp's DEM example on cpu, "
+     "each calibrated to our deepest overlap; MuJoCo at its defaults", ["bench/bench_peers.py", "--scene",
+                                                                         "scenes/bench/fall_1k.toml"]),
+    ("LAMMPS on fall_10k (10,648 particles, 0.4 s from rest), calibrated to our deepest overlap, 1 and 2 OpenMP "
+     "threads", ["bench/bench_peers.py", "--scene", "scenes/bench/fall_10k.toml", "--peers", "lammps"]),
+    ("LAMMPS on fall_100k (97,336 particles, 0.4 s from rest), calibrated to our deepest overlap, 1 OpenMP thread "
+     "(the 10k run above compares 1 and 2)",
+     ["bench/bench_peers.py", "--scene", "scenes/bench/fall_100k.toml", "--peers", "lammps", "--lammps-threads", "1"]),
 )
 
 
@@ -393,7 +399,9 @@ def run_suite(out: Path, quick: bool = False, docs: Path | None = None, arches=(
             for part in PARTS:
                 if part not in parts and old.get(part):
                     doc[part] = old[part]
-                    doc.setdefault("kept_from", {})[part] = old.get("machine", {}).get("date")
+                    om = old.get("machine", {})
+                    doc.setdefault("kept_from", {})[part] = (old.get("kept_from", {}).get(part)
+                                                             or f"{om.get('date')}, commit {om.get('commit')}")
     if "scaling" in parts:
         doc["scaling"] = run_scaling(quick, list(arches), jobs if quick else 1, log)
     if "sweep" in parts:
