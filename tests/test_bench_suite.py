@@ -62,6 +62,71 @@ def test_scaling_scenes_are_the_generators_output_at_their_nominal_sizes():
         assert abs(n - want) / want < 0.15, (name, n)      # a lattice rounds its side to whole particles
 
 
+# ------------------------------------------------------------------ the peers (bench/bench_peers.py)
+
+def _peers():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("bench_peers", ROOT / "bench" / "bench_peers.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("exponent", [-0.5, -0.8, -1.0])
+def test_stiffness_calibration_reaches_the_target_overlap(exponent):
+    """An impact's deepest overlap goes as k^-1/2 (the first correction is then exact); a pile
+    pressed by its weight nearer k^-1: the later corrections fit the exponent from two runs."""
+    peers = _peers()
+    calls = []
+
+    def run(k):
+        calls.append(k)
+        return {"k_n": k, "deepest_overlap_r": 0.04 * (k / 5e4) ** exponent}
+    got = peers.calibrate(run, 1e5, 0.16, tries=4)
+    assert got["deepest_overlap_r"] == pytest.approx(0.16, rel=0.03)
+    assert len(calls) == len(got["calibration"]) <= (2 if exponent == -0.5 else 4)
+    # a run that never touched (overlap 0) stops the calibration instead of dividing by it
+    assert len(peers.calibrate(lambda k: {"k_n": k, "deepest_overlap_r": 0.0}, 1e5, 0.16, tries=4)["calibration"]) == 1
+
+
+def test_damping_ratio_gives_a_linear_dashpots_restitution():
+    # a spring-dashpot's restitution: e = exp(-zeta pi / sqrt(1 - zeta^2))
+    zeta = _peers().damping_ratio(0.1)
+    assert np.exp(-zeta * np.pi / np.sqrt(1 - zeta ** 2)) == pytest.approx(0.1, rel=1e-12)
+
+
+def test_peer_comparison_takes_each_peers_fastest_row_against_ours():
+    rows = [{"engine": "ours (cpu, f32)", "simulated_s_per_wall_s": 0.6, "deepest_overlap_r": 0.16},
+            {"engine": "lammps x (1 thread)", "simulated_s_per_wall_s": 0.1, "deepest_overlap_r": 0.16},
+            {"engine": "lammps x (2 threads)", "simulated_s_per_wall_s": 0.01, "deepest_overlap_r": 0.16},
+            {"engine": "warp", "skipped": "not installed"}]
+    (blank, line) = _peers().comparisons(rows)
+    assert "(1 thread)" in line and "**6x**" in line and "not met" in line
+
+
+def test_lammps_peer_lands_the_block_at_the_calibrated_overlap():
+    """LAMMPS (optional `bench` extra) on a 4^3 block dropped 5 cm: nothing lost through the
+    wall/gran walls, and the calibration lands within 3 % of the asked-for deepest overlap."""
+    peers = _peers()
+    try:
+        lammps = peers.load_lammps()
+        lammps.lammps(cmdargs=["-log", "none", "-screen", "none"]).close()
+    except Exception as err:            # not installed, or libmpi.so.12 not found
+        pytest.skip(f"lammps not usable: {err}")
+    r, m = 0.008, 1000 * 4 / 3 * np.pi * 0.008 ** 3
+    g = np.arange(4) * 2.06 * r
+    x0 = np.array([[a, 0.05 + b, c] for a in g for b in g for c in g])
+    lo, hi = (-0.1, 0.0, -0.1), (0.2, 0.3, 0.2)
+
+    def run(k):
+        return peers.lammps_run(lammps, x0, r, m, 0.1, lo, hi, 0.15, k, 1, record=True)
+    got = peers.calibrate(run, peers.impact_stiffness(x0, r, m, 0.0, 0.05), 0.05, tries=4)
+    assert got["atoms_left"] == len(x0)
+    assert got["deepest_overlap_r"] == pytest.approx(0.05, rel=0.03)
+    zeta = peers.damping_ratio(0.1)             # t_c of a damped pair (m_eff = m / 2); dt = t_c / 20
+    assert got["dt"] == pytest.approx(np.pi / (np.sqrt(got["k_n"] / (m / 2)) * np.sqrt(1 - zeta ** 2)) / 20, rel=1e-9)
+
+
 # ------------------------------------------------------------------ World.rewind / reconfigure
 
 def _small_world():
