@@ -37,7 +37,11 @@ SIZES = ("1k", "10k", "100k", "1m")
 SCALING_FRAMES = {"1k": 4, "10k": 4, "100k": 2, "1m": 1}
 """Timed frames after the warm-up frame: the falling blocks land at frame ~8 (a kernel first
 called at the landing would compile inside the timed window), so all of them end before."""
-QUICK_SCALING = ("fall_1k", "dam_1k")
+QUICK_SCALING = ("fall_1k",)
+"""--quick checks the report's shape, not speed: one scene.  Each worker process spends ~25 s of
+CPU getting its kernels ready even with Taichi's offline cache warm (26 s user for the fall_1k
+worker, 28 s for the quick stress case, 2026-12-17), and a second scene checks no more of the
+table's shape."""
 
 
 def peak_rss() -> int:
@@ -402,12 +406,15 @@ def run_suite(out: Path, quick: bool = False, docs: Path | None = None, arches=(
                     om = old.get("machine", {})
                     doc.setdefault("kept_from", {})[part] = (old.get("kept_from", {}).get(part)
                                                              or f"{om.get('date')}, commit {om.get('commit')}")
-    if "scaling" in parts:
-        doc["scaling"] = run_scaling(quick, list(arches), jobs if quick else 1, log)
-    if "sweep" in parts:
-        doc["sweep"] = run_sweep(quick, out, jobs, log)
-    if "stress" in parts:
-        doc["stress"] = run_stress(QUICK_STRESS if quick else STRESS_CASES, False, jobs, log)
+    measured = {"scaling": lambda: run_scaling(quick, list(arches), jobs if quick else 1, log),
+                "sweep": lambda: run_sweep(quick, out, jobs, log),
+                "stress": lambda: run_stress(QUICK_STRESS if quick else STRESS_CASES, False, jobs, log)}
+    chosen = [part for part in measured if part in parts]
+    # --quick: the parts side by side (each is one or two processes that mostly compile kernels: one
+    # after the other they leave a core idle); a measured suite runs them one after the other
+    with ThreadPoolExecutor(len(chosen) if quick and chosen else 1) as pool:
+        for part, rows in zip(chosen, list(pool.map(lambda part: measured[part](), chosen))):
+            doc[part] = rows
     if "paper" in parts:
         doc["paper"] = run_scripts(PAPER_COMMANDS, log)
     if "peers" in parts:

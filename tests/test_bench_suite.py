@@ -186,7 +186,7 @@ def test_quick_suite_writes_the_report_with_every_part(tmp_path):
     m = doc["machine"]
     assert m["cores"] >= 1 and m["cpu_model"] and m["commit"] and m["date"].endswith("UTC")
     scenes = {r["scene"]: r for r in doc["scaling"]}
-    assert set(scenes) == {"fall_1k", "dam_1k"}
+    assert set(scenes) == {"fall_1k"}
     for r in scenes.values():
         assert r["steps"] == 4 * r["frames"] and r["ms_per_step"] > 0 and r["peak_rss"] > 0
         assert set(r["stage_ms"]) <= set(STAGES) and {"narrow_phase", "contact_impulses"} <= set(r["stage_ms"])
