@@ -13,8 +13,8 @@ per second and the deepest overlap it reached (fraction of r).  Peers are option
 * **lammps**: PyPI ``lammps`` (its wheel links ``libmpi.so.12``: PyPI ``mpich`` installs it into
   the venv's ``lib/``, which is loaded here first, so no ``LD_LIBRARY_PATH`` is needed), units si,
   ``atom_style sphere``, ``pair_style gran/hooke`` (spring ``k_n``, normal dashpot
-  ``m_eff gamma_n v_n``, friction ``xmu = 0``: frictionless), the five walls as ``fix wall/gran
-  hooke`` planes with the same ``k_n`` and a ``gamma_n`` for the same damping ratio against a wall
+  ``m_eff gamma_n v_n``, friction ``xmu = 0``: frictionless), the domain's six walls as three
+  ``fix wall/gran hooke`` plane pairs with the same ``k_n`` and a ``gamma_n`` for the same damping ratio against a wall
   (``m_eff = m`` there), ``fix nve/sphere``, ``fix gravity``; dt = t_collision / 20 (particle
   pair), neighbour skin 0.3 r, rebuilt when needed.  ``k_n`` is calibrated (one thread, deepest
   overlap recorded every step inside LAMMPS: ``compute pair/local dist`` and the walls) until the
@@ -115,8 +115,9 @@ LAMMPS_SKIN = 0.3
 
 
 def lammps_run(lammps, x0, radius, mass, e, lo, hi, seconds, k_n, threads, record) -> dict:
-    """One LAMMPS run of the block from rest; ``record``: the deepest overlap (pairs and the five
-    walls, fraction of r) every step, else nothing but the timed ``run``."""
+    """One LAMMPS run of the block from rest; ``record``: the deepest overlap (pairs, the floor and
+    the four side walls; the block never reaches the ceiling; fraction of r) every step, else
+    nothing but the timed ``run``."""
     zeta = damping_ratio(e)
     m_eff = mass / 2
     gamma_pair = 2 * zeta * math.sqrt(k_n / m_eff)       # LAMMPS's dashpot force is m_eff gamma_n v_n
