@@ -258,7 +258,9 @@ BLOCK_STEPS = 12                 # 1/20 s: the impact and the light block's rebo
 def block_collision_run() -> dict:
     """A dense block (4000 kg/m^3) and a light one (1000 kg/m^3), cubic at 2.06 r, r = 1 cm,
     meeting at 6 m/s relative along x, the light one offset by half a spacing in y and z (so
-    the contacts are oblique), in free fall with no wall anywhere."""
+    the contacts are oblique), in free fall with no wall anywhere.  The World rechecks up to 8
+    collision passes a step, as a scene asks with ``physics.collision_passes = 8`` (auto under
+    gravity is 1: docs/benchmarks.md "Recheck from the effective start")."""
     rt = runtime_for("cpu", "f64")
     from sim.world import WorldConfig
     r = 0.01
@@ -271,21 +273,24 @@ def block_collision_run() -> dict:
     v = np.zeros_like(x)
     v[: len(xa), 0], v[len(xa):, 0] = 3.0, -3.0
     v[:, 2] = 0.5                 # a common drift in z: its momentum must survive too
-    cfg = WorldConfig(dt=H, gravity=(0.0, -G, 0.0), restitution=0.5)
+    cfg = WorldConfig(dt=H, gravity=(0.0, -G, 0.0), restitution=0.5, collision_passes=8)
     w = world(cfg, x, v, r, m)
     assert not cfg.has_domain and "contact_impulses" in w.enabled
     p0 = (m[:, None] * v).sum(axis=0)
     dp, pen, scale, updates = [], [], float(np.abs(m[:, None] * v).sum()), 0
+    passes = 0
     for k in range(BLOCK_STEPS):
         w.step()
         c = w.contact_report()
         pen.append(c["penetration_max"])
+        step_passes, passes = c["collision_passes"] - passes, c["collision_passes"]
         a = w.arrays()
         mv = a["m"][:, None] * a["v"]
         scale = max(scale, float(np.abs(mv).sum()))
         # velocity updates this step: each contact changes two particles once per sweep
-        # (collision sweeps, warm start, contact sweeps, shock pass), at most 2 iters + 2 sweeps
-        updates += 2 * c["contacts"] * (2 * cfg.solver_iterations + 2)
+        # (collision sweeps of every pass, warm start, contact sweeps, shock pass), at most
+        # (passes + 1) iters + 2 sweeps
+        updates += 2 * c["contacts"] * ((max(step_passes, 1) + 1) * cfg.solver_iterations + 2)
         dp.append(mv.sum(axis=0) - p0 - np.array([0.0, -G * H * (k + 1) * m.sum(), 0.0]))
     return {"eps": rt.eps, "dp": np.array(dp), "pen": np.array(pen), "updates": updates,
             "scale": scale, "n": len(x),
@@ -313,13 +318,13 @@ def test_block_collision_keeps_momentum():
     assert np.all(worst <= tol), (worst, tol)
 
 
-@pytest.mark.xfail(strict=True, reason="deepest overlap 0.43 r (43 % r, step 2 of the impact) "
-                                       "vs <= 10 % r: issue 14")
 def test_block_collision_overlap():
     # Bound (physical): the spheres are rigid, so an overlap is solver error, never material
     # compression; each approaching pair is a speculative contact whose constraint lets its
     # gap close only to zero by the step's end, so a converged solve leaves none.  The issue
     # allows 10 % r at any step of the impact (a 6 m/s relative speed is 1.25 r a step).
+    # With one collision pass (auto under gravity) it was 0.43 r: the second layer of each
+    # block meets the other's first after the first layers' bounce, unseen without a recheck.
     run = block_collision_run()
     deepest = float(run["pen"].max())
     print(f"block collision: deepest overlap per step {np.round(run['pen'], 4)} r")
