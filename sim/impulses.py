@@ -428,6 +428,18 @@ class CollisionImpulses:
             hit = 1
         return hit
 
+    @ti.func
+    def _cluster_earliest(self, state: ti.template(), clusters: ti.template(), n):
+        """label_toi[c] = the earliest impact time recorded in cluster c (the sentinel where
+        none); two top-level loops of the calling kernel.  Float atomic_min is exact in any
+        order: deterministic."""
+        for i in range(n):
+            self.label_toi[i] = _NOT_HIT
+        for i in range(n):
+            s = state.particle_impact_toi[i]
+            if s <= 1.0:
+                ti.atomic_min(self.label_toi[clusters.particle_cluster[i]], s)
+
     @ti.kernel
     def shift_to_effective(self, state: ti.template(), clusters: ti.template(), start: ti.template(), h: ti.f64):
         """Positions to the *effective start* of the step's second leg, for a recheck's
@@ -438,15 +450,11 @@ class CollisionImpulses:
         (from the step-start positions with the solved velocities it would see a path the
         particle never takes: it flies at v_impact until s).  Before s the effective path is
         fictitious (two particles that bounced off each other pass through each other on
-        it), so ``start`` (the narrow phase's ``particle_start``) gets s: a pair is tested
-        from the later of its two s on.  ``restore`` puts x back, bit for bit, and start to 0."""
+        it), so ``start`` (the narrow phase's ``particle_start``) gets s: the narrow phase
+        tests a pair of one cluster and a particle-collider pair from s on
+        (``_PairVisitor.test``).  ``restore`` puts x back, bit for bit, and start to 0."""
         n = state.particle_count[None]
-        for i in range(n):
-            self.label_toi[i] = _NOT_HIT
-        for i in range(n):
-            s = state.particle_impact_toi[i]
-            if s <= 1.0:
-                ti.atomic_min(self.label_toi[clusters.particle_cluster[i]], s)
+        self._cluster_earliest(state, clusters, n)
         for i in range(n):
             x = state.particle_x[i]
             self.x_saved[i] = x
@@ -491,15 +499,9 @@ class CollisionImpulses:
         flown into its own front layer, stopped at s = 0.04 (measured 1.3 r overlaps).  With
         one s per cluster the cluster moves rigidly (its pre-impulse motion) until its first
         impact, then with the solved velocities, which the solver keeps apart.  An isolated
-        pair is its own cluster: its binary time of impact is kept exactly.
-        Float atomic_min is exact in any order: deterministic."""
+        pair is its own cluster: its binary time of impact is kept exactly."""
         n = state.particle_count[None]
-        for i in range(n):
-            self.label_toi[i] = _NOT_HIT
-        for i in range(n):
-            s = state.particle_impact_toi[i]
-            if s <= 1.0:
-                ti.atomic_min(self.label_toi[clusters.particle_cluster[i]], s)
+        self._cluster_earliest(state, clusters, n)
         for i in range(n):
             if state.particle_impact_toi[i] > 1.0:
                 state.particle_impact_toi[i] = 0.0

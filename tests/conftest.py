@@ -124,6 +124,10 @@ SLOW_IN_DEFAULT_BUDGET = {
     "test_window.py::test_orbit_pause_reset_and_screenshots_show_each_change":
         "test_window::test_window_opens_takes_screenshot_and_closes_on_escape, test_controls (its reset "
         "rebuilds the World: minutes of kernel compiles under load)",
+    # fourth pass (2026-12-17, `pytest -n 2 --durations=25`, 33.5 min at load 2-4)
+    "test_builder.py::test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene":
+        "test_builder::test_reset_reuses_world_and_renderer_and_draws_frame_2_again_to_the_level "
+        "(the same reuse path; 423 s: two f64 worlds stepped 12 frames, every figure compared)",
 }
 
 
