@@ -278,36 +278,8 @@ def load_into_world(world, built: InitialState, scene: Scene, deterministic: boo
     changes = {k: getattr(cfg, k) for k in World.RECONFIGURABLE if getattr(cfg, k) != kept[k]}
     if changes:
         world.reconfigure(**changes)
-    world.cfg = cfg
-    world.set_parameters(gravity=cfg.gravity, restitution=cfg.restitution)
-    _load_restitution(world, cfg)
-    world.enabled = {s.name for s in world.plan if s.enabled}
-    world.inert = False
-    world.position_limit = position_limit(cfg, init.x)
+    world.adopt(cfg, init.x)
     return init
-
-
-def _load_restitution(world, cfg) -> None:
-    """The walls' and colliders' restitution as a World takes them from ``cfg`` at build
-    (``World.__init__`` and ``World._init_detection``): the walls' is the domain's own or the
-    particles', a collider's its own or the particles'; in the colliders' field, the domain first."""
-    world.wall_restitution = float(cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution)
-    if world.colliders is None:
-        return
-    values = [world.wall_restitution] if cfg.has_domain else []
-    values += [float(cfg.restitution if c.get("restitution") is None else c["restitution"]) for c in cfg.colliders]
-    field = world.colliders.collider_restitution
-    held = field.to_numpy()
-    held[:len(values)] = values
-    field.from_numpy(held)
-
-
-def position_limit(cfg, x: np.ndarray) -> float:
-    """[m] beyond this |x| a step is a blow-up: as ``World.__init__`` sets it (tests/test_builder.py
-    checks the two agree)."""
-    span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
-        float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
-    return 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
 
 
 MIN_SAMPLE_RATE = 1000    # [Hz] below this a file holds no sound the spectrum or the features can use

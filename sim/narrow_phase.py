@@ -137,10 +137,6 @@ class _PairVisitor:
         p = self.x[a] - self.x[b]
         R = self.radius[a] + self.radius[b]
         n, dist = _unit(p, ti.Vector([0.0, 1.0, 0.0]))   # coincident centres: any unit normal
-        sa = self.narrow.particle_approach[a]
-        sb = self.narrow.particle_approach[b]
-        reach = ti.max(self.narrow.step_shell[None] * ti.min(self.radius[a], self.radius[b]),
-                       self.narrow.step_reach[None] * h * (ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))))
         gap = dist - R
         d = h * (self.v[a] - self.v[b])                   # relative displacement in the step
         # A recheck pass (``particle_start`` > 0, x the effective start): a particle's path is
@@ -161,9 +157,10 @@ class _PairVisitor:
             p = p + back
             n, dist = _unit(p, n)
             gap = dist - R
-            sa_n = ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))
-            reach = ti.max(self.narrow.step_shell[None] * ti.min(self.radius[a], self.radius[b]),
-                           self.narrow.step_reach[None] * h * sa_n)
+        sa = self.narrow.particle_approach[a]
+        sb = self.narrow.particle_approach[b]
+        reach = ti.max(self.narrow.step_shell[None] * ti.min(self.radius[a], self.radius[b]),
+                       self.narrow.step_reach[None] * h * (ti.abs(sa.dot(n)) + ti.abs(sb.dot(n))))
         hit = False
         normal = n
         toi = gap * 0.0

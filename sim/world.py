@@ -227,8 +227,7 @@ class World:
         self.gravity = tuple(float(c) for c in cfg.gravity)
         self.restitution = float(cfg.restitution)       # particle-particle; set_parameters changes both
         self.threshold = cfg.auto_threshold()
-        e_wall = cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution
-        self.wall_restitution = float(e_wall)
+        self.wall_restitution = wall_restitution(cfg)
         self.step_index = 0
         self.time = 0.0
         self.stage_seconds = {s: 0.0 for s in PIPELINE if s in self.enabled}   # excluding first calls
@@ -245,9 +244,7 @@ class World:
         self.collision_passes_run = 0   # collision passes solved (a step's first + its rechecks)
         self._gated = False         # the inert gate applies (``_init_detection``)
         self._init_detection(n, np.asarray(radius, np.float64))
-        span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
-            float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
-        self.position_limit = 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
+        self.position_limit = position_limit(cfg, x)
 
     # ------------------------------------------------------------------ detection + solver buffers
 
@@ -270,10 +267,7 @@ class World:
             specs.append({"shape": "domain", "min": cfg.domain_min, "max": cfg.domain_max,
                           "restitution": self.wall_restitution})
         for c in cfg.colliders:
-            spec = dict(c)
-            if spec.get("restitution") is None:
-                spec["restitution"] = cfg.restitution
-            specs.append(spec)
+            specs.append(dict(c, restitution=collider_restitution(cfg, c)))
         self.colliders = Colliders(specs, real) if specs else None
         r_max = float(radius.max())
         self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
@@ -500,6 +494,27 @@ class World:
         self._last_momentum = None
         self.reset_timers()
 
+    def adopt(self, cfg: WorldConfig, x) -> None:
+        """Take ``cfg`` for a scene loaded into this World in place of a new one (app.builder.
+        load_into_world, after ``rewind`` and ``reconfigure``): ``cfg`` may differ from the
+        built one only in ``RECONFIGURABLE`` settings and the restitution, so the stage plan and
+        every field stay.  Gravity, the restitution (the particles', the walls' and each
+        collider's, as at build) and the enabled stages go back to ``cfg``'s (live controls may
+        have moved them); the blow-up limit follows the new positions ``x``."""
+        self.cfg = cfg
+        self.set_parameters(gravity=cfg.gravity, restitution=cfg.restitution)
+        self.wall_restitution = wall_restitution(cfg)
+        if self.colliders is not None:
+            values = ([self.wall_restitution] if cfg.has_domain else []) + \
+                [collider_restitution(cfg, c) for c in cfg.colliders]
+            field = self.colliders.collider_restitution
+            held = field.to_numpy()
+            held[:len(values)] = values
+            field.from_numpy(held)
+        self.enabled = {s.name for s in self.plan if s.enabled}
+        self.inert = False
+        self.position_limit = position_limit(cfg, x)
+
     # ------------------------------------------------------------------ stepping
 
     def step(self, check: bool = False) -> None:
@@ -709,6 +724,24 @@ class World:
         if getattr(self, "emitter", None) is not None:
             self.emitter.emit_time[:] = doc["emit_time"]
         self._log_rows, self._log_steps = 0, []
+
+
+def wall_restitution(cfg: WorldConfig) -> float:
+    """The domain walls' restitution: the domain's own, else the particles'."""
+    return float(cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution)
+
+
+def collider_restitution(cfg: WorldConfig, spec: dict) -> float:
+    """A static collider's restitution: its own, else the particles'."""
+    return float(cfg.restitution if spec.get("restitution") is None else spec["restitution"])
+
+
+def position_limit(cfg: WorldConfig, x) -> float:
+    """[m] beyond this |x| a step is a blow-up (NumericalError): a million times the scene's
+    size (the domain's, else the span of the positions) plus its offset from the origin."""
+    span = np.ptp(x, axis=0).max() if cfg.domain_min is None else \
+        float(np.max(np.subtract(cfg.domain_max, cfg.domain_min)))
+    return 1e6 * max(1.0, float(span) + float(np.abs(x).max()))
 
 
 def smallest_cell(cfg: WorldConfig, radius_max: float, margin: float, enabled) -> float:
