@@ -178,6 +178,8 @@ class Viewer:
         if act.reset:
             self.rebuild(self.scene)
             self.note = "reset"
+            if self.message.startswith("numerical"):   # the failure paused it: the new run goes on
+                self.message, self.paused = "", False
         self.reload_if_saved(time.monotonic())
         s = self.session
         s.camera = self.input.camera.as_tuple()

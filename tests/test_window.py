@@ -219,3 +219,34 @@ def test_a_reset_in_the_live_window_keeps_reading_the_same_source(tmp_path):
     assert viewer.session.live is not None and viewer.session.live.source is source
     assert source.position == read + round(1 / scene.meta.fps * source.sample_rate)
     window.destroy()
+
+
+def test_reset_after_a_numerical_failure_runs_the_scene_again(tmp_path):
+    # Reference: a NumericalError in a frame stops the simulation with its message in the panel
+    # ("numerical failure, paused (r resets)"); `r` rebuilds the scene (Viewer.rebuild), clears
+    # that message and lets the new run go on, so the next frame advances it.
+    # Offscreen GGUI window (show_window=False): Vulkan (lavapipe here), no display needed.
+    require_arch("vulkan")
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app.scene import load_scene
+    from app.session import Session
+    from app.viewer import Viewer
+    from sim.world import NumericalError
+    scene = load_scene(ROOT / "scenes" / "test_small.toml")
+    session = Session(scene, render=False)
+
+    def fail():
+        raise NumericalError(3, 0, "dynamics", "position not finite")
+    session.advance_frame = fail
+    window = ti.ui.Window("numerical reset", (64, 48), show_window=False, vsync=False)
+    viewer = Viewer(scene, window, session, tmp_path / "shots", load_scene)
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
+    assert viewer.message.startswith("numerical") and viewer.paused
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)                 # stopped: nothing runs
+    assert viewer.frame(["r"], set(), (0.9, 0.5), 1 / 30)              # reset, then one frame
+    assert viewer.message == "" and not viewer.paused
+    assert viewer.session is not session and viewer.session.frame_index == 1
+    window.destroy()
