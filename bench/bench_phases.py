@@ -1,12 +1,14 @@
 """Milliseconds per step, frame by frame, through a scene's phases (free fall, impact, settling).
 
-    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--threads T] [--json FILE]
+    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--threads T] [--json FILE] [--no-calm]
 
 Builds the World users run (app.builder), cpu arch, the scene's precision; frame 0 (the first
 calls compile) is run untimed.  Prints per frame: wall ms per step, contacts, inert steps of the
-frame (``World.inert``: no cluster build or solve) and the deepest overlap of the frame, then
+frame (``World.inert``: no cluster build or solve), detections skipped so far (sim.calm) and
+the deepest overlap of the frame, then
 the median ms/step and particle-steps/s of each phase: frames before the first non-inert step
-(free fall), the next ``--impact`` frames, and the rest (settling).
+(free fall), the next ``--impact`` frames, and the rest (settling); last, each stage's mean
+ms/step over the timed frames (``World.stage_ms``).
 """
 import argparse
 import json
@@ -25,6 +27,8 @@ def main() -> None:
     ap.add_argument("--impact", type=int, default=4, help="frames counted as the impact phase")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--json")
+    ap.add_argument("--no-calm", action="store_true",
+                    help="detect in every step, as before calm steps (WorldConfig.skip_calm_detection = False)")
     a = ap.parse_args()
     import numpy as np
 
@@ -34,9 +38,12 @@ def main() -> None:
     scene = load_scene(a.scene)
     runtime.init("cpu", scene.meta.precision, threads=a.threads or None)
     w, _ = build_world(scene)
+    if a.no_calm:
+        w.calm = None       # what skip_calm_detection = False builds: no proof, every step detects
     sub = scene.meta.substeps
     w.advance(sub)
     w.contact_report()
+    w.reset_timers()
     rows = []
     for f in range(1, a.frames + 1):
         inert0 = getattr(w, "inert_steps", 0)
@@ -45,9 +52,9 @@ def main() -> None:
         ms = 1e3 * (time.perf_counter() - t) / sub
         rep = w.contact_report()
         rows.append(dict(frame=f, ms_per_step=ms, contacts=rep["contacts"],
-                         inert=getattr(w, "inert_steps", 0) - inert0,
+                         inert=getattr(w, "inert_steps", 0) - inert0, skipped=rep.get("detections_skipped", 0),
                          overlap_max=rep["penetration_frame_max"]))
-        print(f"frame {f:3d}  {ms:8.1f} ms/step  contacts {rep['contacts']:8d}  inert {rows[-1]['inert']}/{sub}"
+        print(f"frame {f:3d}  {ms:8.1f} ms/step  contacts {rep['contacts']:8d}  inert {rows[-1]['inert']}/{sub}  detections skipped {rows[-1]['skipped']}"
               f"  deepest {rep['penetration_frame_max']:.4f} r", flush=True)
     first_live = next((i for i, r in enumerate(rows) if r["inert"] < sub), len(rows))
     phases = {"free_fall": rows[:first_live], "impact": rows[first_live:first_live + a.impact],
@@ -62,6 +69,8 @@ def main() -> None:
                                    "particle_steps_per_s": n / (med * 1e-3)}
             print(f"{name:10s} frames {rs[0]['frame']}-{rs[-1]['frame']}: {med:.1f} ms/step = "
                   f"{n / (med * 1e-3) / 1e6:.2f} M particle-steps/s")
+    out["stage_ms"] = w.stage_ms()
+    print("stage ms/step over the timed frames: " + ", ".join(f"{k} {v:.2f}" for k, v in out["stage_ms"].items()))
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
 

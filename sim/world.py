@@ -63,6 +63,7 @@ class WorldConfig:
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
     collision_passes: int = 0                   # detect + collision solve rounds per step; 0: auto (World.passes)
     skip_inert_steps: bool = True               # no cluster build or solve in a step with no live contact (World._gate)
+    skip_calm_detection: bool = True            # no detection either in a step proved inert without it (sim.calm)
 
     def contact_velocities(self) -> bool:
         """The contact stage solves Eq. 11 on velocities (under gravity, or asked for with
@@ -241,6 +242,7 @@ class World:
         self.max_radius = float(np.max(radius))
         self.inert = False          # this step has nothing to solve (``_found``)
         self.inert_steps = 0        # steps whose clusters and solves were skipped
+        self.detections_skipped = 0  # inert steps whose broad and narrow phases were skipped too (sim.calm)
         self.collision_passes_run = 0   # collision passes solved (a step's first + its rechecks)
         self._gated = False         # the inert gate applies (``_init_detection``)
         self._init_detection(n, np.asarray(radius, np.float64))
@@ -281,6 +283,13 @@ class World:
         # the gate applies where a solve would follow (clusters alone, e.g. for their
         # statistics, are built every step)
         self._gated = cfg.skip_inert_steps and bool({"collision_impulses", "contact_impulses"} & self.enabled)
+        # calm steps (sim.calm): proved inert from the last inert detection, not detected again;
+        # not where particles enter (the emitter places them against the last grid)
+        self.calm = None
+        if self._gated and cfg.skip_calm_detection and "emission" not in self.enabled:
+            from .calm import CalmProof
+            self.calm = CalmProof(real, self.margin, r_max)
+        self._skip_detection = False    # this step's broad and narrow phases are skipped (calm)
         r_min = float(radius.min())
         # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
         # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
@@ -326,7 +335,16 @@ class World:
     def _stage_integrate_velocities(self):
         dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
 
+    def _calm_key(self) -> tuple:
+        return (self.state.count(), self.state.writes)
+
     def _stage_broad_phase(self):
+        # a calm step (sim.calm): proved inert without a detection, so none is made; a recheck
+        # pass never gets here with a proof (a live step ends it)
+        self._skip_detection = self.calm is not None and self.calm.G is not None and \
+            self.calm.holds(self.state, self.model, self.colliders, self.h, self._calm_key())
+        if self._skip_detection:
+            return
         cfg = self.cfg
         self.narrow.prepare(self.state, self.model, self.colliders, self.h, cfg.speculative_reach,
                             cfg.speculative_shell)
@@ -354,6 +372,13 @@ class World:
         return found, live
 
     def _stage_narrow_phase(self, report: bool = True):
+        if self._skip_detection and report:
+            # proved inert: no contact is live, none overlaps (penetration 0); the contact
+            # buffer keeps the last detection's set, which nothing reads in an inert step
+            self.inert = True
+            self.detections_skipped += 1
+            self.penetration_step.fill(0)
+            return
         self._detect()
         pushed, live = self._found()
         if pushed > self.contacts.capacity:
@@ -370,6 +395,12 @@ class World:
             # it sees the same positions (its penetration is counted once)
             self.inert = self._gated and live == 0
             _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
+            if self.calm is not None:
+                if self.inert:      # the next steps may be proved inert from this one
+                    self.calm.start(self.state, self.model, self.colliders, self.contacts, self.h,
+                                    self._calm_key())
+                else:
+                    self.calm.clear()
 
     def _stage_clusters(self):
         if self.inert:
@@ -472,6 +503,7 @@ class World:
         self.h = float(self.cfg.dt)
         self.threshold = self.cfg.auto_threshold()
         self.time = self.step_index * self.h
+        self._end_calm()
         if self.contacts is not None and self.cfg.max_push_speed < 0:
             r_min = float(self.model.particle_radius.to_numpy()[: self.capacity].min())
             self.max_push_speed = 0.01 * r_min / self.h
@@ -485,6 +517,8 @@ class World:
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
         self.inert_steps = 0
+        self.detections_skipped = 0
+        self._end_calm()
         self.collision_passes_run = 0
         self.cluster_events.keep_before(0)
         if self.contacts is not None:
@@ -514,6 +548,12 @@ class World:
         self.enabled = {s.name for s in self.plan if s.enabled}
         self.inert = False
         self.position_limit = position_limit(cfg, x)
+        self._end_calm()
+
+    def _end_calm(self) -> None:
+        """Positions, velocities or settings set from outside a step: the next step detects."""
+        if getattr(self, "calm", None) is not None:
+            self.calm.clear()
 
     # ------------------------------------------------------------------ stepping
 
@@ -594,6 +634,7 @@ class World:
         count, step = snap
         _copy_xv(self._backup_x, self._backup_v, self.state.particle_x, self.state.particle_v, count)
         self.state.particle_count[None] = count
+        self._end_calm()
         self.step_index = step
         self.time = step * self.h
         self._log_rows, self._log_steps = 0, []                            # pending rows: replayed
@@ -634,7 +675,7 @@ class World:
             return {"contacts": 0, "contacts_max": 0, "contact_capacity": 0, "contact_overflow": False,
                     "contact_grows": 0, "penetration_max": 0.0, "penetration_mean": 0.0,
                     "penetration_frame_max": 0.0, "penetration_frame_mean": 0.0, "overlapping_contacts": 0,
-                    "inert_steps": 0, "collision_passes": 0}
+                    "inert_steps": 0, "detections_skipped": 0, "collision_passes": 0}
         p = self.penetration_step.to_numpy()
         f = self.penetration_frame.to_numpy()
         self.penetration_frame.fill(0)
@@ -646,6 +687,7 @@ class World:
                "penetration_frame_max": float(f[0]), "penetration_frame_mean": float(f[1] / f[2]) if f[2] > 0 else 0.0,
                "overlapping_contacts": int(p[2]),
                "inert_steps": int(self.inert_steps),    # steps without clusters or solves (_found)
+               "detections_skipped": int(self.detections_skipped),   # of those, proved without detection (sim.calm)
                "collision_passes": int(self.collision_passes_run)}   # the steps' passes (first + rechecks)
         return doc
 
@@ -714,6 +756,7 @@ class World:
             if a.shape != want:
                 raise ValueError(f"checkpoint field {k} has shape {a.shape}, this world's is {want}")
             f.from_numpy(a)
+        self._end_calm()
         self.step_index = int(doc["step_index"])
         self.time = self.step_index * self.h
         self.contact_grows, self.contact_max = int(doc["contact_grows"]), int(doc["contact_max"])
