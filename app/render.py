@@ -284,10 +284,13 @@ class OcclusionGrid:
         self._particle_terms(state)
 
     @ti.func
-    def sample(self, field: ti.template(), p, outside):
-        """Trilinear value of ``field`` at world point p (``outside`` beyond the grid)."""
+    def locate(self, p):
+        """Where world point p falls for trilinear sampling: (cell, f), the lowest of the 8 cells
+        packed as ix | iy << 10 | iz << 20 (GRID_MAX <= 1023) and the weights' fractions, or cell
+        -1 beyond the grid.  Every field sampled at one point shares it (``sample_at``)."""
         g = (p - ti.Vector(self.lo)) / self.cell - 0.5
-        val = outside
+        cell = -1
+        f = ti.Vector([0.0, 0.0, 0.0])
         hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
         if (g[0] > -1.0 and g[1] > -1.0 and g[2] > -1.0 and g[0] < hi[0] and g[1] < hi[1]
                 and g[2] < hi[2]):
@@ -295,6 +298,16 @@ class OcclusionGrid:
             base = ti.min(ti.cast(ti.floor(gc), ti.i32), hi - 2)
             base = ti.max(base, 0)
             f = ti.min(ti.max(gc - ti.cast(base, ti.f32), 0.0), 1.0)
+            cell = base[0] | (base[1] << 10) | (base[2] << 20)
+        return cell, f
+
+    @ti.func
+    def sample_at(self, field: ti.template(), cell, f, outside):
+        """Trilinear value of ``field`` at a point ``locate`` gave (``outside`` beyond the grid)."""
+        val = outside
+        if cell >= 0:
+            hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
+            base = ti.Vector([cell & 1023, (cell >> 10) & 1023, cell >> 20])
             val = 0.0
             for o in ti.static(ti.grouped(ti.ndrange(2, 2, 2))):
                 c = ti.min(base + o, hi - 1)
@@ -305,13 +318,29 @@ class OcclusionGrid:
         return val
 
     @ti.func
+    def sample(self, field: ti.template(), p, outside):
+        """Trilinear value of ``field`` at world point p (``outside`` beyond the grid)."""
+        cell, f = self.locate(p)
+        return self.sample_at(field, cell, f, outside)
+
+    @ti.func
+    def light_at(self, cell, f):
+        """(sky, ao) at a point ``locate`` gave (see ``light_terms``)."""
+        sky = self.sample_at(self.sky, cell, f, 1.0)
+        occ = self.sample_at(self.occupancy, cell, f, 0.0)
+        return sky, 1.0 - 0.7 * ti.min(occ / 0.6, 1.0)
+
+    @ti.func
+    def light_point(self, p, n):
+        """The point whose light a surface point p with normal n takes: half a cell out along n."""
+        return p + n * (0.6 * self.cell)
+
+    @ti.func
     def light_terms(self, p, n):
         """(sky, ao) at a surface point p with normal n: light from above reaching p, and
         1 - the occupancy half a cell out along n (ambient occlusion)."""
-        q = p + n * (0.6 * self.cell)
-        sky = self.sample(self.sky, q, 1.0)
-        occ = self.sample(self.occupancy, q, 0.0)
-        return sky, 1.0 - 0.7 * ti.min(occ / 0.6, 1.0)
+        cell, f = self.locate(self.light_point(p, n))
+        return self.light_at(cell, f)
 
     @ti.kernel
     def _particle_terms(self, state: ti.template()):
@@ -320,8 +349,9 @@ class OcclusionGrid:
         for i in range(state.particle_count[None]):
             p = ti.cast(state.particle_x[i], ti.f32)
             top = self.sample(self.sky, p + ti.Vector([0.0, 0.6 * self.cell, 0.0]), 1.0)
-            mid = self.sample(self.sky, p, 1.0)
-            occ = self.sample(self.occupancy, p, 0.0)
+            cell, f = self.locate(p)
+            mid = self.sample_at(self.sky, cell, f, 1.0)
+            occ = self.sample_at(self.occupancy, cell, f, 0.0)
             self.particle_light[i] = ti.Vector([top, mid, 1.0 - 0.55 * ti.min(ti.max(occ - 0.25, 0.0) / 0.45, 1.0)])
 
     @ti.kernel
@@ -348,6 +378,17 @@ class Renderer:
         # cpu arch in place; on a GPU Taichi copies it back after the launch), so no field -> numpy pass
         self.frame = np.zeros((self.height, self.width, 3), np.uint8)
         self.gamma_table = ti.field(ti.f32, GAMMA_TABLE + 1)
+        # per pixel, the domain's far walls while the camera stays (_cache_domain; env_key: for
+        # which camera): distance [m] (1e30: no wall), ambient and direct parts of the lit colour
+        # and the fog's share (linear RGB), the occlusion grid cell and weights of its light
+        shape = (self.width, self.height)
+        self.env_t = ti.field(ti.f32, shape)
+        self.env_ambient = ti.Vector.field(3, ti.f32, shape)
+        self.env_direct = ti.Vector.field(3, ti.f32, shape)
+        self.env_fog = ti.Vector.field(3, ti.f32, shape)
+        self.env_cell = ti.field(ti.i32, shape)
+        self.env_frac = ti.Vector.field(3, ti.f32, shape)
+        self.env_key = None
         self.gamma_table.from_numpy(gamma_table())
         self.collider_kind = ti.field(ti.i32, MAX_COLLIDERS)
         self.collider_param = ti.Vector.field(16, ti.f32, MAX_COLLIDERS)
@@ -376,6 +417,7 @@ class Renderer:
     # ------------------------------------------------------------------ setup
 
     def set_scene(self, domain_min, domain_max, colliders) -> None:
+        self.env_key = None                 # the walls' cache is the old domain's
         if domain_min is not None:
             self.has_domain = 1
             self.domain_lo, self.domain_hi = tuple(map(float, domain_min)), tuple(map(float, domain_max))
@@ -604,15 +646,20 @@ class Renderer:
         return sky, ao
 
     @ti.func
-    def _lit(self, n, d, base, shininess, spec_k, sky, ao):
-        """Lambert + hemisphere ambient + Blinn specular, times the occlusion grid's sky and AO terms."""
+    def _lit_parts(self, n, d, base, shininess, spec_k):
+        """Lambert + hemisphere ambient + Blinn specular as (ambient, direct): the colour is
+        ambient * ao + direct * (0.22 + 0.78 sky), linear in the occlusion grid's two terms."""
         light = ti.Vector(LIGHT).normalized()
         diff = ti.max(n.dot(light), 0.0)
         hv = (light - d).normalized()
         spec = ti.pow(ti.max(n.dot(hv), 0.0), shininess)
-        vis = 0.22 + 0.78 * sky
-        amb = (0.21 + 0.09 * n[1]) * ao
-        return base * (amb + 0.82 * diff * vis) + spec_k * spec * vis
+        return base * (0.21 + 0.09 * n[1]), base * (0.82 * diff) + spec_k * spec
+
+    @ti.func
+    def _lit(self, n, d, base, shininess, spec_k, sky, ao):
+        """Lambert + hemisphere ambient + Blinn specular, times the occlusion grid's sky and AO terms."""
+        amb, direct = self._lit_parts(n, d, base, shininess, spec_k)
+        return amb * ao + direct * (0.22 + 0.78 * sky)
 
     @ti.func
     def _fog(self, col, t, bgc, fog_near, fog_span):
@@ -635,11 +682,11 @@ class Renderer:
         return col + 0.06 * rim * ti.Vector([0.7, 0.8, 1.0])
 
     @ti.func
-    def _environment(self, d, eye, bgc, dlo, dhi, has_domain: ti.template(), has_colliders: ti.template(),
+    def _environment(self, px, py, d, eye, bgc, has_domain: ti.template(), has_colliders: ti.template(),
                      fog_near, fog_span):
         """(t, colour) of what a ray meets behind the particles: a collider, the inside of the
         domain box (its far walls, checkered; the floor carries the particles' shadow) or the
-        background (t = 1e30)."""
+        background (t = 1e30).  The walls come from the cache ``_cache_domain`` filled."""
         col = bgc
         t_best = 1e30
         if ti.static(has_colliders):  # compiled only for scenes with colliders
@@ -651,46 +698,86 @@ class Renderer:
                 col = self._fog(self._lit(nn, d, ti.Vector([0.50, 0.52, 0.58]), 24.0, 0.08, sky, ao),
                                 tc, bgc, fog_near, fog_span)
         if ti.static(has_domain):
-            if t_best > 1e29:
-                # inside of the domain box: the far walls, where the ray leaves the box
-                t_exit = 1e30
-                ax = 0
-                t_enter = -1e30
-                for a in ti.static(range(3)):
-                    if ti.abs(d[a]) > 1e-9:
-                        t1 = (dlo[a] - eye[a]) / d[a]
-                        t2 = (dhi[a] - eye[a]) / d[a]
-                        tf = ti.max(t1, t2)
-                        t_enter = ti.max(t_enter, ti.min(t1, t2))
-                        if tf < t_exit:
-                            t_exit = tf
-                            ax = a
-                if t_exit > 0 and t_enter <= t_exit:
-                    p = eye + t_exit * d
-                    u = (p - dlo) / (dhi - dlo)
-                    chk = 0
-                    n = ti.Vector([0.0, 0.0, 0.0])
-                    for a in ti.static(range(3)):
-                        if a != ax:
-                            chk += ti.cast(ti.floor(u[a] * 8.0), ti.i32)
-                        else:
-                            n[a] = -1.0 if d[a] > 0 else 1.0
-                    shade = 0.15 if ax == 1 else 0.10
-                    if chk % 2 == 0:
-                        shade *= 1.15
-                    base = ti.Vector([shade, shade, shade * 1.08])
-                    t_best = t_exit
-                    sky, ao = self._surface_terms(p, n)
-                    col = self._fog(self._lit(n, d, base, 16.0, 0.03, sky, ao), t_exit, bgc, fog_near, fog_span)
+            if t_best > 1e29 and self.env_t[px, py] < 1e29:
+                # inside of the domain box (its far walls): geometry and lighting from the
+                # per-pixel cache (_cache_domain); only the occlusion grid's terms are this frame's
+                t_best = self.env_t[px, py]
+                sky, ao = 1.0, 1.0
+                if ti.static(self.has_grid):
+                    sky, ao = self.grid.light_at(self.env_cell[px, py], self.env_frac[px, py])
+                col = self.env_ambient[px, py] * ao + self.env_direct[px, py] * (0.22 + 0.78 * sky) \
+                    + self.env_fog[px, py]
         return t_best, col
+
+    @ti.func
+    def _domain_wall(self, d, eye, dlo, dhi):
+        """Where the ray (eye, d) leaves the domain box, seen from inside: (t, point, inward normal,
+        checkered base colour); t = 1e30 where it misses the box."""
+        t_exit = 1e30
+        ax = 0
+        t_enter = -1e30
+        for a in ti.static(range(3)):
+            if ti.abs(d[a]) > 1e-9:
+                t1 = (dlo[a] - eye[a]) / d[a]
+                t2 = (dhi[a] - eye[a]) / d[a]
+                tf = ti.max(t1, t2)
+                t_enter = ti.max(t_enter, ti.min(t1, t2))
+                if tf < t_exit:
+                    t_exit = tf
+                    ax = a
+        t = 1e30
+        p = ti.Vector([0.0, 0.0, 0.0])
+        n = ti.Vector([0.0, 0.0, 0.0])
+        base = ti.Vector([0.0, 0.0, 0.0])
+        if t_exit > 0 and t_enter <= t_exit:
+            t = t_exit
+            p = eye + t_exit * d
+            u = (p - dlo) / (dhi - dlo)
+            chk = 0
+            for a in ti.static(range(3)):
+                if a != ax:
+                    chk += ti.cast(ti.floor(u[a] * 8.0), ti.i32)
+                else:
+                    n[a] = -1.0 if d[a] > 0 else 1.0
+            shade = 0.15 if ax == 1 else 0.10
+            if chk % 2 == 0:
+                shade *= 1.15
+            base = ti.Vector([shade, shade, shade * 1.08])
+        return t, p, n, base
+
+    @ti.kernel
+    def _cache_domain(self, eye: ti.types.vector(3, ti.f32), fwd: ti.types.vector(3, ti.f32),
+                      right: ti.types.vector(3, ti.f32), up: ti.types.vector(3, ti.f32), tan_half: ti.f32,
+                      aspect: ti.f32, bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32),
+                      dhi: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32):
+        """Per pixel, what of the domain's far walls does not change while the camera stays: the
+        wall's distance, its lit colour split into the parts the grid's AO and sky terms scale
+        (fog applied: colour = ambient * ao + direct * (0.22 + 0.78 sky) + fog), and where
+        its light is sampled.  Run by ``render`` when the camera (or the domain) changed."""
+        for px, py in self.env_t:
+            bgc = self._background(px, py, bg)
+            d = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
+            t, p, n, base = self._domain_wall(d, eye, dlo, dhi)
+            self.env_t[px, py] = t
+            cell = -1
+            f = ti.Vector([0.0, 0.0, 0.0])
+            amb, direct = self._lit_parts(n, d, base, 16.0, 0.03)
+            fog = 0.55 * ti.min(ti.max((t - fog_near) / fog_span, 0.0), 1.0)    # as _fog
+            if ti.static(self.has_grid):
+                if t < 1e29:
+                    cell, f = self.grid.locate(self.grid.light_point(p, n))
+            self.env_ambient[px, py] = amb * (1.0 - fog)
+            self.env_direct[px, py] = direct * (1.0 - fog)
+            self.env_fog[px, py] = bgc * fog
+            self.env_cell[px, py] = cell
+            self.env_frac[px, py] = f
 
     @ti.kernel
     def _shade(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
                up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32,
-               bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32),
-               fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(), has_colliders: ti.template(),
-               frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+               bg: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(),
+               has_colliders: ti.template(), frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         for px, py in self.pixel_key:
             bgc = self._background(px, py, bg)
             dc = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
@@ -703,7 +790,7 @@ class Renderer:
             if need_env:
                 # what lies behind: needed where a ray may miss every candidate (particles lie
                 # inside the domain box, so in front of its far walls; colliders may be nearer)
-                t_env, env = self._environment(dc, eye, bgc, dlo, dhi, has_domain, has_colliders, fog_near,
+                t_env, env = self._environment(px, py, dc, eye, bgc, has_domain, has_colliders, fog_near,
                                                fog_span)
             # inside one sphere's image (all 5 owners equal): one sample at the centre;
             # a silhouette: 4 rotated-grid samples, each against the 5 candidates
@@ -783,11 +870,17 @@ class Renderer:
         dist = float(np.linalg.norm(np.subtract(eye, target)))
         far = 2.0 * (dist + scene_radius) + 1e-6
         args = (tuple(map(float, eye)), tuple(fwd), tuple(right), tuple(up), tan_half, aspect)
+        fog_near = max(dist - 0.25 * scene_radius, 0.0)
+        fog_span = max(1.0 * scene_radius, 1e-6)
+        if self.has_domain:
+            key = (args, fog_near, fog_span, self.domain_lo, self.domain_hi)
+            if key != self.env_key:         # the camera moved (or the first frame): the walls again
+                self._cache_domain(*args, self.background, self.domain_lo, self.domain_hi, fog_near, fog_span)
+                self.env_key = key
         self._clear()
         self._splat(state, model, *args, far)
-        fog_near = max(dist - 0.25 * scene_radius, 0.0)
-        self._shade(state, model, *args, self.background, self.domain_lo, self.domain_hi, fog_near,
-                    max(1.0 * scene_radius, 1e-6), bool(self.has_domain), self.collider_count > 0, self.frame)
+        self._shade(state, model, *args, self.background, fog_near, fog_span, bool(self.has_domain),
+                    self.collider_count > 0, self.frame)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma (a copy: the next frame
