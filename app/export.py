@@ -188,10 +188,40 @@ def _write_tmp(tmp: Path, data: bytes) -> None:
         f.write(data)
 
 
+PNG_STRIPS = 2                      # zlib streams deflated side by side per PNG (one per core here)
+PNG_STRIP_MIN = 1 << 18             # bytes of filtered rows below which one stream is quicker
+_png_pool = None
+
+
+def _deflate_strips(raw: memoryview, level: int) -> bytes:
+    """One zlib stream of ``raw``, deflated as PNG_STRIPS raw-deflate pieces on threads (zlib
+    releases the GIL) and joined: every piece but the last ends in a sync flush (byte-aligned,
+    no final block), so the pieces concatenate into one valid stream (pigz's way); each piece
+    starts without the previous one's window, ~1 % more bytes.  Adler-32 over the whole."""
+    import zlib
+    from concurrent.futures import ThreadPoolExecutor
+    global _png_pool
+    n = len(raw)
+    if PNG_STRIPS < 2 or n < PNG_STRIP_MIN:
+        return zlib.compress(raw, level)
+    if _png_pool is None:
+        _png_pool = ThreadPoolExecutor(PNG_STRIPS, thread_name_prefix="png")
+    cuts = [n * k // PNG_STRIPS for k in range(PNG_STRIPS + 1)]
+
+    def piece(k: int) -> bytes:
+        z = zlib.compressobj(level, zlib.DEFLATED, -15)
+        return z.compress(raw[cuts[k]:cuts[k + 1]]) + z.flush(zlib.Z_FINISH if k == PNG_STRIPS - 1 else
+                                                              zlib.Z_SYNC_FLUSH)
+    pieces = list(_png_pool.map(piece, range(PNG_STRIPS)))
+    header = bytes((0x78, 0x01))                   # deflate, 32 KiB window, "fastest" (a multiple of 31)
+    return header + b"".join(pieces) + (zlib.adler32(raw) & 0xFFFFFFFF).to_bytes(4, "big")
+
+
 def png_bytes(img: np.ndarray, level: int = 1) -> bytes:
     """8-bit RGB PNG of (h, w, 3) ``img``: every row filtered "Up" (numpy) and deflated at zlib
     ``level`` 1: 2-3x faster than imageio's adaptive filters at level 6 for ~25 % more bytes
-    (measured on a 960 x 540 frame of 100k particles, docs/benchmarks.md)."""
+    (measured on a 960 x 540 frame of 100k particles, docs/benchmarks.md); a frame's rows are
+    deflated in PNG_STRIPS pieces at once (``_deflate_strips``)."""
     import struct
     import zlib
     img = np.ascontiguousarray(img, np.uint8)
@@ -200,12 +230,12 @@ def png_bytes(img: np.ndarray, level: int = 1) -> bytes:
     raw[:, 0] = 2                                  # filter type 2: Up (byte minus the byte above)
     raw[0, 0] = 0                                  # the first row: none
     raw[0, 1:] = img[0].reshape(-1)
-    raw[1:, 1:] = (img[1:] - img[:-1]).reshape(h - 1, w * c)   # uint8 wraps mod 256, as PNG wants
+    np.subtract(img[1:], img[:-1], out=raw[1:, 1:].reshape(h - 1, w, c))   # uint8 wraps mod 256, as PNG wants
 
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
     return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + chunk(b"IEND", b""))
+            + chunk(b"IDAT", _deflate_strips(memoryview(raw).cast("B"), level)) + chunk(b"IEND", b""))
 
 
 def state_bytes(arrays: dict) -> bytes:
