@@ -39,6 +39,8 @@ MAX_HULL_PLANES = 64
 
 COLOR_MODES = ("speed", "cluster", "mass", "frequency", "emitter")
 GAMMA_TABLE = 4096                  # entries of the 8-bit gamma table (Renderer._gamma_255)
+RAMP_TABLE = 1024                   # entries of each scalar colour ramp's table (ParticleColors._ramp)
+RAMP_ROWS = 3                       # the ramps tabled: viridis (speed), magma (mass), plasma (frequency)
 LIGHT = (0.32, 0.88, 0.36)          # key light direction (mostly from above: the shadow is cast down)
 SKY_SIGMA = 0.8                     # extinction per cell of full occupancy (3 layers of spheres ~ half light)
 GRID_MAX = 96                       # cells along the grid's longest side
@@ -154,6 +156,31 @@ class ParticleColors:
         self.capacity = int(capacity)
         self.particle_color = ti.Vector.field(3, ti.f32, self.capacity)   # linear RGB in [0, 1]
         self.palette = ti.Vector.field(3, ti.f32, MAX_PALETTE)           # color_by = "emitter" (app.emitters)
+        self.ramp_table = ti.Vector.field(3, ti.f32, (RAMP_ROWS, RAMP_TABLE + 1))   # linear RGB per ramp
+        self._fill_ramps()
+
+    @ti.kernel
+    def _fill_ramps(self):
+        """The scalar modes' ramps in linear RGB at u = j / RAMP_TABLE (rows: RAMP_ROWS)."""
+        for m, j in self.ramp_table:
+            u = ti.cast(j, ti.f32) / RAMP_TABLE
+            c = palettes.viridis(u)
+            if m == 1:
+                c = palettes.magma(u)
+            elif m == 2:
+                c = palettes.plasma(u)
+            self.ramp_table[m, j] = palettes.srgb_to_linear(c)
+
+    @ti.func
+    def _ramp(self, m, u):
+        """Linear RGB of ramp row m at u in [0, 1] (clamped): the table, linear between entries,
+        one lookup instead of a polynomial and three powers per particle.  Within 1e-4 of the
+        ramp's own value (h^2/8 |f''| with h = 1 / RAMP_TABLE; most where a channel's clamp to
+        [0, 1] kinks, in magma), 0.02 of an 8-bit level after gamma (tests/test_render.py)."""
+        x = ti.min(ti.max(u, 0.0), 1.0) * RAMP_TABLE
+        j = ti.min(ti.max(ti.cast(x, ti.i32), 0), RAMP_TABLE - 1)
+        a = self.ramp_table[m, j]
+        return a + (x - ti.cast(j, ti.f32)) * (self.ramp_table[m, j + 1] - a)
 
     @ti.kernel
     def _color_scalar(self, state: ti.template(), model: ti.template(), mode: ti.i32, lo: ti.f32, hi: ti.f32):
@@ -168,12 +195,12 @@ class ParticleColors:
             else:
                 s = model.particle_tag[i]
             u = (s - lo) / ti.max(hi - lo, 1e-12)
-            c = palettes.viridis(u)
+            m = 0                           # viridis
             if mode == 1:
-                c = palettes.magma(u)
+                m = 1                       # magma
             elif mode == 3:
-                c = palettes.plasma(u)
-            self.particle_color[i] = palettes.srgb_to_linear(c)
+                m = 2                       # plasma
+            self.particle_color[i] = self._ramp(m, u)
 
     def set_palette(self, colors) -> None:
         """Linear RGB per palette index (app.emitters.palette); rows beyond MAX_PALETTE wrap."""

@@ -123,6 +123,34 @@ def test_kernel_palettes_equal_their_numpy_twins():
     assert np.linalg.norm(np.diff(got[3], axis=0), axis=1).min() > 0.1
 
 
+def test_particle_colours_table_matches_the_ramps():
+    """ParticleColors' scalar modes read a linear-RGB table of each ramp, linear between entries:
+    against the numpy twin raised to 2.2 at random u, within the interpolation's bound h^2/8 |f''|
+    (1e-4 with h = 1/1024, most at magma's clamp kink) plus the f32 ramp's rounding (1e-4, as above)."""
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app import palettes
+    from app.render import ParticleColors
+    n = 4096
+    u = np.random.default_rng(11).random(n).astype(np.float32)
+    u[:3] = (0.0, 1.0, 0.5)
+    c = ParticleColors(n)
+    uf = ti.field(ti.f32, n)
+    uf.from_numpy(u)
+    out = ti.Vector.field(3, ti.f32, (3, n))
+
+    @ti.kernel
+    def probe():
+        for m, i in out:
+            out[m, i] = c._ramp(m, uf[i])
+    probe()
+    got = out.to_numpy()
+    for m, name in enumerate(("viridis", "magma", "plasma")):
+        assert np.abs(got[m] - palettes.ramp_numpy(name, u) ** 2.2).max() < 2e-4, name
+
+
 def test_color_grade_turns_hue_about_the_grey_axis_and_scales_brightness():
     # Reference: Rodrigues' rotation about k = (1, 1, 1)/sqrt(3).  A third of a turn is the cyclic
     # permutation r -> g -> b -> r (exact up to float64 rounding); any angle keeps grey and r + g + b.
