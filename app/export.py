@@ -194,43 +194,44 @@ _png_pool = None
 
 
 def _deflate_strips(raw: memoryview, level: int) -> bytes:
-    """One zlib stream of ``raw``, deflated as PNG_STRIPS raw-deflate pieces on threads (zlib
-    releases the GIL) and joined: every piece but the last ends in a sync flush (byte-aligned,
-    no final block), so the pieces concatenate into one valid stream (pigz's way); each piece
-    starts without the previous one's window, ~1 % more bytes.  Adler-32 over the whole."""
+    """One zlib stream of ``raw`` (run-length matches only, zlib's Z_RLE: on Sub-filtered frames
+    ~10 % less CPU than the default matcher at level 1 and ~15 % fewer bytes), deflated as
+    PNG_STRIPS raw-deflate pieces on threads (zlib releases the GIL) and joined: every piece but
+    the last ends in a sync flush (byte-aligned, no final block), so the pieces concatenate into
+    one valid stream (pigz's way); a piece does not see the previous one's window, which costs
+    nothing here (RLE matches only the byte before).  Adler-32 over the whole."""
     import zlib
     from concurrent.futures import ThreadPoolExecutor
     global _png_pool
     n = len(raw)
-    if PNG_STRIPS < 2 or n < PNG_STRIP_MIN:
-        return zlib.compress(raw, level)
-    if _png_pool is None:
+    strips = PNG_STRIPS if n >= PNG_STRIP_MIN else 1
+    if strips > 1 and _png_pool is None:
         _png_pool = ThreadPoolExecutor(PNG_STRIPS, thread_name_prefix="png")
-    cuts = [n * k // PNG_STRIPS for k in range(PNG_STRIPS + 1)]
+    cuts = [n * k // strips for k in range(strips + 1)]
 
     def piece(k: int) -> bytes:
-        z = zlib.compressobj(level, zlib.DEFLATED, -15)
-        return z.compress(raw[cuts[k]:cuts[k + 1]]) + z.flush(zlib.Z_FINISH if k == PNG_STRIPS - 1 else
-                                                              zlib.Z_SYNC_FLUSH)
-    pieces = list(_png_pool.map(piece, range(PNG_STRIPS)))
+        z = zlib.compressobj(level, zlib.DEFLATED, -15, 9, zlib.Z_RLE)
+        return z.compress(raw[cuts[k]:cuts[k + 1]]) + z.flush(zlib.Z_FINISH if k == strips - 1 else zlib.Z_SYNC_FLUSH)
+    pieces = [piece(0)] if strips == 1 else list(_png_pool.map(piece, range(strips)))
     header = bytes((0x78, 0x01))                   # deflate, 32 KiB window, "fastest" (a multiple of 31)
     return header + b"".join(pieces) + (zlib.adler32(raw) & 0xFFFFFFFF).to_bytes(4, "big")
 
 
 def png_bytes(img: np.ndarray, level: int = 1) -> bytes:
-    """8-bit RGB PNG of (h, w, 3) ``img``: every row filtered "Up" (numpy) and deflated at zlib
-    ``level`` 1: 2-3x faster than imageio's adaptive filters at level 6 for ~25 % more bytes
-    (measured on a 960 x 540 frame of 100k particles, docs/benchmarks.md); a frame's rows are
-    deflated in PNG_STRIPS pieces at once (``_deflate_strips``)."""
+    """8-bit RGB PNG of (h, w, 3) ``img``: every row filtered "Sub" (byte minus the same channel
+    of the pixel to its left; numpy) and deflated at zlib ``level`` 1 with run-length matches
+    (``_deflate_strips``): on a 960 x 540 frame of 100k particles (docs/benchmarks.md) 189 kB in
+    ~12 ms CPU, against 224 kB and ~13.5 ms for "Up" rows and zlib's default matcher, and
+    2-3x faster than imageio's adaptive filters at level 6."""
     import struct
     import zlib
     img = np.ascontiguousarray(img, np.uint8)
     h, w, c = img.shape
+    rows = img.reshape(h, w * c)
     raw = np.empty((h, 1 + w * c), np.uint8)
-    raw[:, 0] = 2                                  # filter type 2: Up (byte minus the byte above)
-    raw[0, 0] = 0                                  # the first row: none
-    raw[0, 1:] = img[0].reshape(-1)
-    np.subtract(img[1:], img[:-1], out=raw[1:, 1:].reshape(h - 1, w, c))   # uint8 wraps mod 256, as PNG wants
+    raw[:, 0] = 1                                  # filter type 1: Sub
+    raw[:, 1:1 + c] = rows[:, :c]                  # the first pixel: nothing to its left
+    np.subtract(rows[:, c:], rows[:, :-c], out=raw[:, 1 + c:])   # uint8 wraps mod 256, as PNG wants
 
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(kind)))
