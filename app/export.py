@@ -357,7 +357,7 @@ class VideoWriter:
 
     def add(self, frame: np.ndarray) -> None:
         try:
-            self._proc.stdin.write(np.ascontiguousarray(frame, dtype=np.uint8).tobytes())
+            self._proc.stdin.write(memoryview(np.ascontiguousarray(frame, dtype=np.uint8)).cast("B"))   # no copy
         except (BrokenPipeError, OSError) as e:
             self._proc.wait()
             reason = self._ffmpeg_said() if self._proc.returncode else str(e)

@@ -301,7 +301,11 @@ class OcclusionGrid:
             for k in range(self.dims[1]):           # serial down the column
                 iy = self.dims[1] - 1 - k
                 occ = self.occupancy[ix, iy, iz]
-                self.sky[ix, iy, iz] = ti.exp(-SKY_SIGMA * (acc + 0.5 * occ))
+                depth = acc + 0.5 * occ
+                light = 1.0                         # exp(0): open sky, no exp (most cells above the particles)
+                if depth > 0.0:
+                    light = ti.exp(-SKY_SIGMA * depth)
+                self.sky[ix, iy, iz] = light
                 acc += occ
 
     def update(self, state, model) -> None:
