@@ -38,7 +38,7 @@ PARTICLE_FIELDS = {
 }
 SHOCK_FIELDS = (0, 12)             # sim.shock.ShockPass (under gravity): band, order, label_grounded
 EMITTER_FIELDS = (9, 4)            # sim.emission.Emitter (particles enter over time): spawn_x, box lo/hi; near
-RENDER_PARTICLE_BYTES = 12         # app.render.Renderer: particle_color (3 f32)
+RENDER_PARTICLE_BYTES = 16         # app.render.Renderer: particle_color (3 f32), particle_seen (i32)
 # Per-contact device fields: (reals, integer bytes) per contact slot.
 CONTACT_FIELDS = {
     "contacts": (5, 8),            # sim.contacts.Contacts: normal (3), gap, toi; a, b
@@ -50,7 +50,8 @@ CONTACT_FIELDS = {
 }
 CONTACTS_PER_PARTICLE = 8          # sim.world.World._init_detection: capacity max(1024, 8 n)
 GRID_BYTES_PER_SLOT = 24           # cell_count, cell_start, cell_cursor, 2 levels, i32
-FRAME_BYTES_PER_PIXEL = 12 + 4 + 4 + 3 + 3   # image (3 f32), depth, owner; the uint8 frame and its PNG copy
+FRAME_BYTES_PER_PIXEL = 8 + 56 + 3 + 3   # key (depth, owner: i64); the walls' cache (distance, 3 colour
+#   parts, grid cell and weights: 14 x 4 bytes); the uint8 frame and its copy
 HOST_BYTES_PER_PARTICLE = 8 * (3 + 3 + 1 + 1) * 2 + 8 * (1 + 1 + 3 + 3) + 8 * 3 * 2
 """numpy, float64: the scene's x, v, r, m and the build's copies of them; emission time, tag,
 nozzle lo/hi; the final state's x, v as float64 (state.npz)."""

@@ -38,6 +38,7 @@ K_PLANE, K_BOX, K_SPHERE, K_CAPSULE, K_CONVEX = 0, 1, 2, 3, 4
 MAX_HULL_PLANES = 64
 
 COLOR_MODES = ("speed", "cluster", "mass", "frequency", "emitter")
+TILE = 8                            # pixels per side of the splat's tiles (Renderer._tile_max)
 GAMMA_TABLE = 4096                  # entries of the 8-bit gamma table (Renderer._gamma_255)
 RAMP_TABLE = 1024                   # entries of each scalar colour ramp's table (ParticleColors._ramp)
 RAMP_ROWS = 3                       # the ramps tabled: viridis (speed), magma (mass), plasma (frequency)
@@ -405,6 +406,12 @@ class Renderer:
         self.grid = grid
         self.has_grid = grid is not None
         self.pixel_key = ti.field(ti.i64, (self.width, self.height))         # depth << 32 | owner
+        # the largest key per TILE x TILE block between the splat's two passes (_tile_max)
+        self.tile_key = ti.field(ti.i64, (-(-self.width // TILE), -(-self.height // TILE)))
+        # per particle: the frame (stamp) in which it last owned a pixel centre (_shade marks it);
+        # the splat's first pass takes those of the frame before
+        self.particle_seen = ti.field(ti.i32, self.capacity)
+        self.stamp = 0
         # the 8-bit sRGB frame, row 0 at the top: host memory the shading kernel writes into (on the
         # cpu arch in place; on a GPU Taichi copies it back after the launch), so no field -> numpy pass
         self.frame = np.zeros((self.height, self.width, 3), np.uint8)
@@ -521,33 +528,79 @@ class Renderer:
             y1 = ti.min(self.height - 1, ti.cast(ti.floor((cy + ey + 1.0) * 0.5 * self.height), ti.i32))
         return x0, x1, y0, y1
 
-    @ti.kernel
-    def _splat(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
-               fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
-               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32):
-        """Nearest sphere per pixel centre: atomic_min of (depth of the sphere's front, INDEX_BASE -
-        index) over the pixels inside its projected disc.  One depth per sphere, not per pixel: it
-        only decides ownership, and where two spheres' images meet (their pixels and neighbours
-        own different spheres) the shading pass intersects the candidates exactly."""
+    @ti.func
+    def _disc(self, state: ti.template(), model: ti.template(), i, eye, fwd, right, up, tan_half, aspect, far):
+        """Sphere i on screen: its footprint box (x0, x1, y0, y1; empty behind the eye), the disc's
+        centre and radius [px], and its key (depth of the sphere's front << 32 | INDEX_BASE - i)."""
         sx = 0.5 * self.width / (tan_half * aspect)     # pixels per unit of x / z
         sy = 0.5 * self.height / tan_half
+        c = ti.cast(state.particle_x[i], ti.f32)
+        r = ti.cast(model.particle_radius[i], ti.f32)
+        x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
+        d = c - eye
+        z = d.dot(fwd)
+        cx = 0.5 * self.width + d.dot(right) / z * sx
+        cy = 0.5 * self.height + d.dot(up) / z * sy
+        rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy)   # disc radius [px]
+        q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
+        key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
+        return x0, x1, y0, y1, cx, cy, rr, key
+
+    @ti.func
+    def _splat_disc(self, x0, x1, y0, y1, cx, cy, rr, key):
+        for px in range(x0, x1 + 1):
+            for py in range(y0, y1 + 1):
+                ex = px + 0.5 - cx
+                ey = py + 0.5 - cy
+                if ex * ex + ey * ey <= rr * rr and key < self.pixel_key[px, py]:
+                    ti.atomic_min(self.pixel_key[px, py], key)
+
+    @ti.kernel
+    def _splat_seen(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+                    fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
+                    up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32, stamp: ti.i32):
+        """Nearest sphere per pixel centre, pass 1: atomic_min of each sphere's key over the pixels
+        inside its projected disc, for the spheres that owned a pixel in the frame before (``seen``
+        = stamp).  One depth per sphere, not per pixel: it only decides ownership, and where two
+        spheres' images meet (their pixels and neighbours own different spheres) the shading pass
+        intersects the candidates exactly."""
         for i in range(state.particle_count[None]):
-            c = ti.cast(state.particle_x[i], ti.f32)
-            r = ti.cast(model.particle_radius[i], ti.f32)
-            x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
-            d = c - eye
-            z = d.dot(fwd)
-            cx = 0.5 * self.width + d.dot(right) / z * sx
-            cy = 0.5 * self.height + d.dot(up) / z * sy
-            rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy)   # disc radius [px]
-            q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
-            key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
-            for px in range(x0, x1 + 1):
-                for py in range(y0, y1 + 1):
-                    ex = px + 0.5 - cx
-                    ey = py + 0.5 - cy
-                    if ex * ex + ey * ey <= rr * rr and key < self.pixel_key[px, py]:
-                        ti.atomic_min(self.pixel_key[px, py], key)
+            if self.particle_seen[i] == stamp:
+                x0, x1, y0, y1, cx, cy, rr, key = self._disc(state, model, i, eye, fwd, right, up, tan_half,
+                                                             aspect, far)
+                self._splat_disc(x0, x1, y0, y1, cx, cy, rr, key)
+
+    @ti.kernel
+    def _tile_max(self):
+        """The largest key (the farthest owner, or EMPTY_KEY) of each TILE x TILE block of pixels."""
+        for tx, ty in self.tile_key:
+            m = ti.i64(0)
+            for a, b in ti.ndrange(TILE, TILE):
+                px = tx * TILE + a
+                py = ty * TILE + b
+                if px < self.width and py < self.height:
+                    m = ti.max(m, self.pixel_key[px, py])
+            self.tile_key[tx, ty] = m
+
+    @ti.kernel
+    def _splat_rest(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+                    fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
+                    up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32, stamp: ti.i32):
+        """Pass 2: the other spheres, each skipped where every tile its footprint touches is nearer
+        everywhere than it already (the tile's largest key below its key): it could win no pixel
+        there, since keys only fall.  So the keys are those of splatting every sphere, whichever
+        spheres pass 1 took; pass 1 only decides how many pass 2 can skip (most hidden ones)."""
+        for i in range(state.particle_count[None]):
+            if self.particle_seen[i] != stamp:
+                x0, x1, y0, y1, cx, cy, rr, key = self._disc(state, model, i, eye, fwd, right, up, tan_half,
+                                                             aspect, far)
+                hidden = True                   # (an empty footprint: nothing to splat either)
+                for tx in range(x0 // TILE, x1 // TILE + 1):
+                    for ty in range(y0 // TILE, y1 // TILE + 1):
+                        if self.tile_key[tx, ty] > key:
+                            hidden = False
+                if x1 >= x0 and y1 >= y0 and not hidden:
+                    self._splat_disc(x0, x1, y0, y1, cx, cy, rr, key)
 
     @ti.func
     def _owner(self, px, py):
@@ -808,12 +861,14 @@ class Renderer:
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
                up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32,
                bg: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(),
-               has_colliders: ti.template(), frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+               has_colliders: ti.template(), stamp: ti.i32, frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         for px, py in self.pixel_key:
             bgc = self._background(px, py, bg)
             dc = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
             cand = ti.Vector([self._owner(px, py), self._owner(px - 1, py), self._owner(px + 1, py),
                               self._owner(px, py - 1), self._owner(px, py + 1)])
+            if cand[0] >= 0:
+                self.particle_seen[cand[0]] = stamp      # (every writer writes the same value)
             t_env, env = 1e30, bgc
             need_env = cand[0] < 0 or cand[1] < 0 or cand[2] < 0 or cand[3] < 0 or cand[4] < 0
             if ti.static(has_colliders):
@@ -908,10 +963,13 @@ class Renderer:
             if key != self.env_key:         # the camera moved (or the first frame): the walls again
                 self._cache_domain(*args, self.background, self.domain_lo, self.domain_hi, fog_near, fog_span)
                 self.env_key = key
+        seen, self.stamp = self.stamp, self.stamp % (2 ** 31 - 2) + 1
         self._clear()
-        self._splat(state, model, *args, far)
+        self._splat_seen(state, model, *args, far, seen)     # the first frame: stamp 0, every sphere
+        self._tile_max()
+        self._splat_rest(state, model, *args, far, seen)
         self._shade(state, model, *args, self.background, fog_near, fog_span, bool(self.has_domain),
-                    self.collider_count > 0, self.frame)
+                    self.collider_count > 0, self.stamp, self.frame)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma (a copy: the next frame

@@ -292,6 +292,30 @@ def test_floor_shadow_supersampled_edges_and_depth_cue(tmp_path):
     iio.imwrite(tmp_path / "seen.png", img.astype(np.uint8))
 
 
+def test_two_pass_splat_gives_the_keys_of_splatting_every_sphere():
+    """Renderer's splat takes the spheres seen in the frame before first, then skips any other
+    whose footprint's tiles are all nearer already: the owners must be those of splatting every
+    sphere (the first frame, stamp 0, does), frame after frame and when the camera moves."""
+    from app.scene import load_scene
+    from app.session import Session
+    s = Session(load_scene(SCENES / "test_render.toml"), arch="cpu", renderer="software", width=320, height=200)
+    w, r = s.world, s.renderer
+    eye, target, up, fov = s.camera
+    moved = (tuple(np.add(eye, (0.3, -0.2, 0.1))), target, up, fov)
+    every = {}
+    for camera in (s.camera, moved):
+        r.stamp = 0                                 # as a first frame: every sphere in pass 1
+        r.render(w.state, w.model, camera, s.scene_radius)
+        every[camera] = r.pixel_key.to_numpy()
+        assert (every[camera] != np.iinfo(np.int64).max).mean() > 0.05     # spheres in view
+    for camera in (s.camera, s.camera, moved, moved, s.camera):     # pass 1 from this view and the other
+        r.render(w.state, w.model, camera, s.scene_radius)
+        assert np.array_equal(r.pixel_key.to_numpy(), every[camera])
+    s.draw()
+    before = r.particle_seen.to_numpy() == r.stamp
+    assert 0 < before.sum() < w.state.count()       # some seen, some hidden: both passes ran
+
+
 @pytest.mark.parametrize("shape", [(1, 1, 3), (72, 96, 3), (540, 960, 3)])
 def test_png_encoder_round_trips(shape):
     import imageio.v3 as iio
