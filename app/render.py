@@ -38,7 +38,10 @@ K_PLANE, K_BOX, K_SPHERE, K_CAPSULE, K_CONVEX = 0, 1, 2, 3, 4
 MAX_HULL_PLANES = 64
 
 COLOR_MODES = ("speed", "cluster", "mass", "frequency", "emitter")
+TILE = 8                            # pixels per side of the splat's tiles (Renderer._tile_max)
 GAMMA_TABLE = 4096                  # entries of the 8-bit gamma table (Renderer._gamma_255)
+RAMP_TABLE = 1024                   # entries of each scalar colour ramp's table (ParticleColors._ramp)
+RAMP_ROWS = 3                       # the ramps tabled: viridis (speed), magma (mass), plasma (frequency)
 LIGHT = (0.32, 0.88, 0.36)          # key light direction (mostly from above: the shadow is cast down)
 SKY_SIGMA = 0.8                     # extinction per cell of full occupancy (3 layers of spheres ~ half light)
 GRID_MAX = 96                       # cells along the grid's longest side
@@ -154,6 +157,31 @@ class ParticleColors:
         self.capacity = int(capacity)
         self.particle_color = ti.Vector.field(3, ti.f32, self.capacity)   # linear RGB in [0, 1]
         self.palette = ti.Vector.field(3, ti.f32, MAX_PALETTE)           # color_by = "emitter" (app.emitters)
+        self.ramp_table = ti.Vector.field(3, ti.f32, (RAMP_ROWS, RAMP_TABLE + 1))   # linear RGB per ramp
+        self._fill_ramps()
+
+    @ti.kernel
+    def _fill_ramps(self):
+        """The scalar modes' ramps in linear RGB at u = j / RAMP_TABLE (rows: RAMP_ROWS)."""
+        for m, j in self.ramp_table:
+            u = ti.cast(j, ti.f32) / RAMP_TABLE
+            c = palettes.viridis(u)
+            if m == 1:
+                c = palettes.magma(u)
+            elif m == 2:
+                c = palettes.plasma(u)
+            self.ramp_table[m, j] = palettes.srgb_to_linear(c)
+
+    @ti.func
+    def _ramp(self, m, u):
+        """Linear RGB of ramp row m at u in [0, 1] (clamped): the table, linear between entries,
+        one lookup instead of a polynomial and three powers per particle.  Within 1e-4 of the
+        ramp's own value (h^2/8 |f''| with h = 1 / RAMP_TABLE; most where a channel's clamp to
+        [0, 1] kinks, in magma), 0.02 of an 8-bit level after gamma (tests/test_render.py)."""
+        x = ti.min(ti.max(u, 0.0), 1.0) * RAMP_TABLE
+        j = ti.min(ti.max(ti.cast(x, ti.i32), 0), RAMP_TABLE - 1)
+        a = self.ramp_table[m, j]
+        return a + (x - ti.cast(j, ti.f32)) * (self.ramp_table[m, j + 1] - a)
 
     @ti.kernel
     def _color_scalar(self, state: ti.template(), model: ti.template(), mode: ti.i32, lo: ti.f32, hi: ti.f32):
@@ -168,12 +196,12 @@ class ParticleColors:
             else:
                 s = model.particle_tag[i]
             u = (s - lo) / ti.max(hi - lo, 1e-12)
-            c = palettes.viridis(u)
+            m = 0                           # viridis
             if mode == 1:
-                c = palettes.magma(u)
+                m = 1                       # magma
             elif mode == 3:
-                c = palettes.plasma(u)
-            self.particle_color[i] = palettes.srgb_to_linear(c)
+                m = 2                       # plasma
+            self.particle_color[i] = self._ramp(m, u)
 
     def set_palette(self, colors) -> None:
         """Linear RGB per palette index (app.emitters.palette); rows beyond MAX_PALETTE wrap."""
@@ -274,7 +302,11 @@ class OcclusionGrid:
             for k in range(self.dims[1]):           # serial down the column
                 iy = self.dims[1] - 1 - k
                 occ = self.occupancy[ix, iy, iz]
-                self.sky[ix, iy, iz] = ti.exp(-SKY_SIGMA * (acc + 0.5 * occ))
+                depth = acc + 0.5 * occ
+                light = 1.0                         # exp(0): open sky, no exp (most cells above the particles)
+                if depth > 0.0:
+                    light = ti.exp(-SKY_SIGMA * depth)
+                self.sky[ix, iy, iz] = light
                 acc += occ
 
     def update(self, state, model) -> None:
@@ -284,10 +316,13 @@ class OcclusionGrid:
         self._particle_terms(state)
 
     @ti.func
-    def sample(self, field: ti.template(), p, outside):
-        """Trilinear value of ``field`` at world point p (``outside`` beyond the grid)."""
+    def locate(self, p):
+        """Where world point p falls for trilinear sampling: (cell, f), the lowest of the 8 cells
+        packed as ix | iy << 10 | iz << 20 (GRID_MAX <= 1023) and the weights' fractions, or cell
+        -1 beyond the grid.  Every field sampled at one point shares it (``sample_at``)."""
         g = (p - ti.Vector(self.lo)) / self.cell - 0.5
-        val = outside
+        cell = -1
+        f = ti.Vector([0.0, 0.0, 0.0])
         hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
         if (g[0] > -1.0 and g[1] > -1.0 and g[2] > -1.0 and g[0] < hi[0] and g[1] < hi[1]
                 and g[2] < hi[2]):
@@ -295,6 +330,16 @@ class OcclusionGrid:
             base = ti.min(ti.cast(ti.floor(gc), ti.i32), hi - 2)
             base = ti.max(base, 0)
             f = ti.min(ti.max(gc - ti.cast(base, ti.f32), 0.0), 1.0)
+            cell = base[0] | (base[1] << 10) | (base[2] << 20)
+        return cell, f
+
+    @ti.func
+    def sample_at(self, field: ti.template(), cell, f, outside):
+        """Trilinear value of ``field`` at a point ``locate`` gave (``outside`` beyond the grid)."""
+        val = outside
+        if cell >= 0:
+            hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
+            base = ti.Vector([cell & 1023, (cell >> 10) & 1023, cell >> 20])
             val = 0.0
             for o in ti.static(ti.grouped(ti.ndrange(2, 2, 2))):
                 c = ti.min(base + o, hi - 1)
@@ -305,13 +350,29 @@ class OcclusionGrid:
         return val
 
     @ti.func
+    def sample(self, field: ti.template(), p, outside):
+        """Trilinear value of ``field`` at world point p (``outside`` beyond the grid)."""
+        cell, f = self.locate(p)
+        return self.sample_at(field, cell, f, outside)
+
+    @ti.func
+    def light_at(self, cell, f):
+        """(sky, ao) at a point ``locate`` gave (see ``light_terms``)."""
+        sky = self.sample_at(self.sky, cell, f, 1.0)
+        occ = self.sample_at(self.occupancy, cell, f, 0.0)
+        return sky, 1.0 - 0.7 * ti.min(occ / 0.6, 1.0)
+
+    @ti.func
+    def light_point(self, p, n):
+        """The point whose light a surface point p with normal n takes: half a cell out along n."""
+        return p + n * (0.6 * self.cell)
+
+    @ti.func
     def light_terms(self, p, n):
         """(sky, ao) at a surface point p with normal n: light from above reaching p, and
         1 - the occupancy half a cell out along n (ambient occlusion)."""
-        q = p + n * (0.6 * self.cell)
-        sky = self.sample(self.sky, q, 1.0)
-        occ = self.sample(self.occupancy, q, 0.0)
-        return sky, 1.0 - 0.7 * ti.min(occ / 0.6, 1.0)
+        cell, f = self.locate(self.light_point(p, n))
+        return self.light_at(cell, f)
 
     @ti.kernel
     def _particle_terms(self, state: ti.template()):
@@ -320,8 +381,9 @@ class OcclusionGrid:
         for i in range(state.particle_count[None]):
             p = ti.cast(state.particle_x[i], ti.f32)
             top = self.sample(self.sky, p + ti.Vector([0.0, 0.6 * self.cell, 0.0]), 1.0)
-            mid = self.sample(self.sky, p, 1.0)
-            occ = self.sample(self.occupancy, p, 0.0)
+            cell, f = self.locate(p)
+            mid = self.sample_at(self.sky, cell, f, 1.0)
+            occ = self.sample_at(self.occupancy, cell, f, 0.0)
             self.particle_light[i] = ti.Vector([top, mid, 1.0 - 0.55 * ti.min(ti.max(occ - 0.25, 0.0) / 0.45, 1.0)])
 
     @ti.kernel
@@ -344,10 +406,27 @@ class Renderer:
         self.grid = grid
         self.has_grid = grid is not None
         self.pixel_key = ti.field(ti.i64, (self.width, self.height))         # depth << 32 | owner
+        # the largest key per TILE x TILE block between the splat's two passes (_tile_max)
+        self.tile_key = ti.field(ti.i64, (-(-self.width // TILE), -(-self.height // TILE)))
+        # per particle: the frame (stamp) in which it last owned a pixel centre (_shade marks it);
+        # the splat's first pass takes those of the frame before
+        self.particle_seen = ti.field(ti.i32, self.capacity)
+        self.stamp = 0
         # the 8-bit sRGB frame, row 0 at the top: host memory the shading kernel writes into (on the
         # cpu arch in place; on a GPU Taichi copies it back after the launch), so no field -> numpy pass
         self.frame = np.zeros((self.height, self.width, 3), np.uint8)
         self.gamma_table = ti.field(ti.f32, GAMMA_TABLE + 1)
+        # per pixel, the domain's far walls while the camera stays (_cache_domain; env_key: for
+        # which camera): distance [m] (1e30: no wall), ambient and direct parts of the lit colour
+        # and the fog's share (linear RGB), the occlusion grid cell and weights of its light
+        shape = (self.width, self.height)
+        self.env_t = ti.field(ti.f32, shape)
+        self.env_ambient = ti.Vector.field(3, ti.f32, shape)
+        self.env_direct = ti.Vector.field(3, ti.f32, shape)
+        self.env_fog = ti.Vector.field(3, ti.f32, shape)
+        self.env_cell = ti.field(ti.i32, shape)
+        self.env_frac = ti.Vector.field(3, ti.f32, shape)
+        self.env_key = None
         self.gamma_table.from_numpy(gamma_table())
         self.collider_kind = ti.field(ti.i32, MAX_COLLIDERS)
         self.collider_param = ti.Vector.field(16, ti.f32, MAX_COLLIDERS)
@@ -376,6 +455,7 @@ class Renderer:
     # ------------------------------------------------------------------ setup
 
     def set_scene(self, domain_min, domain_max, colliders) -> None:
+        self.env_key = None                 # the walls' cache is the old domain's
         if domain_min is not None:
             self.has_domain = 1
             self.domain_lo, self.domain_hi = tuple(map(float, domain_min)), tuple(map(float, domain_max))
@@ -448,33 +528,79 @@ class Renderer:
             y1 = ti.min(self.height - 1, ti.cast(ti.floor((cy + ey + 1.0) * 0.5 * self.height), ti.i32))
         return x0, x1, y0, y1
 
-    @ti.kernel
-    def _splat(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
-               fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
-               up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32):
-        """Nearest sphere per pixel centre: atomic_min of (depth of the sphere's front, INDEX_BASE -
-        index) over the pixels inside its projected disc.  One depth per sphere, not per pixel: it
-        only decides ownership, and where two spheres' images meet (their pixels and neighbours
-        own different spheres) the shading pass intersects the candidates exactly."""
+    @ti.func
+    def _disc(self, state: ti.template(), model: ti.template(), i, eye, fwd, right, up, tan_half, aspect, far):
+        """Sphere i on screen: its footprint box (x0, x1, y0, y1; empty behind the eye), the disc's
+        centre and radius [px], and its key (depth of the sphere's front << 32 | INDEX_BASE - i)."""
         sx = 0.5 * self.width / (tan_half * aspect)     # pixels per unit of x / z
         sy = 0.5 * self.height / tan_half
+        c = ti.cast(state.particle_x[i], ti.f32)
+        r = ti.cast(model.particle_radius[i], ti.f32)
+        x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
+        d = c - eye
+        z = d.dot(fwd)
+        cx = 0.5 * self.width + d.dot(right) / z * sx
+        cy = 0.5 * self.height + d.dot(up) / z * sy
+        rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy)   # disc radius [px]
+        q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
+        key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
+        return x0, x1, y0, y1, cx, cy, rr, key
+
+    @ti.func
+    def _splat_disc(self, x0, x1, y0, y1, cx, cy, rr, key):
+        for px in range(x0, x1 + 1):
+            for py in range(y0, y1 + 1):
+                ex = px + 0.5 - cx
+                ey = py + 0.5 - cy
+                if ex * ex + ey * ey <= rr * rr and key < self.pixel_key[px, py]:
+                    ti.atomic_min(self.pixel_key[px, py], key)
+
+    @ti.kernel
+    def _splat_seen(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+                    fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
+                    up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32, stamp: ti.i32):
+        """Nearest sphere per pixel centre, pass 1: atomic_min of each sphere's key over the pixels
+        inside its projected disc, for the spheres that owned a pixel in the frame before (``seen``
+        = stamp).  One depth per sphere, not per pixel: it only decides ownership, and where two
+        spheres' images meet (their pixels and neighbours own different spheres) the shading pass
+        intersects the candidates exactly."""
         for i in range(state.particle_count[None]):
-            c = ti.cast(state.particle_x[i], ti.f32)
-            r = ti.cast(model.particle_radius[i], ti.f32)
-            x0, x1, y0, y1 = self._footprint(c, r, eye, fwd, right, up, tan_half, aspect)
-            d = c - eye
-            z = d.dot(fwd)
-            cx = 0.5 * self.width + d.dot(right) / z * sx
-            cy = 0.5 * self.height + d.dot(up) / z * sy
-            rr = r / ti.sqrt(ti.max(z * z - r * r, 1e-12)) * ti.max(sx, sy)   # disc radius [px]
-            q = ti.cast(ti.min(ti.max(d.norm() - r, 0.0) / far, 1.0) * DEPTH_SCALE, ti.i64)
-            key = (q << 32) + ti.cast(INDEX_BASE - i, ti.i64)
-            for px in range(x0, x1 + 1):
-                for py in range(y0, y1 + 1):
-                    ex = px + 0.5 - cx
-                    ey = py + 0.5 - cy
-                    if ex * ex + ey * ey <= rr * rr and key < self.pixel_key[px, py]:
-                        ti.atomic_min(self.pixel_key[px, py], key)
+            if self.particle_seen[i] == stamp:
+                x0, x1, y0, y1, cx, cy, rr, key = self._disc(state, model, i, eye, fwd, right, up, tan_half,
+                                                             aspect, far)
+                self._splat_disc(x0, x1, y0, y1, cx, cy, rr, key)
+
+    @ti.kernel
+    def _tile_max(self):
+        """The largest key (the farthest owner, or EMPTY_KEY) of each TILE x TILE block of pixels."""
+        for tx, ty in self.tile_key:
+            m = ti.i64(0)
+            for a, b in ti.ndrange(TILE, TILE):
+                px = tx * TILE + a
+                py = ty * TILE + b
+                if px < self.width and py < self.height:
+                    m = ti.max(m, self.pixel_key[px, py])
+            self.tile_key[tx, ty] = m
+
+    @ti.kernel
+    def _splat_rest(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
+                    fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
+                    up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32, far: ti.f32, stamp: ti.i32):
+        """Pass 2: the other spheres, each skipped where every tile its footprint touches is nearer
+        everywhere than it already (the tile's largest key below its key): it could win no pixel
+        there, since keys only fall.  So the keys are those of splatting every sphere, whichever
+        spheres pass 1 took; pass 1 only decides how many pass 2 can skip (most hidden ones)."""
+        for i in range(state.particle_count[None]):
+            if self.particle_seen[i] != stamp:
+                x0, x1, y0, y1, cx, cy, rr, key = self._disc(state, model, i, eye, fwd, right, up, tan_half,
+                                                             aspect, far)
+                hidden = True                   # (an empty footprint: nothing to splat either)
+                for tx in range(x0 // TILE, x1 // TILE + 1):
+                    for ty in range(y0 // TILE, y1 // TILE + 1):
+                        if self.tile_key[tx, ty] > key:
+                            hidden = False
+                if x1 >= x0 and y1 >= y0 and not hidden:
+                    self._splat_disc(x0, x1, y0, y1, cx, cy, rr, key)
 
     @ti.func
     def _owner(self, px, py):
@@ -604,15 +730,20 @@ class Renderer:
         return sky, ao
 
     @ti.func
-    def _lit(self, n, d, base, shininess, spec_k, sky, ao):
-        """Lambert + hemisphere ambient + Blinn specular, times the occlusion grid's sky and AO terms."""
+    def _lit_parts(self, n, d, base, shininess, spec_k):
+        """Lambert + hemisphere ambient + Blinn specular as (ambient, direct): the colour is
+        ambient * ao + direct * (0.22 + 0.78 sky), linear in the occlusion grid's two terms."""
         light = ti.Vector(LIGHT).normalized()
         diff = ti.max(n.dot(light), 0.0)
         hv = (light - d).normalized()
         spec = ti.pow(ti.max(n.dot(hv), 0.0), shininess)
-        vis = 0.22 + 0.78 * sky
-        amb = (0.21 + 0.09 * n[1]) * ao
-        return base * (amb + 0.82 * diff * vis) + spec_k * spec * vis
+        return base * (0.21 + 0.09 * n[1]), base * (0.82 * diff) + spec_k * spec
+
+    @ti.func
+    def _lit(self, n, d, base, shininess, spec_k, sky, ao):
+        """Lambert + hemisphere ambient + Blinn specular, times the occlusion grid's sky and AO terms."""
+        amb, direct = self._lit_parts(n, d, base, shininess, spec_k)
+        return amb * ao + direct * (0.22 + 0.78 * sky)
 
     @ti.func
     def _fog(self, col, t, bgc, fog_near, fog_span):
@@ -635,11 +766,11 @@ class Renderer:
         return col + 0.06 * rim * ti.Vector([0.7, 0.8, 1.0])
 
     @ti.func
-    def _environment(self, d, eye, bgc, dlo, dhi, has_domain: ti.template(), has_colliders: ti.template(),
+    def _environment(self, px, py, d, eye, bgc, has_domain: ti.template(), has_colliders: ti.template(),
                      fog_near, fog_span):
         """(t, colour) of what a ray meets behind the particles: a collider, the inside of the
         domain box (its far walls, checkered; the floor carries the particles' shadow) or the
-        background (t = 1e30)."""
+        background (t = 1e30).  The walls come from the cache ``_cache_domain`` filled."""
         col = bgc
         t_best = 1e30
         if ti.static(has_colliders):  # compiled only for scenes with colliders
@@ -651,51 +782,93 @@ class Renderer:
                 col = self._fog(self._lit(nn, d, ti.Vector([0.50, 0.52, 0.58]), 24.0, 0.08, sky, ao),
                                 tc, bgc, fog_near, fog_span)
         if ti.static(has_domain):
-            if t_best > 1e29:
-                # inside of the domain box: the far walls, where the ray leaves the box
-                t_exit = 1e30
-                ax = 0
-                t_enter = -1e30
-                for a in ti.static(range(3)):
-                    if ti.abs(d[a]) > 1e-9:
-                        t1 = (dlo[a] - eye[a]) / d[a]
-                        t2 = (dhi[a] - eye[a]) / d[a]
-                        tf = ti.max(t1, t2)
-                        t_enter = ti.max(t_enter, ti.min(t1, t2))
-                        if tf < t_exit:
-                            t_exit = tf
-                            ax = a
-                if t_exit > 0 and t_enter <= t_exit:
-                    p = eye + t_exit * d
-                    u = (p - dlo) / (dhi - dlo)
-                    chk = 0
-                    n = ti.Vector([0.0, 0.0, 0.0])
-                    for a in ti.static(range(3)):
-                        if a != ax:
-                            chk += ti.cast(ti.floor(u[a] * 8.0), ti.i32)
-                        else:
-                            n[a] = -1.0 if d[a] > 0 else 1.0
-                    shade = 0.15 if ax == 1 else 0.10
-                    if chk % 2 == 0:
-                        shade *= 1.15
-                    base = ti.Vector([shade, shade, shade * 1.08])
-                    t_best = t_exit
-                    sky, ao = self._surface_terms(p, n)
-                    col = self._fog(self._lit(n, d, base, 16.0, 0.03, sky, ao), t_exit, bgc, fog_near, fog_span)
+            if t_best > 1e29 and self.env_t[px, py] < 1e29:
+                # inside of the domain box (its far walls): geometry and lighting from the
+                # per-pixel cache (_cache_domain); only the occlusion grid's terms are this frame's
+                t_best = self.env_t[px, py]
+                sky, ao = 1.0, 1.0
+                if ti.static(self.has_grid):
+                    sky, ao = self.grid.light_at(self.env_cell[px, py], self.env_frac[px, py])
+                col = self.env_ambient[px, py] * ao + self.env_direct[px, py] * (0.22 + 0.78 * sky) \
+                    + self.env_fog[px, py]
         return t_best, col
+
+    @ti.func
+    def _domain_wall(self, d, eye, dlo, dhi):
+        """Where the ray (eye, d) leaves the domain box, seen from inside: (t, point, inward normal,
+        checkered base colour); t = 1e30 where it misses the box."""
+        t_exit = 1e30
+        ax = 0
+        t_enter = -1e30
+        for a in ti.static(range(3)):
+            if ti.abs(d[a]) > 1e-9:
+                t1 = (dlo[a] - eye[a]) / d[a]
+                t2 = (dhi[a] - eye[a]) / d[a]
+                tf = ti.max(t1, t2)
+                t_enter = ti.max(t_enter, ti.min(t1, t2))
+                if tf < t_exit:
+                    t_exit = tf
+                    ax = a
+        t = 1e30
+        p = ti.Vector([0.0, 0.0, 0.0])
+        n = ti.Vector([0.0, 0.0, 0.0])
+        base = ti.Vector([0.0, 0.0, 0.0])
+        if t_exit > 0 and t_enter <= t_exit:
+            t = t_exit
+            p = eye + t_exit * d
+            u = (p - dlo) / (dhi - dlo)
+            chk = 0
+            for a in ti.static(range(3)):
+                if a != ax:
+                    chk += ti.cast(ti.floor(u[a] * 8.0), ti.i32)
+                else:
+                    n[a] = -1.0 if d[a] > 0 else 1.0
+            shade = 0.15 if ax == 1 else 0.10
+            if chk % 2 == 0:
+                shade *= 1.15
+            base = ti.Vector([shade, shade, shade * 1.08])
+        return t, p, n, base
+
+    @ti.kernel
+    def _cache_domain(self, eye: ti.types.vector(3, ti.f32), fwd: ti.types.vector(3, ti.f32),
+                      right: ti.types.vector(3, ti.f32), up: ti.types.vector(3, ti.f32), tan_half: ti.f32,
+                      aspect: ti.f32, bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32),
+                      dhi: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32):
+        """Per pixel, what of the domain's far walls does not change while the camera stays: the
+        wall's distance, its lit colour split into the parts the grid's AO and sky terms scale
+        (fog applied: colour = ambient * ao + direct * (0.22 + 0.78 sky) + fog), and where
+        its light is sampled.  Run by ``render`` when the camera (or the domain) changed."""
+        for px, py in self.env_t:
+            bgc = self._background(px, py, bg)
+            d = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
+            t, p, n, base = self._domain_wall(d, eye, dlo, dhi)
+            self.env_t[px, py] = t
+            cell = -1
+            f = ti.Vector([0.0, 0.0, 0.0])
+            amb, direct = self._lit_parts(n, d, base, 16.0, 0.03)
+            fog = 0.55 * ti.min(ti.max((t - fog_near) / fog_span, 0.0), 1.0)    # as _fog
+            if ti.static(self.has_grid):
+                if t < 1e29:
+                    cell, f = self.grid.locate(self.grid.light_point(p, n))
+            self.env_ambient[px, py] = amb * (1.0 - fog)
+            self.env_direct[px, py] = direct * (1.0 - fog)
+            self.env_fog[px, py] = bgc * fog
+            self.env_cell[px, py] = cell
+            self.env_frac[px, py] = f
 
     @ti.kernel
     def _shade(self, state: ti.template(), model: ti.template(), eye: ti.types.vector(3, ti.f32),
                fwd: ti.types.vector(3, ti.f32), right: ti.types.vector(3, ti.f32),
                up: ti.types.vector(3, ti.f32), tan_half: ti.f32, aspect: ti.f32,
-               bg: ti.types.vector(3, ti.f32), dlo: ti.types.vector(3, ti.f32), dhi: ti.types.vector(3, ti.f32),
-               fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(), has_colliders: ti.template(),
-               frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+               bg: ti.types.vector(3, ti.f32), fog_near: ti.f32, fog_span: ti.f32, has_domain: ti.template(),
+               has_colliders: ti.template(), stamp: ti.i32, frame: ti.types.ndarray(dtype=ti.u8, ndim=3)):
         for px, py in self.pixel_key:
             bgc = self._background(px, py, bg)
             dc = self._pixel_ray(px + 0.5, py + 0.5, eye, fwd, right, up, tan_half, aspect)
             cand = ti.Vector([self._owner(px, py), self._owner(px - 1, py), self._owner(px + 1, py),
                               self._owner(px, py - 1), self._owner(px, py + 1)])
+            if cand[0] >= 0:
+                self.particle_seen[cand[0]] = stamp      # (every writer writes the same value)
             t_env, env = 1e30, bgc
             need_env = cand[0] < 0 or cand[1] < 0 or cand[2] < 0 or cand[3] < 0 or cand[4] < 0
             if ti.static(has_colliders):
@@ -703,7 +876,7 @@ class Renderer:
             if need_env:
                 # what lies behind: needed where a ray may miss every candidate (particles lie
                 # inside the domain box, so in front of its far walls; colliders may be nearer)
-                t_env, env = self._environment(dc, eye, bgc, dlo, dhi, has_domain, has_colliders, fog_near,
+                t_env, env = self._environment(px, py, dc, eye, bgc, has_domain, has_colliders, fog_near,
                                                fog_span)
             # inside one sphere's image (all 5 owners equal): one sample at the centre;
             # a silhouette: 4 rotated-grid samples, each against the 5 candidates
@@ -783,11 +956,20 @@ class Renderer:
         dist = float(np.linalg.norm(np.subtract(eye, target)))
         far = 2.0 * (dist + scene_radius) + 1e-6
         args = (tuple(map(float, eye)), tuple(fwd), tuple(right), tuple(up), tan_half, aspect)
-        self._clear()
-        self._splat(state, model, *args, far)
         fog_near = max(dist - 0.25 * scene_radius, 0.0)
-        self._shade(state, model, *args, self.background, self.domain_lo, self.domain_hi, fog_near,
-                    max(1.0 * scene_radius, 1e-6), bool(self.has_domain), self.collider_count > 0, self.frame)
+        fog_span = max(1.0 * scene_radius, 1e-6)
+        if self.has_domain:
+            key = (args, fog_near, fog_span, self.domain_lo, self.domain_hi)
+            if key != self.env_key:         # the camera moved (or the first frame): the walls again
+                self._cache_domain(*args, self.background, self.domain_lo, self.domain_hi, fog_near, fog_span)
+                self.env_key = key
+        seen, self.stamp = self.stamp, self.stamp % (2 ** 31 - 2) + 1
+        self._clear()
+        self._splat_seen(state, model, *args, far, seen)     # the first frame: stamp 0, every sphere
+        self._tile_max()
+        self._splat_rest(state, model, *args, far, seen)
+        self._shade(state, model, *args, self.background, fog_near, fog_span, bool(self.has_domain),
+                    self.collider_count > 0, self.stamp, self.frame)
 
     def to_uint8(self) -> np.ndarray:
         """(height, width, 3) uint8, row 0 at the top, sRGB-ish gamma (a copy: the next frame
