@@ -71,6 +71,8 @@ def arch(request) -> str:
 # tests run under `-m slow` (`make test-slow`) instead; each keeps a sibling in the default suite
 # that covers the same code path more cheaply, named after the arrow.
 SLOW_IN_DEFAULT_BUDGET = {
+    "test_world_physics.py::test_calm_steps_skip_the_detection_with_the_same_bits":
+        "test_inert_steps_are_skipped_with_the_same_bits (its World skips calm detections, bitwise against none skipped)",
     "test_colliders.py::test_toi_matches_reference": "test_ccd thin box [auto], test_tunnelling",
     "test_cli.py::test_bench_writes_json_per_arch": "sandbox bench is benchmark code; test_cli run tests",
     "test_cli.py::test_audio_shorter_than_the_video_is_muxed_whole": "test_video_export audio cut",

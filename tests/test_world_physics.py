@@ -526,6 +526,9 @@ def test_inert_steps_are_skipped_with_the_same_bits():
     # are inert, a resting pile never is (gravity closes its contacts every step)
     assert inert[:4].all() and not inert[-10:].any(), inert.astype(int)
     assert w.inert_steps == inert.sum()
+    # the free-fall steps after the first were proved inert without a detection (sim.calm),
+    # and still gave the same bits as the World that runs every stage
+    assert 0 < w.detections_skipped < inert.sum(), (w.detections_skipped, inert.sum())
     counts = np.asarray(w.cluster_events.to_dict()["cluster_count"])
     assert (counts[inert] == 0).all() and (counts[~inert] > 0).all()   # inert: no clusters formed
 
