@@ -19,8 +19,8 @@ bounds that cost one pass over the particles, no pair loop:
   ``A = sum_j (h delta_j + rho_j)``, ``rho_j = 8 eps (max|x| + 2 h max|v|)`` (each update's
   rounding is at most eps/2 of each component, twice, for two particles);
 * step k then has no live pair when ``G - A - (h delta_k + rho_k) - tau > 0`` (``h |v_ab . n|
-  <= h delta_k``, and this step's update keeps every gap positive; ``tau = 16 eps (max|x| + 2 max r + h max|v|)`` covers the rounding of the gaps the
-  detection would compute), and no live particle–collider contact when every particle has
+  <= h delta_k``, and this step's update keeps every gap positive; ``tau = 16 eps (max|x| +
+  2 max r + h max|v|)`` covers the rounding of the gaps the detection would compute), and no live particle–collider contact when every particle has
   ``phi - r - h |v| > tol`` for every collider surface (the same ``phi`` the narrow phase
   tests, the same ``tol``);
 * the last impulses stay zero: an inert step solves nothing.
@@ -28,8 +28,9 @@ bounds that cost one pass over the particles, no pair loop:
 Then the step is inert, and the World skips its broad and narrow phases too: the same bits
 (tests/test_world_physics.py runs a falling block both ways and compares every step).  The
 proof lapses as soon as one bound fails (the next step detects in full and, if inert, starts a
-new one), when particles enter (emission) or positions are written from outside the step
-(``State.writes``).  A skipped step stores no contacts: the contact report keeps the last
+new one), and at every write of positions from outside a step (``World._end_calm``: rewind,
+restore, load_state, reconfigure).  Worlds that emit get no proof (the particle count changes
+inside a step).  A skipped step stores no contacts: the contact report keeps the last
 detection's count, its penetration is 0 (proved: no pair overlaps) and ``detections_skipped``
 counts such steps.
 """
@@ -121,7 +122,6 @@ class CalmProof:
         """No proof: the next step detects in full."""
         self.G = None          # [m] smallest gap at the proof's start
         self.A = 0.0           # [m] bound of the separation lost since
-        self.key = None        # (particle count, State.writes) the proof holds for
 
     def _bounds(self, state, model, colliders, h: float):
         with_colliders = colliders is not None and colliders.count > 0
@@ -136,7 +136,7 @@ class CalmProof:
         tau = 16.0 * self.eps * (xmax + 2.0 * self.radius_max + h * vmax)
         return o, h * delta + rho, tau
 
-    def start(self, state, model, colliders, contacts, h: float, key) -> None:
+    def start(self, state, model, colliders, contacts, h: float) -> None:
         """After an inert step's full detection (before its positions move): the proof starts
         from its contacts and velocities (one host read)."""
         self._bounds(state, model, colliders, h)
@@ -144,14 +144,12 @@ class CalmProof:
         o, moved, _ = self._read(h)
         self.G = min(float(o[_GAP]), self.margin)
         self.A = moved
-        self.key = key
 
-    def holds(self, state, model, colliders, h: float, key) -> bool:
+    def holds(self, state, model, colliders, h: float) -> bool:
         """For a step after ``start`` (velocities integrated, nothing detected yet): True when
         the step is proved inert (its position update is then added to the bound); False
         ends the proof.  One host read."""
-        if self.G is None or key != self.key:
-            self.clear()
+        if self.G is None:
             return False
         self._bounds(state, model, colliders, h)
         o, moved, tau = self._read(h)

@@ -54,14 +54,12 @@ class State:
         #   x_end = x + h * (s * v_impact + (1 - s) * v),  s = particle_impact_toi
         self.particle_v_impact = ti.Vector.field(3, real, self.capacity)  # [m/s] velocity before impulses
         self.particle_impact_toi = ti.field(real, self.capacity)          # [-] s in [0,1]; 0 = no impact
-        self.writes = 0     # positions written from outside a step (``load``): ends a calm proof (sim.calm)
 
     def load(self, x: np.ndarray, v: np.ndarray, count: int) -> None:
         np_real = np.float64 if self.real == ti.f64 else np.float32
         self.particle_x.from_numpy(np.asarray(x, np.float64).reshape(self.capacity, 3).astype(np_real))
         self.particle_v.from_numpy(np.asarray(v, np.float64).reshape(self.capacity, 3).astype(np_real))
         self.particle_count[None] = int(count)
-        self.writes += 1
 
     def count(self) -> int:
         return int(self.particle_count[None])

@@ -335,14 +335,11 @@ class World:
     def _stage_integrate_velocities(self):
         dynamics.integrate_velocities(self.state, self.model, self.gravity, self.h)
 
-    def _calm_key(self) -> tuple:
-        return (self.state.count(), self.state.writes)
-
     def _stage_broad_phase(self):
         # a calm step (sim.calm): proved inert without a detection, so none is made; a recheck
         # pass never gets here with a proof (a live step ends it)
-        self._skip_detection = self.calm is not None and self.calm.G is not None and \
-            self.calm.holds(self.state, self.model, self.colliders, self.h, self._calm_key())
+        self._skip_detection = self.calm is not None and \
+            self.calm.holds(self.state, self.model, self.colliders, self.h)
         if self._skip_detection:
             return
         cfg = self.cfg
@@ -397,8 +394,7 @@ class World:
             _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
             if self.calm is not None:
                 if self.inert:      # the next steps may be proved inert from this one
-                    self.calm.start(self.state, self.model, self.colliders, self.contacts, self.h,
-                                    self._calm_key())
+                    self.calm.start(self.state, self.model, self.colliders, self.contacts, self.h)
                 else:
                     self.calm.clear()
 
@@ -548,10 +544,10 @@ class World:
         self.enabled = {s.name for s in self.plan if s.enabled}
         self.inert = False
         self.position_limit = position_limit(cfg, x)
-        self._end_calm()
 
     def _end_calm(self) -> None:
-        """Positions, velocities or settings set from outside a step: the next step detects."""
+        """Positions or the step set from outside a step (rewind, restore, load_state,
+        reconfigure): the next step detects.  Velocity writes need nothing (the bounds read them)."""
         if getattr(self, "calm", None) is not None:
             self.calm.clear()
 
