@@ -1,12 +1,12 @@
 """Milliseconds per step, frame by frame, through a scene's phases (free fall, impact, settling).
 
-    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--threads T] [--json FILE] [--no-calm]
+    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--threads T] [--json FILE] [--no-calm] [--no-slabs]
 
 Builds the World users run (app.builder), cpu arch, the scene's precision; frame 0 (the first
 calls compile) is run untimed.  Prints per frame: wall ms per step, contacts, inert steps of the
 frame (``World.inert``: no cluster build or solve), detections skipped so far (sim.calm) and
 the deepest overlap of the frame, then
-the median ms/step and particle-steps/s of each phase: frames before the first non-inert step
+the median ms/step, particle-steps/s and deepest overlap of each phase: frames before the first non-inert step
 (free fall), the next ``--impact`` frames, and the rest (settling); last, each stage's mean
 ms/step over the timed frames (``World.stage_ms``).
 """
@@ -29,12 +29,17 @@ def main() -> None:
     ap.add_argument("--json")
     ap.add_argument("--no-calm", action="store_true",
                     help="detect in every step, as before calm steps (WorldConfig.skip_calm_detection = False)")
+    ap.add_argument("--no-slabs", action="store_true",
+                    help="sweep every cluster on one thread, as before the slab order (sim.slabs.BIG_CLUSTER = 0)")
     a = ap.parse_args()
     import numpy as np
 
     from app.builder import build_world
     from app.scene import load_scene
     from sim import runtime
+    if a.no_slabs:
+        import sim.slabs
+        sim.slabs.BIG_CLUSTER = 0       # read when the World allocates its solver
     scene = load_scene(a.scene)
     runtime.init("cpu", scene.meta.precision, threads=a.threads or None)
     w, _ = build_world(scene)
@@ -65,10 +70,13 @@ def main() -> None:
     for name, rs in phases.items():
         if rs:
             med = float(np.median([r["ms_per_step"] for r in rs]))
+            deepest = [r["overlap_max"] for r in rs]
             out["phases"][name] = {"frames": [rs[0]["frame"], rs[-1]["frame"]], "ms_per_step": med,
-                                   "particle_steps_per_s": n / (med * 1e-3)}
+                                   "particle_steps_per_s": n / (med * 1e-3), "deepest_max": max(deepest),
+                                   "deepest_median": float(np.median(deepest))}
             print(f"{name:10s} frames {rs[0]['frame']}-{rs[-1]['frame']}: {med:.1f} ms/step = "
-                  f"{n / (med * 1e-3) / 1e6:.2f} M particle-steps/s")
+                  f"{n / (med * 1e-3) / 1e6:.2f} M particle-steps/s; deepest overlap per frame: "
+                  f"median {np.median(deepest):.3f} r, worst {max(deepest):.3f} r")
     out["stage_ms"] = w.stage_ms()
     print("stage ms/step over the timed frames: " + ", ".join(f"{k} {v:.2f}" for k, v in out["stage_ms"].items()))
     if a.json:

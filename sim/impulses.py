@@ -10,9 +10,11 @@ Both solvers iterate over the contacts of each cluster in Gauss-Seidel order.  T
   the result does not depend on the order inside a colour, the thread count or the push
   order of the narrow phase.  This is parallel inside one big cluster too.
 * ``"cluster"``: the paper's parallel algorithm (clusters in parallel, each cluster's
-  contacts one after another in key order).  It degrades to one thread when one cluster
-  holds nearly every particle (piles, dam breaks), which is why it is not the default;
-  kept as the benchmark's baseline.
+  contacts one after another in key order; the CPU's default, ``app.builder``).  Alone it
+  degrades to one thread when one cluster holds nearly every particle (piles, dam breaks):
+  clusters of more than ``sim.slabs.BIG_CLUSTER`` contacts are swept in the slab order
+  instead (``sim.slabs``: slabs of one parity in parallel, Gauss-Seidel in a fixed
+  permutation).
 * ``"sequential"``: the paper's sequential algorithm, the reference: one thread, clusters
   one after another, contacts in (cluster, key) order (``Clusters.contact_order``).
 
@@ -68,6 +70,9 @@ import taichi as ti
 
 from .hashing import hash_u32
 from .scan import Counts, PrefixScan
+from .runtime import current
+from . import slabs as slabs_module
+from .slabs import MAX_SLABS, SPREAD, SlabOrder
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
 COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 16, 32, 64)
@@ -87,6 +92,20 @@ def closes_or_overlaps(state, contacts, k, h):
     if b >= 0:
         vn -= state.particle_v[b].dot(contacts.contact_normal[k])
     return contacts.contact_gap[k] + h * ti.min(vn, 0.0) < 0
+@ti.func
+def _first_at_least(start, count, value):
+    """The first c in [0, count] with start[c] >= value (start non-decreasing; count if none)."""
+    lo = 0
+    hi = count
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if start[mid] < value:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 # ContactColouring.status entries (one vector: one host read per check)
 _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
@@ -264,8 +283,22 @@ class GaussSeidel:
     ``extra``: a field the operation reads (the collider restitution), or any field.
     """
 
-    def __init__(self, colouring: ContactColouring, particle_capacity: int):
+    def __init__(self, colouring: ContactColouring, particle_capacity: int, slabs=None, workers: int = 0):
         self.colouring = colouring
+        # CPU threads the cluster order balances its clusters over (0: one loop iteration
+        # per cluster, as on a GPU): Taichi's CPU backend runs a loop of up to 512 clusters on
+        # one thread and splits a longer one into equal index ranges, whatever the clusters hold
+        self.workers = int(workers)
+        # the cluster order's giant clusters, swept in slabs on several threads (sim.slabs);
+        # None: one thread per cluster whatever its size (Vulkan, or asked for)
+        self.slabs = slabs
+        self.has_slabs = slabs is not None
+        # host: sweep big clusters in slabs this solve (the World turns it off while its last
+        # frame had no cluster near the size, so that small scenes skip the slab launches);
+        # device: the same for the kernels (a big cluster is swept by one or the other)
+        self.use_slabs = self.has_slabs
+        self.slabs_on = ti.field(ti.i32, ())
+        self._slabs_on_host = 0
         # 1: cluster label l has a contact some operation could change (``mark_live``); the
         # sweeps skip the contacts of the other clusters (exact: see ``mark_live``)
         self.label_live = ti.field(ti.i32, int(particle_capacity))
@@ -331,6 +364,9 @@ class GaussSeidel:
         if ti.static(skip_dead):
             if self.label_live[clusters.cluster_root[c]] == 0:
                 rounds = 0
+            if ti.static(self.has_slabs):
+                if self.slabs_on[None] == 1 and hi - lo > self.slabs.big_cluster:
+                    rounds = 0                   # swept in slabs (``sweep_slabs``)
         for _ in range(rounds):
             hits = 0
             for j in range(lo, hi):
@@ -347,21 +383,86 @@ class GaussSeidel:
                        model: ti.template(), contacts: ti.template(), clusters: ti.template(),
                        extra: ti.template(), iterations: ti.i32):
         # serial: the paper's sequential reference (clusters one after another, one thread);
-        # else the paper's parallel algorithm (clusters in parallel).
-        ti.loop_config(serialize=serial)
-        for c in range(clusters.cluster_count[None]):
-            self._cluster(op, state, model, contacts, clusters, extra, c, iterations, ti.static(not serial))
+        # else the paper's parallel algorithm (clusters in parallel): on the CPU, worker w of
+        # ``workers`` (one per thread, SPREAD iterations each) takes the clusters whose
+        # contacts start in the w-th equal share of the contact order.  Clusters share no
+        # particle, so the bits do not depend on who sweeps which.
+        if ti.static(serial or self.workers == 0):
+            ti.loop_config(serialize=serial)
+            for c in range(clusters.cluster_count[None]):
+                self._cluster(op, state, model, contacts, clusters, extra, c, iterations, ti.static(not serial))
+        else:
+            W = ti.static(self.workers)
+            count = clusters.cluster_count[None]
+            total = clusters.cluster_start[count]
+            for u in range(W * SPREAD):
+                if u % SPREAD == 0:
+                    w = u // SPREAD
+                    c0 = _first_at_least(clusters.cluster_start, count, (w * total) // W)
+                    c1 = count
+                    if w < W - 1:
+                        c1 = _first_at_least(clusters.cluster_start, count, ((w + 1) * total) // W)
+                    for c in range(c0, c1):
+                        self._cluster(op, state, model, contacts, clusters, extra, c, iterations, True)
+
+    @ti.kernel
+    def sweep_slabs(self, op: ti.template(), state: ti.template(), model: ti.template(),
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template()):
+        """One sweep over the big clusters' contacts in slab order (sim.slabs): even slabs in
+        parallel, odd slabs in parallel, the remainder on one thread.  An until-settled
+        operation's sweep after one with no hit is a no-op (``op.settled``), and its sweeps
+        count into ``op.sweeps_max`` as a cluster's do (a sweep counts where it met a live
+        contact)."""
+        slabs = self.slabs
+        active = 1
+        if ti.static(op.until_settled):
+            active = 1 - op.settled[None]
+        if active == 1:
+            slabs.live[None] = 0
+            if ti.static(op.until_settled):
+                op.hits[None] = 0
+        # one worker per SPREAD iterations: Taichi's CPU backend runs a loop of up to 512
+        # iterations on one thread and splits longer ones into one contiguous range per
+        # thread, so each thread gets one worker (sim.slabs.SlabOrder.workers)
+        W = ti.static(slabs.workers)
+        for p in ti.static(range(2)):
+            for u in range(W * SPREAD * active):
+                if u % SPREAD == 0:
+                    w = u // SPREAD
+                    for q in range(slabs.worker_first[p, w], slabs.worker_first[p, w + 1]):
+                        slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
+        ti.loop_config(serialize=True)
+        for _ in range(active):
+            slabs.sweep_task(self, op, state, model, contacts, clusters, extra, MAX_SLABS)
+        if ti.static(op.until_settled):
+            if active == 1 and slabs.live[None] == 1:
+                op.sweep_count[None] += 1
+                op.sweeps_max[None] = ti.max(op.sweeps_max[None], op.sweep_count[None])
+                if op.hits[None] == 0:
+                    op.settled[None] = 1
 
     def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra) -> None:
         """``iterations`` sweeps of ``op`` in the order of ``mode`` (colours: coloured first).
-        Parallel and cluster orders visit the live clusters only (``mark_live`` first)."""
+        Parallel and cluster orders visit the live clusters only (``mark_live`` first); the
+        cluster order sweeps its big clusters in slabs (``sweep_slabs``, after the others)."""
         if mode == "parallel":
             colours = self.colouring.sweep_colours()
             for _ in range(int(iterations)):
                 self.sweep_colours(op, colours, state, model, contacts, clusters, extra)
         else:
+            slabs = mode == "cluster" and self.has_slabs and self.use_slabs
+            if self.has_slabs and int(slabs) != self._slabs_on_host:
+                self.slabs_on[None] = int(slabs)       # a host write, no read
+                self._slabs_on_host = int(slabs)
             self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
                                 int(iterations))
+            if slabs:
+                self.slabs.ensure(state, model, contacts, clusters)
+                if op.until_settled:
+                    op.settled[None] = 0
+                    op.sweep_count[None] = 0
+                for _ in range(int(iterations)):
+                    self.sweep_slabs(op, state, model, contacts, clusters, extra)
 
 
 # ==================================================================== collision impulses
@@ -718,12 +819,23 @@ class ImpulseSolver:
     ``solve_contacts(...)``.
     """
 
-    def __init__(self, particle_capacity: int, contact_capacity: int, real):
+    def __init__(self, particle_capacity: int, contact_capacity: int, real, big_cluster: int | None = None):
         self.particle_capacity = int(particle_capacity)
         self.contact_capacity = int(contact_capacity)
         self.real = real
         self.colouring = ContactColouring(self.contact_capacity)
-        self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity)
+        # The cluster order's big clusters (more than ``big_cluster`` contacts; default
+        # sim.slabs.BIG_CLUSTER, read here; 0: none) are swept in slabs on several threads.
+        # Not on Vulkan: the slab sort's cursors are read-modify-writes in nested loops,
+        # which lavapipe miscompiles.
+        big_cluster = slabs_module.BIG_CLUSTER if big_cluster is None else int(big_cluster)
+        rt = current()
+        workers = rt.threads if rt.arch == "cpu" else 0      # 0: one loop iteration per cluster (GPU)
+        slabs = None
+        if rt.arch != "vulkan" and big_cluster > 0:
+            slabs = SlabOrder(self.particle_capacity, self.contact_capacity, real, big_cluster,
+                              workers=workers or 64)
+        self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity, slabs, workers=workers)
         self.collision_impulses = CollisionImpulses(real, self.particle_capacity)
         self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
         self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)

@@ -215,6 +215,112 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
     np.testing.assert_allclose(results["parallel"], results["sequential"], atol=1e-6 * G * h + 100 * rt.eps)
 
 
+# ---------------------------------------------------------------------------- slab order (sim.slabs)
+def _slab_pile(mode="cluster", big_cluster=8):
+    """The pile snapshot in the cluster order, its clusters of more than ``big_cluster``
+    contacts swept in slabs (the World's threshold is 4096; 8 puts this pile's one cluster there)."""
+    x, r = pile_snapshot()
+    h = 1 / 600
+    hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
+                        mode=mode, max_push_speed=0.05, margin=0.1 * r, big_cluster=big_cluster)
+    v = np.zeros_like(x)
+    v[:, 1] = -G * h * np.linspace(1, 3, len(x))   # uneven approach: every contact live
+    v[:, 0] = 0.3 * G * h * np.sin(np.arange(len(x)))
+    hn.state.particle_v.from_numpy(v.astype(hn.np_real))
+    hn.generate_contacts()
+    hn.clusters.build(hn.contacts, hn.n)
+    hn.solver.forget()
+    return hn, h
+
+
+def test_slab_order_is_a_conflict_free_permutation_in_key_order():
+    # Reference (sim.slabs): the slab order holds every contact of the big clusters exactly
+    # once; inside a slab the contacts keep their (cluster, key) order; and two slabs of one
+    # parity share no particle, which is what lets one parallel loop sweep them with the
+    # bits of one thread (no particle written by two tasks at once).
+    runtime_for("cpu", "f64")
+    hn, h = _slab_pile()
+    cl, co = hn.clusters, hn.contacts
+    slabs = hn.solver.gauss_seidel.slabs
+    slabs.build(hn.state, hn.model, co, cl)
+    used = int(slabs.slabs[None])
+    start = slabs.task_start.to_numpy()
+    order = slabs.slab_contact.to_numpy()
+    m = cl.contact_stored
+    cluster_order = cl.contact_order.to_numpy()[:m]
+    position = np.empty(m, np.int64)
+    position[cluster_order] = np.arange(m)
+    counts = cl.cluster_contact_count.to_numpy()[:int(cl.cluster_count[None])]
+    a, b = co.contact_a.to_numpy()[:m], co.contact_b.to_numpy()[:m]
+    starts = cl.cluster_start.to_numpy()
+    big = set()
+    for c in np.nonzero(counts > 8)[0]:
+        big.update(cluster_order[starts[c]:starts[c] + counts[c]].tolist())
+    assert used >= 3 and len(big) > 0.9 * m          # several slabs; the pile is one cluster
+    assert sorted(order[:start[-1]].tolist()) == sorted(big)
+    from sim.slabs import MAX_SLABS
+    for parity in (0, 1):
+        owner = {}
+        for t in range(parity, used, 2):
+            ks = order[start[t]:start[t + 1]]
+            assert np.all(np.diff(position[ks]) > 0)           # (cluster, key) order kept
+            for p in set(a[ks].tolist()) | set(b[ks][b[ks] >= 0].tolist()):
+                assert owner.setdefault(p, t) == t, (p, owner[p], t)   # one task per particle
+    assert np.all(start[used:MAX_SLABS + 1] == start[used])   # no slab past the used ones
+
+
+def test_slab_sweep_is_gauss_seidel_in_slab_order():
+    # Reference: one Eq. 11 sweep (cold start) in numpy, contact by contact in the slab
+    # order, v_a += w_a dJ n, v_b -= w_b dJ n with J_k = max(J_k + (-max(gap, 0)/h - v_ab.n) /
+    # (w_a + w_b), 0), then the small clusters in key order.  The parallel sweep must be that
+    # sequence: each velocity takes at most ~12 updates of a few roundings each (f64; the
+    # projection does not amplify them), so 64 eps of the largest speed.
+    rt = runtime_for("cpu", "f64")
+    hn, h = _slab_pile()
+    cl, co = hn.clusters, hn.contacts
+    m = cl.contact_stored
+    v = hn.v().copy()
+    hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=0.0, mode="cluster")
+    slabs = hn.solver.gauss_seidel.slabs
+    start = slabs.task_start.to_numpy()
+    used = int(slabs.slabs[None])
+    order = slabs.slab_contact.to_numpy()
+    from sim.slabs import MAX_SLABS
+    seq = [order[start[t]:start[t + 1]] for t in list(range(0, used, 2)) + list(range(1, used, 2)) + [MAX_SLABS]]
+    big = set(np.concatenate(seq).tolist())
+    small = [k for k in cl.contact_order.to_numpy()[:m] if k not in big]
+    a, b = co.contact_a.to_numpy()[:m], co.contact_b.to_numpy()[:m]
+    nrm = co.contact_normal.to_numpy()[:m].astype(np.float64)
+    gap = co.contact_gap.to_numpy()[:m].astype(np.float64)
+    w = 1.0 / hn.mass
+    J = np.zeros(m)
+    for k in list(np.concatenate(seq)) + small:
+        wa, wb = w[a[k]], (w[b[k]] if b[k] >= 0 else 0.0)
+        vn = (v[a[k]] - (v[b[k]] if b[k] >= 0 else 0.0)) @ nrm[k]
+        new = max(J[k] + (-max(gap[k], 0.0) / h - vn) / (wa + wb), 0.0)
+        dj, J[k] = new - J[k], new
+        v[a[k]] += dj * wa * nrm[k]
+        if b[k] >= 0:
+            v[b[k]] -= dj * wb * nrm[k]
+    assert len(small) < 0.1 * m
+    np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * rt.eps * np.abs(v).max())
+
+
+def test_slab_order_converges_to_sequential():
+    # Reference: as test_parallel_contact_solve_converges_to_sequential: the projection is
+    # unique, so Gauss-Seidel in the slab order and in the paper's order agree once
+    # converged, to 1e-6 of g h after 3000 sweeps.
+    rt = runtime_for("cpu", "f64")
+    results = {}
+    for mode in ("cluster", "sequential"):
+        hn, h = _slab_pile(mode)
+        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=3000,
+                                 max_push_speed=0.05, mode=mode)
+        results[mode] = hn.v()
+    assert int(hn.solver.gauss_seidel.slabs.slabs[None]) >= 3        # the cluster order swept slabs
+    np.testing.assert_allclose(results["cluster"], results["sequential"], atol=1e-6 * G * h + 100 * rt.eps)
+
+
 def test_collision_modes_agree_on_disjoint_pairs():
     # Reference: when every cluster is one pair, all orders are the same computation: the
     # three modes give bitwise identical velocities (Eq. 10 once per pair).

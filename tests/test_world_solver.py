@@ -83,6 +83,45 @@ def test_deterministic_across_runs_and_thread_counts(tmp_path, small_cpu_run):
         assert a[k].tobytes() == c[k].tobytes(), k
 
 
+SLAB_SCRIPT = r"""
+import hashlib, json, sys
+sys.path.insert(0, {root!r})
+from sim import runtime, slabs
+runtime.init("cpu", "f32", threads=int(sys.argv[1]))
+slabs.BIG_CLUSTER = 64          # the dam's collapsing column is one cluster of far more contacts
+from app.builder import build_world
+from app.scene import load_scene
+w, _ = build_world(load_scene({scene!r}))
+used = 0
+for _ in range(12):
+    w.advance(4)
+    used = max(used, int(w.solver.gauss_seidel.slabs.slabs[None]))
+blob = w.state.particle_x.to_numpy().tobytes() + w.state.particle_v.to_numpy().tobytes()
+print(json.dumps({{"hash": hashlib.sha256(blob).hexdigest(), "slabs": used, "mode": w.cfg.solver_mode}}))
+"""
+
+
+@pytest.mark.slow   # two cold subprocesses (~100 s); the default suite checks the slab order's conflict-free
+                    # tasks and its sweep against numpy (tests/test_impulses.py "slab")
+def test_slab_sweeps_repeat_bitwise_across_thread_counts():
+    # Reference: the slab order (sim.slabs) sweeps slabs of one parity in parallel, and no two
+    # of them share a particle, so the World's bits do not depend on the thread count: a
+    # collapsing 1k dam break with every cluster over 64 contacts swept in slabs, in the
+    # cpu's own order (physics.solver = "auto" -> "cluster"), at 1 and at 2 threads.
+    import subprocess
+    import sys
+    from tests.conftest import ROOT
+    code = SLAB_SCRIPT.format(root=str(ROOT), scene=str(SCENES / "bench" / "dam_1k.toml"))
+    runs = []
+    for threads in (1, 2):
+        out = subprocess.run([sys.executable, "-c", code, str(threads)], capture_output=True, text=True,
+                             timeout=600, check=False)
+        assert out.returncode == 0, out.stderr[-2000:]
+        runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    assert runs[0]["mode"] == "cluster" and runs[0]["slabs"] >= 3, runs[0]
+    assert runs[0]["hash"] == runs[1]["hash"], runs
+
+
 @pytest.mark.slow
 def test_pile_settles():
     # Reference: a resting stack has zero kinetic energy and no overlap; after the landing
