@@ -197,6 +197,24 @@ class SlabOrder:
                 s = ti.max(0, ti.min(s, self.slabs[None] - 1))
             self.particle_slab[i] = s
 
+    @ti.func
+    def _blocks(self, clusters: ti.template(), m, write: ti.template()):
+        """The counting sort's per-block pass (a top-level loop): each block of SORT_BLOCK
+        positions counts its contacts per task (``write`` False) or, after the scan, stores
+        them at its cursor (True).  Entry ``task * NB + block`` is this block's alone, so a
+        plain load and store (``+=`` would be an atomic)."""
+        NB = ti.static(self.sort_blocks)
+        for u in range((m + SORT_BLOCK - 1) // SORT_BLOCK * SPREAD):
+            if u % SPREAD == 0:
+                blk = u // SPREAD
+                for j in range(blk * SORT_BLOCK, ti.min(m, (blk + 1) * SORT_BLOCK)):
+                    task = self.order_task[j]
+                    if task >= 0:
+                        e = task * NB + blk
+                        if ti.static(write):
+                            self.slab_contact[self.block_count[e]] = clusters.contact_order[j]
+                        self.block_count[e] = self.block_count[e] + 1
+
     @ti.kernel
     def _count(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
         NB = ti.static(self.sort_blocks)
@@ -208,14 +226,7 @@ class SlabOrder:
             if self.particle_slab[contacts.contact_a[k]] >= 0:
                 task = self.task_of(contacts, k)
             self.order_task[j] = task
-        for u in range((m + SORT_BLOCK - 1) // SORT_BLOCK * SPREAD):
-            if u % SPREAD == 0:
-                blk = u // SPREAD
-                for j in range(blk * SORT_BLOCK, ti.min(m, (blk + 1) * SORT_BLOCK)):
-                    task = self.order_task[j]
-                    if task >= 0:
-                        e = task * NB + blk                # this block's own entry: a plain
-                        self.block_count[e] = self.block_count[e] + 1   # store (``+=`` is an atomic)
+        self._blocks(clusters, m, False)
 
     @ti.kernel
     def _scatter(self, contacts: ti.template(), clusters: ti.template(), m: ti.i32):
@@ -243,15 +254,7 @@ class SlabOrder:
                 w += 1
                 self.worker_first[p, w] = slabs_p
             self.worker_first[p, W] = slabs_p
-        for u in range((m + SORT_BLOCK - 1) // SORT_BLOCK * SPREAD):
-            if u % SPREAD == 0:
-                blk = u // SPREAD
-                for j in range(blk * SORT_BLOCK, ti.min(m, (blk + 1) * SORT_BLOCK)):
-                    task = self.order_task[j]
-                    if task >= 0:
-                        e = task * NB + blk
-                        self.slab_contact[self.block_count[e]] = clusters.contact_order[j]
-                        self.block_count[e] = self.block_count[e] + 1   # this block's cursor: no other thread has it
+        self._blocks(clusters, m, True)
 
     def build(self, state, model, contacts, clusters) -> None:
         """The slab order of the last ``clusters.build`` (positions: ``state.particle_x``)."""
