@@ -35,6 +35,7 @@ PARTICLE_FIELDS = {
     "narrow_phase": (4, 36),       # sim.narrow_phase: approach (3), reach; owner_list (8), owner_end
     "clusters": (0, 20),           # sim.clusters.Clusters: cluster, contact_start, fill, key_start, label_size
     "solver": (4, 4),              # sim.impulses: label_toi, particle_push (3); previous_key_start
+    "slabs": (0, 10),              # sim.slabs.SlabOrder: label_big, particle_slab; per 64: bounds, moments
 }
 SHOCK_FIELDS = (0, 12)             # sim.shock.ShockPass (under gravity): band, order, label_grounded
 EMITTER_FIELDS = (9, 4)            # sim.emission.Emitter (particles enter over time): spawn_x, box lo/hi; near
@@ -47,6 +48,7 @@ CONTACT_FIELDS = {
     "colouring": (0, 16),          # sim.impulses.ContactColouring: colour, colour_next, priority, colour_contact
     "contact_impulses": (5, 4),    # contact_impulse, previous_normal (3), previous_impulse; previous_b
     "push_out": (1, 0),            # contact_push
+    "slabs": (0, 8),               # sim.slabs.SlabOrder: slab_contact, order_task (block counts ~0.25)
 }
 CONTACTS_PER_PARTICLE = 8          # sim.world.World._init_detection: capacity max(1024, 8 n)
 GRID_BYTES_PER_SLOT = 24           # cell_count, cell_start, cell_cursor, 2 levels, i32
