@@ -610,15 +610,19 @@ def test_a_grown_contact_buffer_keeps_the_warm_start():
     x = np.concatenate([block, [[1.5 * s, r + 3 * s + 8 * r, 1.5 * s]]])
     cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1,
                       domain_min=(-0.2, 0.0, -0.2), domain_max=(0.3, 0.4, 0.3))
-    probe = world(cfg, x, np.zeros_like(x), r, 1.0)
-    probe.step()
-    resting = probe.contact_last                  # the block's contacts; the ball is far
-    small, big = (world(dataclasses.replace(cfg, contact_capacity=c), x, np.zeros_like(x), r, 1.0)
-                  for c in (resting, 8 * resting))
+    # The reference is also the probe that counts the resting contacts (its default buffer,
+    # 1,024 slots, holds them all: two Worlds, not three, each compiling its own kernels).
+    big = world(cfg, x, np.zeros_like(x), r, 1.0)
+    big.step()
+    resting = big.contact_last                    # the block's contacts; the ball is far
+    first = big.arrays()
+    small = world(dataclasses.replace(cfg, contact_capacity=resting), x, np.zeros_like(x), r, 1.0)
     for step in range(40):
         small.step()
-        big.step()
-        a, b = small.arrays(), big.arrays()
+        if step > 0:
+            big.step()
+        a, b = small.arrays(), (big.arrays() if step > 0 else first)
         assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {step}"
     assert small.contact_grows == 1 and big.contact_grows == 0
+    assert big.contacts.capacity >= 4 * resting
     assert small.solver.contact_impulses.has_previous
