@@ -92,6 +92,8 @@ def closes_or_overlaps(state, contacts, k, h):
     if b >= 0:
         vn -= state.particle_v[b].dot(contacts.contact_normal[k])
     return contacts.contact_gap[k] + h * ti.min(vn, 0.0) < 0
+
+
 @ti.func
 def _first_at_least(start, count, value):
     """The first c in [0, count] with start[c] >= value (start non-decreasing; count if none)."""
@@ -293,8 +295,8 @@ class GaussSeidel:
         # None: one thread per cluster whatever its size (Vulkan, or asked for)
         self.slabs = slabs
         self.has_slabs = slabs is not None
-        # host: sweep big clusters in slabs this solve (the World turns it off while its last
-        # frame had no cluster near the size, so that small scenes skip the slab launches);
+        # host: sweep big clusters in slabs this solve (``note_largest_cluster`` turns it off
+        # while the last frame had no cluster near the size: small scenes skip the launches);
         # device: the same for the kernels (a big cluster is swept by one or the other)
         self.use_slabs = self.has_slabs
         self.slabs_on = ti.field(ti.i32, ())
@@ -405,6 +407,15 @@ class GaussSeidel:
                     for c in range(c0, c1):
                         self._cluster(op, state, model, contacts, clusters, extra, c, iterations, True)
 
+    def note_largest_cluster(self, particles: int) -> None:
+        """The slab hint, from the host's last copy of the cluster events (once a frame):
+        the slab sweeps run while a cluster of ``particles`` may hold more than their
+        threshold of contacts, else their launches are skipped.  0 (no cluster: free fall, no
+        solve at all) keeps the last choice, so a falling pile sweeps in slabs from its first
+        contact."""
+        if self.has_slabs and particles > 0:
+            self.use_slabs = particles * slabs_module.MAX_CONTACTS_PER_PARTICLE > self.slabs.big_cluster
+
     @ti.kernel
     def sweep_slabs(self, op: ti.template(), state: ti.template(), model: ti.template(),
                     contacts: ti.template(), clusters: ti.template(), extra: ti.template()):
@@ -457,10 +468,8 @@ class GaussSeidel:
             self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
                                 int(iterations))
             if slabs:
+                # an until-settled operation's flags and counts start at 0 (its ``begin``)
                 self.slabs.ensure(state, model, contacts, clusters)
-                if op.until_settled:
-                    op.settled[None] = 0
-                    op.sweep_count[None] = 0
                 for _ in range(int(iterations)):
                     self.sweep_slabs(op, state, model, contacts, clusters, extra)
 

@@ -61,6 +61,9 @@ _BOUNDS_BLOCK = 64    # particles per block of the bounds reduction (100k: 1,563
 # the work on every SPREAD-th, each thread gets its half of the slabs (measured on the
 # 2-core VM: 17 equal tasks 60 -> 31 ms).
 SPREAD = 512
+# Contacts a cluster may have per particle (a particle has at most ~12 touching neighbours, a
+# dense cluster ~6 contacts a particle): the slab hint (``GaussSeidel.note_largest_cluster``)
+MAX_CONTACTS_PER_PARTICLE = 12
 
 
 @ti.data_oriented
@@ -122,22 +125,16 @@ class SlabOrder:
                 self.label_big[clusters.cluster_root[c]] = 1
         big = ti.cast(3.0e38 if ti.static(self.real == ti.f32) else 1.0e300, self.real)
         nb = (n + _BOUNDS_BLOCK - 1) // _BOUNDS_BLOCK
-        for blk in range(nb):                     # bounds of the big clusters' particles
-            lo = ti.Vector([big, big, big], self.real)
+        for blk in range(nb):                     # bounds and (index, position) moments of the
+            lo = ti.Vector([big, big, big], self.real)   # big clusters' particles, per block
             hi = -lo
             r = ti.cast(0.0, self.real)
+            acc = ti.Vector.zero(ti.f64, _MOMENTS)
             for i in range(blk * _BOUNDS_BLOCK, ti.min(n, (blk + 1) * _BOUNDS_BLOCK)):
                 if self.label_big[clusters.particle_cluster[i]] == 1:
                     lo = ti.min(lo, state.particle_x[i])
                     hi = ti.max(hi, state.particle_x[i])
                     r = ti.max(r, model.particle_radius[i])
-            self.block_lo[blk] = lo
-            self.block_hi[blk] = hi
-            self.block_radius[blk] = r
-        for blk in range(nb):                     # moments of (index, position) over them
-            acc = ti.Vector.zero(ti.f64, _MOMENTS)
-            for i in range(blk * _BOUNDS_BLOCK, ti.min(n, (blk + 1) * _BOUNDS_BLOCK)):
-                if self.label_big[clusters.particle_cluster[i]] == 1:
                     fi = ti.cast(i, ti.f64)
                     xi = ti.cast(state.particle_x[i], ti.f64)
                     acc[0] += 1.0
@@ -147,6 +144,9 @@ class SlabOrder:
                         acc[3 + d] += xi[d]
                         acc[6 + d] += xi[d] * xi[d]
                         acc[9 + d] += fi * xi[d]
+            self.block_lo[blk] = lo
+            self.block_hi[blk] = hi
+            self.block_radius[blk] = r
             for e in ti.static(range(_MOMENTS)):
                 self.block_moments[blk, e] = acc[e]
         ti.loop_config(serialize=True)

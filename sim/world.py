@@ -26,7 +26,6 @@ from .impulses import closes_or_overlaps
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
-SLAB_CONTACTS_PER_PARTICLE = 12   # contacts a cluster may have per particle (flush_events: the slab hint)
 
 
 class NumericalError(RuntimeError):
@@ -598,15 +597,8 @@ class World:
         self.cluster_events.extend(self._log_steps, rows)
         self._log_rows = 0
         self._log_steps = []
-        gs = self.solver.gauss_seidel if getattr(self, "solver", None) is not None else None
-        largest = int(rows[:, 1].max())
-        if gs is not None and gs.has_slabs and largest > 0:
-            # the slab sweeps run while the last frame had a cluster that may have more than
-            # their threshold of contacts (a particle has at most ~12 touching neighbours, and
-            # a dense cluster ~6 contacts a particle); without one their launches are skipped.
-            # A frame without clusters (free fall: no solve at all) keeps the last choice, so
-            # a falling pile sweeps in slabs from its first contact.
-            gs.use_slabs = largest * SLAB_CONTACTS_PER_PARTICLE > gs.slabs.big_cluster
+        if getattr(self, "solver", None) is not None:
+            self.solver.gauss_seidel.note_largest_cluster(int(rows[:, 1].max()))
 
     def _check(self, stage: str) -> None:
         bad = self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit)
