@@ -31,7 +31,7 @@ PARTICLE_FIELDS = {
     "model": (4, 4),               # sim.model.Model: radius, mass, inv_mass, emit_time; tag f32
     "state": (10, 4),              # sim.model.State: x, v, v_impact (3 each), impact_toi
     "backup": (6, 0),              # sim.world.World: _backup_x, _backup_v (replay of a failed frame)
-    "grid": (2, 40),               # sim.broad_phase.Grid: extent, no_reach; level, cell, cell_q (2x3), entries (2)
+    "grid": (5, 40),               # sim.broad_phase.Grid: extent, mid (3), no_reach; level, cell, cell_q (2x3), entries (2)
     "narrow_phase": (4, 36),       # sim.narrow_phase: approach (3), reach; owner_list (8), owner_end
     "clusters": (0, 20),           # sim.clusters.Clusters: cluster, contact_start, fill, key_start, label_size
     "solver": (4, 4),              # sim.impulses: label_toi, particle_push (3); previous_key_start

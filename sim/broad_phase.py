@@ -1,16 +1,27 @@
 """Broad phase: a two-level uniform grid rebuilt every step by counting sort.
 
-Each particle gets an *extent* ``e_i = r_i + h |v_i - c| + margin / 2 + rho_i``: the radius,
-the distance it moves in the step *relative to a frame velocity c*, half the contact margin
-and the narrow phase's speculative extent ``rho_i`` (``build(reach=...)``, default 0).  A pair
-can become a contact in the step only if
+Each particle is placed at the *midpoint of its step* relative to a frame velocity c,
+``m_i = x_i + h (v_i - c) / 2``, with an *extent*
+``e_i = r_i + h |v_i - c| / 2 + margin / 2 + rho_i + tol_i``: the radius, half the distance it
+moves in the step relative to c, half the contact margin, the narrow phase's speculative
+extent ``rho_i`` (``build(reach=...)``, default 0) and a rounding allowance
+``tol_i = 16 eps (|x_i| + h |v_i - c|)``.  The candidate test is
 
-    |x_i - x_j| <= e_i + e_j                                                 (candidate test)
+    |m_i - m_j| <= e_i + e_j                                                 (candidate test)
 
-because the surfaces close by at most ``h |v_i - v_j| <= h |v_i - c| + h |v_j - c|`` for any
-c, and the narrow phase's reach of the pair is at most ``rho_i + rho_j``.  The grid reports
-every pair that passes this test, exactly once, and no other (tests compare with the
-brute-force references in ``sim.reference_pairs``).
+and every pair the narrow phase can accept passes it.  With p = x_a - x_b, n = p / |p|,
+d = h (v_a - v_b) and A = r_a + r_b + reach_ab + margin (reach_ab <= rho_a + rho_b), the
+narrow phase's test is ``|p| + min(0, d . n) <= A``, and m_a - m_b = p + d / 2 (c cancels).
+Split d / 2 into u n along n and w across it (u^2 + w^2 = |d|^2 / 4): the test gives
+``-|u| <= |p| + u <= A + |u|``, so ``|p + d/2|^2 = (|p| + u)^2 + w^2 <= (A + |u|)^2 + w^2 <=
+(A + |d| / 2)^2`` (as ``|u| <= |d| / 2``), and ``|d| <= h |v_a - c| + h |v_b - c|``.  The
+pairs "off" accepts (overlapping at the step's start or end, within the margin) and the TOIs
+"on" finds (touching inside the step) pass it alike: every point of a particle's sweep lies
+within ``r + h |v - c| / 2`` of m.  Centring the sweep halves the displacement term of the
+extents (the grid had ``e = r + h |v - c| + ...`` around x_i until 2026-12-21), so the cells
+of fast particles hold an eighth of the volume.  The grid reports every pair that passes the
+test, exactly once, and no other (tests compare with the brute-force references in
+``sim.reference_pairs``).
 
 Frame (Galilean invariance of the cost).  The paper's displacement pruning (§5) uses the
 absolute displacement ``h |v_i|`` (c = 0): a block translating at 5 m/s then gets cells sized
@@ -95,7 +106,8 @@ class Grid:
         self.block_count = (self.slot_count + SCAN_BLOCK - 1) // SCAN_BLOCK
         n, s = self.capacity, self.slot_count
         # per particle
-        self.particle_extent = ti.field(real, n)            # [m] r + h|v| + margin/2, (capacity,)
+        self.particle_extent = ti.field(real, n)            # [m] r + h|v - c|/2 + margin/2 + rho + tol, (capacity,)
+        self.particle_mid = ti.Vector.field(3, real, n)     # [m] x + h (v - c) / 2: where the grid holds i, (capacity, 3)
         self.particle_level = ti.field(ti.i32, n)           # 0 small, 1 large, (capacity,)
         self.particle_cell = ti.field(ti.i32, n)            # cell id in its level, (capacity,)
         # integer cell coordinates in both levels, stored once per build so that every kernel
@@ -163,12 +175,12 @@ class Grid:
         return ok
 
     @ti.func
-    def _scan_cell(self, lvl, i, q, x, owner_only, visitor: ti.template()):
+    def _scan_cell(self, lvl, i, q, owner_only, visitor: ti.template()):
         """Visit candidates j in cell q of level lvl (only j > i when owner_only)."""
         if self.cell_valid(lvl, q):
             cid = self.cell_id(lvl, q)
             start = self.cell_start[lvl, cid]
-            xi = x[i]
+            xi = self.particle_mid[i]
             ei = self.particle_extent[i]
             for k in range(start, start + self.cell_count[lvl, cid]):
                 j = self.cell_entries[lvl, k]
@@ -179,24 +191,24 @@ class Grid:
                     same = True
                     if ti.static(self.hashed):   # slot shared by another cell: not ours
                         same = (self.particle_cell_q[lvl, j] == q).all()
-                    if same and (xi - x[j]).norm() <= ei + self.particle_extent[j]:
+                    if same and (xi - self.particle_mid[j]).norm() <= ei + self.particle_extent[j]:
                         visitor.visit(i, j)
 
     @ti.func
-    def _scan_entries(self, lvl, i, k0, k1, x, owner_only, visitor: ti.template()):
+    def _scan_entries(self, lvl, i, k0, k1, owner_only, visitor: ti.template()):
         """Visit candidates j in entries [k0, k1) of level lvl (dense rows: no cell check)."""
-        xi = x[i]
+        xi = self.particle_mid[i]
         ei = self.particle_extent[i]
         for k in range(k0, k1):
             j = self.cell_entries[lvl, k]
             take = j != i
             if owner_only:
                 take = j > i
-            if take and (xi - x[j]).norm() <= ei + self.particle_extent[j]:
+            if take and (xi - self.particle_mid[j]).norm() <= ei + self.particle_extent[j]:
                 visitor.visit(i, j)
 
     @ti.func
-    def _scan_rows(self, lvl, i, q, x, owner_only, visitor: ti.template()):
+    def _scan_rows(self, lvl, i, q, owner_only, visitor: ti.template()):
         """Dense grid: cells are contiguous along z, so each (dx, dy) row of up to 3 cells is
         one contiguous entry range.  Half shell: rows (dx, dy) after (0, 0) in full, and in
         the own row the own cell (j > i) and the cell at dz = +1; all 9 rows otherwise."""
@@ -213,21 +225,22 @@ class Grid:
                 if owner_only and rr == 4:
                     own = self.cell_id(lvl, q)
                     st = self.cell_start[lvl, own]
-                    self._scan_entries(lvl, i, st, st + self.cell_count[lvl, own], x, True, visitor)
+                    self._scan_entries(lvl, i, st, st + self.cell_count[lvl, own], True, visitor)
                     zlo = q[2] + 1
                 if zlo <= zhi:
                     c0 = self.cell_id(lvl, ti.Vector([cx, cy, zlo]))
                     c1 = self.cell_id(lvl, ti.Vector([cx, cy, zhi]))
                     self._scan_entries(lvl, i, self.cell_start[lvl, c0],
-                                       self.cell_start[lvl, c1] + self.cell_count[lvl, c1], x, False, visitor)
+                                       self.cell_start[lvl, c1] + self.cell_count[lvl, c1], False, visitor)
 
     @ti.func
-    def for_each_candidate(self, i, x, visitor: ti.template()):
+    def for_each_candidate(self, i, visitor: ti.template()):
         """Call ``visitor.visit(i, j)`` for every candidate pair owned by particle i.
 
         Every unordered pair {i, j} passing the candidate test is visited exactly once, from
         one of its two particles (which one depends on the levels; callers sort a, b).
-        ``x`` must be the positions the grid was built from.  The loops are runtime loops
+        Candidates are tested at the grid's own midpoints (``particle_mid``); the visitor
+        reads the positions it needs.  The loops are runtime loops
         (not unrolled) so the visitor is inlined once: unrolling 2 x 27 copies of a narrow
         phase test makes LLVM compile for minutes.  The visitor must not use atomics: on
         Vulkan/lavapipe an atomic in these nested loops drops iterations (use ``OwnerScan``).
@@ -242,7 +255,7 @@ class Grid:
                 owner_only = li == 1
             if ti.static(not self.hashed):
                 if scan:
-                    self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], x, owner_only, visitor)
+                    self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], owner_only, visitor)
             elif scan:
                 q = self.particle_cell_q[lvl, i]
                 # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
@@ -254,7 +267,7 @@ class Grid:
                     o_first = 0
                 for o in range(o_first, 27):
                     off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
-                    self._scan_cell(lvl, i, q + off, x, owner_only and o == 13, visitor)
+                    self._scan_cell(lvl, i, q + off, owner_only and o == 13, visitor)
 
     # ------------------------------------------------------------------ build kernels
     @ti.kernel
@@ -308,8 +321,12 @@ class Grid:
             self.frame_sum[1] = total
             if self.frame_sum[1] >= self.frame_sum[0]:
                 self.frame_velocity[None] = ti.Vector.zero(self.real, 3)
+        eps = ti.static(2.0 ** -52 if self.real == ti.f64 else 2.0 ** -23)
         for i in range(n):
-            e = radius[i] + hh * (v[i] - self.frame_velocity[None]).norm() + half_margin + reach[i]
+            u = hh * (v[i] - self.frame_velocity[None])     # the step's displacement relative to c
+            self.particle_mid[i] = x[i] + 0.5 * u
+            s = u.norm()
+            e = radius[i] + 0.5 * s + half_margin + reach[i] + 16.0 * eps * (x[i].norm() + s)
             self.particle_extent[i] = e
             ti.atomic_max(self.extent_max[None], e)   # 0-d targets: Taichi reduces per thread
             ti.atomic_min(self.extent_min[None], e)
@@ -383,11 +400,12 @@ class Grid:
                 self.cell_count[lvl, c] = 0
 
     @ti.kernel
-    def _count_kernel(self, x: ti.template()):
+    def _count_kernel(self):
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
-            q0 = self.cell_coord(0, x[i])
-            q1 = self.cell_coord(1, x[i])
+            m = self.particle_mid[i]
+            q0 = self.cell_coord(0, m)
+            q1 = self.cell_coord(1, m)
             self.particle_cell_q[0, i] = q0
             self.particle_cell_q[1, i] = q1
             q = q0
@@ -447,7 +465,7 @@ class Grid:
         self._classify_kernel()
         self._table_kernel()
         self._clear_kernel()
-        self._count_kernel(state.particle_x)
+        self._count_kernel()
         self._cell_start_kernel()
         self._scatter_kernel()
         self._sort_cells_kernel()
@@ -466,7 +484,7 @@ class Grid:
         if col is None or col.capacity != cap:       # kept: a new collector recompiles
             col = _PairCollector(cap, self.capacity)
             self._collector = col
-        col.collect(self, state.particle_x)
+        col.collect(self)
         return col.pairs()
 
 
@@ -532,16 +550,16 @@ class _PairCollector:
         self._write = _CollectPass(self, True)
 
     @ti.kernel
-    def _collect_kernel(self, grid: ti.template(), x: ti.template(), visitor: ti.template()):
+    def _collect_kernel(self, grid: ti.template(), visitor: ti.template()):
         for i in range(grid.particle_total[None]):
             if ti.static(not visitor.write):
                 self.owners.slot[i] = 0
-            grid.for_each_candidate(i, x, visitor)
+            grid.for_each_candidate(i, visitor)
 
-    def collect(self, grid, x) -> None:
-        self._collect_kernel(grid, x, self._count)
+    def collect(self, grid) -> None:
+        self._collect_kernel(grid, self._count)
         self.owners.exclusive(grid.particle_total, 1, self.pair_count)
-        self._collect_kernel(grid, x, self._write)
+        self._collect_kernel(grid, self._write)
         if self.pair_count[None] > self.capacity:
             raise RuntimeError(f"pair buffer overflow: {self.pair_count[None]} > {self.capacity}")
 
@@ -648,8 +666,9 @@ def sort_pairs(pairs: np.ndarray) -> np.ndarray:
 
 
 def cell_size_for(radius: float, speed: float, h: float, margin: float = 0.0) -> float:
-    """The level-0 cell size a uniform system gets: 2 (r + h |v| + margin / 2)."""
-    return 2.0 * (radius + h * speed + 0.5 * margin)
+    """The level-0 cell size a uniform system gets: 2 (r + h |v| / 2 + margin / 2), the
+    rounding allowance of the extents aside."""
+    return 2.0 * (radius + 0.5 * h * speed + 0.5 * margin)
 
 
 __all__ = ["SCAN_BLOCK", "CellOrder", "Grid", "OwnerScan", "cell_size_for", "sort_pairs"]

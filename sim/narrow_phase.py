@@ -208,17 +208,17 @@ def _store(contacts, k, a, b, normal, gap, toi):
 
 
 @ti.kernel
-def _pair_count_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+def _pair_count_kernel(grid: ti.template(), visitor: ti.template()):
     # pass 1: count owner i's contacts, keep the first OWNER_LIST partners
     narrow = visitor.narrow
     for i in range(grid.particle_total[None]):
         narrow.owners.slot[i] = 0
-        grid.for_each_candidate(i, x, visitor)
+        grid.for_each_candidate(i, visitor)
         narrow.owner_end[i] = narrow.owners.slot[i]          # the count, until pass 2
 
 
 @ti.kernel
-def _pair_write_kernel(grid: ti.template(), x: ti.template(), visitor: ti.template()):
+def _pair_write_kernel(grid: ti.template(), visitor: ti.template()):
     # pass 2 (after the scan: slot[i] = first index of owner i): from the list, or for owners
     # with more than OWNER_LIST contacts by scanning the grid again
     narrow = visitor.narrow
@@ -231,7 +231,7 @@ def _pair_write_kernel(grid: ti.template(), x: ti.template(), visitor: ti.templa
                 _store(visitor.contacts, k0 + k, a, b, normal, gap, toi)
         else:
             narrow.owner_end[i] = k0 + m
-            grid.for_each_candidate(i, x, visitor)
+            grid.for_each_candidate(i, visitor)
 
 
 @ti.func
@@ -417,13 +417,13 @@ class NarrowPhase:
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
                 contacts, self.owners, float(h), float(margin), float(shell), mode, self.particle_start)
         # pass 1: contacts per owner
-        _pair_count_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, False))
+        _pair_count_kernel(grid, self._visitor(state, model, contacts, mode, False))
         if with_colliders:
             _collider_kernel(*args, False)
         # offsets; contact_count <- base + total (may exceed the capacity: overflow)
         self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
         # pass 2: the same tests, each contact written at its owner's next slot
-        _pair_write_kernel(grid, state.particle_x, self._visitor(state, model, contacts, mode, True))
+        _pair_write_kernel(grid, self._visitor(state, model, contacts, mode, True))
         if with_colliders:
             _collider_kernel(*args, True)
 

@@ -7,7 +7,9 @@ times.  All of them are O(n^2).
 
 Predicates (the same ones the fast path uses):
 
-* candidate:   |x_a - x_b| <= e_a + e_b,  e = r + h |v| + margin / 2          (broad phase)
+* candidate:   |m_a - m_b| <= e_a + e_b,  m = x + h (v - c) / 2,
+               e = r + h |v - c| / 2 + margin / 2 + 16 eps (|x| + h |v - c|)    (broad phase;
+               c: ``grid_frame``, eps of float64)
 * contact:     gap + h min(0, (v_a - v_b) . n) <= margin,
                gap = |x_a - x_b| - r_a - r_b,  n = (x_a - x_b) / |x_a - x_b|   (speculative)
 """
@@ -21,15 +23,30 @@ def _chunks(n: int, size: int = 2048):
         yield s, min(n, s + size)
 
 
+def grid_frame(v) -> np.ndarray:
+    """The broad phase's frame velocity c: 0 or the per-axis mid-range of v, whichever gives
+    the smaller sum of |v - c| (``sim.broad_phase``, "Frame")."""
+    v = np.asarray(v, np.float64).reshape(-1, 3)
+    if len(v) == 0:
+        return np.zeros(3)
+    mid = 0.5 * (v.min(axis=0) + v.max(axis=0))
+    return mid if np.linalg.norm(v - mid, axis=1).sum() < np.linalg.norm(v, axis=1).sum() else np.zeros(3)
+
+
 def brute_force_candidate_pairs(x, radius, v=None, h: float = 0.0, margin: float = 0.0) -> np.ndarray:
-    """All pairs a < b with |x_a - x_b| <= e_a + e_b (numpy float64, O(n^2) in row blocks)."""
+    """All pairs a < b with |m_a - m_b| <= e_a + e_b (module docstring; numpy float64, O(n^2)
+    in row blocks)."""
     x = np.asarray(x, np.float64).reshape(-1, 3)
     n = len(x)
     v = np.zeros_like(x) if v is None else np.asarray(v, np.float64).reshape(-1, 3)
-    e = np.asarray(radius, np.float64).reshape(-1) + h * np.linalg.norm(v, axis=1) + 0.5 * margin
+    u = h * (v - grid_frame(v))
+    s_u = np.linalg.norm(u, axis=1)
+    m = x + 0.5 * u
+    e = (np.asarray(radius, np.float64).reshape(-1) + 0.5 * s_u + 0.5 * margin
+         + 16 * 2.0 ** -52 * (np.linalg.norm(x, axis=1) + s_u))
     out = []
     for s, t in _chunks(n):
-        dist = np.linalg.norm(x[s:t, None, :] - x[None, :, :], axis=2)
+        dist = np.linalg.norm(m[s:t, None, :] - m[None, :, :], axis=2)
         ok = dist <= e[s:t, None] + e[None, :]
         ia, ib = np.nonzero(ok)
         ia = ia + s

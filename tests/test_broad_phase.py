@@ -102,13 +102,13 @@ def test_taichi_brute_force_matches_numpy():
 def _frame_reference(v):
     """The grid's frame (module docstring): c = 0 or the per-axis mid-range of v, whichever
     gives the smaller sum of |v - c|."""
-    mid = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    return mid if np.linalg.norm(v - mid, axis=1).sum() < np.linalg.norm(v, axis=1).sum() else np.zeros(3)
+    from sim.reference_pairs import grid_frame
+    return grid_frame(v)
 
 
 @pytest.mark.parametrize("drift", [(0.0, 0.0, 0.0), (40.0, -3.0, 7.0)])
 def test_cell_size_follows_relative_displacement_each_step(drift):
-    # level-0 cell = 2 (r + h max|v - c| + margin/2) for uniform radius and relative speed
+    # level-0 cell = 2 (r + h max|v - c| / 2 + margin/2) for uniform radius and relative speed
     # (recomputed per build), c the grid's frame velocity (_frame_reference).  A uniform drift
     # of the whole set leaves the cell size as it is (Galilean invariance of the cost):
     # reference cell_size_for(r, speed, h, margin), up to the rounding of v - c.

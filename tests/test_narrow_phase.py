@@ -272,6 +272,6 @@ def test_crowded_owners_take_the_grid_path():
     assert got == want and len(got) == contacts.pushed()
     gap_ref = np.linalg.norm(x[c["a"]] - x[c["b"]], axis=1) - r[c["a"]] - r[c["b"]]
     np.testing.assert_allclose(c["gap"], gap_ref, rtol=0, atol=16 * rt.eps)
-    _pair_count_kernel(grid, state.particle_x, narrow._visitor(state, model, contacts, 0, False))
+    _pair_count_kernel(grid, narrow._visitor(state, model, contacts, 0, False))
     owned = narrow.owner_end.to_numpy()[: len(x)]
     assert (owned > OWNER_LIST).sum() > 50 and (0 < owned).sum() > 100 and owned.sum() == len(got)
