@@ -1,9 +1,10 @@
 """Milliseconds per step, frame by frame, through a scene's phases (free fall, impact, settling).
 
-    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--threads T] [--json FILE] [--no-calm] [--no-slabs]
+    PYTHONPATH=. python bench/bench_phases.py SCENE [--frames F] [--skip S] [--threads T] [--json FILE] [--no-calm] [--no-slabs]
 
 Builds the World users run (app.builder), cpu arch, the scene's precision; frame 0 (the first
-calls compile) is run untimed.  Prints per frame: wall ms per step, contacts, inert steps of the
+calls compile) and ``--skip`` frames after it are run untimed (``--skip 40`` times the fountain
+once its pool has formed).  Prints per frame: wall ms per step, contacts, inert steps of the
 frame (``World.inert``: no cluster build or solve), detections skipped so far (sim.calm) and
 the deepest overlap of the frame, then
 the median ms/step, particle-steps/s and deepest overlap of each phase: frames before the first non-inert step
@@ -25,6 +26,7 @@ def main() -> None:
     ap.add_argument("scene")
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--impact", type=int, default=4, help="frames counted as the impact phase")
+    ap.add_argument("--skip", type=int, default=0, help="frames run untimed after frame 0")
     ap.add_argument("--threads", type=int, default=0)
     ap.add_argument("--json")
     ap.add_argument("--no-calm", action="store_true",
@@ -47,10 +49,12 @@ def main() -> None:
         w.calm = None       # what skip_calm_detection = False builds: no proof, every step detects
     sub = scene.meta.substeps
     w.advance(sub)
+    for _ in range(a.skip):
+        w.advance(sub)
     w.contact_report()
     w.reset_timers()
     rows = []
-    for f in range(1, a.frames + 1):
+    for f in range(1 + a.skip, a.frames + 1 + a.skip):
         inert0 = getattr(w, "inert_steps", 0)
         t = time.perf_counter()
         w.advance(sub)

@@ -68,6 +68,7 @@ The paper has no grid: its §5 tests all n(n-1)/2 pairs (kept in ``sim.reference
 import numpy as np
 import taichi as ti
 
+from .runtime import serial_loops
 from .scan import Counts, PrefixScan
 
 SCAN_BLOCK = 1024  # cells per block of the parallel prefix sum
@@ -86,6 +87,7 @@ class Grid:
                  cell_budget: int | None = None, split_ratio: float = 2.0):
         self.capacity = int(capacity)
         self.real = real
+        self.serial = serial_loops(self.capacity)   # light loops on one thread (sim.runtime)
         bounded = domain_min is not None and domain_max is not None
         self.cell_budget = int(cell_budget or max(4096, 4 * _next_pow2(self.capacity)))
         if hashed is None:
@@ -118,7 +120,7 @@ class Grid:
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
         self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
         self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
-        self.cell_scan = PrefixScan(s, rows=2, block=SCAN_BLOCK)   # cell_count -> cell_start
+        self.cell_scan = PrefixScan(s, rows=2, block=SCAN_BLOCK, serial=self.serial)   # cell_count -> cell_start
         self._cell_counts = Counts(self.cell_count, self.cell_start, self.cell_cursor)
         self.level_cell_size = ti.field(real, 2)            # [m] c0, c1
         self.level_dims = ti.Vector.field(3, ti.i32, 2)     # dense cells per axis
@@ -282,6 +284,7 @@ class Grid:
         n = count[None]
         nb = (n + REDUCE_BLOCK - 1) // REDUCE_BLOCK
         big = 3.0e38 if ti.static(self.real == ti.f32) else 1.0e300
+        ti.loop_config(serialize=self.serial)
         for b in range(nb):                      # per block: velocity range and sum |v|
             lo = ti.Vector([big, big, big], self.real)
             hi = -lo
@@ -307,6 +310,7 @@ class Grid:
                 self.velocity_hi[d] = hi[d]
             self.frame_sum[0] = total
             self.frame_velocity[None] = 0.5 * (lo + hi)
+        ti.loop_config(serialize=self.serial)
         for b in range(nb):                      # cost of the mid-range frame: sum |v - mid|
             mid = self.frame_velocity[None]
             total = ti.cast(0.0, self.real)
@@ -322,6 +326,7 @@ class Grid:
             if self.frame_sum[1] >= self.frame_sum[0]:
                 self.frame_velocity[None] = ti.Vector.zero(self.real, 3)
         eps = ti.static(2.0 ** -52 if self.real == ti.f64 else 2.0 ** -23)
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             u = hh * (v[i] - self.frame_velocity[None])     # the step's displacement relative to c
             self.particle_mid[i] = x[i] + 0.5 * u
@@ -374,6 +379,7 @@ class Grid:
     @ti.kernel
     def _classify_kernel(self):
         half = 0.5 * self.level_cell_size[0]
+        ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
             lvl = 0
             if self.particle_extent[i] > half:
@@ -395,12 +401,14 @@ class Grid:
 
     @ti.kernel
     def _clear_kernel(self):
+        ti.loop_config(serialize=self.serial)
         for lvl, c in ti.ndrange(2, self.slot_count):
             if c < self.level_cell_total[lvl]:
                 self.cell_count[lvl, c] = 0
 
     @ti.kernel
     def _count_kernel(self):
+        ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
             m = self.particle_mid[i]
@@ -423,6 +431,7 @@ class Grid:
 
     @ti.kernel
     def _scatter_kernel(self):
+        ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
             k = ti.atomic_add(self.cell_cursor[lvl, self.particle_cell[i]], 1)
@@ -436,6 +445,7 @@ class Grid:
         # One thread per entry; the entry at its cell's start sorts the cell (loops over the
         # particles, not over the far larger cell table)
         n0 = self.level_count[0]
+        ti.loop_config(serialize=self.serial)
         for e in range(self.particle_total[None]):
             lvl = 0
             k = e
@@ -509,10 +519,10 @@ class OwnerScan:
     ``slots`` owner ranges of ``count[None]`` each (e.g. particle pairs, then colliders).
     """
 
-    def __init__(self, capacity: int):
+    def __init__(self, capacity: int, serial: bool = False):
         self.capacity = int(capacity)                          # owners
         self.slot = ti.field(ti.i32, self.capacity)            # count, then next index, (capacity,)
-        self.scan = PrefixScan(self.capacity, block=SCAN_BLOCK)
+        self.scan = PrefixScan(self.capacity, block=SCAN_BLOCK, serial=serial)
         self._slots = Counts(self.slot)
 
     @ti.func

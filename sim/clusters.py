@@ -34,6 +34,7 @@ import numpy as np
 import taichi as ti
 
 from .records import Column
+from .runtime import serial_loops
 from .scan import PrefixScan
 
 BLOCK = 256          # elements per block of the parallel scan and the radix sort
@@ -135,6 +136,7 @@ class Clusters:
         P = self.particle_capacity = int(particle_capacity)
         C = self.contact_capacity = int(contact_capacity)
         self.deterministic = bool(deterministic)
+        self.serial = serial_loops(P)            # light loops on one thread (sim.runtime)
         self.particle_cluster = ti.field(ti.i32, P)            # label, (P,)
         self.particle_contact_start = ti.field(ti.i32, P + 1)  # CSR offsets into the list, (P+1,)
         self.particle_contact_fill = ti.field(ti.i32, P)       # write cursor while filling, (P,)
@@ -156,7 +158,7 @@ class Clusters:
         self.cluster_largest = ti.field(ti.i32, ())
         self.cluster_size_histogram = ti.field(ti.i32, HISTOGRAM_BINS)
         self.changed = ti.field(ti.i32, ())
-        self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1), block=BLOCK)
+        self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1), block=BLOCK, serial=self.serial)
         self.radix_passes = max(1, ((max(P - 1, 1)).bit_length() + RADIX_BITS - 1) // RADIX_BITS)
         self.hook_rounds = 0        # rounds the last build needed (for tests and statistics)
         self.contact_stored = 0     # m of the last build
@@ -165,6 +167,7 @@ class Clusters:
     # ---------------------------------------------------------------- components
     @ti.kernel
     def _reset(self, n: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             self.particle_cluster[i] = i
             self.particle_contact_start[i] = 0
@@ -175,6 +178,7 @@ class Clusters:
 
     @ti.func
     def _hook_loop(self, contacts: ti.template(), m, round_):
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             b = contacts.contact_b[k]
             if b >= 0:  # static-collider contacts never merge clusters
@@ -191,6 +195,7 @@ class Clusters:
 
     @ti.func
     def _jump_loop(self, n):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             root = self.particle_cluster[i]
             while True:
@@ -203,6 +208,7 @@ class Clusters:
     # ---------------------------------------------------------------- key order
     @ti.kernel
     def _count_incidence(self, contacts: ti.template(), m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             a = contacts.contact_a[k]
             b = contacts.contact_b[k]
@@ -213,6 +219,7 @@ class Clusters:
 
     @ti.kernel
     def _fill_incidence(self, contacts: ti.template(), m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             a = contacts.contact_a[k]
             b = contacts.contact_b[k]
@@ -224,6 +231,7 @@ class Clusters:
 
     @ti.kernel
     def _copy_start_to_fill(self, n: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             self.particle_contact_fill[i] = self.particle_contact_start[i]
 
@@ -255,6 +263,7 @@ class Clusters:
 
     @ti.kernel
     def _sort_incidence(self, contacts: ti.template(), n: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):  # insertion sort of each (short) incidence list by key
             lo = self.particle_contact_start[i]
             hi = self.particle_contact_start[i + 1]
@@ -268,6 +277,7 @@ class Clusters:
 
     @ti.kernel
     def _rank_keys(self, contacts: ti.template(), n: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             # Contacts with a == i are contiguous in i's sorted list and in key order.
             r = self.particle_key_start[i]
@@ -282,8 +292,10 @@ class Clusters:
     # ---------------------------------------------------------------- radix sort by label
     @ti.kernel
     def _radix_count(self, key: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for e in range(RADIX * nb):
             self.radix_histogram[e] = 0
+        ti.loop_config(serialize=self.serial)
         for i in range(m):  # i32 atomics: the counts do not depend on the commit order
             d = (key[i] >> shift) & (RADIX - 1)
             ti.atomic_add(self.radix_histogram[d * nb + i // BLOCK], 1)
@@ -291,6 +303,7 @@ class Clusters:
     @ti.kernel
     def _radix_scatter(self, key_in: ti.template(), value_in: ti.template(), key_out: ti.template(),
                        value_out: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for blk in range(nb):  # each block scatters its own slice in order: a stable sort
             for i in range(blk * BLOCK, ti.min(m, (blk + 1) * BLOCK)):
                 key = key_in[i]
@@ -303,12 +316,14 @@ class Clusters:
     # ---------------------------------------------------------------- cluster ranges
     @ti.kernel
     def _mark_cluster_starts(self, key: ti.template(), m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for j in range(m):
             self.cluster_mark[j] = 1 if (j == 0 or key[j] != key[j - 1]) else 0
         self.cluster_mark[m] = 0
 
     @ti.kernel
     def _cluster_ranges(self, key: ti.template(), value: ti.template(), m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for j in range(m):
             self.contact_order[j] = value[j]
             self.contact_label[j] = key[j]
@@ -321,12 +336,15 @@ class Clusters:
 
     @ti.kernel
     def _cluster_statistics(self, n: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             if self.particle_contact_start[i + 1] > self.particle_contact_start[i]:
                 ti.atomic_add(self.particle_label_size[self.particle_cluster[i]], 1)
+        ti.loop_config(serialize=self.serial)
         for b in range(HISTOGRAM_BINS):
             self.cluster_size_histogram[b] = 0
         self.cluster_largest[None] = 0
+        ti.loop_config(serialize=self.serial)
         for c in range(self.cluster_count[None]):
             self.cluster_contact_count[c] = self.cluster_start[c + 1] - self.cluster_start[c]
             size = self.particle_label_size[self.cluster_root[c]]
@@ -403,6 +421,7 @@ class Clusters:
         self.cluster_count[None] = 0
         self.cluster_largest[None] = 0
         self.cluster_start[0] = 0
+        ti.loop_config(serialize=self.serial)
         for b in range(HISTOGRAM_BINS):
             self.cluster_size_histogram[b] = 0
 

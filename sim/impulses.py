@@ -70,7 +70,7 @@ import taichi as ti
 
 from .hashing import hash_u32
 from .scan import Counts, PrefixScan
-from .runtime import current
+from .runtime import current, serial_loops
 from . import slabs as slabs_module
 from .slabs import MAX_SLABS, SPREAD, SlabOrder
 
@@ -287,6 +287,7 @@ class GaussSeidel:
 
     def __init__(self, colouring: ContactColouring, particle_capacity: int, slabs=None, workers: int = 0):
         self.colouring = colouring
+        self.serial = serial_loops(particle_capacity)   # light loops on one thread (sim.runtime)
         # CPU threads the cluster order balances its clusters over (0: one loop iteration
         # per cluster, as on a GPU): Taichi's CPU backend runs a loop of up to 512 clusters on
         # one thread and splits a longer one into equal index ranges, whatever the clusters hold
@@ -317,9 +318,11 @@ class GaussSeidel:
         Velocities change only through such a change, so in a cluster with no live contact
         nothing changes in any sweep: skipping it gives the same bits.  A block in free fall
         (first-shell contacts, none closing) then costs no sweep at all."""
+        ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             self.label_live[i] = 0
         hh = ti.cast(h, contacts.contact_gap.dtype)
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             if closes_or_overlaps(state, contacts, k, hh) or impulse[k] > 0:
                 self.label_live[clusters.particle_cluster[contacts.contact_a[k]]] = 1   # every writer stores 1
@@ -483,6 +486,7 @@ class CollisionImpulses:
 
     def __init__(self, real, particle_capacity: int):
         self.real = real
+        self.serial = serial_loops(particle_capacity)   # light loops on one thread (sim.runtime)
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self.label_toi = ti.field(real, int(particle_capacity))   # earliest impact of each cluster label
         self.x_saved = ti.Vector.field(3, real, int(particle_capacity))  # step-start positions during a recheck
@@ -543,8 +547,10 @@ class CollisionImpulses:
         """label_toi[c] = the earliest impact time recorded in cluster c (the sentinel where
         none); two top-level loops of the calling kernel.  Float atomic_min is exact in any
         order: deterministic."""
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             self.label_toi[i] = _NOT_HIT
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             s = state.particle_impact_toi[i]
             if s <= 1.0:
@@ -565,6 +571,7 @@ class CollisionImpulses:
         (``_PairVisitor.test``).  ``restore`` puts x back, bit for bit, and start to 0."""
         n = state.particle_count[None]
         self._cluster_earliest(state, clusters, n)
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             x = state.particle_x[i]
             self.x_saved[i] = x
@@ -576,6 +583,7 @@ class CollisionImpulses:
 
     @ti.kernel
     def restore(self, state: ti.template(), start: ti.template()):
+        ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             state.particle_x[i] = self.x_saved[i]
             start[i] = 0.0
@@ -583,6 +591,7 @@ class CollisionImpulses:
     @ti.kernel
     def no_impact(self, state: ti.template()):
         """Impact times of a step without collisions (the World's inert step): 0, no split."""
+        ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             state.particle_impact_toi[i] = 0.0
 
@@ -612,6 +621,7 @@ class CollisionImpulses:
         pair is its own cluster: its binary time of impact is kept exactly."""
         n = state.particle_count[None]
         self._cluster_earliest(state, clusters, n)
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             if state.particle_impact_toi[i] > 1.0:
                 state.particle_impact_toi[i] = 0.0
@@ -629,6 +639,7 @@ class ContactImpulses:
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
+        self.serial = serial_loops(P)   # light loops on one thread (sim.runtime)
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self.parameter = ti.field(real, 2)                     # h, warm_start
         self.contact_impulse = ti.field(real, C)               # [N s] accumulated Eq. 11 impulse >= 0
@@ -677,12 +688,14 @@ class ContactImpulses:
 
     @ti.kernel
     def cold_start(self, m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             self.contact_impulse[k] = 0.0
 
     @ti.kernel
     def warm_start_match(self, contacts: ti.template(), m: ti.i32):
         previous_particles = self.previous_particles[None]
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             # The same contact last step: same (a, b) and, for a collider, a normal within
             # ~18 degrees (a particle can touch collider 0 on several walls).  First match in
@@ -703,6 +716,7 @@ class ContactImpulses:
         end = 0
         if self.previous_particles[None] > 0:   # none last step: cold start, nothing to apply
             end = state.particle_count[None]
+        ti.loop_config(serialize=self.serial)
         for i in range(end):
             # Gather over i's incident contacts in key order: a fixed float summation order.
             dv = ti.Vector.zero(self.real, 3)
@@ -716,10 +730,12 @@ class ContactImpulses:
     def _copy_previous(self, other: ti.template(), m: ti.i32, n: ti.i32):
         self.previous_particles[None] = other.previous_particles[None]
         self.held[None] = other.held[None]
+        ti.loop_config(serialize=self.serial)
         for r in range(m):
             self.previous_b[r] = other.previous_b[r]
             self.previous_normal[r] = other.previous_normal[r]
             self.previous_impulse[r] = other.previous_impulse[r]
+        ti.loop_config(serialize=self.serial)
         for i in range(n):
             self.previous_key_start[i] = other.previous_key_start[i]
 
@@ -736,6 +752,7 @@ class ContactImpulses:
         n = state.particle_count[None]
         self.previous_particles[None] = n
         self.held[None] = 0
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             r = clusters.contact_key_rank[k]
             self.previous_b[r] = contacts.contact_b[k]
@@ -743,6 +760,7 @@ class ContactImpulses:
             self.previous_impulse[r] = self.contact_impulse[k]
             if self.contact_impulse[k] > 0:
                 self.held[None] = 1                 # every writer stores 1
+        ti.loop_config(serialize=self.serial)
         for i in range(n + 1):
             self.previous_key_start[i] = clusters.particle_key_start[i]
 
@@ -757,6 +775,7 @@ class PushOut:
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
+        self.serial = serial_loops(P)   # light loops on one thread (sim.runtime)
         self._np_real = np.float64 if real == ti.f64 else np.float32
         self.parameter = ti.field(real, 3)                     # h, max_push_speed, slop
         self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
@@ -807,13 +826,16 @@ class PushOut:
 
     @ti.kernel
     def begin(self, state: ti.template(), m: ti.i32):
+        ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             self.particle_push[i] = ti.Vector.zero(self.real, 3)
+        ti.loop_config(serialize=self.serial)
         for k in range(m):
             self.contact_push[k] = 0.0
 
     @ti.kernel
     def finish(self, state: ti.template()):
+        ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             state.particle_x[i] += self.particle_push[i]
 

@@ -282,9 +282,12 @@ def _approach_one(S, rate, n, gap, radius, h):
 @ti.kernel
 def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), approach: ti.template(), extent: ti.template(),
-                     h: ti.f64, reach_factor: ti.f64, shell: ti.f64, with_colliders: ti.template()):
+                     h: ti.f64, reach_factor: ti.f64, shell: ti.f64, with_colliders: ti.template(),
+                     serial: ti.template()):
     """S_i (approach velocity towards a near static collider) and the grid's extra extent
-    ``shell r_i / 2 + f h |S_i|`` (so that e_a + e_b covers reach_ab, sim.broad_phase)."""
+    ``shell r_i / 2 + f h |S_i|`` (so that e_a + e_b covers reach_ab, sim.broad_phase).
+    ``serial``: one thread (``sim.runtime.serial_loops``)."""
+    ti.loop_config(serialize=serial)
     for i in range(count[None]):
         xi = x[i]
         vi = v[i]
@@ -308,12 +311,13 @@ def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
                      h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), start: ti.template(),
-                     write: ti.template()):
+                     write: ti.template(), serial: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
     sh = ti.cast(shell, colliders.real)
     eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
     n = count[None]
+    ti.loop_config(serialize=serial)
     for i in range(n):
         o = n + i                                        # owners [n, 2n): after all pair contacts
         if ti.static(not write):
@@ -367,7 +371,9 @@ class NarrowPhase:
     def _allocate(self, capacity: int) -> None:
         from sim.broad_phase import OwnerScan
         self.capacity = capacity
-        self.owners = OwnerScan(2 * capacity)    # pair owners [0, n), collider owners [n, 2n)
+        from sim.runtime import serial_loops
+        self.serial = serial_loops(capacity)     # light loops on one thread (sim.runtime)
+        self.owners = OwnerScan(2 * capacity, serial=self.serial)   # pair owners [0, n), collider owners [n, 2n)
         self.owner_list = ti.field(ti.i32, (capacity, OWNER_LIST))   # pass-1 partners j of owner i
         self.owner_end = ti.field(ti.i32, capacity)  # pass 1: count of owner i; pass 2: end index
         self.particle_approach = ti.Vector.field(3, self.real, capacity)   # [m/s] S_i (module docstring)
@@ -391,7 +397,7 @@ class NarrowPhase:
         with_colliders = colliders is not None and colliders.count > 0
         _approach_kernel(state.particle_x, state.particle_v, model.particle_radius, state.particle_count,
                          colliders if with_colliders else self, self.particle_approach, self.particle_reach,
-                         float(h), float(reach), float(shell), with_colliders)
+                         float(h), float(reach), float(shell), with_colliders, self.serial)
 
     def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
                margin: float = 0.0, clear: bool = True, reach: float = 0.0, shell: float = 0.0) -> None:
@@ -419,13 +425,13 @@ class NarrowPhase:
         # pass 1: contacts per owner
         _pair_count_kernel(grid, self._visitor(state, model, contacts, mode, False))
         if with_colliders:
-            _collider_kernel(*args, False)
+            _collider_kernel(*args, False, self.serial)
         # offsets; contact_count <- base + total (may exceed the capacity: overflow)
         self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
         # pass 2: the same tests, each contact written at its owner's next slot
         _pair_write_kernel(grid, self._visitor(state, model, contacts, mode, True))
         if with_colliders:
-            _collider_kernel(*args, True)
+            _collider_kernel(*args, True, self.serial)
 
 
 def _default_narrow(grid) -> NarrowPhase:

@@ -86,6 +86,26 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
     return _current
 
 
+SERIAL_PARTICLES = 16_384   # a cpu World of at most this capacity runs its light loops on one thread
+
+
+def serial_loops(particles: int) -> bool:
+    """Whether a World of ``particles`` capacity runs its *light* loops (O(1) work per particle,
+    contact or cell: scans, sorts, resets, gates) serially: on the cpu arch, at most
+    ``SERIAL_PARTICLES``.  A parallel top-level loop costs a dispatch to Taichi's thread pool
+    on every launch, ~30 us on the 2-core VM even for one iteration (a serial one ~0), and a
+    step launches some 600 kernels in the fountain's 8 collision passes; below this size the
+    work saved by a second thread is smaller than that.  Measured in one process, two Worlds
+    alternating frame by frame (``bench/ab_serial_loops.py``; docs/benchmarks.md, "Serial
+    light loops"): drumloop 0.75x the parallel step, dam 1k 0.80x, fountain 0.85x, dam 10k
+    0.89x; with every loop but the pair loops and sweeps serial, the pile (24k) gained 0.95x
+    and the 100k dam lost 1.12x, hence the bound.  The pair loops and the sweeps stay
+    parallel at every size.  Serial or
+    parallel, a loop computes the same bits (the light loops use no float atomics whose
+    order could matter, or use order-free ones: min/max)."""
+    return _current is not None and _current.arch == "cpu" and int(particles) <= SERIAL_PARTICLES
+
+
 def current() -> Runtime:
     if _current is None:
         raise RuntimeError("sim.runtime.init() has not been called")

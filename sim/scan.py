@@ -75,8 +75,9 @@ class PrefixScan:
     scans.  After a scan of row r: ``total[r]`` = base + the sum, ``used[r]`` = 1 + the
     index of the last nonzero count (0 if none)."""
 
-    def __init__(self, capacity: int, rows: int = 1, block: int = BLOCK):
+    def __init__(self, capacity: int, rows: int = 1, block: int = BLOCK, serial: bool = False):
         self.capacity = int(capacity)
+        self.serial = bool(serial)        # stages 1 and 3 on one thread (sim.runtime.serial_loops)
         self.rows = int(rows)
         self.block = int(block)
         self.block_sum = ti.field(ti.i32, (self.rows, block_count(self.capacity, self.block) + 1))
@@ -89,6 +90,7 @@ class PrefixScan:
     def sum_blocks(self, seq: ti.template(), row, n):
         """Stage 1 (parallel over blocks): block_sum[row, b] = sum of block b's counts."""
         B = ti.static(self.block)
+        ti.loop_config(serialize=self.serial)
         for blk in range((n + B - 1) // B):
             s = 0
             for i in range(blk * B, ti.min(n, (blk + 1) * B)):
@@ -99,6 +101,7 @@ class PrefixScan:
     def scan_sums(self, seq: ti.template(), row, n, base):
         """Stage 2 (one thread): exclusive scan of the block sums from ``base``; total, used."""
         B = ti.static(self.block)
+        ti.loop_config(serialize=True)       # one iteration: no dispatch to the thread pool
         for _ in range(1):
             run = base
             last = -1
@@ -120,6 +123,7 @@ class PrefixScan:
     def add_offsets(self, seq: ti.template(), row, n):
         """Stage 3 (parallel over blocks): each block's own scan from its offset."""
         B = ti.static(self.block)
+        ti.loop_config(serialize=self.serial)
         for blk in range((n + B - 1) // B):
             run = self.block_sum[row, blk]
             for i in range(blk * B, ti.min(n, (blk + 1) * B)):

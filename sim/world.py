@@ -142,13 +142,16 @@ def build_plan(cfg: WorldConfig, particle_count: int, emits: bool) -> list[Stage
 
 
 @ti.kernel
-def _penetration(contacts: ti.template(), model: ti.template(), step: ti.template(), frame: ti.template()):
+def _penetration(contacts: ti.template(), model: ti.template(), step: ti.template(), frame: ti.template(),
+                 serial: ti.template()):
     """Penetration at the start of the step (= end of the previous one) over the stored
     contacts, on the device: step[0] = max depth / radius, step[1] = sum of depth / radius,
     step[2] = overlapping contacts; ``frame`` accumulates the same since the last report.
-    Radius: the smaller of the pair's (the particle's for a collider contact)."""
+    Radius: the smaller of the pair's (the particle's for a collider contact).  ``serial``:
+    one thread (``sim.runtime.serial_loops``; the sums are then in contact order)."""
     for d in ti.static(range(3)):
         step[d] = 0.0
+    ti.loop_config(serialize=serial)
     for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
         gap = contacts.contact_gap[k]
         if gap < 0:
@@ -168,7 +171,7 @@ def _penetration(contacts: ti.template(), model: ti.template(), step: ti.templat
 
 @ti.kernel
 def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.template(), h: ti.f64,
-                 gate: ti.template()):
+                 gate: ti.template(), serial: ti.template()):
     """gate[0] = contacts found by the detection (may exceed the capacity: overflow);
     gate[1] = 1 when the step has anything to solve: a stored contact is *live* under the
     step's velocities, ``gap + h min(v_ab.n, 0) < 0`` (it closes within the step or already
@@ -177,6 +180,7 @@ def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.templat
     gate[0] = contacts.contact_count[None]
     gate[1] = held[None]
     hh = ti.cast(h, contacts.contact_gap.dtype)
+    ti.loop_config(serialize=serial)
     for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
         if closes_or_overlaps(state, contacts, k, hh):
             gate[1] = 1
@@ -364,7 +368,7 @@ class World:
         stages leave no clusters (``cluster_count`` 0: no particle touches or approaches
         another), every impact time 0, and last stored impulses as they were (all zero)."""
         held = self.solver.contact_impulses.held
-        _gate_kernel(self.contacts, self.state, held, self.h, self._gate)
+        _gate_kernel(self.contacts, self.state, held, self.h, self._gate, self.grid.serial)
         found, live = (int(c) for c in self._gate.to_numpy())      # the step's one read here
         return found, live
 
@@ -391,7 +395,7 @@ class World:
         if report:      # the step's first detection: a recheck pass never makes it inert, and
             # it sees the same positions (its penetration is counted once)
             self.inert = self._gated and live == 0
-            _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame)
+            _penetration(self.contacts, self.model, self.penetration_step, self.penetration_frame, self.grid.serial)
             if self.calm is not None:
                 if self.inert:      # the next steps may be proved inert from this one
                     self.calm.start(self.state, self.model, self.colliders, self.contacts, self.h)

@@ -122,6 +122,31 @@ def test_slab_sweeps_repeat_bitwise_across_thread_counts():
     assert runs[0]["hash"] == runs[1]["hash"], runs
 
 
+@pytest.mark.slow   # two Worlds of every kernel (~60 s); the default suite runs small Worlds serial throughout
+def test_serial_light_loops_give_the_bits_of_parallel_ones(monkeypatch):
+    # Reference: a parallel loop without order-dependent float atomics computes the same bits
+    # on one thread as on several (sim.runtime.serial_loops): the collapsing 1k dam break,
+    # built once with every loop parallel (SERIAL_PARTICLES = 0) and once with its light
+    # loops serial (the default at this size), must agree bit for bit after 8 frames.
+    from app.builder import build_world
+    from app.scene import load_scene
+    from sim import runtime
+    runtime_for("cpu", "f32")
+    scene = load_scene(SCENES / "bench" / "dam_1k.toml")
+    worlds = []
+    for limit in (0, runtime.SERIAL_PARTICLES):
+        monkeypatch.setattr(runtime, "SERIAL_PARTICLES", limit)
+        w, _ = build_world(scene)
+        worlds.append(w)
+    assert [w.grid.serial for w in worlds] == [False, True]
+    for w in worlds:
+        w.advance(8 * scene.meta.substeps)
+    a, b = (w.state for w in worlds)
+    assert worlds[0].contact_max > 0
+    assert a.particle_x.to_numpy().tobytes() == b.particle_x.to_numpy().tobytes()
+    assert a.particle_v.to_numpy().tobytes() == b.particle_v.to_numpy().tobytes()
+
+
 @pytest.mark.slow
 def test_pile_settles():
     # Reference: a resting stack has zero kinetic energy and no overlap; after the landing

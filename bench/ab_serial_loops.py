@@ -1,0 +1,61 @@
+"""Serial light loops against parallel ones, in one process (``sim.runtime.serial_loops``).
+
+    PYTHONPATH=. python bench/ab_serial_loops.py SCENE [--skip S] [--frames F]
+
+Builds the scene's World twice: once with ``SERIAL_PARTICLES = 0`` (every loop parallel, as
+before 2026-12-21) and once with the default (a World of at most that many particles runs its
+light loops on one thread).  Both advance ``skip`` frames, then ``frames`` frames alternately,
+which World goes first swapping every frame, so a change of the machine's load hits both
+alike; prints the median ms/step of each, their ratio, and whether the two states agree bit
+for bit.  cpu arch, the scene's precision.
+"""
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().parents[1])))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scene")
+    ap.add_argument("--skip", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=12)
+    a = ap.parse_args()
+    import numpy as np
+
+    from app.builder import build_world
+    from app.scene import load_scene
+    from sim import runtime
+    scene = load_scene(a.scene)
+    runtime.init("cpu", scene.meta.precision)
+    sub = scene.meta.substeps
+    default = runtime.SERIAL_PARTICLES
+    worlds = []
+    for limit in (0, default):               # read when each World allocates its stages
+        runtime.SERIAL_PARTICLES = limit
+        w, _ = build_world(scene)
+        w.advance(sub)                       # compiles
+        worlds.append(w)
+    runtime.SERIAL_PARTICLES = default
+    for _ in range(a.skip):
+        for w in worlds:
+            w.advance(sub)
+    times = ([], [])
+    for f in range(a.frames):
+        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
+            t = time.perf_counter()
+            worlds[k].advance(sub)
+            times[k].append((time.perf_counter() - t) / sub * 1e3)
+    par, ser = (float(np.median(t)) for t in times)
+    same = all((getattr(worlds[0].state, f).to_numpy() == getattr(worlds[1].state, f).to_numpy()).all()
+               for f in ("particle_x", "particle_v"))
+    print(f"{a.scene}: {worlds[0].capacity} particles (serial light loops: {worlds[1].grid.serial}), "
+          f"frames {a.skip + 1}-{a.skip + a.frames}: parallel {par:.1f} ms/step, serial light loops {ser:.1f} "
+          f"ms/step, ratio {ser / par:.3f}; same bits: {same}; load {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
