@@ -6,7 +6,7 @@ Builds the scene's World twice: once with ``SERIAL_PARTICLES = 0`` (every loop p
 before 2026-12-21) and once with the default (a World of at most that many particles runs its
 light loops on one thread).  Both advance ``skip`` frames, then ``frames`` frames alternately,
 which World goes first swapping every frame, so a change of the machine's load hits both
-alike; prints the median ms/step of each, their ratio, and whether the two states agree bit
+alike; prints the median (and mean) ms/step of each, their ratios, and whether the two states agree bit
 for bit.  cpu arch, the scene's precision.
 """
 import argparse
@@ -50,11 +50,13 @@ def main() -> None:
             worlds[k].advance(sub)
             times[k].append((time.perf_counter() - t) / sub * 1e3)
     par, ser = (float(np.median(t)) for t in times)
+    par_mean, ser_mean = (float(np.mean(t)) for t in times)
     same = all((getattr(worlds[0].state, f).to_numpy() == getattr(worlds[1].state, f).to_numpy()).all()
                for f in ("particle_x", "particle_v"))
     print(f"{a.scene}: {worlds[0].capacity} particles (serial light loops: {worlds[1].grid.serial}), "
           f"frames {a.skip + 1}-{a.skip + a.frames}: parallel {par:.1f} ms/step, serial light loops {ser:.1f} "
-          f"ms/step, ratio {ser / par:.3f}; same bits: {same}; load {os.getloadavg()[0]:.2f}")
+          f"ms/step, ratio {ser / par:.3f} (means {par_mean:.1f}, {ser_mean:.1f}: {ser_mean / par_mean:.3f}); "
+          f"same bits: {same}; load {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
