@@ -122,7 +122,7 @@ def test_slab_sweeps_repeat_bitwise_across_thread_counts():
     assert runs[0]["hash"] == runs[1]["hash"], runs
 
 
-@pytest.mark.slow   # two Worlds of every kernel (~60 s); the default suite runs small Worlds serial throughout
+@pytest.mark.slow   # two Worlds of every kernel (~100 s here); the default suite runs small Worlds serial throughout
 def test_serial_light_loops_give_the_bits_of_parallel_ones(monkeypatch):
     # Reference: a parallel loop without order-dependent float atomics computes the same bits
     # on one thread as on several (sim.runtime.serial_loops): the collapsing 1k dam break,
