@@ -340,7 +340,7 @@ class Clusters:
         for i in range(n):
             if self.particle_contact_start[i + 1] > self.particle_contact_start[i]:
                 ti.atomic_add(self.particle_label_size[self.particle_cluster[i]], 1)
-        ti.loop_config(serialize=self.serial)
+        ti.loop_config(serialize=True)          # 32 bins: no dispatch to the thread pool
         for b in range(HISTOGRAM_BINS):
             self.cluster_size_histogram[b] = 0
         self.cluster_largest[None] = 0
@@ -421,7 +421,7 @@ class Clusters:
         self.cluster_count[None] = 0
         self.cluster_largest[None] = 0
         self.cluster_start[0] = 0
-        ti.loop_config(serialize=self.serial)
+        ti.loop_config(serialize=True)          # 32 bins: no dispatch to the thread pool
         for b in range(HISTOGRAM_BINS):
             self.cluster_size_histogram[b] = 0
 

@@ -88,6 +88,7 @@ import taichi as ti
 
 from sim import ccd
 from sim.colliders import SHAPE_DOMAIN
+from sim.runtime import serial_loops
 
 CCD_MODES = {"auto": 0, "on": 1, "off": 2}
 OWNER_LIST = 8   # partners kept per owner in pass 1 (owners with more scan the grid again)
@@ -371,7 +372,6 @@ class NarrowPhase:
     def _allocate(self, capacity: int) -> None:
         from sim.broad_phase import OwnerScan
         self.capacity = capacity
-        from sim.runtime import serial_loops
         self.serial = serial_loops(capacity)     # light loops on one thread (sim.runtime)
         self.owners = OwnerScan(2 * capacity, serial=self.serial)   # pair owners [0, n), collider owners [n, 2n)
         self.owner_list = ti.field(ti.i32, (capacity, OWNER_LIST))   # pass-1 partners j of owner i

@@ -100,9 +100,9 @@ def serial_loops(particles: int) -> bool:
     light loops"): drumloop 0.75x the parallel step, dam 1k 0.80x, fountain 0.85x, dam 10k
     0.89x; with every loop but the pair loops and sweeps serial, the pile (24k) gained 0.95x
     and the 100k dam lost 1.12x, hence the bound.  The pair loops and the sweeps stay
-    parallel at every size.  Serial or
-    parallel, a loop computes the same bits (the light loops use no float atomics whose
-    order could matter, or use order-free ones: min/max)."""
+    parallel at every size.  Serial or parallel, a loop computes the same bits of the state:
+    the light loops use no float atomics, or order-free ones (min/max); the one float sum,
+    the penetration report's (``sim.world._penetration``), is a figure of the report only."""
     return _current is not None and _current.arch == "cpu" and int(particles) <= SERIAL_PARTICLES
 
 
