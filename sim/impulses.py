@@ -568,7 +568,8 @@ class CollisionImpulses:
         fictitious (two particles that bounced off each other pass through each other on
         it), so ``start`` (the narrow phase's ``particle_start``) gets s: the narrow phase
         tests a pair of one cluster and a particle-collider pair from s on
-        (``_PairVisitor.test``).  ``restore`` puts x back, bit for bit, and start to 0."""
+        (``_PairVisitor.test``).  ``restore`` puts x back, bit for bit; ``finish_recheck``
+        start to 0."""
         n = state.particle_count[None]
         self._cluster_earliest(state, clusters, n)
         ti.loop_config(serialize=self.serial)
@@ -582,11 +583,12 @@ class CollisionImpulses:
                 state.particle_x[i] = x + (s * ti.cast(h, self.real)) * (state.particle_v_impact[i] - state.particle_v[i])
 
     @ti.kernel
-    def restore(self, state: ti.template(), start: ti.template()):
+    def restore(self, state: ti.template()):
+        """x back from the effective starts, bit for bit (``start`` stays until
+        ``finish_recheck``)."""
         ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             state.particle_x[i] = self.x_saved[i]
-            start[i] = 0.0
 
     @ti.kernel
     def no_impact(self, state: ti.template()):
@@ -627,6 +629,28 @@ class CollisionImpulses:
                 state.particle_impact_toi[i] = 0.0
             else:
                 state.particle_impact_toi[i] = self.label_toi[clusters.particle_cluster[i]]
+
+
+    @ti.kernel
+    def finish_recheck(self, state: ti.template(), clusters: ti.template(), start: ti.template(),
+                       as_detected: ti.i32):
+        """``finish`` after a recheck, and ``start`` back to 0.  ``as_detected`` (the last pass
+        applied no impulse, so the velocities are those of its detection): every particle
+        keeps the impact time that detection tested its path with, ``start``.  The cluster
+        rule of ``finish`` would take the earliest of the last pass's clusters, which can
+        differ where that pass's contacts split or joined clusters (measured: a particle tested
+        with s = 0.007 and moved with s = 0.45, into a neighbour by 0.12 r)."""
+        n = state.particle_count[None]
+        self._cluster_earliest(state, clusters, n)
+        ti.loop_config(serialize=self.serial)
+        for i in range(n):
+            if as_detected:
+                state.particle_impact_toi[i] = start[i]
+            elif state.particle_impact_toi[i] > 1.0:
+                state.particle_impact_toi[i] = 0.0
+            else:
+                state.particle_impact_toi[i] = self.label_toi[clusters.particle_cluster[i]]
+            start[i] = 0.0
 
 
 # ==================================================================== contact impulses

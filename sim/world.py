@@ -434,7 +434,7 @@ class World:
                 self._stage_broad_phase()
                 self._stage_narrow_phase(report=False)
                 self._stage_clusters()
-                self.solver.collision_impulses.restore(self.state, self.narrow.particle_start)
+                self.solver.collision_impulses.restore(self.state)
             self.collision_passes_run += 1
             sweeps = self.solver.solve_collisions(
                 self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
@@ -444,9 +444,14 @@ class World:
                 self.collision_sweeps = sweeps
             # a sweep that hit nothing ends the sweeps: fewer than 2 sweeps = no impulse (with
             # one iteration allowed, a single sweep may have hit: recheck then)
-            if sweeps < 2 and not (iterations == 1 and sweeps == 1):
+            converged = sweeps < 2 and not (iterations == 1 and sweeps == 1)
+            if converged:
                 break
-        self.solver.collision_impulses.finish(self.state, self.clusters)
+        if p > 0:       # a recheck: impact times as its last detection tested them, if it converged
+            self.solver.collision_impulses.finish_recheck(self.state, self.clusters, self.narrow.particle_start,
+                                                          int(converged))
+        else:
+            self.solver.collision_impulses.finish(self.state, self.clusters)
 
     def _stage_contact_impulses(self):
         if self.inert:

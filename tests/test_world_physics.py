@@ -381,8 +381,10 @@ def test_an_elastic_gas_stays_apart_with_the_recheck():
     # overlaps where a particle meets a second one within the step after its first bounce:
     # the recheck (auto without gravity: up to 8 passes, each detecting from where every
     # particle's post-impact leg starts) finds most of those meetings (with 2 passes this gas
-    # overlaps by 0.78 r, 118 of 150 steps over 10 % r).  Issue 14's bound for a gas at
-    # ~0.5 r a step: the deepest overlap at every step <= 10 % r.  Energy: each exchange and
+    # overlaps by 0.78 r, 118 of 150 steps over 10 % r), and a step that ends with such a pass
+    # moves every particle along the path its detection tested (``finish_recheck``; with the
+    # cluster rule instead: 0.139 r in 1 of 150 steps).  Issue 14's bound for a gas at ~0.5 r a
+    # step: the deepest overlap at every step <= 10 % r.  Energy: each exchange and
     # wall reflection rounds once, O(eps) relative; ~10^5 of them over the run keep the drift
     # well under 1e-11 (f64).  512 particles, 20 % volume fraction (gaps ~0.8 r), speeds
     # ~1 m/s = 0.5 r a step, e = 1 walls, no gravity, 150 steps.
@@ -409,13 +411,7 @@ def test_an_elastic_gas_stays_apart_with_the_recheck():
     print(f"gas: deepest overlap {deepest.max():.4f} r, steps over 10 % r: {(deepest > 0.10).sum()} of {len(deepest)}")
     assert w.contact_report()["collision_passes"] > 300      # the recheck ran: > 2 passes a step
     assert abs(ke / ke0 - 1.0) <= 1e4 * rt.eps, ke / ke0 - 1.0
-    assert (deepest > 0.10).sum() <= 0.05 * len(deepest)    # issue 14's bound in 95 % of steps
-    if deepest.max() > 0.10:
-        # Known miss (issue 14): measured 0.139 r in 1 of 150 steps (2026-12-17): a meeting
-        # of one particle's second leg with another's first, which a recheck sees along the
-        # effective paths only (docs/benchmarks.md, "Recheck from the effective start")
-        pytest.xfail(f"deepest overlap {deepest.max():.3f} r > 0.10 r in {(deepest > 0.10).sum()} "
-                     f"of {len(deepest)} steps (issue 14)")
+    assert deepest.max() <= 0.10                             # issue 14's bound, every step
 
 
 def test_no_gravity_pushes_an_overlap_out_on_positions_only():
