@@ -284,15 +284,8 @@ class World:
         self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
         self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 2 + HISTOGRAM_BINS))
         self._gate = ti.field(ti.i32, 2)               # contacts found, live (``_gate_kernel``)
-        # the gate applies where a solve would follow (clusters alone, e.g. for their
-        # statistics, are built every step)
-        self._gated = cfg.skip_inert_steps and bool({"collision_impulses", "contact_impulses"} & self.enabled)
-        # calm steps (sim.calm): proved inert from the last inert detection, not detected again;
-        # not where particles enter (the emitter places them against the last grid)
-        self.calm = None
-        if self._gated and cfg.skip_calm_detection and "emission" not in self.enabled:
-            from .calm import CalmProof
-            self.calm = CalmProof(real, self.margin, r_max)
+        self._calm_proof = None
+        self._set_gate()
         self._skip_detection = False    # this step's broad and narrow phases are skipped (calm)
         r_min = float(radius.min())
         # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
@@ -307,6 +300,22 @@ class World:
             self.shock = ShockPass(n, real, serial=self.runtime.arch == "cpu")
             self.up = tuple(-g / np.linalg.norm(g))
             self.band_width = 0.25 * r_min
+
+    def _set_gate(self) -> None:
+        """The inert gate and the calm proof from ``cfg`` (at build and on ``reconfigure``)."""
+        cfg = self.cfg
+        # the gate applies where a solve would follow (clusters alone, e.g. for their
+        # statistics, are built every step)
+        self._gated = cfg.skip_inert_steps and bool({"collision_impulses", "contact_impulses"} & self.enabled)
+        # calm steps (sim.calm): proved inert from the last inert detection, not detected again;
+        # not where particles enter (the emitter places them against the last grid)
+        self.calm = None
+        if self._gated and cfg.skip_calm_detection and "emission" not in self.enabled:
+            if self._calm_proof is None:                  # allocated once, kept while switched off
+                from .calm import CalmProof
+                self._calm_proof = CalmProof(self.runtime.real, self.margin, self.max_radius)
+            self.calm = self._calm_proof
+            self.calm.clear()
 
     def _allocate_contacts(self, capacity: int) -> None:
         from .clusters import Clusters
@@ -495,7 +504,7 @@ class World:
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
     RECONFIGURABLE = ("dt", "solver_iterations", "solver_mode", "ccd", "speculative_reach",
-                      "speculative_shell", "collision_passes")
+                      "speculative_shell", "collision_passes", "skip_inert_steps", "skip_calm_detection")
 
     def reconfigure(self, **changes) -> None:
         """Replace the settings in ``RECONFIGURABLE`` (ValueError for any other key); the values
@@ -509,6 +518,8 @@ class World:
         self.threshold = self.cfg.auto_threshold()
         self.time = self.step_index * self.h
         self._end_calm()
+        if self.contacts is not None and {"skip_inert_steps", "skip_calm_detection"} & set(changes):
+            self._set_gate()
         if self.contacts is not None and self.cfg.max_push_speed < 0:
             r_min = float(self.model.particle_radius.to_numpy()[: self.capacity].min())
             self.max_push_speed = 0.01 * r_min / self.h

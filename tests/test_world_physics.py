@@ -488,20 +488,31 @@ def test_small_pile_settles():
 # 5c: inert steps (WorldConfig.skip_inert_steps): skipped stages, the same bits
 
 def _lockstep(cfg, x, v, r, m, steps):
-    """Two Worlds of the same scene, one skipping inert steps and one not, stepped together:
-    the steps at which one of them is inert, and any difference in x or v (bitwise)."""
-    import dataclasses
-    worlds = [world(dataclasses.replace(cfg, skip_inert_steps=skip), x, v, r, m) for skip in (True, False)]
-    inert = []
-    for s in range(steps):
-        for w in worlds:
-            w.step()
-        inert.append(worlds[0].inert)
-        a, b = (w.arrays() for w in worlds)
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {s}: inert {inert[-1]}"
-    assert worlds[1].inert_steps == 0
-    worlds[0].flush_events()
-    return np.array(inert), worlds[0]
+    """The same scene run twice in one World, skipping inert steps and then (rewound, with
+    ``skip_inert_steps`` off: a reconfigure compiles nothing) running every stage: the steps
+    at which the first run was inert, and any difference in x or v between the runs (bitwise,
+    after every step).  Returns the inert flags and the first run's counters and cluster
+    counts."""
+    import types
+    w = world(cfg, x, v, r, m)
+    assert w.cfg.skip_inert_steps
+    inert, seen = [], []
+    for _ in range(steps):
+        w.step()
+        inert.append(w.inert)
+        a = w.arrays()
+        seen.append((a["x"].copy(), a["v"].copy()))
+    w.flush_events()
+    first = types.SimpleNamespace(inert_steps=w.inert_steps, detections_skipped=w.detections_skipped,
+                                  cluster_count=np.asarray(w.cluster_events.to_dict()["cluster_count"]))
+    w.rewind(x, v)
+    w.reconfigure(skip_inert_steps=False)
+    for s, (xs, vs) in enumerate(seen):
+        w.step()
+        a = w.arrays()
+        assert np.array_equal(a["x"], xs) and np.array_equal(a["v"], vs), f"step {s}: inert {inert[s]}"
+    assert w.inert_steps == 0
+    return np.array(inert), first
 
 
 def test_inert_steps_are_skipped_with_the_same_bits():
@@ -525,7 +536,7 @@ def test_inert_steps_are_skipped_with_the_same_bits():
     # the free-fall steps after the first were proved inert without a detection (sim.calm),
     # and still gave the same bits as the World that runs every stage
     assert 0 < w.detections_skipped < inert.sum(), (w.detections_skipped, inert.sum())
-    counts = np.asarray(w.cluster_events.to_dict()["cluster_count"])
+    counts = w.cluster_count
     assert (counts[inert] == 0).all() and (counts[~inert] > 0).all()   # inert: no clusters formed
 
 
@@ -595,8 +606,11 @@ def test_a_grown_contact_buffer_keeps_the_warm_start():
     # outgrows its buffer mid-run (it detects again into a doubled one) and carries last
     # step's impulses over must give the same bits; a cold start after the growth would not.
     # A 4x4x4 block resting on the floor (warm-started resting contacts every step) and one
-    # ball dropped onto it from 6 r above: the small World's buffer holds exactly the resting
-    # block's contacts, so it grows when the ball arrives, with impulses held.  f32.
+    # ball dropped onto it from 6 r above, f32.  The buffer holds exactly the resting block's
+    # contacts: its lattice neighbours at 2.06 r (gap 0.06 r, inside the first shell of 0.5 r;
+    # the diagonal ones at 2.91 r are outside it), 3 x 4 x 4 x 3 = 144, and its bottom layer's
+    # 16 on the floor: 160.  So it grows when the ball arrives, with impulses held.  The
+    # reference is the same World rewound, its buffer grown: one World compiles its kernels once.
     import dataclasses
     runtime_for("cpu", "f32")
     from sim.world import WorldConfig
@@ -604,21 +618,25 @@ def test_a_grown_contact_buffer_keeps_the_warm_start():
     s = 2.06 * r
     block = lattice((4, 4, 4), s, (0.0, r, 0.0))
     x = np.concatenate([block, [[1.5 * s, r + 3 * s + 8 * r, 1.5 * s]]])
-    cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1,
+    resting = 144 + 16
+    cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1, contact_capacity=resting,
                       domain_min=(-0.2, 0.0, -0.2), domain_max=(0.3, 0.4, 0.3))
-    # The reference is also the probe that counts the resting contacts (its default buffer,
-    # 1,024 slots, holds them all: two Worlds, not three, each compiling its own kernels).
-    big = world(cfg, x, np.zeros_like(x), r, 1.0)
-    big.step()
-    resting = big.contact_last                    # the block's contacts; the ball is far
-    first = big.arrays()
-    small = world(dataclasses.replace(cfg, contact_capacity=resting), x, np.zeros_like(x), r, 1.0)
-    for step in range(40):
-        small.step()
-        if step > 0:
-            big.step()
-        a, b = small.arrays(), (big.arrays() if step > 0 else first)
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {step}"
-    assert small.contact_grows == 1 and big.contact_grows == 0
-    assert big.contacts.capacity >= 4 * resting
-    assert small.solver.contact_impulses.has_previous
+    w = world(cfg, x, np.zeros_like(x), r, 1.0)
+    grown, seen = [], []
+    for _ in range(40):
+        w.step()
+        grown.append(w.contact_grows)
+        a = w.arrays()
+        seen.append((a["x"].copy(), a["v"].copy()))
+        if len(seen) == 1:
+            assert w.contact_last == resting and w.contact_grows == 0
+    assert w.contact_grows == 1 and 5 < grown.index(1)    # it grew once, when the ball arrived
+    assert w.solver.contact_impulses.has_previous
+    capacity = w.contacts.capacity
+    w.rewind(x, np.zeros_like(x))                         # the reference: big enough from step 0
+    for step, (xs, vs) in enumerate(seen):
+        w.step()
+        a = w.arrays()
+        assert np.array_equal(a["x"], xs) and np.array_equal(a["v"], vs), f"step {step}"
+    assert w.contact_grows == 1 and w.contacts.capacity == capacity   # no growth in the reference
+    assert w.contact_max < capacity
