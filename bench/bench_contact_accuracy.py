@@ -1,7 +1,7 @@
 """Contact accuracy through the World on the scenes of the accuracy issue (docs/benchmarks.md).
 
     PYTHONPATH=. python bench/bench_contact_accuracy.py CASE [STEPS] [--precision f32|f64] [--passes N]
-        [--iterations N] [--push F] [--no-shock] [--no-contact-stage | --eq11]
+        [--iterations N] [--push F] [--no-shock] [--no-contact-stage | --eq11] [--seed S]
 
 CASE: ``gas`` (an elastic gas, no gravity, e = 1, ~0.5 r per step, closed box),
 ``midair`` (two blocks of different density meeting at 6 m/s relative under gravity, far from
@@ -22,6 +22,7 @@ CONTACT_STAGE = None       # gas: None = the World's default (push-out only with
 PASSES = 0                 # --passes N: WorldConfig.collision_passes (0: auto, 1: no recheck)
 SHOCK = True               # --no-shock: WorldConfig.shock_propagation = False
 PUSH = -1.0                # --push F: push-out cap, F r_min per step (WorldConfig.max_push_speed; <0: auto)
+SEED = 7                   # --seed S: the gas's random velocities (one gas is one chaotic trajectory)
 
 
 def push_speed(r, h):
@@ -32,7 +33,7 @@ def build(case, precision):
     from sim import runtime
     runtime.init("cpu", precision)
     from sim.world import World, WorldConfig
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(SEED)
     if case == "gas":
         h, r = 1 / 120, 1 / 60              # 1 m/s: v h = 0.5 r per step
         side = 13
@@ -76,7 +77,8 @@ def main(argv):
     case = argv[0]
     steps = int(argv[1]) if len(argv) > 1 and not argv[1].startswith("--") else 600
     precision = argv[argv.index("--precision") + 1] if "--precision" in argv else "f64"
-    global ITERATIONS, CONTACT_STAGE, PASSES, PUSH, SHOCK
+    global ITERATIONS, CONTACT_STAGE, PASSES, PUSH, SHOCK, SEED
+    SEED = int(argv[argv.index("--seed") + 1]) if "--seed" in argv else SEED
     SHOCK = "--no-shock" not in argv
     PASSES = int(argv[argv.index("--passes") + 1]) if "--passes" in argv else PASSES
     CONTACT_STAGE = False if "--no-contact-stage" in argv else (True if "--eq11" in argv else None)

@@ -499,8 +499,9 @@ class World:
                 raise ValueError(f"restitution must lie in [0, 1] (got {restitution!r})")
             self.restitution = e
 
-    # Settings a built world takes between runs: all are kernel arguments, so no field is
-    # allocated and nothing recompiles (a solver mode compiles its own kernels on first use).
+    # Settings a built world takes between runs: all are kernel arguments or host-side flags,
+    # so nothing recompiles (a solver mode compiles its own kernels on first use; turning the
+    # calm proof on in a World built without it allocates its few fields once).
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
     RECONFIGURABLE = ("dt", "solver_iterations", "solver_mode", "ccd", "speculative_reach",
