@@ -558,15 +558,14 @@ def test_inert_gate_keeps_the_recheck_exact_in_a_gas():
 
 def test_calm_steps_skip_the_detection_with_the_same_bits():
     # Reference: the same World detecting in every step (skip_calm_detection = False; that World
-    # against one without the inert skip is the test above), stepped in lockstep: bitwise x and
-    # v, and the same penetration report, every step.  The claim (sim.calm) is exact: a step
+    # against one without the inert skip is the test above), the same scene rewound: bitwise x
+    # and v, and the same penetration report, every step.  The claim (sim.calm) is exact: a step
     # skips its broad and narrow phases only when bounds on the gaps prove it inert, and the
     # proof lapses before any pair or wall contact becomes live.  f32, the whole scene moving
     # sideways at 1 m/s (the bounds read relative velocities only): a 5x5x5 cubic block falls
     # from 0.5 m, and one particle beside it at the same height closes the 0.1 r gap to the
     # block's side at 5 mm/s (contact after ~24 steps, in mid-air), before the block lands
     # (~38 steps).  Every skipped step must be one where the reference was inert.
-    import dataclasses
     runtime_for("cpu", "f32")
     from sim.world import WorldConfig
     r, h = 0.01, 1.0 / 120.0
@@ -579,18 +578,26 @@ def test_calm_steps_skip_the_detection_with_the_same_bits():
     v[-1, 0] += 0.005
     cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.5,
                       domain_min=(-0.2, 0.0, -0.2), domain_max=(1.2, 0.8, 0.3))
-    calm, ref = (world(dataclasses.replace(cfg, skip_calm_detection=c), x, v, r, 1.0) for c in (True, False))
-    skipped, ref_inert, vx_side = [], [], []
+    # one World: the calm run, then (rewound, reconfigured) the reference
+    w = world(cfg, x, v, r, 1.0)
+    assert w.cfg.skip_calm_detection
+    skipped, seen, vx_side = [], [], []
     for step in range(50):
-        for w in (calm, ref):
-            w.step()
-        skipped.append(calm.detections_skipped)
-        ref_inert.append(ref.inert)
-        a, b = calm.arrays(), ref.arrays()
-        assert np.array_equal(a["x"], b["x"]) and np.array_equal(a["v"], b["v"]), f"step {step}"
-        pa, pb = calm.contact_report(), ref.contact_report()
-        assert pa["penetration_frame_max"] == pb["penetration_frame_max"], f"step {step}"
+        w.step()
+        skipped.append(w.detections_skipped)
+        a = w.arrays()
+        seen.append((a["x"].copy(), a["v"].copy(), w.contact_report()["penetration_frame_max"]))
         vx_side.append(a["v"][-1, 0] - a["v"][:-1, 0].mean())
+    w.rewind(x, v)
+    w.reconfigure(skip_calm_detection=False)
+    ref_inert = []
+    for step, (xs, vs, pen) in enumerate(seen):
+        w.step()
+        ref_inert.append(w.inert)
+        b = w.arrays()
+        assert np.array_equal(b["x"], xs) and np.array_equal(b["v"], vs), f"step {step}"
+        assert w.contact_report()["penetration_frame_max"] == pen, f"step {step}"
+    ref = w
     did_skip = np.diff(np.concatenate([[0], skipped])) > 0
     ref_inert = np.asarray(ref_inert)
     print(f"calm: skipped {''.join(map(str, did_skip.astype(int)))}\n  inert {''.join(map(str, ref_inert.astype(int)))}")
