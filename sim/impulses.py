@@ -625,11 +625,15 @@ class CollisionImpulses:
         self._cluster_earliest(state, clusters, n)
         ti.loop_config(serialize=self.serial)
         for i in range(n):
-            if state.particle_impact_toi[i] > 1.0:
-                state.particle_impact_toi[i] = 0.0
-            else:
-                state.particle_impact_toi[i] = self.label_toi[clusters.particle_cluster[i]]
+            state.particle_impact_toi[i] = self._cluster_rule(state, clusters, i)
 
+    @ti.func
+    def _cluster_rule(self, state: ti.template(), clusters: ti.template(), i):
+        """``finish``'s impact time of particle i (after ``_cluster_earliest``)."""
+        s = state.particle_impact_toi[i] * 0.0
+        if state.particle_impact_toi[i] <= 1.0:
+            s = self.label_toi[clusters.particle_cluster[i]]
+        return s
 
     @ti.kernel
     def finish_recheck(self, state: ti.template(), clusters: ti.template(), start: ti.template(),
@@ -644,12 +648,10 @@ class CollisionImpulses:
         self._cluster_earliest(state, clusters, n)
         ti.loop_config(serialize=self.serial)
         for i in range(n):
-            if as_detected:
-                state.particle_impact_toi[i] = start[i]
-            elif state.particle_impact_toi[i] > 1.0:
-                state.particle_impact_toi[i] = 0.0
-            else:
-                state.particle_impact_toi[i] = self.label_toi[clusters.particle_cluster[i]]
+            s = start[i]
+            if not as_detected:
+                s = self._cluster_rule(state, clusters, i)
+            state.particle_impact_toi[i] = s
             start[i] = 0.0
 
 

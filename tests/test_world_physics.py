@@ -487,30 +487,46 @@ def test_small_pile_settles():
 # ---------------------------------------------------------------------------------------------
 # 5c: inert steps (WorldConfig.skip_inert_steps): skipped stages, the same bits
 
-def _lockstep(cfg, x, v, r, m, steps):
-    """The same scene run twice in one World, skipping inert steps and then (rewound, with
-    ``skip_inert_steps`` off: a reconfigure compiles nothing) running every stage: the steps
-    at which the first run was inert, and any difference in x or v between the runs (bitwise,
-    after every step).  Returns the inert flags and the first run's counters and cluster
-    counts."""
-    import types
-    w = world(cfg, x, v, r, m)
-    assert w.cfg.skip_inert_steps
-    inert, seen = [], []
+def _run(w, steps, probe):
+    """Step ``w`` ``steps`` times: its x and v after each step (copies), and ``probe(w)``."""
+    seen, probes = [], []
     for _ in range(steps):
         w.step()
-        inert.append(w.inert)
         a = w.arrays()
         seen.append((a["x"].copy(), a["v"].copy()))
-    w.flush_events()
-    first = types.SimpleNamespace(inert_steps=w.inert_steps, detections_skipped=w.detections_skipped,
-                                  cluster_count=np.asarray(w.cluster_events.to_dict()["cluster_count"]))
+        probes.append(probe(w))
+    return seen, probes
+
+
+def _rerun(w, x, v, seen, probe, **changes):
+    """The reference run of the same World: rewound to (x, v), reconfigured with ``changes``
+    (nothing recompiles) and stepped again, x and v equal to ``seen`` bit for bit after every
+    step; ``probe(w)`` after each step."""
     w.rewind(x, v)
-    w.reconfigure(skip_inert_steps=False)
+    if changes:
+        w.reconfigure(**changes)
+    probes = []
     for s, (xs, vs) in enumerate(seen):
         w.step()
         a = w.arrays()
-        assert np.array_equal(a["x"], xs) and np.array_equal(a["v"], vs), f"step {s}: inert {inert[s]}"
+        assert np.array_equal(a["x"], xs) and np.array_equal(a["v"], vs), f"step {s}"
+        probes.append(probe(w))
+    return probes
+
+
+def _lockstep(cfg, x, v, r, m, steps):
+    """The same scene run twice in one World, skipping inert steps and then (``_rerun`` with
+    ``skip_inert_steps`` off) running every stage: the steps at which the first run was inert,
+    and any difference in x or v between the runs (bitwise, after every step).  Returns the
+    inert flags and the first run's counters and cluster counts."""
+    import types
+    w = world(cfg, x, v, r, m)
+    assert w.cfg.skip_inert_steps
+    seen, inert = _run(w, steps, lambda w: w.inert)
+    w.flush_events()
+    first = types.SimpleNamespace(inert_steps=w.inert_steps, detections_skipped=w.detections_skipped,
+                                  cluster_count=np.asarray(w.cluster_events.to_dict()["cluster_count"]))
+    _rerun(w, x, v, seen, lambda w: None, skip_inert_steps=False)
     assert w.inert_steps == 0
     return np.array(inert), first
 
@@ -581,22 +597,13 @@ def test_calm_steps_skip_the_detection_with_the_same_bits():
     # one World: the calm run, then (rewound, reconfigured) the reference
     w = world(cfg, x, v, r, 1.0)
     assert w.cfg.skip_calm_detection
-    skipped, seen, vx_side = [], [], []
-    for step in range(50):
-        w.step()
-        skipped.append(w.detections_skipped)
-        a = w.arrays()
-        seen.append((a["x"].copy(), a["v"].copy(), w.contact_report()["penetration_frame_max"]))
-        vx_side.append(a["v"][-1, 0] - a["v"][:-1, 0].mean())
-    w.rewind(x, v)
-    w.reconfigure(skip_calm_detection=False)
-    ref_inert = []
-    for step, (xs, vs, pen) in enumerate(seen):
-        w.step()
-        ref_inert.append(w.inert)
-        b = w.arrays()
-        assert np.array_equal(b["x"], xs) and np.array_equal(b["v"], vs), f"step {step}"
-        assert w.contact_report()["penetration_frame_max"] == pen, f"step {step}"
+    seen, calm = _run(w, 50, lambda w: (w.detections_skipped, w.contact_report()["penetration_frame_max"]))
+    skipped, pen = (list(c) for c in zip(*calm))
+    vx_side = [vs[-1, 0] - vs[:-1, 0].mean() for _, vs in seen]
+    probes = _rerun(w, x, v, seen, lambda w: (w.inert, w.contact_report()["penetration_frame_max"]),
+                    skip_calm_detection=False)
+    ref_inert, ref_pen = (list(c) for c in zip(*probes))
+    assert ref_pen == pen                                          # the same penetration report
     ref = w
     did_skip = np.diff(np.concatenate([[0], skipped])) > 0
     ref_inert = np.asarray(ref_inert)
@@ -618,7 +625,6 @@ def test_a_grown_contact_buffer_keeps_the_warm_start():
     # the diagonal ones at 2.91 r are outside it), 3 x 4 x 4 x 3 = 144, and its bottom layer's
     # 16 on the floor: 160.  So it grows when the ball arrives, with impulses held.  The
     # reference is the same World rewound, its buffer grown: one World compiles its kernels once.
-    import dataclasses
     runtime_for("cpu", "f32")
     from sim.world import WorldConfig
     r, h = 0.01, 1.0 / 120.0
@@ -629,21 +635,12 @@ def test_a_grown_contact_buffer_keeps_the_warm_start():
     cfg = WorldConfig(dt=h, gravity=(0.0, -G, 0.0), restitution=0.1, contact_capacity=resting,
                       domain_min=(-0.2, 0.0, -0.2), domain_max=(0.3, 0.4, 0.3))
     w = world(cfg, x, np.zeros_like(x), r, 1.0)
-    grown, seen = [], []
-    for _ in range(40):
-        w.step()
-        grown.append(w.contact_grows)
-        a = w.arrays()
-        seen.append((a["x"].copy(), a["v"].copy()))
-        if len(seen) == 1:
-            assert w.contact_last == resting and w.contact_grows == 0
+    seen, probes = _run(w, 40, lambda w: (w.contact_last, w.contact_grows))
+    assert probes[0] == (resting, 0)                      # step 0 fills the buffer exactly
+    grown = [g for _, g in probes]
     assert w.contact_grows == 1 and 5 < grown.index(1)    # it grew once, when the ball arrived
     assert w.solver.contact_impulses.has_previous
     capacity = w.contacts.capacity
-    w.rewind(x, np.zeros_like(x))                         # the reference: big enough from step 0
-    for step, (xs, vs) in enumerate(seen):
-        w.step()
-        a = w.arrays()
-        assert np.array_equal(a["x"], xs) and np.array_equal(a["v"], vs), f"step {step}"
+    _rerun(w, x, np.zeros_like(x), seen, lambda w: None)  # the reference: big enough from step 0
     assert w.contact_grows == 1 and w.contacts.capacity == capacity   # no growth in the reference
     assert w.contact_max < capacity
