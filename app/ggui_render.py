@@ -17,6 +17,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from sim.runtime import data_oriented
 from .render import LIGHT, _look_at, background_gradient, euler_matrix, hull_planes
 
 CHECKER = 8              # checker squares per wall side (as app.render)
@@ -193,7 +194,7 @@ def collider_mesh(c: dict, lo, hi):
 
 # ---------------------------------------------------------------------------- the renderer
 
-@ti.data_oriented
+@data_oriented
 class GGUIRenderer:
     """Allocated once per world: f32 copies of position / radius, the shaded colours, meshes."""
 

@@ -25,6 +25,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from sim.runtime import data_oriented
 from . import palettes
 
 MAX_COLLIDERS = 64
@@ -149,7 +150,7 @@ def background_gradient(u, v, bg):
     return (bottom + (top - bottom) * s) * (1.0 - 0.45 * ((u - 0.5) * (u - 0.5) + (v - 0.5) * (v - 0.5)))
 
 
-@ti.data_oriented
+@data_oriented
 class ParticleColors:
     """Per-particle linear RGB for one ``color_by`` mode (both renderers draw these)."""
 
@@ -254,7 +255,7 @@ def grid_box(domain_min, domain_max, points: np.ndarray):
     return lo - pad, hi + pad
 
 
-@ti.data_oriented
+@data_oriented
 class OcclusionGrid:
     """A coarse voxel grid of particle occupancy (fraction of a cell's volume) and of the
     light that reaches each cell from straight above: T = exp(-SKY_SIGMA * sum of occupancy
@@ -394,7 +395,7 @@ class OcclusionGrid:
             out[i] = colors[i] * (0.3 + 0.7 * (0.5 * t[0] + 0.5 * t[1])) * t[2]
 
 
-@ti.data_oriented
+@data_oriented
 class Renderer:
     """Allocated once per world: image, depth-and-owner keys, 8-bit frame, occlusion grid."""
 

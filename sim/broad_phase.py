@@ -68,7 +68,7 @@ The paper has no grid: its §5 tests all n(n-1)/2 pairs (kept in ``sim.reference
 import numpy as np
 import taichi as ti
 
-from .runtime import serial_loops
+from .runtime import data_oriented, serial_loops
 from .scan import Counts, PrefixScan
 
 SCAN_BLOCK = 1024  # cells per block of the parallel prefix sum
@@ -78,7 +78,7 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, int(n - 1).bit_length())
 
 
-@ti.data_oriented
+@data_oriented
 class Grid:
     """Two-level uniform grid (dense or hashed cells), allocated once from capacities."""
 
@@ -498,7 +498,7 @@ class Grid:
         return col.pairs()
 
 
-@ti.data_oriented
+@data_oriented
 class OwnerScan:
     """Slots for outputs written without atomics: count per owner, prefix sum, write.
 
@@ -544,7 +544,7 @@ class OwnerScan:
         self._exclusive(count, slots, int(base), total)
 
 
-@ti.data_oriented
+@data_oriented
 class _PairCollector:
     """Collects the pairs a grid visits (a test / tool helper, not a step stage).
 
@@ -582,7 +582,7 @@ class _PairCollector:
         return np.stack([self.pair_a.to_numpy()[:m], self.pair_b.to_numpy()[:m]], 1).astype(np.int64)
 
 
-@ti.data_oriented
+@data_oriented
 class _CollectPass:
     """Visitor of one collector pass (write=False counts, write=True stores)."""
 
@@ -600,7 +600,7 @@ class _CollectPass:
                 col.pair_b[k] = ti.max(i, j)
 
 
-@ti.data_oriented
+@data_oriented
 class CellOrder:
     """Optional reordering of particle data by grid cell (memory locality for the narrow phase).
 

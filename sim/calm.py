@@ -37,6 +37,7 @@ counts such steps.
 
 import taichi as ti
 
+from .runtime import data_oriented
 from .colliders import SHAPE_DOMAIN
 
 # out[...] of the kernels below (one f64 vector: one host read)
@@ -107,7 +108,7 @@ def _smallest_gap(contacts: ti.template(), out: ti.template()):
             ti.atomic_min(out[_GAP], ti.cast(contacts.contact_gap[k], ti.f64))
 
 
-@ti.data_oriented
+@data_oriented
 class CalmProof:
     """The running bound of the module docstring for one World (its fields allocated once)."""
 

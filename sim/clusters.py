@@ -34,7 +34,7 @@ import numpy as np
 import taichi as ti
 
 from .records import Column
-from .runtime import serial_loops
+from .runtime import data_oriented, serial_loops
 from .scan import PrefixScan
 
 BLOCK = 256          # elements per block of the parallel scan and the radix sort
@@ -109,7 +109,7 @@ def _blocks(n: int) -> int:
     return max(1, (n + BLOCK - 1) // BLOCK)
 
 
-@ti.data_oriented
+@data_oriented
 class Clusters:
     """Connected components of the contact graph, contacts grouped by cluster, statistics.
 

@@ -38,6 +38,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from .runtime import data_oriented
 from sim import ccd
 
 SHAPE_DOMAIN, SHAPE_PLANE, SHAPE_BOX, SHAPE_SPHERE, SHAPE_CAPSULE, SHAPE_CONVEX = range(6)
@@ -119,7 +120,7 @@ class ColliderSpec:
             self.a = self.points.mean(0)
 
 
-@ti.data_oriented
+@data_oriented
 class Colliders:
     """Static colliders in Taichi fields, allocated once from a list of specs."""
 

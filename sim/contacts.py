@@ -19,8 +19,10 @@ redoes the step.  Contacts are never dropped silently.
 
 import taichi as ti
 
+from .runtime import data_oriented
 
-@ti.data_oriented
+
+@data_oriented
 class Contacts:
     def __init__(self, capacity: int, real):
         self.capacity = int(capacity)

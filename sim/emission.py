@@ -32,6 +32,7 @@ The reference is ``release_reference`` (numpy, the same rule in plain loops).
 import numpy as np
 import taichi as ti
 
+from .runtime import data_oriented
 from .hashing import hash_u32
 
 TRIALS_WITH_NOZZLE = 32         # spawn point + 31 jittered points inside the nozzle box
@@ -54,7 +55,7 @@ def overlaps(a, ra, b, rb, tol):
     return reach > 0 and d.dot(d) < reach * reach
 
 
-@ti.data_oriented
+@data_oriented
 class Emitter:
     """Preallocated candidate buffers plus each particle's spawn point and nozzle box."""
 

@@ -112,6 +112,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 import taichi as ti
 
+from .runtime import data_oriented
 from sim import fourier, runtime
 
 VALUE_NAMES = ("rms", "centroid", "flux", "onset", "beat", "beat_phase",
@@ -308,7 +309,7 @@ def stft_layout() -> str:
 # kernels
 # --------------------------------------------------------------------------------------
 
-@ti.data_oriented
+@data_oriented
 class FeatureKernels:
     """Feature fields for blocks of up to ``capacity`` frames, allocated once, and their kernels.
 

@@ -255,7 +255,7 @@ def dft_in_registers(v, bits: ti.template()):
     return v
 
 
-@ti.data_oriented
+@runtime.data_oriented
 class FourierTransform:
     """Fields and kernels for the spectra of one clip length / framing, allocated once.
 

@@ -6,8 +6,10 @@ the per-step hot path except ``first_bad_particle``, which is a single cheap pas
 
 import taichi as ti
 
+from .runtime import data_oriented
 
-@ti.data_oriented
+
+@data_oriented
 class HealthProbe:
     """Preallocated reduction targets (0-d fields)."""
 

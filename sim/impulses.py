@@ -70,7 +70,7 @@ import taichi as ti
 
 from .hashing import hash_u32
 from .scan import Counts, PrefixScan
-from .runtime import current, serial_loops
+from .runtime import current, data_oriented, serial_loops
 from . import slabs as slabs_module
 from .slabs import MAX_SLABS, SPREAD, SlabOrder
 
@@ -113,7 +113,7 @@ _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
 
 # ==================================================================== colouring
-@ti.data_oriented
+@data_oriented
 class ContactColouring:
     """Deterministic Jones-Plassmann colouring of the contact graph (contacts adjacent when
     they share a particle), and the contacts grouped by colour for the sweeps:
@@ -273,7 +273,7 @@ class ContactColouring:
 
 
 # ==================================================================== Gauss-Seidel sweeps
-@ti.data_oriented
+@data_oriented
 class GaussSeidel:
     """The sweep kernels, one per order, each taking the operation as a template.
 
@@ -478,7 +478,7 @@ class GaussSeidel:
 
 
 # ==================================================================== collision impulses
-@ti.data_oriented
+@data_oriented
 class CollisionImpulses:
     """Eq. 9-10 restitution impulses, swept until no contact approaches; impact times."""
 
@@ -656,7 +656,7 @@ class CollisionImpulses:
 
 
 # ==================================================================== contact impulses
-@ti.data_oriented
+@data_oriented
 class ContactImpulses:
     """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
 
@@ -792,7 +792,7 @@ class ContactImpulses:
 
 
 # ==================================================================== push-out
-@ti.data_oriented
+@data_oriented
 class PushOut:
     """Split-impulse push-out of penetrations on positions (velocities untouched)."""
 
@@ -867,7 +867,7 @@ class PushOut:
 
 
 # ==================================================================== facade
-@ti.data_oriented
+@data_oriented
 class ImpulseSolver:
     """Collision (Eq. 9-10) and contact (Eq. 11) impulses; colouring; sequential reference.
 

@@ -9,8 +9,10 @@ emitted ones included).  Particles ``[0, particle_count)`` are live; emission on
 import numpy as np
 import taichi as ti
 
+from .runtime import data_oriented
 
-@ti.data_oriented
+
+@data_oriented
 class Model:
     """Static per-particle data: radius, mass, inverse mass, emission time."""
 
@@ -39,7 +41,7 @@ class Model:
         self.particle_tag.from_numpy(tg.astype(np.float32))
 
 
-@ti.data_oriented
+@data_oriented
 class State:
     """What a step changes: positions, velocities and the live particle count."""
 

@@ -88,7 +88,7 @@ import taichi as ti
 
 from sim import ccd
 from sim.colliders import SHAPE_DOMAIN
-from sim.runtime import serial_loops
+from sim.runtime import data_oriented, serial_loops
 
 CCD_MODES = {"auto": 0, "on": 1, "off": 2}
 OWNER_LIST = 8   # partners kept per owner in pass 1 (owners with more scan the grid again)
@@ -113,7 +113,7 @@ def _emit(contacts, owners, o, write: ti.template(), a, b, normal, gap, toi):
         _store(contacts, k, a, b, normal, gap, toi)
 
 
-@ti.data_oriented
+@data_oriented
 class _PairVisitor:
     """Speculative sphere–sphere contact test, called by the grid for each candidate pair.
 
@@ -346,7 +346,7 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
                                   mm, reach, tol, mode, False, back)
 
 
-@ti.data_oriented
+@data_oriented
 class NarrowPhase:
     """Per-step scalars of the pair test and the contact slots (one per World).
 

@@ -17,6 +17,8 @@ Predicates (the same ones the fast path uses):
 import numpy as np
 import taichi as ti
 
+from .runtime import data_oriented
+
 
 def _chunks(n: int, size: int = 2048):
     for s in range(0, n, size):
@@ -110,7 +112,7 @@ def forward_link_pairs(collide: np.ndarray) -> np.ndarray:
     return np.stack([i, collide[i]], 1).astype(np.int64)
 
 
-@ti.data_oriented
+@data_oriented
 class BruteForcePairs:
     """Parallel Taichi brute force (O(n^2): outer loop parallel, inner loop serial).
 

@@ -110,3 +110,107 @@ def current() -> Runtime:
     if _current is None:
         raise RuntimeError("sim.runtime.init() has not been called")
     return _current
+
+
+# ---------------------------------------------------------------------------- launch cost
+# A kernel launch from Python costs more in Taichi's front end than many of our kernels run:
+# ~60 us for a kernel given three data-oriented objects and two scalars on the 2-core VM, of
+# which ~30 us is finding the compiled instance for the arguments (``bench/launch_cost.py``).
+# Two reasons, both in Taichi 1.7.4's Python layer: ``ti.data_oriented`` makes every attribute
+# read of a decorated object a Python call (``__getattribute__`` wraps kernels into bound
+# methods on access), and the template key of each argument goes through up to eight
+# ``isinstance`` tests, each of which reads ``__class__`` through that Python call when the
+# argument is such an object.  A step launches 60-600 kernels, so the demo scene spent a
+# quarter of its step there.  The two replacements below compute the same things, faster:
+# the same attribute values and bound kernels, and the same template keys (so the same
+# compiled instances and offline-cache entries).  ``SANDBOX_FAST_LAUNCH=0`` turns both off
+# (for A/B runs); they are not installed on another Taichi version than the one pinned.
+
+_FAST_LAUNCH = os.environ.get("SANDBOX_FAST_LAUNCH", "1") != "0" and tuple(ti.__version__) == (1, 7, 4)
+_readers: list = []     # (class, Taichi's reader, ours) for every class decorated here
+
+
+def data_oriented(cls):
+    """``ti.data_oriented`` with a cheaper attribute read: a plain attribute is returned by
+    ``object.__getattribute__``; a kernel (a function marked ``_is_wrapped_kernel``) and the
+    class's own properties still go through Taichi's reader, which binds the kernel to the
+    object as before."""
+    import types
+    cls = ti.data_oriented(cls)
+    if not _FAST_LAUNCH:
+        return cls
+    taichi_read = cls.__getattribute__
+    own_properties = frozenset(k for k, v in vars(cls).items() if isinstance(v, property))
+    plain_read = object.__getattribute__
+    function_types = (types.MethodType, types.FunctionType)
+
+    def __getattribute__(self, item):
+        if item in own_properties:      # Taichi's reader also calls a property whose getter is a kernel
+            return taichi_read(self, item)
+        x = plain_read(self, item)
+        if type(x) in function_types and hasattr(x, "_is_wrapped_kernel"):
+            return taichi_read(self, item)
+        return x
+
+    cls.__getattribute__ = __getattribute__
+    _readers.append((cls, taichi_read, __getattribute__))
+    return cls
+
+
+def set_fast_launch(on: bool) -> None:
+    """Switch between the cheaper launch path and Taichi's own at run time (``bench/ab_launch.py``
+    times one World both ways, frame by frame).  Either way the same kernels run."""
+    if not _FAST_LAUNCH:
+        return
+    mapper = __import__("taichi.lang.kernel_impl", fromlist=["x"]).TaichiCallableTemplateMapper
+    mapper.extract_arg = staticmethod(mapper._sandbox_extract_arg if on else mapper._sandbox_taichi_extract_arg)
+    for cls, taichi_read, ours in _readers:
+        cls.__getattribute__ = ours if on else taichi_read
+
+
+def _install_template_keys() -> None:
+    """Replace ``TaichiCallableTemplateMapper.extract_arg`` by a version that decides a
+    ``ti.template()`` argument's key from its *type*, cached, where Taichi's own tests would
+    (data-oriented objects: a weak reference; fields, numbers and other plain objects: the
+    object itself); SNodes, expressions, containers, ndarrays and every other annotation go
+    to Taichi's own function.  Tested against it in tests/test_runtime.py."""
+    import weakref
+
+    from taichi.lang import _ndarray, expr, kernel_impl, snode
+
+    mapper = kernel_impl.TaichiCallableTemplateMapper
+    if getattr(mapper, "_sandbox_taichi_extract_arg", None) is not None:
+        return
+    taichi_extract = mapper.extract_arg
+    template = kernel_impl.template
+    special = (snode.SNode, expr.Expr, kernel_impl._ti_core.Expr, tuple, _ndarray.Ndarray, list, dict, set)
+    kinds: dict = {}
+
+    def kind(t) -> int:     # 0: Taichi decides, 1: weak reference, 2: the object itself
+        k = kinds.get(t)
+        if k is None:
+            if issubclass(t, special):
+                k = 0
+            elif hasattr(t, "_data_oriented"):
+                k = 1
+            else:
+                k = 2
+            kinds[t] = k
+        return k
+
+    def extract_arg(arg, anno, arg_name):
+        if type(anno) is template:
+            k = kind(type(arg))
+            if k == 1:
+                return weakref.ref(arg)
+            if k == 2:
+                return arg
+        return taichi_extract(arg, anno, arg_name)
+
+    mapper._sandbox_taichi_extract_arg = taichi_extract
+    mapper._sandbox_extract_arg = extract_arg
+    mapper.extract_arg = staticmethod(extract_arg)
+
+
+if _FAST_LAUNCH:
+    _install_template_keys()

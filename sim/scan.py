@@ -27,6 +27,8 @@ stage's scan, with what precedes and follows it, is one launch.
 
 import taichi as ti
 
+from .runtime import data_oriented
+
 BLOCK = 256   # counts per block (the grid uses 1024: longer rows of small cells)
 
 
@@ -35,7 +37,7 @@ def block_count(n: int, block: int = BLOCK) -> int:
     return max(1, (int(n) + block - 1) // block)
 
 
-@ti.data_oriented
+@data_oriented
 class Counts:
     """A sequence for ``PrefixScan``: counts in ``count``, starts into ``start`` (default: in
     place) and, where given, into ``cursor`` too (a counting sort's scatter cursor).  Fields
@@ -69,7 +71,7 @@ class Counts:
                 self.cursor[i] = start
 
 
-@ti.data_oriented
+@data_oriented
 class PrefixScan:
     """Blocked exclusive prefix scan of up to ``capacity`` i32 counts, ``rows`` independent
     scans.  After a scan of row r: ``total[r]`` = base + the sum, ``used[r]`` = 1 + the

@@ -41,13 +41,14 @@ the Gauss-Seidel impulses, not this pass, are stored for the warm start.
 
 import taichi as ti
 
+from .runtime import data_oriented
 from .scan import Counts, PrefixScan
 
 MAX_BANDS = 1 << 14      # heights above the lowest particle + MAX_BANDS * w are not shocked
 LOCAL_SWEEPS = 4         # Gauss-Seidel sweeps of one particle's support projection
 
 
-@ti.data_oriented
+@data_oriented
 class ShockPass:
     """Band sort + bottom-up support projection (see the module docstring)."""
 

@@ -44,6 +44,7 @@ thread per cluster (and Vulkan's default is the colour order anyway).
 
 import taichi as ti
 
+from .runtime import data_oriented
 from .scan import Counts, PrefixScan
 
 BIG_CLUSTER = 65536   # contacts: a bigger cluster is swept in slabs (below, one thread sweeps
@@ -66,7 +67,7 @@ SPREAD = 512
 MAX_CONTACTS_PER_PARTICLE = 12
 
 
-@ti.data_oriented
+@data_oriented
 class SlabOrder:
     """Contacts of the big clusters grouped by slab: task t (slab t, or the remainder
     ``MAX_SLABS``) owns ``slab_contact[task_start[t] : task_start[t + 1]]``; ``slabs[None]``
