@@ -45,6 +45,10 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"sandbox: {message}")
 
 
+WINDOW_RENDERER_HELP = ("the window's renderer: ggui (GGUI's own particles) | software (Taichi kernels, shown "
+                        "as an image) | auto (default: ggui on a Vulkan GPU, software where Vulkan runs on the CPU)")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="sandbox", description="Audio-driven rigid-sphere particle fluid sandbox.")
     sub = p.add_subparsers(dest="command")
@@ -134,6 +138,8 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     lv.add_argument("--width", type=int, default=None)
     lv.add_argument("--height", type=int, default=None)
+    lv.add_argument("--renderer", default="auto", choices=("ggui", "software", "auto"),
+                    help=WINDOW_RENDERER_HELP)
 
     v = sub.add_parser("validate", help="check a scene and its inputs; print the resolved configuration")
     v.add_argument("scene", type=Path)
@@ -501,6 +507,7 @@ def _view(argv: list[str]) -> int:
     p.add_argument("--video", type=Path, default=None)
     p.add_argument("--width", type=int, default=None)
     p.add_argument("--height", type=int, default=None)
+    p.add_argument("--renderer", default="auto", help=WINDOW_RENDERER_HELP + "; headless: as for run")
     p.add_argument("--force", action="store_true", help="headless: replace an earlier run in the output folder")
     p.add_argument("--allow-outside-paths", action="store_true",
                    help="let the scene's asset paths be absolute or leave the scene's folder tree")
@@ -523,8 +530,11 @@ def _view(argv: list[str]) -> int:
 def _view_scene(scene, args) -> int:
     from .viewer import run_viewer
     out = _resolve_out(args, scene) if getattr(args, "out", None) is not None else None
+    renderer = getattr(args, "renderer", "auto")
+    if renderer not in ("ggui", "software", "auto"):
+        raise UsageError(f"sandbox: --renderer: must be ggui, software or auto (got {renderer!r})")
     return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
-                      frames=args.frames, out_dir=out, width=args.width, height=args.height)
+                      frames=args.frames, out_dir=out, width=args.width, height=args.height, renderer=renderer)
 
 
 def _live(args) -> int:
@@ -561,7 +571,7 @@ def _live(args) -> int:
                 s = viewer.session
                 print(summary(s.scene, s.frame_index, s.world.state.count(), s.live))
             return run_viewer(scene, frames=args.frames, session=session, out_dir=args.out, width=args.width,
-                              height=args.height, load=load_live_scene, on_close=report)
+                              height=args.height, load=load_live_scene, on_close=report, renderer=args.renderer)
         from .export import run_headless
         from .live import summary
         frames = args.frames or scene.meta.frames

@@ -186,10 +186,19 @@ class Session:
 
     def draw_frame(self) -> None:
         """Colour, occlusion and render the current state into the renderer (no host copy)."""
+        self.shade_state()
+        self.render_view()
+
+    def shade_state(self) -> None:
+        """What the frame's look takes from the state: the particles' colours and the occlusion grid."""
         w = self.world
         labels = getattr(w, "particle_cluster", None)
         self.colors.color(w.state, w.model, self.color_by, self._color_scale, labels, self.color_grade)
         self.grid.update(w.state, w.model)
+
+    def render_view(self) -> None:
+        """The frame from the camera (colours and grid as ``shade_state`` left them)."""
+        w = self.world
         self.renderer.render(w.state, w.model, self.camera, self.scene_radius)
 
     def draw(self) -> np.ndarray:

@@ -1,7 +1,12 @@
 """Interactive GGUI window: the sandbox.
 
-GGUI draws the particles from the device fields (app.ggui_render: ``scene.particles`` with
-per-particle radius and colour), no host copy of the frame.  Input goes through the plain
+On a Vulkan GPU, GGUI draws the particles from the device fields (app.ggui_render:
+``scene.particles`` with per-particle radius and colour), no host copy of the frame.  Where
+Vulkan is Mesa's lavapipe (the CPU), GGUI's particles cost ~8 us each to rasterise (2.6 fps at
+100k), so the window shows the software renderer's frame instead (``renderer="auto"``, the
+default; ``ImagePresenter``), and draws it again only where something it shows changed: the
+state (a step, a push, a reset or reload), the colours, or the camera (docs/benchmarks.md,
+"The window on lavapipe").  Input goes through the plain
 objects of app.controls (orbit camera, key / mouse mapping, scene file watcher), which the tests
 drive with synthetic events; this module only translates GGUI's events and draws the panel.
 
@@ -63,6 +68,60 @@ def vulkan_available() -> bool:
     return vulkan_device() is not None
 
 
+def window_renderer(kind: str) -> str:
+    """The renderer a window uses for ``kind``: "auto" is GGUI on a Vulkan GPU, the software
+    renderer where Vulkan runs on the CPU (lavapipe)."""
+    if kind not in ("ggui", "software", "auto"):
+        raise ValueError(f"renderer must be ggui, software or auto (got {kind!r})")
+    if kind == "auto":
+        return "ggui" if gpu_device_nodes() and vulkan_device() == "gpu" else "software"
+    return kind
+
+
+def _pack_kernel():
+    import taichi as ti
+
+    def pack(src, dst):
+        # (height, width, 3) sRGB, row 0 at the top -> GGUI's RGBA8 staging: (width, height), row 0 at the bottom
+        h = src.shape[0]
+        for y, x in ti.ndrange(src.shape[0], src.shape[1]):
+            r = ti.cast(src[y, x, 0], ti.u32)
+            g = ti.cast(src[y, x, 1], ti.u32)
+            b = ti.cast(src[y, x, 2], ti.u32)
+            dst[x, h - 1 - y] = r | (g << 8) | (b << 16) | ti.u32(0xFF000000)
+
+    # annotations as objects: this module's are strings (from __future__ import annotations)
+    pack.__annotations__ = {"src": ti.types.ndarray(dtype=ti.u8, ndim=3), "dst": ti.types.ndarray(dtype=ti.u32, ndim=2)}
+    return ti.kernel(pack)
+
+
+class ImagePresenter:
+    """Shows an 8-bit frame (the software renderer's) on a GGUI window's canvas.
+
+    GGUI's ``canvas.set_image`` of a numpy uint8 image costs ~16 ms at 960 x 540 on lavapipe (its
+    conversion kernel visits every pixel once per channel); here one kernel packs the frame into
+    GGUI's RGBA8 staging layout and the canvas takes it as it is (~6 ms with the pack).  Taichi
+    1.7.4's internals (``Canvas.canvas``, ``ui.utils.get_field_info``); elsewhere the public call."""
+
+    def __init__(self, window, width: int, height: int):
+        self.canvas = window.get_canvas()
+        self.packed = np.zeros((int(width), int(height)), np.uint32)
+        try:
+            from taichi.ui.utils import get_field_info
+            self._info = get_field_info
+            self._raw = self.canvas.canvas
+            self._pack = _pack_kernel()
+        except (ImportError, AttributeError):      # pragma: no cover - another Taichi
+            self._raw = None
+
+    def present(self, frame: np.ndarray) -> None:
+        if self._raw is None or frame.shape[:2] != self.packed.shape[::-1]:   # pragma: no cover
+            self.canvas.set_image(np.ascontiguousarray(frame.transpose(1, 0, 2)[:, ::-1]))
+            return
+        self._pack(frame, self.packed)
+        self._raw.set_image(self._info(self.packed))
+
+
 def over_panel(cursor, panel=PANEL) -> bool:
     """Whether window point (u, v) (v up) lies on the panel (placed with y down)."""
     x, y, w, h = panel
@@ -73,8 +132,13 @@ def over_panel(cursor, panel=PANEL) -> bool:
 class Viewer:
     """One window, the session it shows and the state of its controls."""
 
-    def __init__(self, scene, window, session, out_dir: Path, load):
+    def __init__(self, scene, window, session, out_dir: Path, load, renderer: str = "auto"):
         self.scene, self.window, self.session = scene, window, session
+        self.renderer_kind = window_renderer(renderer)
+        self.presenter = None
+        self._edits = 0                # pushes, resets, reloads: state changes that are no step
+        self._drawn = (None, None)     # (what the colours and grid showed, what the frame showed)
+        self.redraws = [0, 0]          # frames that recoloured / re-rendered (the software renderer)
         self.out_dir = Path(out_dir)
         self.load = load
         self.gui = window.get_gui()
@@ -96,8 +160,14 @@ class Viewer:
 
     def _attach(self, session, keep_camera: bool, old=None) -> None:
         self.session = session
-        session.attach_renderer("ggui", self.window, reuse=old if session.reused else None)
+        session.attach_renderer(self.renderer_kind, self.window, reuse=old if session.reused else None)
         w, h = self.window.get_window_shape()
+        if self.renderer_kind == "software":
+            r = session.renderer
+            if self.presenter is None or self.presenter.packed.shape != (r.width, r.height):
+                self.presenter = ImagePresenter(self.window, r.width, r.height)
+        self._drawn = (None, None)
+        self._edits += 1
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],
                                                                 fov=session.camera[3]), aspect=w / h)
@@ -194,13 +264,37 @@ class Viewer:
                 self.message = f"numerical failure, paused (r resets): {e}"
                 self.paused = True
             self.sim_ms = 1e3 * (time.perf_counter() - t0)
+        if act.push or act.reset:
+            self._edits += 1
         t0 = time.perf_counter()
-        s.draw_frame()
+        self.draw()
         self.panel()
         self.draw_ms = 1e3 * (time.perf_counter() - t0)
         if act.screenshot:
             self.screenshot()
         return True
+
+    def draw(self) -> None:
+        """The frame into the window.  GGUI's renderer submits its particles every frame; the
+        software renderer recolours and rebuilds its occlusion grid only when the state or the
+        colours changed, renders only when that or the camera did, and shows its last frame
+        otherwise (a paused window, the camera still, costs the presentation only)."""
+        s = self.session
+        if self.presenter is None:
+            s.draw_frame()
+            return
+        w = s.world
+        grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
+        state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
+        view = (state, tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:]))
+        if state != self._drawn[0]:
+            s.shade_state()
+            self.redraws[0] += 1
+        if view != self._drawn[1]:
+            s.render_view()
+            self.redraws[1] += 1
+        self._drawn = (state, view)
+        self.presenter.present(s.renderer.frame)
 
     def screenshot(self) -> Path:
         from .export import png_bytes
@@ -277,10 +371,11 @@ class Viewer:
 
 
 def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None, out_dir=None,
-               width=None, height=None, load=None, on_close=None) -> int:
+               width=None, height=None, load=None, on_close=None, renderer: str = "auto") -> int:
     """The window until escape (or ``frames``).  ``session``: one already built (sandbox live
     attaches its driver first); ``load``: how a saved scene is read again (default
-    app.scene.load_scene); ``on_close(viewer)``: called before the window goes."""
+    app.scene.load_scene); ``on_close(viewer)``: called before the window goes; ``renderer``:
+    ggui | software | auto (``window_renderer``)."""
     import taichi as ti
 
     from .scene import load_scene
@@ -291,7 +386,7 @@ def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, sess
     size = (int(width or r.width), int(height or r.height))
     window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", size, vsync=False, fps_limit=120)
     out = Path(out_dir) if out_dir is not None else (scene.output.dir or Path("out") / scene.path.stem)
-    viewer = Viewer(scene, window, session, out, load or load_scene)
+    viewer = Viewer(scene, window, session, out, load or load_scene, renderer=renderer)
     last = time.perf_counter()
     while window.running:
         now = time.perf_counter()

@@ -8,7 +8,7 @@
   rebuild  what a reload that rebuilds costs, part by part (world build, first step, first draw)
 
     PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
-    PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE]
+    PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE] [--renderer ggui|software|auto]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild | --reset]
     PYTHONPATH=. python bench/bench_window.py rebuild scenes/test_small.toml --width 320 --height 200
 """
@@ -88,7 +88,7 @@ def export(args):
           f"load {os.getloadavg()[0]:.2f}")
 
 
-def _viewer(scene_path, width, height):
+def _viewer(scene_path, width, height, renderer="auto"):
     import taichi as ti
 
     from app.session import Session
@@ -96,24 +96,35 @@ def _viewer(scene_path, width, height):
     scene = load(scene_path)
     session = Session(scene, arch="cpu", render=False)
     window = ti.ui.Window("particle-sandbox - bench", (width, height), vsync=False, fps_limit=1000)
-    return Viewer(scene, window, session, tempfile.mkdtemp(), load), window
+    return Viewer(scene, window, session, tempfile.mkdtemp(), load, renderer=renderer), window
 
 
 def window(args):
-    v, win = _viewer(args.scene, args.width, args.height)
+    """Whole frames of the viewer (input, drawing, panel, show), median fps, in three states: paused
+    with the camera still, paused while the camera moves (key d held: a new view every frame), and
+    running (a step every frame)."""
+    v, win = _viewer(args.scene, args.width, args.height, args.renderer)
     v.paused = True
-    for _ in range(3):                             # compile
-        v.frame([], set(), (0.5, 0.5), 1 / 60)
-        win.show()
-    times = []
-    for _ in range(args.frames):
-        t0 = time.perf_counter()
-        v.frame([], set(), (0.5, 0.5), 1 / 60)
-        win.show()
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
-    print(f"window {v.session.world.state.count()} particles {args.width}x{args.height}, paused: "
-          f"{1 / med:.2f} fps (median {1e3 * med:.0f} ms/frame, draw_frame+panel {v.draw_ms:.0f} ms); "
+
+    def frames(held, n):
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            v.frame([], held, (0.5, 0.5), 1 / 60)
+            win.show()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    frames({"d"}, 3)                               # compile: drawing after a camera move
+    still = frames(set(), args.frames)
+    moving = frames({"d"}, args.frames)
+    v.paused = False
+    frames(set(), 2)                               # compile: the step
+    running = frames(set(), args.frames)
+    print(f"window {v.session.world.state.count()} particles {args.width}x{args.height}, renderer "
+          f"{v.renderer_kind}: paused, camera still {1 / still:.1f} fps ({1e3 * still:.1f} ms/frame); paused, "
+          f"camera moving {1 / moving:.1f} fps ({1e3 * moving:.1f} ms); running {1 / running:.1f} fps "
+          f"({1e3 * running:.1f} ms, of it drawing + panel {v.draw_ms:.1f} ms, simulation {v.sim_ms:.1f} ms); "
           f"load {os.getloadavg()[0]:.2f}")
 
 
@@ -184,6 +195,7 @@ def main():
     p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
     p.add_argument("--reset", action="store_true", help="reload: press r instead of editing the file")
+    p.add_argument("--renderer", default="auto", choices=("ggui", "software", "auto"), help="window: the renderer")
     args = p.parse_args()
     {"export": export, "window": window, "reload": reload, "rebuild": rebuild}[args.what](args)
 

@@ -250,3 +250,50 @@ def test_reset_after_a_numerical_failure_runs_the_scene_again(tmp_path):
     assert viewer.message == "" and not viewer.paused
     assert viewer.session is not session and viewer.session.frame_index == 1
     window.destroy()
+
+
+def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(tmp_path):
+    # Reference: where the window uses the software renderer (app.viewer.ImagePresenter; "auto" on
+    # lavapipe), the window's pixels are the renderer's 8-bit frame, exactly (outside the panel);
+    # the colours and occlusion grid are redone only when the state or the colours change (a step,
+    # a push), the frame only when that or the camera does, and a paused window with the camera
+    # still shows the last frame again.  Offscreen GGUI window (show_window=False), lavapipe here.
+    require_arch("vulkan")
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app.scene import load_scene
+    from app.session import Session
+    from app.viewer import PANEL, Viewer, window_renderer
+    scene = load_scene(ROOT / "scenes" / "test_small.toml")
+    session = Session(scene, render=False)
+    w, h = 160, 120
+    window = ti.ui.Window("software window", (w, h), show_window=False, vsync=False)
+    viewer = Viewer(scene, window, session, tmp_path / "shots", load_scene, renderer="software")
+    assert viewer.renderer_kind == "software" and viewer.presenter is not None
+
+    def shown():
+        img = window.get_image_buffer_as_numpy()                 # (w, h, 4) in [0, 1], row 0 at the bottom
+        return np.round(img[:, ::-1, :3].transpose(1, 0, 2) * 255).astype(np.int16)
+
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)           # a step: everything drawn
+    assert viewer.redraws == [1, 1]
+    right = int(np.ceil((PANEL[0] + PANEL[2]) * w)) + 1          # right of the panel
+    frame = viewer.session.renderer.frame.astype(np.int16)
+    assert frame[:, right:].std() > 0                              # particles and walls, not a blank image
+    np.testing.assert_array_equal(shown()[:, right:], frame[:, right:])
+    assert viewer.frame([" "], set(), (0.9, 0.5), 1 / 30)          # pause: no step, nothing changed
+    assert viewer.paused and viewer.redraws == [1, 1]
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
+    assert viewer.redraws == [1, 1]
+    np.testing.assert_array_equal(shown()[:, right:], frame[:, right:])
+    assert viewer.frame([], {"d"}, (0.9, 0.5), 1 / 30)             # the camera moves: a new frame only
+    assert viewer.redraws == [1, 2]
+    assert (viewer.session.renderer.frame.astype(np.int16) != frame).any()
+    assert viewer.frame(["."], set(), (0.9, 0.5), 1 / 30)          # one step while paused: all again
+    assert viewer.redraws == [2, 3]
+    window.destroy()
+    assert window_renderer("ggui") == "ggui" and window_renderer("software") == "software"
+    with pytest.raises(ValueError):
+        window_renderer("opengl")
