@@ -196,10 +196,19 @@ class Session:
         self.colors.color(w.state, w.model, self.color_by, self._color_scale, labels, self.color_grade)
         self.grid.update(w.state, w.model)
 
-    def render_view(self) -> None:
-        """The frame from the camera (colours and grid as ``shade_state`` left them)."""
+    def render_view(self, renderer=None) -> None:
+        """The frame from the camera (colours and grid as ``shade_state`` left them), by
+        ``renderer`` (default: the session's own)."""
         w = self.world
-        self.renderer.render(w.state, w.model, self.camera, self.scene_radius)
+        (renderer or self.renderer).render(w.state, w.model, self.camera, self.scene_radius)
+
+    def preview_renderer(self, width: int, height: int):
+        """A software renderer of another size sharing this session's colours and occlusion grid
+        (the window's frame while the camera moves: app.viewer.Viewer.draw)."""
+        w = self.world
+        out = Renderer(w.capacity, width, height, self.scene.render.background, self.colors, self.grid)
+        out.set_scene(w.cfg.domain_min, w.cfg.domain_max, w.cfg.colliders)
+        return out
 
     def draw(self) -> np.ndarray:
         """Render the current state; returns (height, width, 3) uint8."""

@@ -5,8 +5,8 @@ On a Vulkan GPU, GGUI draws the particles from the device fields (app.ggui_rende
 Vulkan is Mesa's lavapipe (the CPU), GGUI's particles cost ~8 us each to rasterise (2.6 fps at
 100k), so the window shows the software renderer's frame instead (``renderer="auto"``, the
 default; ``ImagePresenter``), and draws it again only where something it shows changed: the
-state (a step, a push, a reset or reload), the colours, or the camera (docs/benchmarks.md,
-"The window on lavapipe").  Input goes through the plain
+state (a step, a push, a reset or reload), the colours, or the camera, at half size while the
+camera moves (docs/benchmarks.md, "The window on lavapipe").  Input goes through the plain
 objects of app.controls (orbit camera, key / mouse mapping, scene file watcher), which the tests
 drive with synthetic events; this module only translates GGUI's events and draws the panel.
 
@@ -37,6 +37,7 @@ PANEL = (0.005, 0.01, 0.34, 0.80)       # x, y, width, height as window fraction
 TOGGLEABLE = ("collision_impulses", "contact_impulses", "integrate_velocities")
 HELD_KEYS = ("w", "a", "s", "d", "q", "e", "LMB", "MMB", "RMB", "Shift", "Control", "Alt")
 STATS_PERIOD_S = 0.25                   # host reads of the figures, at most this often
+PREVIEW_MIN = (480, 270)                # a moving camera's half-size frame only in windows this large
 
 
 _PROBE = ("import taichi as ti, sys; ti.init(arch=ti.vulkan, log_level=ti.ERROR)\n"
@@ -138,7 +139,9 @@ class Viewer:
         self.presenter = None
         self._edits = 0                # pushes, resets, reloads: state changes that are no step
         self._drawn = (None, None)     # (what the colours and grid showed, what the frame showed)
-        self.redraws = [0, 0]          # frames that recoloured / re-rendered (the software renderer)
+        self.redraws = [0, 0, 0]       # frames that recoloured / rendered / rendered at half size (software)
+        self.preview = None            # (renderer, presenter) of the half-size frame while the camera moves
+        self._last_camera = None
         self.out_dir = Path(out_dir)
         self.load = load
         self.gui = window.get_gui()
@@ -167,6 +170,7 @@ class Viewer:
             if self.presenter is None or self.presenter.packed.shape != (r.width, r.height):
                 self.presenter = ImagePresenter(self.window, r.width, r.height)
         self._drawn = (None, None)
+        self.preview, self._last_camera = None, None
         self._edits += 1
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],
@@ -278,7 +282,9 @@ class Viewer:
         """The frame into the window.  GGUI's renderer submits its particles every frame; the
         software renderer recolours and rebuilds its occlusion grid only when the state or the
         colours changed, renders only when that or the camera did, and shows its last frame
-        otherwise (a paused window, the camera still, costs the presentation only)."""
+        otherwise (a paused window, the camera still, costs the presentation only).  While the
+        camera moves (a new view each frame) a window of at least ``PREVIEW_MIN`` pixels shows a
+        half-resolution frame, and the full one once the camera stops."""
         s = self.session
         if self.presenter is None:
             s.draw_frame()
@@ -286,20 +292,45 @@ class Viewer:
         w = s.world
         grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
         state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
-        view = (state, tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:]))
+        cam = tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:])
+        moving = cam != self._last_camera and self._last_camera is not None
+        self._last_camera = cam
         if state != self._drawn[0]:
             s.shade_state()
             self.redraws[0] += 1
+            self._drawn = (state, self._drawn[1])
+        r = s.renderer
+        if moving and r.width * r.height >= PREVIEW_MIN[0] * PREVIEW_MIN[1]:
+            if self.preview is None:
+                self.preview = (s.preview_renderer(r.width // 2, r.height // 2),
+                                ImagePresenter(self.window, r.width // 2, r.height // 2))
+            s.render_view(self.preview[0])
+            self.redraws[2] += 1
+            self.preview[1].present(self.preview[0].frame)
+            return
+        self.full_frame(state, cam)
+        self.presenter.present(r.frame)
+
+    def full_frame(self, state=None, cam=None) -> None:
+        """The renderer's full frame of the current view (rendered if it is not)."""
+        s = self.session
+        if state is None:
+            grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
+            w = s.world
+            state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
+            cam = tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:])
+        view = (state, cam)
         if view != self._drawn[1]:
             s.render_view()
             self.redraws[1] += 1
-        self._drawn = (state, view)
-        self.presenter.present(s.renderer.frame)
+            self._drawn = (state, view)
 
     def screenshot(self) -> Path:
         from .export import png_bytes
         self.out_dir.mkdir(parents=True, exist_ok=True)
         path = Path(screenshot_path(self.out_dir, self.scene.path.stem, self.session.frame_index))
+        if self.presenter is not None:
+            self.full_frame()               # the camera may be moving: the window showed a half-size frame
         path.write_bytes(png_bytes(self.session.renderer.to_uint8()))
         self.note = f"saved {path}"
         print(f"sandbox: {self.note}", file=sys.stderr)

@@ -265,7 +265,7 @@ def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(t
 
     from app.scene import load_scene
     from app.session import Session
-    from app.viewer import PANEL, Viewer, window_renderer
+    from app.viewer import PANEL, PREVIEW_MIN, Viewer, window_renderer
     scene = load_scene(ROOT / "scenes" / "test_small.toml")
     session = Session(scene, render=False)
     w, h = 160, 120
@@ -278,22 +278,41 @@ def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(t
         return np.round(img[:, ::-1, :3].transpose(1, 0, 2) * 255).astype(np.int16)
 
     assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)           # a step: everything drawn
-    assert viewer.redraws == [1, 1]
+    assert viewer.redraws == [1, 1, 0]
     right = int(np.ceil((PANEL[0] + PANEL[2]) * w)) + 1          # right of the panel
     frame = viewer.session.renderer.frame.astype(np.int16)
     assert frame[:, right:].std() > 0                              # particles and walls, not a blank image
     np.testing.assert_array_equal(shown()[:, right:], frame[:, right:])
     assert viewer.frame([" "], set(), (0.9, 0.5), 1 / 30)          # pause: no step, nothing changed
-    assert viewer.paused and viewer.redraws == [1, 1]
+    assert viewer.paused and viewer.redraws == [1, 1, 0]
     assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
-    assert viewer.redraws == [1, 1]
+    assert viewer.redraws == [1, 1, 0]
     np.testing.assert_array_equal(shown()[:, right:], frame[:, right:])
     assert viewer.frame([], {"d"}, (0.9, 0.5), 1 / 30)             # the camera moves: a new frame only
-    assert viewer.redraws == [1, 2]
+    assert viewer.redraws == [1, 2, 0]                              # (a small window: no half-size frame)
     assert (viewer.session.renderer.frame.astype(np.int16) != frame).any()
     assert viewer.frame(["."], set(), (0.9, 0.5), 1 / 30)          # one step while paused: all again
-    assert viewer.redraws == [2, 3]
+    assert viewer.redraws == [2, 3, 0]
     window.destroy()
+    # a window of PREVIEW_MIN or more: while the camera moves, half-size frames; once it stops, the
+    # full frame, shown exactly; a screenshot taken while moving is the full frame of that view
+    big = ti.ui.Window("software window, large", PREVIEW_MIN, show_window=False, vsync=False)
+    viewer = Viewer(scene, big, Session(scene, render=False, reuse_runtime=True), tmp_path / "shots", load_scene,
+                    renderer="software")
+    assert viewer.frame([" "], set(), (0.9, 0.5), 1 / 30) and viewer.redraws == [1, 1, 0]
+    for k in range(1, 3):
+        assert viewer.frame([], {"d"}, (0.9, 0.5), 1 / 30) and viewer.redraws == [1, 1, k]
+    assert viewer.preview[0].width == PREVIEW_MIN[0] // 2
+    shot = viewer.screenshot()
+    assert viewer.redraws == [1, 2, 2]                              # the full frame of the moved view
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30) and viewer.redraws == [1, 2, 2]   # it stopped: shown
+    img = big.get_image_buffer_as_numpy()
+    full = viewer.session.renderer.frame.astype(np.int16)
+    right = int(np.ceil((PANEL[0] + PANEL[2]) * PREVIEW_MIN[0])) + 1
+    np.testing.assert_array_equal(np.round(img[:, ::-1, :3].transpose(1, 0, 2) * 255).astype(np.int16)[:, right:],
+                                  full[:, right:])
+    assert shot.exists()
+    big.destroy()
     assert window_renderer("ggui") == "ggui" and window_renderer("software") == "software"
     with pytest.raises(ValueError):
         window_renderer("opengl")
