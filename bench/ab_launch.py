@@ -9,7 +9,6 @@ the machine's load hits both alike.  Prints the median (and mean) ms/step of eac
 kernel launches per step, and whether the two states agree bit for bit (they must: the same
 compiled kernels run).  cpu arch, the scene's precision.
 """
-import argparse
 import os
 import sys
 import time
@@ -19,11 +18,8 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("scene")
-    ap.add_argument("--skip", type=int, default=5)
-    ap.add_argument("--frames", type=int, default=12)
-    a = ap.parse_args()
+    from timing import scene_frames_args
+    a = scene_frames_args()
     import numpy as np
     from taichi.lang import kernel_impl
 

@@ -9,7 +9,6 @@ which World goes first swapping every frame, so a change of the machine's load h
 alike; prints the median (and mean) ms/step of each, their ratios, and whether the two states agree bit
 for bit.  cpu arch, the scene's precision.
 """
-import argparse
 import os
 import sys
 import time
@@ -19,11 +18,8 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("scene")
-    ap.add_argument("--skip", type=int, default=5)
-    ap.add_argument("--frames", type=int, default=12)
-    a = ap.parse_args()
+    from timing import scene_frames_args
+    a = scene_frames_args()
     import numpy as np
 
     from app.builder import build_world

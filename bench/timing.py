@@ -39,3 +39,13 @@ def timed_together(cases: dict, repeats: int) -> dict:
             wall[name].append((time.perf_counter() - t0) * 1e3)
             cpu[name].append((time.process_time() - c0) * 1e3)
     return {name: (first[name], statistics.median(wall[name]), statistics.median(cpu[name])) for name in cases}
+
+
+def scene_frames_args():
+    """The command line of the one-process A/B scripts (``bench/ab_*.py``): SCENE [--skip S] [--frames F]."""
+    import argparse
+    ap = argparse.ArgumentParser()
+    ap.add_argument("scene")
+    ap.add_argument("--skip", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=12)
+    return ap.parse_args()
