@@ -155,7 +155,7 @@ class Session:
         w, h = (window.get_window_shape() if window is not None else (r.width, r.height))
         old = reuse.renderer if reuse is not None else None
         if old is not None and reuse.world is self.world and reuse.renderer_kind == kind \
-                and getattr(old, "window", None) is window and (old.width, old.height) == (w, h) \
+                and (kind != "ggui" or getattr(old, "window", None) is window) and (old.width, old.height) == (w, h) \
                 and tuple(reuse.scene.render.background) == tuple(r.background) \
                 and reuse._grid_box() == self._grid_box():
             self.renderer, self.colors, self.grid, self.renderer_kind = old, reuse.colors, reuse.grid, kind

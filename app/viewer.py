@@ -170,7 +170,9 @@ class Viewer:
             if self.presenter is None or self.presenter.packed.shape != (r.width, r.height):
                 self.presenter = ImagePresenter(self.window, r.width, r.height)
         self._drawn = (None, None)
-        self.preview, self._last_camera = None, None
+        if old is None or session.renderer is not old.renderer:   # a reused renderer keeps its half-size twin
+            self.preview = None
+        self._last_camera = None
         self._edits += 1
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],

@@ -303,9 +303,14 @@ def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(t
     for k in range(1, 3):
         assert viewer.frame([], {"d"}, (0.9, 0.5), 1 / 30) and viewer.redraws == [1, 1, k]
     assert viewer.preview[0].width == PREVIEW_MIN[0] // 2
+    kept = viewer.session.renderer, viewer.preview
+    assert viewer.frame(["r"], {"d"}, (0.9, 0.5), 1 / 30)          # a reset reuses the World: and both renderers
+    assert viewer.session.reused and viewer.session.renderer is kept[0] and viewer.preview is kept[1]
+    assert viewer.redraws == [2, 2, 2]                              # recoloured; a first frame after a reset is full
+    assert viewer.frame([], {"d"}, (0.9, 0.5), 1 / 30) and viewer.redraws == [2, 2, 3]
     shot = viewer.screenshot()
-    assert viewer.redraws == [1, 2, 2]                              # the full frame of the moved view
-    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30) and viewer.redraws == [1, 2, 2]   # it stopped: shown
+    assert viewer.redraws == [2, 3, 3]                              # the full frame of the moved view
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30) and viewer.redraws == [2, 3, 3]   # it stopped: shown
     img = big.get_image_buffer_as_numpy()
     full = viewer.session.renderer.frame.astype(np.int16)
     right = int(np.ceil((PANEL[0] + PANEL[2]) * PREVIEW_MIN[0])) + 1
