@@ -397,11 +397,16 @@ def _check_video_args(args, video: Path | None) -> None:
                              f"({fmt.video_codec}) (got {args.crf})")
 
 
-def _run(args) -> int:
-    _check_arch(args.arch)
+def _renderer(args) -> str:
     renderer = getattr(args, "renderer", "auto")
     if renderer not in ("ggui", "software", "auto"):
         raise UsageError(f"sandbox: --renderer: must be ggui, software or auto (got {renderer!r})")
+    return renderer
+
+
+def _run(args) -> int:
+    _check_arch(args.arch)
+    renderer = _renderer(args)
     if renderer == "ggui" and not args.window:
         from .viewer import vulkan_available
         if not vulkan_available():
@@ -530,9 +535,7 @@ def _view(argv: list[str]) -> int:
 def _view_scene(scene, args) -> int:
     from .viewer import run_viewer
     out = _resolve_out(args, scene) if getattr(args, "out", None) is not None else None
-    renderer = getattr(args, "renderer", "auto")
-    if renderer not in ("ggui", "software", "auto"):
-        raise UsageError(f"sandbox: --renderer: must be ggui, software or auto (got {renderer!r})")
+    renderer = _renderer(args)
     return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
                       frames=args.frames, out_dir=out, width=args.width, height=args.height, renderer=renderer)
 

@@ -79,7 +79,9 @@ def window_renderer(kind: str) -> str:
     return kind
 
 
+@functools.lru_cache(maxsize=None)
 def _pack_kernel():
+    """One kernel for every presenter (the window's and its half-size twin's): compiled once."""
     import taichi as ti
 
     def pack(src, dst):
@@ -137,7 +139,7 @@ class Viewer:
         self.scene, self.window, self.session = scene, window, session
         self.renderer_kind = window_renderer(renderer)
         self.presenter = None
-        self._edits = 0                # pushes, resets, reloads: state changes that are no step
+        self._edits = 0                # pushes: state changes that are no step
         self._drawn = (None, None)     # (what the colours and grid showed, what the frame showed)
         self.redraws = [0, 0, 0]       # frames that recoloured / rendered / rendered at half size (software)
         self.preview = None            # (renderer, presenter) of the half-size frame while the camera moves
@@ -169,11 +171,10 @@ class Viewer:
             r = session.renderer
             if self.presenter is None or self.presenter.packed.shape != (r.width, r.height):
                 self.presenter = ImagePresenter(self.window, r.width, r.height)
-        self._drawn = (None, None)
+        self._drawn = (None, None)     # a new session: everything drawn again
         if old is None or session.renderer is not old.renderer:   # a reused renderer keeps its half-size twin
             self.preview = None
         self._last_camera = None
-        self._edits += 1
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],
                                                                 fov=session.camera[3]), aspect=w / h)
@@ -270,7 +271,7 @@ class Viewer:
                 self.message = f"numerical failure, paused (r resets): {e}"
                 self.paused = True
             self.sim_ms = 1e3 * (time.perf_counter() - t0)
-        if act.push or act.reset:
+        if act.push:
             self._edits += 1
         t0 = time.perf_counter()
         self.draw()
@@ -291,10 +292,7 @@ class Viewer:
         if self.presenter is None:
             s.draw_frame()
             return
-        w = s.world
-        grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
-        state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
-        cam = tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:])
+        state, cam = self._keys()
         moving = cam != self._last_camera and self._last_camera is not None
         self._last_camera = cam
         if state != self._drawn[0]:
@@ -313,17 +311,20 @@ class Viewer:
         self.full_frame(state, cam)
         self.presenter.present(r.frame)
 
+    def _keys(self) -> tuple:
+        """(what the colours and grid depend on, the camera): a frame is drawn again when they change."""
+        s, w = self.session, self.session.world
+        grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
+        state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
+        return state, tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:])
+
     def full_frame(self, state=None, cam=None) -> None:
         """The renderer's full frame of the current view (rendered if it is not)."""
-        s = self.session
         if state is None:
-            grade = None if s.color_grade is None else np.asarray(s.color_grade).tobytes()
-            w = s.world
-            state = (id(s), id(w), w.step_index, s.frame_index, self._edits, s.color_by, grade)
-            cam = tuple(map(tuple, s.camera[:3])) + tuple(s.camera[3:])
+            state, cam = self._keys()
         view = (state, cam)
         if view != self._drawn[1]:
-            s.render_view()
+            self.session.render_view()
             self.redraws[1] += 1
             self._drawn = (state, view)
 

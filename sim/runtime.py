@@ -162,7 +162,7 @@ def set_fast_launch(on: bool) -> None:
     times one World both ways, frame by frame).  Either way the same kernels run."""
     if not _FAST_LAUNCH:
         return
-    mapper = __import__("taichi.lang.kernel_impl", fromlist=["x"]).TaichiCallableTemplateMapper
+    from taichi.lang.kernel_impl import TaichiCallableTemplateMapper as mapper
     mapper.extract_arg = staticmethod(mapper._sandbox_extract_arg if on else mapper._sandbox_taichi_extract_arg)
     for cls, taichi_read, ours in _readers:
         cls.__getattribute__ = ours if on else taichi_read
