@@ -52,7 +52,14 @@ outside the box are clamped into the border cells, which only merges cells and s
 search exact); when the cell count would exceed ``cell_budget`` the cell size grows until it
 fits.  ``hashed`` cells map integer cell coordinates through a hash onto a table of
 ``2^k >= 2 * count`` slots per level (memory follows the particles, not the box); colliding
-cells are told apart by re-deriving each entry's cell coordinates.
+cells are told apart by re-deriving each entry's cell coordinates.  A hashed grid's level
+is *dense over the occupied box* instead whenever the box of the midpoints at that level's
+cell size has at most ``box_budget`` cells (default: the table's slots): chosen on the
+device per build, it scans rows as a dense grid does (no hash, no per-entry cell check).
+A far outlier, or a sparse gas in a large box, sends the level back to hashing.
+
+Entries carry a copy of their particle's midpoint and extent (``entry_sphere``, written by
+the cell sort), so the scans read them in entry order rather than at random particle indices.
 
 Counting sort per level: atomic counts per cell, a parallel blocked prefix sum (block sums in
 parallel, a short serial scan over the ``cells / 1024`` block totals, offsets added in
@@ -84,7 +91,7 @@ class Grid:
 
     def __init__(self, capacity: int, real, domain_min=None, domain_max=None,
                  cell_size_hint: float | None = None, hashed: bool | None = None,
-                 cell_budget: int | None = None, split_ratio: float = 2.0):
+                 cell_budget: int | None = None, split_ratio: float = 2.0, box_budget: int | None = None):
         self.capacity = int(capacity)
         self.real = real
         self.serial = serial_loops(self.capacity)   # light loops on one thread (sim.runtime)
@@ -105,7 +112,13 @@ class Grid:
         self.domain_min = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
         self.domain_max = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
         self.slot_count = self.cell_budget if not self.hashed else max(64, 2 * _next_pow2(self.capacity))
+        if self.hashed and box_budget is not None:   # room for the dense box asked for
+            self.slot_count = max(self.slot_count, _next_pow2(int(box_budget)))
         self.block_count = (self.slot_count + SCAN_BLOCK - 1) // SCAN_BLOCK
+        # hashed grids: a level is dense over the box its particles occupy when that box
+        # fits this many cells (the slots the hash table has anyway; module docstring)
+        self.box_budget = int(self.slot_count if box_budget is None else min(box_budget, self.slot_count)) \
+            if self.hashed else 0
         n, s = self.capacity, self.slot_count
         # per particle
         self.particle_extent = ti.field(real, n)            # [m] r + h|v - c|/2 + margin/2 + rho + tol, (capacity,)
@@ -120,9 +133,15 @@ class Grid:
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
         self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
         self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
+        # (mid, extent) of each entry, level 0's entries then level 1's (_sort_cells_kernel)
+        self.entry_sphere = ti.Vector.field(4, real, n)     # [m] (capacity, 4)
         self.cell_scan = PrefixScan(s, rows=2, block=SCAN_BLOCK, serial=self.serial)   # cell_count -> cell_start
         self._cell_counts = Counts(self.cell_count, self.cell_start, self.cell_cursor)
         self.level_cell_size = ti.field(real, 2)            # [m] c0, c1
+        self.level_dense = ti.field(ti.i32, 2)              # 1: dense cells (domain or occupied box), 0: hashed
+        self.level_origin = ti.Vector.field(3, real, 2)     # [m] corner of a dense level's box
+        self.mid_lo = [ti.field(real, ()) for _ in range(3)]   # [m] box of the midpoints, per axis
+        self.mid_hi = [ti.field(real, ()) for _ in range(3)]   #     (0-d: Taichi reduces per thread)
         self.level_dims = ti.Vector.field(3, ti.i32, 2)     # dense cells per axis
         self.level_cell_total = ti.field(ti.i32, 2)         # cells in use per level (<= slot_count)
         self.level_count = ti.field(ti.i32, 2)              # particles per level
@@ -146,7 +165,11 @@ class Grid:
         c = self.level_cell_size[lvl]
         q = ti.Vector([0, 0, 0])
         if ti.static(self.hashed):
-            q = ti.floor(x / c).cast(ti.i32)
+            if self.level_dense[lvl]:
+                q = ti.floor((x - self.level_origin[lvl]) / c).cast(ti.i32)
+                q = ti.max(0, ti.min(q, self.level_dims[lvl] - 1))
+            else:
+                q = ti.floor(x / c).cast(ti.i32)
         else:
             lo = ti.Vector(self.domain_min)
             q = ti.floor((x - lo) / c).cast(ti.i32)
@@ -156,16 +179,16 @@ class Grid:
     @ti.func
     def cell_id(self, lvl, q):
         """Slot of cell q in level lvl: dense linear index, or hash modulo the level's table."""
-        cid = 0
+        dims = self.level_dims[lvl]
+        cid = (q[0] * dims[1] + q[1]) * dims[2] + q[2]
         if ti.static(self.hashed):
-            # unsigned arithmetic: wrapping is defined (signed overflow let the Vulkan
-            # driver's optimiser assume no wrap, and it then mis-hashed inside loops)
-            qu = ti.cast(q, ti.u32)
-            hsh = (qu[0] * ti.u32(73856093)) ^ (qu[1] * ti.u32(19349663)) ^ (qu[2] * ti.u32(83492791))
-            cid = ti.cast(hsh % ti.cast(self.level_cell_total[lvl], ti.u32), ti.i32)
-        else:
-            dims = self.level_dims[lvl]
-            cid = (q[0] * dims[1] + q[1]) * dims[2] + q[2]
+            if not self.level_dense[lvl]:
+                # unsigned arithmetic: wrapping is defined (signed overflow let the Vulkan
+                # driver's optimiser assume no wrap, and it then mis-hashed inside loops); the
+                # table has 2^k slots, so the modulo is a mask (a division cost ~1/3 of a lookup)
+                qu = ti.cast(q, ti.u32)
+                hsh = (qu[0] * ti.u32(73856093)) ^ (qu[1] * ti.u32(19349663)) ^ (qu[2] * ti.u32(83492791))
+                cid = ti.cast(hsh & ti.cast(self.level_cell_total[lvl] - 1, ti.u32), ti.i32)
         return cid
 
     @ti.func
@@ -184,29 +207,43 @@ class Grid:
             start = self.cell_start[lvl, cid]
             xi = self.particle_mid[i]
             ei = self.particle_extent[i]
+            base = lvl * self.level_count[0]
             for k in range(start, start + self.cell_count[lvl, cid]):
                 j = self.cell_entries[lvl, k]
                 take = j != i                     # all of a forward cell / other level
                 if owner_only:
                     take = j > i                  # own cell: the lower index owns the pair
-                if take:
-                    same = True
-                    if ti.static(self.hashed):   # slot shared by another cell: not ours
-                        same = (self.particle_cell_q[lvl, j] == q).all()
-                    if same and (xi - self.particle_mid[j]).norm() <= ei + self.particle_extent[j]:
+                if take and self._near(xi, ei, base + k):
+                    # a hashed slot may be shared by another cell: not ours (only hashed
+                    # levels come here, dense ones scan rows); tested second, as it reads
+                    # particle j's own row
+                    if (self.particle_cell_q[lvl, j] == q).all():
                         visitor.visit(i, j)
+
+    @ti.func
+    def _near(self, xi, ei, e):
+        """The candidate test of i (midpoint xi, extent ei) and flat entry e (entry k of level
+        lvl: e = k + lvl * level_count[0]), read from the entry's copy of its midpoint and
+        extent (``entry_sphere``, in entry order rather than at random particle indices: the
+        100k dam's pair count took 0.85x the time) and squared (no square root per entry; the
+        same test up to rounding, which the extents' tol covers)."""
+        p = self.entry_sphere[e]
+        d = xi - ti.Vector([p[0], p[1], p[2]])
+        s = ei + p[3]
+        return d.dot(d) <= s * s
 
     @ti.func
     def _scan_entries(self, lvl, i, k0, k1, owner_only, visitor: ti.template()):
         """Visit candidates j in entries [k0, k1) of level lvl (dense rows: no cell check)."""
         xi = self.particle_mid[i]
         ei = self.particle_extent[i]
+        base = lvl * self.level_count[0]
         for k in range(k0, k1):
             j = self.cell_entries[lvl, k]
             take = j != i
             if owner_only:
                 take = j > i
-            if take and (xi - self.particle_mid[j]).norm() <= ei + self.particle_extent[j]:
+            if take and self._near(xi, ei, base + k):
                 visitor.visit(i, j)
 
     @ti.func
@@ -258,6 +295,8 @@ class Grid:
             if ti.static(not self.hashed):
                 if scan:
                     self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], owner_only, visitor)
+            elif scan and self.level_dense[lvl]:       # hashed grid, dense over the occupied box
+                self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], owner_only, visitor)
             elif scan:
                 q = self.particle_cell_q[lvl, i]
                 # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
@@ -329,7 +368,12 @@ class Grid:
         ti.loop_config(serialize=self.serial)
         for i in range(n):
             u = hh * (v[i] - self.frame_velocity[None])     # the step's displacement relative to c
-            self.particle_mid[i] = x[i] + 0.5 * u
+            mid = x[i] + 0.5 * u
+            self.particle_mid[i] = mid
+            if ti.static(self.hashed):                      # the occupied box (a dense level's)
+                for d in ti.static(range(3)):
+                    ti.atomic_min(self.mid_lo[d][None], mid[d])
+                    ti.atomic_max(self.mid_hi[d][None], mid[d])
             s = u.norm()
             e = radius[i] + 0.5 * s + half_margin + reach[i] + 16.0 * eps * (x[i].norm() + s)
             self.particle_extent[i] = e
@@ -344,6 +388,8 @@ class Grid:
         for d in ti.static(range(3)):
             self.velocity_lo[d] = big
             self.velocity_hi[d] = -big
+            self.mid_lo[d][None] = big
+            self.mid_hi[d][None] = -big
         for f in ti.static(range(2)):
             self.frame_sum[f] = 0.0
         self.particle_total[None] = count[None]
@@ -370,6 +416,21 @@ class Grid:
                         dims = ti.max(1, ti.ceil(span / c).cast(ti.i32))
                     self.level_dims[lvl] = dims
                     self.level_cell_total[lvl] = dims[0] * dims[1] * dims[2]
+                else:
+                    # dense over the midpoints' box where it fits box_budget cells at c (its
+                    # cells counted in floats first: a far outlier must not overflow i32),
+                    # hashed otherwise (_table_kernel sizes the table)
+                    lo = ti.Vector([self.mid_lo[0][None], self.mid_lo[1][None], self.mid_lo[2][None]])
+                    hi = ti.Vector([self.mid_hi[0][None], self.mid_hi[1][None], self.mid_hi[2][None]])
+                    span = ti.max(hi - lo, 0.0)
+                    per_axis = ti.floor(span / c) + 1.0
+                    self.level_dense[lvl] = 0
+                    if per_axis[0] * per_axis[1] * per_axis[2] <= ti.cast(self.box_budget, self.real):
+                        dims = per_axis.cast(ti.i32)
+                        self.level_dense[lvl] = 1
+                        self.level_origin[lvl] = lo
+                        self.level_dims[lvl] = dims
+                        self.level_cell_total[lvl] = dims[0] * dims[1] * dims[2]
                 if ti.static(lvl == 0):
                     c0 = c
                     c1 = ti.max(c1, c0)
@@ -394,10 +455,11 @@ class Grid:
         for _ in range(1):
             if ti.static(self.hashed):
                 for lvl in ti.static(range(2)):
-                    want = 64
-                    while want < 2 * self.level_count[lvl] and want < self.slot_count:
-                        want *= 2
-                    self.level_cell_total[lvl] = ti.min(want, self.slot_count)
+                    if not self.level_dense[lvl]:
+                        want = 64
+                        while want < 2 * self.level_count[lvl] and want < self.slot_count:
+                            want *= 2
+                        self.level_cell_total[lvl] = ti.min(want, self.slot_count)
 
     @ti.kernel
     def _clear_kernel(self):
@@ -462,6 +524,10 @@ class Grid:
                         self.cell_entries[lvl, q] = self.cell_entries[lvl, q - 1]
                         q -= 1
                     self.cell_entries[lvl, q] = v
+                for p in range(s, s + self.cell_count[lvl, c]):     # the scans' copy, in entry order
+                    j = self.cell_entries[lvl, p]
+                    m = self.particle_mid[j]
+                    self.entry_sphere[p + lvl * n0] = ti.Vector([m[0], m[1], m[2], self.particle_extent[j]])
 
     # ------------------------------------------------------------------ launcher
     def build(self, state, model, h: float, margin: float = 0.0, reach=None) -> None:
@@ -485,7 +551,8 @@ class Grid:
         return dict(cell_size=self.level_cell_size.to_numpy().tolist(),
                     level_count=self.level_count.to_numpy().tolist(),
                     cells=self.level_cell_total.to_numpy().tolist(),
-                    hashed=self.hashed)
+                    hashed=self.hashed,
+                    dense=[bool(d) or not self.hashed for d in self.level_dense.to_numpy()])
 
     def candidate_pairs(self, state, pair_capacity: int | None = None) -> np.ndarray:
         """Candidate pairs (a < b) of the last build as an (m, 2) int array, sorted (tests)."""

@@ -56,8 +56,14 @@ def _load(rt, x, r, v, capacity=None, into=(None, None)):
 CONFIGS = ["uniform", "clustered", "mixed_1_10", "negative", "touching", "one_cell"]
 
 
-@pytest.mark.parametrize("hashed", [False, True], ids=["dense", "hashed"])
-def test_grid_pairs_equal_brute_force(hashed):
+# dense: the domain box's cells; hashed: hashed cells only (no box fits 0 cells); box: a
+# hashed grid whose levels are dense over the occupied box when it fits 2^20 cells
+GRID_KINDS = {"dense": dict(hashed=False), "hashed": dict(hashed=True, box_budget=0),
+              "box": dict(hashed=True, box_budget=1 << 20)}
+
+
+@pytest.mark.parametrize("kind", list(GRID_KINDS))
+def test_grid_pairs_equal_brute_force(kind):
     rt = runtime_for("cpu", "f64")
     from sim.broad_phase import Grid, sort_pairs
     from sim.contacts import Contacts
@@ -67,8 +73,8 @@ def test_grid_pairs_equal_brute_force(hashed):
     cap = 600
     # one grid / state for all configurations (each new object would recompile the kernels);
     # the dense box covers every configuration, the cell size adapts per build
-    grid = Grid(cap, rt.real, (-3.2,) * 3, (1.2,) * 3, cell_size_hint=0.01, hashed=hashed,
-                cell_budget=1 << 20)
+    grid = Grid(cap, rt.real, (-3.2,) * 3, (1.2,) * 3, cell_size_hint=0.01, cell_budget=1 << 20,
+                **GRID_KINDS[kind])
     contacts = Contacts(200_000, rt.real)
     model = state = None
     for name in CONFIGS:
@@ -81,10 +87,40 @@ def test_grid_pairs_equal_brute_force(hashed):
         assert len(ref_contacts) > 0, name
         np.testing.assert_array_equal(got_candidates, ref_candidates, err_msg=name)
         np.testing.assert_array_equal(got_contacts, ref_contacts, err_msg=name)
+        stats = grid.stats()
         if name == "mixed_1_10":
-            assert grid.stats()["level_count"][1] > 0      # the large level is exercised
+            assert stats["level_count"][1] > 0             # the large level is exercised
+        assert stats["dense"] == [kind != "hashed"] * 2, name    # each kind scans as it says
         if name == "touching":                             # each interior site: 6 neighbours
             assert len(ref_contacts) == 3 * 8 * 8 * 7
+
+
+def test_hashed_grid_is_dense_over_the_occupied_box_until_an_outlier_makes_it_too_big():
+    # A hashed grid (no domain) scans dense rows of the midpoints' box where that box has at
+    # most box_budget cells (default: the hash table's slots, 2 * next_pow2(capacity)); one
+    # particle 1 km away makes the box ~1e15 cells (counted in floats, no i32 overflow), and
+    # the level goes back to hashed cells.  Either way the pairs are the brute-force ones.
+    rt = runtime_for("cpu", "f64")
+    from sim.broad_phase import Grid, sort_pairs
+    from sim.contacts import Contacts
+    from sim.narrow_phase import detect_pairs
+    from sim.reference_pairs import brute_force_contact_pairs
+    rng = np.random.default_rng(5)
+    x, r, v = _config("clustered", rng)
+    x = (x - x.mean(0)) * 0.3                       # ~6 cells a side at 2.5 r: fits 2048 slots
+    grid = Grid(len(x), rt.real)
+    contacts = Contacts(50_000, rt.real)
+    model = state = None
+    for far in (False, True):
+        xx = x.copy()
+        if far:
+            xx[17] = (1000.0, -1000.0, 1000.0)
+        model, state = _load(rt, xx, r, v, into=(model, state))
+        got = detect_pairs(state, model, grid, contacts, H, "auto", MARGIN)
+        ref = sort_pairs(brute_force_contact_pairs(xx, r, v, H, MARGIN))
+        assert len(ref) > 100
+        np.testing.assert_array_equal(got, ref)
+        assert grid.stats()["dense"][0] is (not far), far
 
 
 def test_taichi_brute_force_matches_numpy():
