@@ -65,7 +65,6 @@ one being a no-op.  A solve reads the sweep count once, and the colouring one st
 per batch (usually one).
 """
 
-import numpy as np
 import taichi as ti
 
 from .hashing import hash_u32
@@ -114,6 +113,30 @@ _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
 # ==================================================================== colouring
 @data_oriented
+@ti.kernel
+def _parameter_kernel(field: ti.template(), a: ti.f64, b: ti.f64, c: ti.f64, d: ti.f64):
+    """``field`` (a real field of 2-4 values) <- (a, b, c, d)[:len]: one launch with scalar
+    arguments, rounded to the field's precision as ``from_numpy`` of a float32 array rounds
+    them (a ``from_numpy`` of a few values costs ~0.2 ms on the 2-core VM: numpy's copy and an
+    external-array kernel; the collision solve set its parameters on every pass)."""
+    n = ti.static(field.shape[0])
+    field[0] = ti.cast(a, field.dtype)
+    field[1] = ti.cast(b, field.dtype)
+    if ti.static(n > 2):
+        field[2] = ti.cast(c, field.dtype)
+    if ti.static(n > 3):
+        field[3] = ti.cast(d, field.dtype)
+
+
+def _set_parameters(field, values, held):
+    """Write ``values`` into ``field`` unless they are the ``held`` ones (the host's copy of what
+    the field holds: nothing else writes these fields); returns the new held values."""
+    values = tuple(float(v) for v in values)
+    if values != held:
+        _parameter_kernel(field, *values, *(0.0,) * (4 - len(values)))
+    return values
+
+
 class ContactColouring:
     """Deterministic Jones-Plassmann colouring of the contact graph (contacts adjacent when
     they share a particle), and the contacts grouped by colour for the sweeps:
@@ -487,17 +510,17 @@ class CollisionImpulses:
     def __init__(self, real, particle_capacity: int):
         self.real = real
         self.serial = serial_loops(particle_capacity)   # light loops on one thread (sim.runtime)
-        self._np_real = np.float64 if real == ti.f64 else np.float32
         self.label_toi = ti.field(real, int(particle_capacity))   # earliest impact of each cluster label
         self.x_saved = ti.Vector.field(3, real, int(particle_capacity))  # step-start positions during a recheck
         self.parameter = ti.field(real, 4)        # h, restitution, threshold, record toi (a field: compiled once)
+        self._held = None                         # the values ``parameter`` holds (host copy)
         self.hits = ti.field(ti.i32, ())          # 1: the current colour-order sweep applied an impulse
         self.settled = ti.field(ti.i32, ())       # 1: a colour-order sweep applied none (the rest skip)
         self.sweep_count = ti.field(ti.i32, ())   # colour-order sweeps run
         self.sweeps_max = ti.field(ti.i32, ())    # most sweeps any cluster needed (cluster order)
 
     def set_parameters(self, h, restitution, threshold, record_toi=1.0) -> None:
-        self.parameter.from_numpy(np.array([h, restitution, threshold, record_toi], self._np_real))
+        self._held = _set_parameters(self.parameter, (h, restitution, threshold, record_toi), self._held)
 
     @ti.func
     def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
@@ -666,8 +689,8 @@ class ContactImpulses:
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
         self.serial = serial_loops(P)   # light loops on one thread (sim.runtime)
-        self._np_real = np.float64 if real == ti.f64 else np.float32
         self.parameter = ti.field(real, 2)                     # h, warm_start
+        self._held = None                                      # the values ``parameter`` holds (host copy)
         self.contact_impulse = ti.field(real, C)               # [N s] accumulated Eq. 11 impulse >= 0
         # Warm start: last step's accumulated contact impulses by key rank, matched by key.
         self.previous_key_start = ti.field(ti.i32, P + 1)      # last step's particle_key_start
@@ -679,7 +702,7 @@ class ContactImpulses:
         self.has_previous = False                              # host: a step was stored since forget()
 
     def set_parameters(self, h, warm_start) -> None:
-        self.parameter.from_numpy(np.array([h, warm_start], self._np_real))
+        self._held = _set_parameters(self.parameter, (h, warm_start), self._held)
 
     @ti.func
     def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
@@ -802,13 +825,13 @@ class PushOut:
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
         self.serial = serial_loops(P)   # light loops on one thread (sim.runtime)
-        self._np_real = np.float64 if real == ti.f64 else np.float32
         self.parameter = ti.field(real, 3)                     # h, max_push_speed, slop
+        self._held = None                                      # the values ``parameter`` holds (host copy)
         self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
         self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
 
     def set_parameters(self, h, max_push_speed, slop) -> None:
-        self.parameter.from_numpy(np.array([h, max_push_speed, slop], self._np_real))
+        self._held = _set_parameters(self.parameter, (h, max_push_speed, slop), self._held)
 
     @ti.func
     def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),

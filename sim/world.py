@@ -171,12 +171,14 @@ def _penetration(contacts: ti.template(), model: ti.template(), step: ti.templat
 
 @ti.kernel
 def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.template(), h: ti.f64,
-                 gate: ti.template(), serial: ti.template()):
+                 gate: ti.template(), serial: ti.template()) -> ti.i64:
     """gate[0] = contacts found by the detection (may exceed the capacity: overflow);
     gate[1] = 1 when the step has anything to solve: a stored contact is *live* under the
     step's velocities, ``gap + h min(v_ab.n, 0) < 0`` (it closes within the step or already
     overlaps: ``GaussSeidel.mark_live``'s test), or the last stored contact impulses are not
-    all zero (``held``: they would warm-start this step).  Every writer of gate[1] stores 1."""
+    all zero (``held``: they would warm-start this step).  Every writer of gate[1] stores 1.
+    Returns 2 gate[0] + gate[1]: the host's one read, as the kernel's return value (a
+    ``to_numpy`` of the two values cost ~0.25 ms on the 2-core VM, once per detection)."""
     gate[0] = contacts.contact_count[None]
     gate[1] = held[None]
     hh = ti.cast(h, contacts.contact_gap.dtype)
@@ -184,6 +186,7 @@ def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.templat
     for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
         if closes_or_overlaps(state, contacts, k, hh):
             gate[1] = 1
+    return ti.cast(gate[0], ti.i64) * 2 + gate[1]
 
 
 @ti.kernel
@@ -377,9 +380,8 @@ class World:
         stages leave no clusters (``cluster_count`` 0: no particle touches or approaches
         another), every impact time 0, and last stored impulses as they were (all zero)."""
         held = self.solver.contact_impulses.held
-        _gate_kernel(self.contacts, self.state, held, self.h, self._gate, self.grid.serial)
-        found, live = (int(c) for c in self._gate.to_numpy())      # the step's one read here
-        return found, live
+        packed = int(_gate_kernel(self.contacts, self.state, held, self.h, self._gate, self.grid.serial))
+        return packed >> 1, packed & 1      # the step's one read here
 
     def _stage_narrow_phase(self, report: bool = True):
         if self._skip_detection and report:

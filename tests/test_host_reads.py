@@ -1,8 +1,9 @@
 """Host round trips of a default step (the speed issue: "a default step makes no host read").
 
 Counted by wrapping the Python-scope accessors of Taichi fields (``field[i]`` reads and
-``to_numpy``) while a World steps; writes from the host (``field[i] = v``) are launches, not
-waits for the device, and are not counted.  The aim is 0.  What a default step still reads,
+``to_numpy``) and the launch of every kernel that returns a value (the host waits for it) while
+a World steps; writes from the host (``field[i] = v``) are launches, not waits for the device,
+and are not counted.  The aim is 0.  What a default step still reads,
 each once, is listed in ``REMAINING``; the test fails if a step reads more than those, so a new
 round trip cannot creep in unnoticed.  (drop.toml has gravity, so its steps take one collision
 pass: a recheck pass, ``WorldConfig.passes``, would repeat the first, third and fourth.)
@@ -29,16 +30,21 @@ def count_reads():
     import taichi  # noqa: F401  (loads the modules below)
     tf = sys.modules["taichi.lang.field"]    # ``taichi.lang.field`` the attribute is a function
     tm = sys.modules["taichi.lang.matrix"]
+    tk = sys.modules["taichi.lang.kernel_impl"]
     calls = []
     patched = []
     for cls, name in ((tf.ScalarField, "__getitem__"), (tf.Field, "to_numpy"), (tm.MatrixField, "__getitem__"),
-                      (tm.MatrixField, "to_numpy"), (tf.ScalarField, "to_numpy")):
+                      (tm.MatrixField, "to_numpy"), (tf.ScalarField, "to_numpy"), (tk.Kernel, "__call__")):
         orig = cls.__dict__.get(name)
         if orig is None:
             continue
 
         def wrapper(self, *a, _orig=orig, _name=name, **k):
             import traceback
+            if _name == "__call__":
+                if self.return_type:             # a launch without a return value: no wait
+                    calls.append(f"the return value of {self.func.__name__}")
+                return _orig(self, *a, **k)
             frame = traceback.extract_stack(limit=2)[0]
             calls.append(f"{_name} at {frame.filename.rsplit('/', 2)[-2]}/{frame.filename.rsplit('/', 1)[-1]}:"
                          f"{frame.lineno}")
