@@ -111,8 +111,6 @@ def _first_at_least(start, count, value):
 _DONE, _ROUNDS, _OVERFLOW, _COLOURS = 0, 1, 2, 3
 
 
-# ==================================================================== colouring
-@data_oriented
 @ti.kernel
 def _parameter_kernel(field: ti.template(), a: ti.f64, b: ti.f64, c: ti.f64, d: ti.f64):
     """``field`` (a real field of 2-4 values) <- (a, b, c, d)[:len]: one launch with scalar
@@ -137,6 +135,8 @@ def _set_parameters(field, values, held):
     return values
 
 
+# ==================================================================== colouring
+@data_oriented
 class ContactColouring:
     """Deterministic Jones-Plassmann colouring of the contact graph (contacts adjacent when
     they share a particle), and the contacts grouped by colour for the sweeps:
