@@ -133,7 +133,7 @@ class Grid:
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
         self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
         self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
-        # (mid, extent) of each entry, level 0's entries then level 1's (_sort_cells_kernel)
+        # (mid, extent) of each entry, level 0's entries then level 1's (_sort_cells_pass)
         self.entry_sphere = ti.Vector.field(4, real, n)     # [m] (capacity, 4)
         self.cell_scan = PrefixScan(s, rows=2, block=SCAN_BLOCK, serial=self.serial)   # cell_count -> cell_start
         self._cell_counts = Counts(self.cell_count, self.cell_start, self.cell_cursor)
@@ -310,9 +310,9 @@ class Grid:
                     off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
                     self._scan_cell(lvl, i, q + off, owner_only and o == 13, visitor)
 
-    # ------------------------------------------------------------------ build kernels
-    @ti.kernel
-    def _extent_kernel(self, x: ti.template(), v: ti.template(), radius: ti.template(),
+    # ------------------------------------------------------------------ build passes (one kernel: _build_kernel)
+    @ti.func
+    def _extent_pass(self, x: ti.template(), v: ti.template(), radius: ti.template(),
                        count: ti.template(), reach: ti.template(), h: ti.f64, margin: ti.f64):
         # The reductions run in fixed blocks of REDUCE_BLOCK particles (one thread each, then
         # one thread over the blocks): float atomics on a few shared addresses serialise the
@@ -380,8 +380,8 @@ class Grid:
             ti.atomic_max(self.extent_max[None], e)   # 0-d targets: Taichi reduces per thread
             ti.atomic_min(self.extent_min[None], e)
 
-    @ti.kernel
-    def _reset_kernel(self, count: ti.template()):
+    @ti.func
+    def _reset_pass(self, count: ti.template()):
         self.extent_max[None] = 0.0
         big = 3.0e38 if ti.static(self.real == ti.f32) else 1.0e300
         self.extent_min[None] = big
@@ -396,8 +396,8 @@ class Grid:
         for lvl in ti.static(range(2)):
             self.level_count[lvl] = 0
 
-    @ti.kernel
-    def _plan_kernel(self, cell_size_min: ti.f64):
+    @ti.func
+    def _plan_pass(self, cell_size_min: ti.f64):
         # one thread: choose the cell sizes of both levels (and dense dims under the budget)
         ti.loop_config(serialize=True)
         for _ in range(1):
@@ -419,7 +419,7 @@ class Grid:
                 else:
                     # dense over the midpoints' box where it fits box_budget cells at c (its
                     # cells counted in floats first: a far outlier must not overflow i32),
-                    # hashed otherwise (_table_kernel sizes the table)
+                    # hashed otherwise (_table_pass sizes the table)
                     lo = ti.Vector([self.mid_lo[0][None], self.mid_lo[1][None], self.mid_lo[2][None]])
                     hi = ti.Vector([self.mid_hi[0][None], self.mid_hi[1][None], self.mid_hi[2][None]])
                     span = ti.max(hi - lo, 0.0)
@@ -437,8 +437,8 @@ class Grid:
                     cs[1] = c1
                 self.level_cell_size[lvl] = c
 
-    @ti.kernel
-    def _classify_kernel(self):
+    @ti.func
+    def _classify_pass(self):
         half = 0.5 * self.level_cell_size[0]
         ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
@@ -448,8 +448,8 @@ class Grid:
             self.particle_level[i] = lvl
             ti.atomic_add(self.level_count[lvl], 1)
 
-    @ti.kernel
-    def _table_kernel(self):
+    @ti.func
+    def _table_pass(self):
         # hashed: a table of 2^k >= 2 * count slots per level (memory follows the particles)
         ti.loop_config(serialize=True)
         for _ in range(1):
@@ -461,15 +461,15 @@ class Grid:
                             want *= 2
                         self.level_cell_total[lvl] = ti.min(want, self.slot_count)
 
-    @ti.kernel
-    def _clear_kernel(self):
+    @ti.func
+    def _clear_pass(self):
         ti.loop_config(serialize=self.serial)
         for lvl, c in ti.ndrange(2, self.slot_count):
             if c < self.level_cell_total[lvl]:
                 self.cell_count[lvl, c] = 0
 
-    @ti.kernel
-    def _count_kernel(self):
+    @ti.func
+    def _count_pass(self):
         ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
@@ -485,22 +485,22 @@ class Grid:
             self.particle_cell[i] = cid
             ti.atomic_add(self.cell_count[lvl, cid], 1)
 
-    @ti.kernel
-    def _cell_start_kernel(self):
+    @ti.func
+    def _cell_start_pass(self):
         # cell_start (and the scatter cursor) = exclusive prefix sum of cell_count, per level
         for lvl in ti.static(range(2)):
             self.cell_scan.exclusive_in_kernel(self._cell_counts, lvl, self.level_cell_total[lvl], 0)
 
-    @ti.kernel
-    def _scatter_kernel(self):
+    @ti.func
+    def _scatter_pass(self):
         ti.loop_config(serialize=self.serial)
         for i in range(self.particle_total[None]):
             lvl = self.particle_level[i]
             k = ti.atomic_add(self.cell_cursor[lvl, self.particle_cell[i]], 1)
             self.cell_entries[lvl, k] = i
 
-    @ti.kernel
-    def _sort_cells_kernel(self):
+    @ti.func
+    def _sort_cells_pass(self):
         # the atomic scatter leaves each cell's entries in a run-dependent order: sort them
         # by particle index (insertion sort, a cell holds a few particles) so that the pair
         # visit order, hence the contact order, is a function of the particle order only.
@@ -534,17 +534,25 @@ class Grid:
         """Rebuild the grid from positions at step start and the step's relative displacement
         h (v - c); ``reach``: a per-particle field of extra extent (the narrow phase's
         ``particle_reach``), or None for none."""
-        self._reset_kernel(state.particle_count)
-        self._extent_kernel(state.particle_x, state.particle_v, model.particle_radius,
-                            state.particle_count, self.no_reach if reach is None else reach, float(h), float(margin))
-        self._plan_kernel(self.cell_size_min)
-        self._classify_kernel()
-        self._table_kernel()
-        self._clear_kernel()
-        self._count_kernel()
-        self._cell_start_kernel()
-        self._scatter_kernel()
-        self._sort_cells_kernel()
+        self._build_kernel(state.particle_x, state.particle_v, model.particle_radius, state.particle_count,
+                           self.no_reach if reach is None else reach, float(h), float(margin), self.cell_size_min)
+
+    @ti.kernel
+    def _build_kernel(self, x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
+                      reach: ti.template(), h: ti.f64, margin: ti.f64, cell_size_min: ti.f64):
+        # The build's ten passes in one launch (their top-level loops run in this order, each
+        # after the one before it, as ten launches did): a launch costs ~25 us of Taichi's
+        # front end and the World builds the grid once per collision pass.
+        self._reset_pass(count)
+        self._extent_pass(x, v, radius, count, reach, h, margin)
+        self._plan_pass(cell_size_min)
+        self._classify_pass()
+        self._table_pass()
+        self._clear_pass()
+        self._count_pass()
+        self._cell_start_pass()
+        self._scatter_pass()
+        self._sort_cells_pass()
 
     # ------------------------------------------------------------------ inspection (tests)
     def stats(self) -> dict:

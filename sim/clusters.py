@@ -35,7 +35,7 @@ import taichi as ti
 
 from .records import Column
 from .runtime import data_oriented, serial_loops
-from .scan import PrefixScan
+from .scan import Counts, PrefixScan
 
 BLOCK = 256          # elements per block of the parallel scan and the radix sort
 RADIX_BITS = 8       # digit width of the radix sort
@@ -159,6 +159,9 @@ class Clusters:
         self.cluster_size_histogram = ti.field(ti.i32, HISTOGRAM_BINS)
         self.changed = ti.field(ti.i32, ())
         self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1), block=BLOCK, serial=self.serial)
+        # the scans' sequences (_group_kernel)
+        self._contact_starts, self._key_starts = Counts(self.particle_contact_start), Counts(self.particle_key_start)
+        self._radix_counts, self._cluster_marks = Counts(self.radix_histogram), Counts(self.cluster_mark)
         self.radix_passes = max(1, ((max(P - 1, 1)).bit_length() + RADIX_BITS - 1) // RADIX_BITS)
         self.hook_rounds = 0        # rounds the last build needed (for tests and statistics)
         self.contact_stored = 0     # m of the last build
@@ -206,7 +209,7 @@ class Clusters:
             self.particle_cluster[i] = root
 
     # ---------------------------------------------------------------- key order
-    @ti.kernel
+    @ti.func
     def _count_incidence(self, contacts: ti.template(), m: ti.i32):
         ti.loop_config(serialize=self.serial)
         for k in range(m):
@@ -217,7 +220,7 @@ class Clusters:
             if b >= 0:
                 ti.atomic_add(self.particle_contact_start[b], 1)
 
-    @ti.kernel
+    @ti.func
     def _fill_incidence(self, contacts: ti.template(), m: ti.i32):
         ti.loop_config(serialize=self.serial)
         for k in range(m):
@@ -229,7 +232,7 @@ class Clusters:
                 slot = ti.atomic_add(self.particle_contact_fill[b], 1)
                 self.particle_contact_list[slot] = k
 
-    @ti.kernel
+    @ti.func
     def _copy_start_to_fill(self, n: ti.i32):
         ti.loop_config(serialize=self.serial)
         for i in range(n):
@@ -261,7 +264,7 @@ class Clusters:
                     decided = True
         return less
 
-    @ti.kernel
+    @ti.func
     def _sort_incidence(self, contacts: ti.template(), n: ti.i32):
         ti.loop_config(serialize=self.serial)
         for i in range(n):  # insertion sort of each (short) incidence list by key
@@ -275,7 +278,7 @@ class Clusters:
                     p -= 1
                 self.particle_contact_list[p + 1] = k
 
-    @ti.kernel
+    @ti.func
     def _rank_keys(self, contacts: ti.template(), n: ti.i32):
         ti.loop_config(serialize=self.serial)
         for i in range(n):
@@ -290,7 +293,7 @@ class Clusters:
                     r += 1
 
     # ---------------------------------------------------------------- radix sort by label
-    @ti.kernel
+    @ti.func
     def _radix_count(self, key: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
         ti.loop_config(serialize=self.serial)
         for e in range(RADIX * nb):
@@ -300,7 +303,7 @@ class Clusters:
             d = (key[i] >> shift) & (RADIX - 1)
             ti.atomic_add(self.radix_histogram[d * nb + i // BLOCK], 1)
 
-    @ti.kernel
+    @ti.func
     def _radix_scatter(self, key_in: ti.template(), value_in: ti.template(), key_out: ti.template(),
                        value_out: ti.template(), m: ti.i32, shift: ti.i32, nb: ti.i32):
         ti.loop_config(serialize=self.serial)
@@ -314,14 +317,14 @@ class Clusters:
                 value_out[pos] = value_in[i]
 
     # ---------------------------------------------------------------- cluster ranges
-    @ti.kernel
+    @ti.func
     def _mark_cluster_starts(self, key: ti.template(), m: ti.i32):
         ti.loop_config(serialize=self.serial)
         for j in range(m):
             self.cluster_mark[j] = 1 if (j == 0 or key[j] != key[j - 1]) else 0
         self.cluster_mark[m] = 0
 
-    @ti.kernel
+    @ti.func
     def _cluster_ranges(self, key: ti.template(), value: ti.template(), m: ti.i32):
         ti.loop_config(serialize=self.serial)
         for j in range(m):
@@ -334,7 +337,7 @@ class Clusters:
         self.cluster_count[None] = self.scan.total[0]
         self.cluster_start[self.scan.total[0]] = m
 
-    @ti.kernel
+    @ti.func
     def _cluster_statistics(self, n: ti.i32):
         ti.loop_config(serialize=self.serial)
         for i in range(n):
@@ -392,28 +395,36 @@ class Clusters:
                 break
             batch = 1
         self.hook_rounds = last + 1          # rounds needed: the hooking ones and one to confirm
+        self._group_kernel(contacts, m, n)
+
+    @ti.kernel
+    def _group_kernel(self, contacts: ti.template(), m: ti.i32, n: ti.i32):
+        # Everything after the components in one launch (its top-level loops run in this
+        # order, each after the one before it, as 17 launches did: a launch costs ~25 us of
+        # Taichi's front end, and the World builds clusters once per collision pass).
         # Incidence lists (counting sort by particle) and the key order.
         self._count_incidence(contacts, m)
-        self.scan.exclusive(self.particle_contact_start, n + 1)
-        self.scan.exclusive(self.particle_key_start, n + 1)
+        self.scan.exclusive_in_kernel(self._contact_starts, 0, n + 1, 0)
+        self.scan.exclusive_in_kernel(self._key_starts, 0, n + 1, 0)
         self._copy_start_to_fill(n)
         self._fill_incidence(contacts, m)
-        if self.deterministic:
+        if ti.static(self.deterministic):
             self._sort_incidence(contacts, n)
         self._rank_keys(contacts, n)
         # Stable LSD radix sort of the key-ordered contacts by cluster label.
-        nb = _blocks(m)
-        src = (self.sort_key, self.sort_value)
-        dst = (self.contact_label, self.contact_order)
-        for p in range(self.radix_passes):
+        nb = ti.max(1, (m + BLOCK - 1) // BLOCK)           # _blocks(m)
+        for p in ti.static(range(self.radix_passes)):
+            src = ti.static((self.sort_key, self.sort_value) if p % 2 == 0 else (self.contact_label, self.contact_order))
+            dst = ti.static((self.contact_label, self.contact_order) if p % 2 == 0 else (self.sort_key, self.sort_value))
             self._radix_count(src[0], m, p * RADIX_BITS, nb)
-            self.scan.exclusive(self.radix_histogram, RADIX * nb)
+            self.scan.exclusive_in_kernel(self._radix_counts, 0, RADIX * nb, 0)
             self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
-            src, dst = dst, src
         # Cluster ranges: a cluster starts where the label changes.
-        self._mark_cluster_starts(src[0], m)
-        self.scan.exclusive(self.cluster_mark, m + 1)
-        self._cluster_ranges(src[0], src[1], m)
+        out = ti.static((self.sort_key, self.sort_value) if self.radix_passes % 2 == 0
+                        else (self.contact_label, self.contact_order))
+        self._mark_cluster_starts(out[0], m)
+        self.scan.exclusive_in_kernel(self._cluster_marks, 0, m + 1, 0)
+        self._cluster_ranges(out[0], out[1], m)
         self._cluster_statistics(n)
 
     @ti.kernel
