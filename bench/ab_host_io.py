@@ -1,7 +1,7 @@
 """The solver's parameters and the detection gate through kernel arguments and a kernel's
 return value, against ``from_numpy`` / ``to_numpy`` as before 2026-12-23, in one process.
 
-    PYTHONPATH=. python bench/ab_host_io.py SCENE SKIP FRAMES
+    PYTHONPATH=. python bench/ab_host_io.py SCENE [--skip S] [--frames F]
 
 Two Worlds of the scene; before each World's frame the module's parameter writer and the
 World's gate read are set to the old (field ``from_numpy`` of the values, ``to_numpy`` of the
@@ -18,7 +18,9 @@ from app.scene import load_scene
 from sim import runtime
 import sim.impulses as imp
 import sim.world as W
-scene = load_scene(sys.argv[1]); skip, frames = int(sys.argv[2]), int(sys.argv[3])
+from timing import scene_frames_args
+args = scene_frames_args()
+scene = load_scene(args.scene); skip, frames = args.skip, args.frames
 runtime.init("cpu", scene.meta.precision)
 sub = scene.meta.substeps
 new_set, new_found = imp._set_parameters, W.World._found
@@ -44,4 +46,4 @@ for f in range(frames):
         t = time.perf_counter(); worlds[k].advance(sub); times[k].append((time.perf_counter() - t) / sub * 1e3)
 same = all((getattr(worlds[0].state, n).to_numpy() == getattr(worlds[1].state, n).to_numpy()).all() for n in ("particle_x", "particle_v"))
 a, b = (float(np.median(t)) for t in times)
-print(f"{sys.argv[1]}: old {a:.2f} new {b:.2f} ms/step ratio {b/a:.3f} same {same} load {os.getloadavg()[0]:.2f}")
+print(f"{args.scene}: old {a:.2f} new {b:.2f} ms/step ratio {b/a:.3f} same {same} load {os.getloadavg()[0]:.2f}")

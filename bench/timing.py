@@ -41,11 +41,14 @@ def timed_together(cases: dict, repeats: int) -> dict:
     return {name: (first[name], statistics.median(wall[name]), statistics.median(cpu[name])) for name in cases}
 
 
-def scene_frames_args():
-    """The command line of the one-process A/B scripts (``bench/ab_*.py``): SCENE [--skip S] [--frames F]."""
+def scene_frames_args(threads: bool = False):
+    """The command line of the one-process A/B scripts (``bench/ab_*.py``): SCENE [--skip S] [--frames F]
+    (and [--threads T] with ``threads``: the cpu threads, default all cores)."""
     import argparse
     ap = argparse.ArgumentParser()
     ap.add_argument("scene")
     ap.add_argument("--skip", type=int, default=5)
     ap.add_argument("--frames", type=int, default=12)
+    if threads:
+        ap.add_argument("--threads", type=int, default=None)
     return ap.parse_args()
