@@ -20,16 +20,13 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import scene_frames_args
+    from timing import alternate, scene_frames_args, start_scene
     a = scene_frames_args()
     import numpy as np
 
     from app.builder import build_world
-    from app.scene import load_scene
-    from sim import runtime
     from sim.broad_phase import Grid
-    scene = load_scene(a.scene)
-    runtime.init("cpu", scene.meta.precision)
+    scene = start_scene(a.scene)
     sub = scene.meta.substeps
     worlds = [build_world(scene)[0] for _ in range(2)]
     g = worlds[0].grid
@@ -39,19 +36,9 @@ def main() -> None:
     worlds[0].grid = Grid(g.capacity, g.real, g.domain_min if bounded else None, g.domain_max if bounded else None,
                           cell_size_hint=g.cell_size_min, hashed=True, box_budget=0)
     dense = []
-    for _ in range(a.skip + 1):             # the first frame compiles
-        for w in worlds:
-            w.advance(sub)
-    times = ([], [])
-    for f in range(a.frames):
-        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
-            t = time.perf_counter()
-            worlds[k].advance(sub)
-            times[k].append((time.perf_counter() - t) / sub * 1e3)
-        dense.append(worlds[1].grid.stats()["dense"])
+    times, same = alternate(worlds, sub, a.skip, a.frames,
+                            each_frame=lambda: dense.append(worlds[1].grid.stats()["dense"]))
     hashed_ms, box_ms = (float(np.median(t)) for t in times)
-    same = all((getattr(worlds[0].state, f).to_numpy() == getattr(worlds[1].state, f).to_numpy()).all()
-               for f in ("particle_x", "particle_v"))
     frames_dense = sum(d[0] for d in dense)
     print(f"{a.scene}: {worlds[0].capacity} particles, frames {a.skip + 2}-{a.skip + 1 + a.frames}: "
           f"hashed cells {hashed_ms:.2f} ms/step, dense over the occupied box {box_ms:.2f} ms/step, "

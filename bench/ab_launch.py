@@ -18,44 +18,26 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import scene_frames_args
+    from timing import alternate, counted_launches, scene_frames_args, start_scene
     a = scene_frames_args()
     import numpy as np
-    from taichi.lang import kernel_impl
 
     from app.builder import build_world
-    from app.scene import load_scene
     from sim import runtime
     if not runtime._FAST_LAUNCH:
         sys.exit("the fast launch path is off (SANDBOX_FAST_LAUNCH=0 or another Taichi than 1.7.4)")
-    scene = load_scene(a.scene)
-    runtime.init("cpu", scene.meta.precision)
+    scene = start_scene(a.scene)
     sub = scene.meta.substeps
     worlds = [build_world(scene)[0] for _ in range(2)]
-    for _ in range(a.skip + 1):             # the first frame compiles
-        for w in worlds:
-            w.advance(sub)
-    launches = [0]
-    call = kernel_impl.Kernel.__call__
 
-    def counted(self, *args, **kwargs):
-        launches[0] += 1
-        return call(self, *args, **kwargs)
-
-    kernel_impl.Kernel.__call__ = counted
-    times = ([], [])
-    for f in range(a.frames):
-        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
-            runtime.set_fast_launch(k == 1)
-            t = time.perf_counter()
-            worlds[k].advance(sub)
-            times[k].append((time.perf_counter() - t) / sub * 1e3)
+    def path(k):
+        runtime.set_fast_launch(k == 1)
+    alternate(worlds, sub, a.skip, 0, before=path)          # the first frame compiles
+    with counted_launches() as launches:
+        times, same = alternate(worlds, sub, -1, a.frames, before=path)    # the untimed frames ran above
     runtime.set_fast_launch(True)
-    kernel_impl.Kernel.__call__ = call
     taichi_ms, ours_ms = (float(np.median(t)) for t in times)
     taichi_mean, ours_mean = (float(np.mean(t)) for t in times)
-    same = all((getattr(worlds[0].state, f).to_numpy() == getattr(worlds[1].state, f).to_numpy()).all()
-               for f in ("particle_x", "particle_v"))
     per_step = launches[0] / (2 * a.frames * sub)
     print(f"{a.scene}: {worlds[0].capacity} particles, frames {a.skip + 2}-{a.skip + 1 + a.frames}, "
           f"{per_step:.0f} launches/step: Taichi's launch path {taichi_ms:.2f} ms/step, ours {ours_ms:.2f} "

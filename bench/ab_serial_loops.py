@@ -18,15 +18,13 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import scene_frames_args
+    from timing import alternate, scene_frames_args, start_scene
     a = scene_frames_args()
     import numpy as np
 
     from app.builder import build_world
-    from app.scene import load_scene
     from sim import runtime
-    scene = load_scene(a.scene)
-    runtime.init("cpu", scene.meta.precision)
+    scene = start_scene(a.scene)
     sub = scene.meta.substeps
     default = runtime.SERIAL_PARTICLES
     worlds = []
@@ -36,19 +34,9 @@ def main() -> None:
         w.advance(sub)                       # compiles
         worlds.append(w)
     runtime.SERIAL_PARTICLES = default
-    for _ in range(a.skip):
-        for w in worlds:
-            w.advance(sub)
-    times = ([], [])
-    for f in range(a.frames):
-        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
-            t = time.perf_counter()
-            worlds[k].advance(sub)
-            times[k].append((time.perf_counter() - t) / sub * 1e3)
+    times, same = alternate(worlds, sub, a.skip - 1, a.frames)    # each World ran one frame above
     par, ser = (float(np.median(t)) for t in times)
     par_mean, ser_mean = (float(np.mean(t)) for t in times)
-    same = all((getattr(worlds[0].state, f).to_numpy() == getattr(worlds[1].state, f).to_numpy()).all()
-               for f in ("particle_x", "particle_v"))
     print(f"{a.scene}: {worlds[0].capacity} particles (serial light loops: {worlds[1].grid.serial}), "
           f"frames {a.skip + 1}-{a.skip + a.frames}: parallel {par:.1f} ms/step, serial light loops {ser:.1f} "
           f"ms/step, ratio {ser / par:.3f} (means {par_mean:.1f}, {ser_mean:.1f}: {ser_mean / par_mean:.3f}); "

@@ -21,9 +21,8 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import scene_frames_args
+    from timing import counted_launches, scene_frames_args
     a = scene_frames_args(threads=True)
-    import taichi.lang.kernel_impl as kernel_impl
 
     from app.builder import build_world
     from app.scene import load_scene
@@ -54,18 +53,11 @@ def main() -> None:
         w.advance(sub)
     acc.clear()
     cnt.clear()
-    launches = [0]
-    call = kernel_impl.Kernel.__call__
-
-    def counted(self, *args, **kw):
-        launches[0] += 1
-        return call(self, *args, **kw)
-    kernel_impl.Kernel.__call__ = counted
-    t = time.perf_counter()
-    for _ in range(a.frames):
-        w.advance(sub)
-    total = time.perf_counter() - t
-    kernel_impl.Kernel.__call__ = call
+    with counted_launches() as launches:
+        t = time.perf_counter()
+        for _ in range(a.frames):
+            w.advance(sub)
+        total = time.perf_counter() - t
     steps = a.frames * sub
     print(f"{a.scene}: frames {a.skip + 2}-{a.skip + 1 + a.frames}, {total / steps * 1e3:.2f} ms/step, "
           f"{launches[0] / steps:.1f} launches/step, load {os.getloadavg()[0]:.2f}")

@@ -1,6 +1,7 @@
 """Timing helpers shared by the bench scripts (run as scripts: ``bench/`` is on sys.path)."""
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 
@@ -52,3 +53,57 @@ def scene_frames_args(threads: bool = False):
     if threads:
         ap.add_argument("--threads", type=int, default=None)
     return ap.parse_args()
+
+
+def alternate(worlds, substeps: int, skip: int, frames: int, before=None, each_frame=None):
+    """The one-process A/B loop of ``bench/ab_*.py``: both Worlds advance ``skip + 1`` frames
+    untimed (the first compiles), then ``frames`` frames alternately, which World goes first
+    swapping every frame (``before(k)`` runs before World k's frame, ``each_frame()`` after both;
+    ``skip = -1``: no untimed frame).
+    Returns the two lists of ms/step and whether the two states agree bit for bit."""
+    import numpy as np
+    for _ in range(skip + 1):
+        for k, w in enumerate(worlds):
+            if before is not None:
+                before(k)
+            w.advance(substeps)
+    times = ([], [])
+    for f in range(frames):
+        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
+            if before is not None:
+                before(k)
+            t = time.perf_counter()
+            worlds[k].advance(substeps)
+            times[k].append((time.perf_counter() - t) / substeps * 1e3)
+        if each_frame is not None:
+            each_frame()
+    same = all(np.array_equal(getattr(worlds[0].state, f).to_numpy(), getattr(worlds[1].state, f).to_numpy())
+               for f in ("particle_x", "particle_v"))
+    return times, same
+
+
+@contextlib.contextmanager
+def counted_launches():
+    """Count every Taichi kernel launch inside the block: yields a one-element list, the count."""
+    from taichi.lang import kernel_impl
+    launches = [0]
+    call = kernel_impl.Kernel.__call__
+
+    def counted(self, *args, **kwargs):
+        launches[0] += 1
+        return call(self, *args, **kwargs)
+    kernel_impl.Kernel.__call__ = counted
+    try:
+        yield launches
+    finally:
+        kernel_impl.Kernel.__call__ = call
+
+
+def start_scene(path, threads=None):
+    """Load the scene at ``path`` and start the cpu runtime at its precision (the A/B scripts)."""
+    from app.scene import load_scene
+    from sim import runtime
+    scene = load_scene(path)
+    runtime.init("cpu", scene.meta.precision, threads=threads)
+    return scene
+
