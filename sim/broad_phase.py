@@ -160,20 +160,24 @@ class Grid:
 
     # ------------------------------------------------------------------ cell maths (funcs)
     @ti.func
+    def _dense(self, lvl):
+        """1 where level lvl has dense cells: every level of a dense grid (known at compile
+        time), a hashed grid's where its occupied box fitted (``level_dense``)."""
+        d = 1
+        if ti.static(self.hashed):
+            d = self.level_dense[lvl]
+        return d
+
+    @ti.func
     def cell_coord(self, lvl, x):
         """Integer cell coordinates of point x in level lvl (dense: clamped into the box)."""
         c = self.level_cell_size[lvl]
         q = ti.Vector([0, 0, 0])
-        if ti.static(self.hashed):
-            if self.level_dense[lvl]:
-                q = ti.floor((x - self.level_origin[lvl]) / c).cast(ti.i32)
-                q = ti.max(0, ti.min(q, self.level_dims[lvl] - 1))
-            else:
-                q = ti.floor(x / c).cast(ti.i32)
-        else:
-            lo = ti.Vector(self.domain_min)
-            q = ti.floor((x - lo) / c).cast(ti.i32)
+        if self._dense(lvl):
+            q = ti.floor((x - self.level_origin[lvl]) / c).cast(ti.i32)
             q = ti.max(0, ti.min(q, self.level_dims[lvl] - 1))
+        else:
+            q = ti.floor(x / c).cast(ti.i32)
         return q
 
     @ti.func
@@ -292,23 +296,21 @@ class Grid:
             if ti.static(lvl == 1):
                 scan = self.level_count[1] > 0
                 owner_only = li == 1
-            if ti.static(not self.hashed):
-                if scan:
+            if scan:
+                if self._dense(lvl):
                     self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], owner_only, visitor)
-            elif scan and self.level_dense[lvl]:       # hashed grid, dense over the occupied box
-                self._scan_rows(lvl, i, self.particle_cell_q[lvl, i], owner_only, visitor)
-            elif scan:
-                q = self.particle_cell_q[lvl, i]
-                # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
-                # and the 13 lexicographically forward neighbours (o = 14..26) with every j:
-                # a pair in cells A != B is seen only from the cell that has the other one
-                # forward.  Small i vs large j (other level): all 27 cells.
-                o_first = 13
-                if not owner_only:
-                    o_first = 0
-                for o in range(o_first, 27):
-                    off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
-                    self._scan_cell(lvl, i, q + off, owner_only and o == 13, visitor)
+                elif ti.static(self.hashed):
+                    q = self.particle_cell_q[lvl, i]
+                    # same-level pairs: half shell. The own cell (o = 13, offset 0) with j > i,
+                    # and the 13 lexicographically forward neighbours (o = 14..26) with every j:
+                    # a pair in cells A != B is seen only from the cell that has the other one
+                    # forward.  Small i vs large j (other level): all 27 cells.
+                    o_first = 13
+                    if not owner_only:
+                        o_first = 0
+                    for o in range(o_first, 27):
+                        off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
+                        self._scan_cell(lvl, i, q + off, owner_only and o == 13, visitor)
 
     # ------------------------------------------------------------------ build passes (one kernel: _build_kernel)
     @ti.func
@@ -416,6 +418,8 @@ class Grid:
                         dims = ti.max(1, ti.ceil(span / c).cast(ti.i32))
                     self.level_dims[lvl] = dims
                     self.level_cell_total[lvl] = dims[0] * dims[1] * dims[2]
+                    self.level_dense[lvl] = 1
+                    self.level_origin[lvl] = ti.Vector(self.domain_min)
                 else:
                     # dense over the midpoints' box where it fits box_budget cells at c (its
                     # cells counted in floats first: a far outlier must not overflow i32),
@@ -560,7 +564,7 @@ class Grid:
                     level_count=self.level_count.to_numpy().tolist(),
                     cells=self.level_cell_total.to_numpy().tolist(),
                     hashed=self.hashed,
-                    dense=[bool(d) or not self.hashed for d in self.level_dense.to_numpy()])
+                    dense=[bool(d) for d in self.level_dense.to_numpy()])
 
     def candidate_pairs(self, state, pair_capacity: int | None = None) -> np.ndarray:
         """Candidate pairs (a < b) of the last build as an (m, 2) int array, sorted (tests)."""
