@@ -413,15 +413,14 @@ class Clusters:
         self._rank_keys(contacts, n)
         # Stable LSD radix sort of the key-ordered contacts by cluster label.
         nb = ti.max(1, (m + BLOCK - 1) // BLOCK)           # _blocks(m)
-        for p in ti.static(range(self.radix_passes)):
-            src = ti.static((self.sort_key, self.sort_value) if p % 2 == 0 else (self.contact_label, self.contact_order))
-            dst = ti.static((self.contact_label, self.contact_order) if p % 2 == 0 else (self.sort_key, self.sort_value))
+        pair = ti.static(((self.sort_key, self.sort_value), (self.contact_label, self.contact_order)))
+        for p in ti.static(range(self.radix_passes)):       # ping-pong between the two pairs
+            src, dst = ti.static(pair[p % 2], pair[(p + 1) % 2])
             self._radix_count(src[0], m, p * RADIX_BITS, nb)
             self.scan.exclusive_in_kernel(self._radix_counts, 0, RADIX * nb, 0)
             self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
         # Cluster ranges: a cluster starts where the label changes.
-        out = ti.static((self.sort_key, self.sort_value) if self.radix_passes % 2 == 0
-                        else (self.contact_label, self.contact_order))
+        out = ti.static(pair[self.radix_passes % 2])
         self._mark_cluster_starts(out[0], m)
         self.scan.exclusive_in_kernel(self._cluster_marks, 0, m + 1, 0)
         self._cluster_ranges(out[0], out[1], m)
