@@ -42,9 +42,10 @@ def timed_together(cases: dict, repeats: int) -> dict:
     return {name: (first[name], statistics.median(wall[name]), statistics.median(cpu[name])) for name in cases}
 
 
-def scene_frames_args(threads: bool = False):
+def scene_frames_args(threads: bool = False, passes: bool = False):
     """The command line of the one-process A/B scripts (``bench/ab_*.py``): SCENE [--skip S] [--frames F]
-    (and [--threads T] with ``threads``: the cpu threads, default all cores)."""
+    (and [--threads T] with ``threads``: the cpu threads, default all cores; [--passes P] with
+    ``passes``: the collision passes a step, default the scene's)."""
     import argparse
     ap = argparse.ArgumentParser()
     ap.add_argument("scene")
@@ -52,6 +53,8 @@ def scene_frames_args(threads: bool = False):
     ap.add_argument("--frames", type=int, default=12)
     if threads:
         ap.add_argument("--threads", type=int, default=None)
+    if passes:
+        ap.add_argument("--passes", type=int, default=0)
     return ap.parse_args()
 
 

@@ -132,6 +132,10 @@ class Grid:
         self.cell_count = ti.field(ti.i32, (2, s))          # particles per cell, (2, slot_count)
         self.cell_start = ti.field(ti.i32, (2, s))          # first entry of the cell, (2, slot_count)
         self.cell_cursor = ti.field(ti.i32, (2, s))         # scatter cursor, (2, slot_count)
+        # the stamp of the last incremental detection with a changed particle in the cell or
+        # next to it (stamp_neighbourhood; a filtered visitor skips the owners elsewhere)
+        self.cell_stamp = ti.field(ti.i32, (2, s))          # (2, slot_count)
+        self.cell_held_stamp = ti.field(ti.i32, (2, s))     # the same, changed particle in the cell itself
         self.cell_entries = ti.field(ti.i32, (2, n))        # particle ids sorted by cell, (2, capacity)
         # (mid, extent) of each entry, level 0's entries then level 1's (_sort_cells_pass)
         self.entry_sphere = ti.Vector.field(4, real, n)     # [m] (capacity, 4)
@@ -204,9 +208,24 @@ class Grid:
         return ok
 
     @ti.func
+    def _cells_wanted(self, lvl, i, c0, c1, visitor: ti.template()):
+        """Whether owner i scans cells [c0, c1] of level lvl: a filtered visitor's unchanged
+        owner only those that hold a changed particle (``cell_held_stamp``)."""
+        want = True
+        if ti.static(getattr(visitor, "filtered", False)):
+            if not visitor.changed(i):
+                want = False
+                stamp = visitor.stamp()
+                for c in range(c0, c1 + 1):
+                    if self.cell_held_stamp[lvl, c] == stamp:
+                        want = True
+        return want
+
+    @ti.func
     def _scan_cell(self, lvl, i, q, owner_only, visitor: ti.template()):
         """Visit candidates j in cell q of level lvl (only j > i when owner_only)."""
-        if self.cell_valid(lvl, q):
+        if self.cell_valid(lvl, q) and self._cells_wanted(lvl, i, self.cell_id(lvl, q), self.cell_id(lvl, q),
+                                                          visitor):
             cid = self.cell_id(lvl, q)
             start = self.cell_start[lvl, cid]
             xi = self.particle_mid[i]
@@ -267,14 +286,16 @@ class Grid:
                 zhi = ti.min(q[2] + 1, dims[2] - 1)
                 if owner_only and rr == 4:
                     own = self.cell_id(lvl, q)
-                    st = self.cell_start[lvl, own]
-                    self._scan_entries(lvl, i, st, st + self.cell_count[lvl, own], True, visitor)
+                    if self._cells_wanted(lvl, i, own, own, visitor):
+                        st = self.cell_start[lvl, own]
+                        self._scan_entries(lvl, i, st, st + self.cell_count[lvl, own], True, visitor)
                     zlo = q[2] + 1
                 if zlo <= zhi:
                     c0 = self.cell_id(lvl, ti.Vector([cx, cy, zlo]))
                     c1 = self.cell_id(lvl, ti.Vector([cx, cy, zhi]))
-                    self._scan_entries(lvl, i, self.cell_start[lvl, c0],
-                                       self.cell_start[lvl, c1] + self.cell_count[lvl, c1], False, visitor)
+                    if self._cells_wanted(lvl, i, c0, c1, visitor):
+                        self._scan_entries(lvl, i, self.cell_start[lvl, c0],
+                                           self.cell_start[lvl, c1] + self.cell_count[lvl, c1], False, visitor)
 
     @ti.func
     def for_each_candidate(self, i, visitor: ti.template()):
@@ -289,6 +310,42 @@ class Grid:
         Vulkan/lavapipe an atomic in these nested loops drops iterations (use ``OwnerScan``).
         """
         li = self.particle_level[i]
+        if self._owner_wanted(i, li, visitor):
+            self._owner_scan(i, li, visitor)
+
+    @ti.func
+    def _owner_wanted(self, i, li, visitor: ti.template()):
+        """Whether owner i scans.  A *filtered* visitor (an incremental detection,
+        ``NarrowPhase``) wants only pairs with a changed particle: an unchanged owner scans
+        only where ``stamp_neighbourhood`` stamped one of the cells it scans from (its own
+        level-0 cell, if small, and its level-1 cell)."""
+        want = True
+        if ti.static(getattr(visitor, "filtered", False)):
+            if not visitor.changed(i):
+                stamp = visitor.stamp()
+                want = self.cell_stamp[1, self.cell_id(1, self.particle_cell_q[1, i])] == stamp
+                if li == 0 and not want:
+                    want = self.cell_stamp[0, self.cell_id(0, self.particle_cell_q[0, i])] == stamp
+        return want
+
+    @ti.func
+    def stamp_neighbourhood(self, i, stamp):
+        """Stamp the 27 cells around particle i's cell in its own level: an owner whose scan
+        can meet i as a candidate scans from one of them (a small owner scans level 0 and 1
+        around its own cells, a large one level 1; each within one cell)."""
+        lvl = self.particle_level[i]
+        q = self.particle_cell_q[lvl, i]
+        self.cell_held_stamp[lvl, self.particle_cell[i]] = stamp
+        for o in range(27):
+            qq = q + ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
+            ok = True
+            if self._dense(lvl):                 # no neighbour past a dense box's faces
+                ok = (qq >= 0).all() and (qq < self.level_dims[lvl]).all()
+            if ok:
+                self.cell_stamp[lvl, self.cell_id(lvl, qq)] = stamp
+
+    @ti.func
+    def _owner_scan(self, i, li, visitor: ti.template()):
         for lvl in ti.static(range(2)):
             # level 0 holds small particles only: a large i finds smalls from their side
             scan = li == 0
@@ -621,6 +678,17 @@ class OwnerScan:
         """slot[o] <- base + sum(slot[:o]) over owners [0, slots * count[None]); total[None] <-
         base + the sum.  ``count`` is a 0-d i32 field (read on the device: no host sync)."""
         self._exclusive(count, slots, int(base), total)
+
+    @ti.kernel
+    def _exclusive_after(self, count: ti.template(), slots: ti.template(), total: ti.template()):
+        n = slots * count[None]
+        self.scan.exclusive_in_kernel(self._slots, 0, n, total[None])
+        total[None] = self.scan.total[0]
+
+    def exclusive_after(self, count, slots: int, total) -> None:
+        """``exclusive`` from base = ``total[None]`` (read on the device): append after the
+        outputs already there."""
+        self._exclusive_after(count, slots, total)
 
 
 @data_oriented

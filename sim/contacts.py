@@ -15,11 +15,16 @@ The narrow phase writes contacts without atomics (count, scan, write: sim/narrow
 past the capacity it never writes out of bounds, but ``contact_count`` still says how many it
 found, so ``overflowed()`` reports it and the caller grows the buffer (a new ``Contacts``) and
 redoes the step.  Contacts are never dropped silently.
+
+An incremental recheck (``NarrowPhase.detect(incremental=True)``) first keeps the contacts
+whose particles did not change since the last detection (``keep_unchanged``: a stable
+compaction, in buffer order), then appends those of the changed particles.
 """
 
 import taichi as ti
 
-from .runtime import data_oriented
+from .runtime import data_oriented, serial_loops
+from .scan import Counts, PrefixScan
 
 
 @data_oriented
@@ -33,6 +38,60 @@ class Contacts:
         self.contact_gap = ti.field(real, self.capacity)              # [m] signed, <0 penetration
         self.contact_toi = ti.field(real, self.capacity)              # [-] fraction of step in [0,1]
         self.contact_count = ti.field(ti.i32, ())                     # contacts found this step
+        self._keep = None                                             # keep_unchanged's buffers (first use)
+
+    def _keep_buffers(self) -> None:
+        c, real = self.capacity, self.real
+        self.keep_flag = ti.field(ti.i32, c)                 # 1: both particles unchanged
+        self.keep_start = ti.field(ti.i32, c)                # its index among the kept
+        self.kept_a = ti.field(ti.i32, c)                    # the kept contacts, compacted
+        self.kept_b = ti.field(ti.i32, c)
+        self.kept_normal = ti.Vector.field(3, real, c)
+        self.kept_gap = ti.field(real, c)
+        self.kept_toi = ti.field(real, c)
+        serial = serial_loops(c)
+        self._keep = (PrefixScan(c, serial=serial), serial)
+        self._keep_counts = Counts(self.keep_flag, self.keep_start)
+
+    def keep_unchanged(self, dirty) -> None:
+        """Keep the stored contacts whose particles are all unchanged (``dirty[i] == 0``; a
+        collider contact: its particle), in buffer order, at the front of the buffer;
+        ``contact_count`` <- how many.  On the device (no host read)."""
+        if self._keep is None:
+            self._keep_buffers()
+        self._keep_kernel(dirty, self._keep[0], self._keep[1])
+
+    @ti.kernel
+    def _keep_kernel(self, dirty: ti.template(), scan: ti.template(), serial: ti.template()):
+        m = ti.min(self.contact_count[None], self.capacity)
+        ti.loop_config(serialize=serial)
+        for k in range(m):
+            keep = 1
+            if dirty[self.contact_a[k]] != 0:
+                keep = 0
+            b = self.contact_b[k]
+            if b >= 0:
+                if dirty[b] != 0:
+                    keep = 0
+            self.keep_flag[k] = keep
+        scan.exclusive_in_kernel(self._keep_counts, 0, m, 0)
+        ti.loop_config(serialize=serial)
+        for k in range(m):
+            if self.keep_flag[k] != 0:
+                d = self.keep_start[k]
+                self.kept_a[d] = self.contact_a[k]
+                self.kept_b[d] = self.contact_b[k]
+                self.kept_normal[d] = self.contact_normal[k]
+                self.kept_gap[d] = self.contact_gap[k]
+                self.kept_toi[d] = self.contact_toi[k]
+        ti.loop_config(serialize=serial)
+        for k in range(scan.total[0]):
+            self.contact_a[k] = self.kept_a[k]
+            self.contact_b[k] = self.kept_b[k]
+            self.contact_normal[k] = self.kept_normal[k]
+            self.contact_gap[k] = self.kept_gap[k]
+            self.contact_toi[k] = self.kept_toi[k]
+        self.contact_count[None] = scan.total[0]
 
     def pushed(self) -> int:
         """Contacts found by the last detection (may exceed the capacity)."""

@@ -185,8 +185,28 @@ class _PairVisitor:
             gap -= back.dot(normal)                       # carried back to t = 0
         return hit, a, b, normal, gap, toi
 
+    # the grid's filter (``Grid._wanted``): pairs with a changed particle only.  A full
+    # detection marks every particle changed (``NarrowPhase.mark``), so it visits every pair
+    filtered = True
+
+    @ti.func
+    def changed(self, i):
+        return self.narrow.particle_changed[i] != 0
+
+    @ti.func
+    def stamp(self):
+        return self.narrow.changed_stamp[None]
+
     @ti.func
     def visit(self, i, j):
+        take = self.changed(i)
+        if not take:
+            take = self.changed(j)
+        if take:
+            self._visit(i, j)
+
+    @ti.func
+    def _visit(self, i, j):
         hit, a, b, normal, gap, toi = self.test(i, j)
         if hit:
             narrow = self.narrow
@@ -312,7 +332,7 @@ def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
 def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
                      colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
                      h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), start: ti.template(),
-                     write: ti.template(), serial: ti.template()):
+                     changed: ti.template(), write: ti.template(), serial: ti.template()):
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
     sh = ti.cast(shell, colliders.real)
@@ -323,27 +343,28 @@ def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         o = n + i                                        # owners [n, 2n): after all pair contacts
         if ti.static(not write):
             owners.slot[o] = 0
-        xi = x[i]
-        ri = radius[i]
-        d = hh * v[i]
-        # a recheck pass: tested from the particle's impact time t on (see _PairVisitor.test)
-        t = start[i]
-        back = t * d
-        if t > 0:
-            xi = xi + back
-            d = (1.0 - t) * d
-        reach = sh * ri                                  # first shell (module docstring)
-        tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
-        for c in range(colliders.count):
-            if colliders.collider_shape[c] == SHAPE_DOMAIN:
-                for w in ti.static(range(6)):
-                    phi, nw = colliders.wall_distance(c, w, xi)
-                    _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nw, phi - ri, d,
-                                      mm, reach, tol, mode, True, back)
-            else:
-                phi, nc = colliders.distance(c, xi)
-                _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nc, phi - ri, d,
-                                  mm, reach, tol, mode, False, back)
+        if changed[i] != 0:               # an incremental detection: changed particles only
+            xi = x[i]
+            ri = radius[i]
+            d = hh * v[i]
+            # a recheck pass: tested from the particle's impact time t on (see _PairVisitor.test)
+            t = start[i]
+            back = t * d
+            if t > 0:
+                xi = xi + back
+                d = (1.0 - t) * d
+            reach = sh * ri                                  # first shell (module docstring)
+            tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
+            for c in range(colliders.count):
+                if colliders.collider_shape[c] == SHAPE_DOMAIN:
+                    for w in ti.static(range(6)):
+                        phi, nw = colliders.wall_distance(c, w, xi)
+                        _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nw, phi - ri, d,
+                                          mm, reach, tol, mode, True, back)
+                else:
+                    phi, nc = colliders.distance(c, xi)
+                    _collider_contact(contacts, owners, o, write, colliders, c, i, xi, ri, nc, phi - ri, d,
+                                      mm, reach, tol, mode, False, back)
 
 
 @data_oriented
@@ -354,8 +375,9 @@ class NarrowPhase:
     a prefix sum, a writing pass.  Buffer order: particle-particle contacts by owner particle
     (the one that finds the pair in the grid) in the grid's visit order, then particle-collider
     contacts by particle, collider, wall — identical across runs, threads and archs for the
-    same particle order.  The slots are sized from the grid's capacity (``capacity`` here, or
-    on the first ``detect``) and allocated once.
+    same particle order (an incremental detection: the contacts it kept first, ``detect``).
+    The slots are sized from the grid's capacity (``capacity`` here, or on the first
+    ``detect``) and allocated once.
     """
 
     def __init__(self, real, capacity: int | None = None):
@@ -379,6 +401,15 @@ class NarrowPhase:
         self.particle_approach = ti.Vector.field(3, self.real, capacity)   # [m/s] S_i (module docstring)
         self.particle_reach = ti.field(self.real, capacity)      # [m] extra grid extent shell r/2 + f h s
         self.particle_start = ti.field(self.real, capacity)      # [-] recheck: impact time t, paths true from t on (0: whole step)
+        # what the last detection saw of each particle; changed since then (``mark``)
+        self.particle_changed = ti.field(ti.i32, capacity)        # 1: x, v or start differ (a full detection: all)
+        self.seen_x = ti.Vector.field(3, self.real, capacity)     # [m]
+        self.seen_v = ti.Vector.field(3, self.real, capacity)     # [m/s]
+        self.seen_start = ti.field(self.real, capacity)           # [-]
+        self.changed_stamp = ti.field(ti.i32, ())                 # incremental detections so far (Grid.cell_stamp)
+        self.particle_changed.fill(1)
+        self._all_changed = True                                  # host: particle_changed is 1 everywhere
+        self._last = None                                         # host: (contacts, grid) of the last detection
 
     def _visitor(self, state, model, contacts, mode: int, write: bool):
         key = (id(state), id(model), id(contacts), mode, write)
@@ -399,9 +430,46 @@ class NarrowPhase:
                          colliders if with_colliders else self, self.particle_approach, self.particle_reach,
                          float(h), float(reach), float(shell), with_colliders, self.serial)
 
+    @ti.kernel
+    def _mark(self, x: ti.template(), v: ti.template(), count: ti.template(), grid: ti.template(),
+              incremental: ti.template(), serial: ti.template()):
+        """``particle_changed``: 1 for every particle (a full detection), or (incremental) where
+        x, v or ``particle_start`` differ from what the last detection saw, with the grid
+        cells that hold such a particle stamped; then what this detection sees is kept."""
+        if ti.static(incremental):
+            self.changed_stamp[None] += 1
+        stamp = self.changed_stamp[None]
+        ti.loop_config(serialize=serial)
+        for i in range(count[None]):
+            xi = x[i]
+            vi = v[i]
+            si = self.particle_start[i]
+            changed = 1
+            if ti.static(incremental):
+                changed = 0
+                if (xi != self.seen_x[i]).any() or (vi != self.seen_v[i]).any() or si != self.seen_start[i]:
+                    changed = 1
+                    grid.stamp_neighbourhood(i, stamp)
+            self.particle_changed[i] = changed
+            self.seen_x[i] = xi
+            self.seen_v[i] = vi
+            self.seen_start[i] = si
+
     def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
-               margin: float = 0.0, clear: bool = True, reach: float = 0.0, shell: float = 0.0) -> None:
+               margin: float = 0.0, clear: bool = True, reach: float = 0.0, shell: float = 0.0,
+               incremental: bool = False, remember: bool = False) -> None:
         """Fill ``contacts`` with particle–particle and particle–collider contacts.
+
+        ``incremental``: ``contacts`` holds this detector's last detection, of the same
+        particles in the same step (h, margin, reach, shell, colliders), and only some
+        particles' x, v or ``particle_start`` have changed since (a recheck pass,
+        ``sim.world``).  A pair test reads only its two particles, so a contact of two
+        unchanged particles is what a new detection would find, bit for bit: those are kept
+        (``Contacts.keep_unchanged``), and only pairs with a changed particle are tested,
+        the grid skipping cells without one (``Grid._wanted``).  The same contact set as a
+        full detection (tests/test_recheck.py), in another order: the kept contacts first.
+        ``remember``: a full detection keeps what it saw, so that the next may be incremental
+        (an incremental one always does).
 
         ``grid`` must have been built this step from the same state (``grid.build(state,
         model, h, margin)``; with ``reach`` or ``shell`` > 0, after ``prepare`` and with
@@ -421,13 +489,26 @@ class NarrowPhase:
         self.step_shell[None] = shell
         with_colliders = colliders is not None and colliders.count > 0
         args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
-                contacts, self.owners, float(h), float(margin), float(shell), mode, self.particle_start)
+                contacts, self.owners, float(h), float(margin), float(shell), mode, self.particle_start,
+                self.particle_changed)
+        # incremental only over this detector's last detection into the same buffer and grid,
+        # if it remembered what it saw
+        incremental = incremental and clear and self._last == (id(contacts), id(grid))
+        self._last = (id(contacts), id(grid)) if remember or incremental else None
+        if incremental or remember or not self._all_changed:
+            self._mark(state.particle_x, state.particle_v, state.particle_count, grid, incremental, self.serial)
+            self._all_changed = not incremental
+        if incremental:     # the unchanged particles' contacts stay, in buffer order
+            contacts.keep_unchanged(self.particle_changed)
         # pass 1: contacts per owner
         _pair_count_kernel(grid, self._visitor(state, model, contacts, mode, False))
         if with_colliders:
             _collider_kernel(*args, False, self.serial)
         # offsets; contact_count <- base + total (may exceed the capacity: overflow)
-        self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
+        if incremental:
+            self.owners.exclusive_after(state.particle_count, 2 if with_colliders else 1, contacts.contact_count)
+        else:
+            self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
         # pass 2: the same tests, each contact written at its owner's next slot
         _pair_write_kernel(grid, self._visitor(state, model, contacts, mode, True))
         if with_colliders:

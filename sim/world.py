@@ -62,6 +62,7 @@ class WorldConfig:
     speculative_shell: float = 0.5              # [-] pairs closer than shell * r_min are contacts
     shock_propagation: bool = True              # bottom-up support pass after the contact sweeps (sim.shock)
     collision_passes: int = 0                   # detect + collision solve rounds per step; 0: auto (World.passes)
+    incremental_recheck: bool = True            # a recheck detects only what the last pass changed (NarrowPhase.detect)
     skip_inert_steps: bool = True               # no cluster build or solve in a step with no live contact (World._gate)
     skip_calm_detection: bool = True            # no detection either in a step proved inert without it (sim.calm)
 
@@ -81,7 +82,9 @@ class WorldConfig:
         are the contact solve's, not missed collisions), while the mid-air impact of two blocks
         went 0.46 -> 0.087 r at the same cost per step and the fountain 1.35 -> 0.51 r deepest
         per frame for 1.5x: scenes with sparse fast impacts ask for it with
-        ``physics.collision_passes``."""
+        ``physics.collision_passes``.  (Those figures predate the incremental recheck, which
+        detects again only the pairs of particles the last pass changed: the fountain's step
+        0.85-0.87x, a dam's 0.99x, docs/benchmarks.md "The incremental recheck".)"""
         if self.collision_passes > 0:
             return int(self.collision_passes)
         return 1 if float(np.linalg.norm(self.gravity)) > 0 else 8
@@ -363,10 +366,12 @@ class World:
                             cfg.speculative_shell)
         self.grid.build(self.state, self.model, self.h, self.margin, reach=self.narrow.particle_reach)
 
-    def _detect(self):
+    def _detect(self, incremental: bool = False):
+        # a step's first detection remembers what it saw where a recheck may follow it
+        remember = self.cfg.incremental_recheck and self.cfg.passes() > 1
         self.narrow.detect(self.state, self.model, self.grid, self.colliders, self.contacts, self.h,
                            self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach,
-                           shell=self.cfg.speculative_shell)
+                           shell=self.cfg.speculative_shell, incremental=incremental, remember=remember)
 
     def _found(self) -> tuple:
         """Contacts the last detection found, and whether any is live (1) or the step is
@@ -391,10 +396,12 @@ class World:
             self.detections_skipped += 1
             self.penetration_step.fill(0)
             return
-        self._detect()
+        # a recheck (report False) keeps the contacts of the particles its pass left unchanged
+        self._detect(incremental=not report and self.cfg.incremental_recheck)
         pushed, live = self._found()
         if pushed > self.contacts.capacity:
             # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
+            # (in full: the new buffer holds no last detection)
             self.contact_grows += 1
             self._allocate_contacts(2 * pushed)
             self._detect()
@@ -507,7 +514,8 @@ class World:
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
     RECONFIGURABLE = ("dt", "solver_iterations", "solver_mode", "ccd", "speculative_reach",
-                      "speculative_shell", "collision_passes", "skip_inert_steps", "skip_calm_detection")
+                      "speculative_shell", "collision_passes", "incremental_recheck", "skip_inert_steps",
+                      "skip_calm_detection")
 
     def reconfigure(self, **changes) -> None:
         """Replace the settings in ``RECONFIGURABLE`` (ValueError for any other key); the values

@@ -375,6 +375,24 @@ def test_recheck_catches_a_bounce_into_a_neighbour():
     assert abs(gaps1[1] + 1.15 * r) <= tol_x + 1e-12, gaps1 / r     # the overlap the recheck removes
 
 
+def elastic_gas(**changes):
+    """512 particles (r = 1/60 m, 1 g) on a cubic lattice in a box of side 0.37 m with e = 1
+    walls, 20 % volume fraction (gaps ~0.8 r), unit speeds in random directions (seeded, zero
+    mean), e = 1, no gravity, h = 1/120 s (~0.5 r a step), on the runtime started last;
+    ``changes`` go to the WorldConfig.  Returns the World and the initial velocities."""
+    from sim.world import WorldConfig
+    rng = np.random.default_rng(11)
+    r, h, side, k = 1 / 60, 1 / 120, 0.6 * 8 / 13, 8
+    g = (np.arange(k) + 0.5) / k
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) * side
+    v = rng.normal(0, 1, x.shape)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    v -= v.mean(axis=0)
+    cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
+                      domain_max=(side, side, side), domain_restitution=1.0, **changes)
+    return world(cfg, x, v, r, 1e-3), v
+
+
 def test_an_elastic_gas_stays_apart_with_the_recheck():
     # Reference: elastic hard spheres never overlap (the event-driven solution), and every
     # Eq. 9-10 exchange with e = 1 keeps the pair's kinetic energy.  A step-based solver
@@ -389,18 +407,8 @@ def test_an_elastic_gas_stays_apart_with_the_recheck():
     # well under 1e-11 (f64).  512 particles, 20 % volume fraction (gaps ~0.8 r), speeds
     # ~1 m/s = 0.5 r a step, e = 1 walls, no gravity, 150 steps.
     rt = runtime_for("cpu", "f64")
-    from sim.world import WorldConfig
-    rng = np.random.default_rng(11)
-    r, h, side, k = 1 / 60, 1 / 120, 0.6 * 8 / 13, 8
-    g = (np.arange(k) + 0.5) / k
-    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) * side
-    v = rng.normal(0, 1, x.shape)
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    v -= v.mean(axis=0)
-    cfg = WorldConfig(dt=h, gravity=(0.0, 0.0, 0.0), restitution=1.0, domain_min=(0, 0, 0),
-                      domain_max=(side, side, side), domain_restitution=1.0)
-    assert cfg.passes() == 8
-    w = world(cfg, x, v, r, 1e-3)
+    w, v = elastic_gas()
+    assert w.cfg.passes() == 8
     ke0 = 0.5e-3 * np.sum(v ** 2)
     deepest = []
     for _ in range(150):
