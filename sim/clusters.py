@@ -170,14 +170,20 @@ class Clusters:
     # ---------------------------------------------------------------- components
     @ti.kernel
     def _reset(self, n: ti.i32):
+        self._reset_loop(n, 1)
+
+    @ti.func
+    def _reset_loop(self, n, on):
+        # where ``on`` (a runtime flag): every particle its own root, no incident contacts
         ti.loop_config(serialize=self.serial)
-        for i in range(n):
+        for i in range(n * on):
             self.particle_cluster[i] = i
             self.particle_contact_start[i] = 0
             self.particle_key_start[i] = 0
             self.particle_label_size[i] = 0
-        self.particle_contact_start[n] = 0
-        self.particle_key_start[n] = 0
+        if on != 0:
+            self.particle_contact_start[n] = 0
+            self.particle_key_start[n] = 0
 
     @ti.func
     def _hook_loop(self, contacts: ti.template(), m, round_):
@@ -192,9 +198,15 @@ class Clusters:
                     self.changed[None] = round_ + 1      # every writer stores the same value
 
     @ti.kernel
-    def _hook_and_jump(self, contacts: ti.template(), m: ti.i32, n: ti.i32, round_: ti.i32):
-        self._hook_loop(contacts, m, round_)
-        self._jump_loop(n)
+    def _hook_and_jump(self, contacts: ti.template(), m: ti.i32, n: ti.i32, round_: ti.i32, reset: ti.i32,
+                       rounds: ti.template()):
+        # ``rounds`` hook + jump rounds from round ``round_`` (after the reset, where ``reset``)
+        if reset != 0:
+            self.changed[None] = 0
+        self._reset_loop(n, reset)
+        for r in ti.static(range(rounds)):
+            self._hook_loop(contacts, m, round_ + r)
+            self._jump_loop(n)
 
     @ti.func
     def _jump_loop(self, n):
@@ -377,19 +389,21 @@ class Clusters:
         assert n <= self.particle_capacity and m <= self.contact_capacity
         self.contact_stored = m
         self.build_serial += 1
-        self._reset(n)
         # Components: hook and jump until a hook round changes nothing.  Rounds are launched
         # in batches as long as the last build needed (the contact graph changes little from
         # step to step), and the flag is read once per batch: a round after the fixed point
         # changes nothing, so the extra rounds of a batch only cost their launch and pass.
-        # ``changed`` holds 1 + the last round that hooked anything.
+        # ``changed`` holds 1 + the last round that hooked anything.  The first round's
+        # launch starts with the reset (every particle its own root, ``changed`` 0).
         rounds = 0
         batch = max(1, self.hook_rounds)
-        self.changed[None] = 0
         while True:
-            for _ in range(batch):
-                self._hook_and_jump(contacts, m, n, rounds)
-                rounds += 1
+            left = batch
+            while left > 0:         # two rounds a launch where two are due
+                pair = 2 if left >= 2 else 1
+                self._hook_and_jump(contacts, m, n, rounds, int(rounds == 0), pair)
+                rounds += pair
+                left -= pair
             last = int(self.changed[None])   # one host read per batch
             if last < rounds:                # round ``rounds - 1`` hooked nothing: fixed point
                 break

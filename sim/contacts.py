@@ -17,7 +17,7 @@ found, so ``overflowed()`` reports it and the caller grows the buffer (a new ``C
 redoes the step.  Contacts are never dropped silently.
 
 An incremental recheck (``NarrowPhase.detect(incremental=True)``) first keeps the contacts
-whose particles did not change since the last detection (``keep_unchanged``: a stable
+whose particles did not change since the last detection (``keep_pass``: a stable
 compaction, in buffer order), then appends those of the changed particles.
 """
 
@@ -38,9 +38,12 @@ class Contacts:
         self.contact_gap = ti.field(real, self.capacity)              # [m] signed, <0 penetration
         self.contact_toi = ti.field(real, self.capacity)              # [-] fraction of step in [0,1]
         self.contact_count = ti.field(ti.i32, ())                     # contacts found this step
-        self._keep = None                                             # keep_unchanged's buffers (first use)
+        self.keeps = False                                            # keep_pass's buffers allocated (allocate_keep)
 
-    def _keep_buffers(self) -> None:
+    def allocate_keep(self) -> None:
+        """The buffers of ``keep_pass`` (once; a World that rechecks incrementally)."""
+        if self.keeps:
+            return
         c, real = self.capacity, self.real
         self.keep_flag = ti.field(ti.i32, c)                 # 1: both particles unchanged
         self.keep_start = ti.field(ti.i32, c)                # its index among the kept
@@ -49,22 +52,19 @@ class Contacts:
         self.kept_normal = ti.Vector.field(3, real, c)
         self.kept_gap = ti.field(real, c)
         self.kept_toi = ti.field(real, c)
-        serial = serial_loops(c)
-        self._keep = (PrefixScan(c, serial=serial), serial)
+        self.keep_serial = serial_loops(c)
+        self.keep_scan = PrefixScan(c, serial=self.keep_serial)
         self._keep_counts = Counts(self.keep_flag, self.keep_start)
+        self.keeps = True
 
-    def keep_unchanged(self, dirty) -> None:
-        """Keep the stored contacts whose particles are all unchanged (``dirty[i] == 0``; a
-        collider contact: its particle), in buffer order, at the front of the buffer;
-        ``contact_count`` <- how many.  On the device (no host read)."""
-        if self._keep is None:
-            self._keep_buffers()
-        self._keep_kernel(dirty, self._keep[0], self._keep[1])
-
-    @ti.kernel
-    def _keep_kernel(self, dirty: ti.template(), scan: ti.template(), serial: ti.template()):
-        m = ti.min(self.contact_count[None], self.capacity)
-        ti.loop_config(serialize=serial)
+    @ti.func
+    def keep_pass(self, dirty: ti.template(), on):
+        """Where ``on`` (a runtime flag: off, no contact is touched): keep the stored contacts
+        whose particles are all unchanged (``dirty[i] == 0``; a collider contact: its
+        particle), in buffer order, at the front of the buffer; ``contact_count`` <- how many.
+        Top-level loops, for the caller's kernel (``NarrowPhase``); after ``allocate_keep``."""
+        m = ti.min(self.contact_count[None], self.capacity) * on
+        ti.loop_config(serialize=self.keep_serial)
         for k in range(m):
             keep = 1
             if dirty[self.contact_a[k]] != 0:
@@ -74,8 +74,8 @@ class Contacts:
                 if dirty[b] != 0:
                     keep = 0
             self.keep_flag[k] = keep
-        scan.exclusive_in_kernel(self._keep_counts, 0, m, 0)
-        ti.loop_config(serialize=serial)
+        self.keep_scan.exclusive_in_kernel(self._keep_counts, 0, m, 0)
+        ti.loop_config(serialize=self.keep_serial)
         for k in range(m):
             if self.keep_flag[k] != 0:
                 d = self.keep_start[k]
@@ -84,14 +84,15 @@ class Contacts:
                 self.kept_normal[d] = self.contact_normal[k]
                 self.kept_gap[d] = self.contact_gap[k]
                 self.kept_toi[d] = self.contact_toi[k]
-        ti.loop_config(serialize=serial)
-        for k in range(scan.total[0]):
+        ti.loop_config(serialize=self.keep_serial)
+        for k in range(self.keep_scan.total[0] * on):
             self.contact_a[k] = self.kept_a[k]
             self.contact_b[k] = self.kept_b[k]
             self.contact_normal[k] = self.kept_normal[k]
             self.contact_gap[k] = self.kept_gap[k]
             self.contact_toi[k] = self.kept_toi[k]
-        self.contact_count[None] = scan.total[0]
+        if on != 0:
+            self.contact_count[None] = self.keep_scan.total[0]
 
     def pushed(self) -> int:
         """Contacts found by the last detection (may exceed the capacity)."""

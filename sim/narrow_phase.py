@@ -186,7 +186,7 @@ class _PairVisitor:
         return hit, a, b, normal, gap, toi
 
     # the grid's filter (``Grid._wanted``): pairs with a changed particle only.  A full
-    # detection marks every particle changed (``NarrowPhase.mark``), so it visits every pair
+    # detection marks every particle changed (``NarrowPhase._mark_pass``), so it visits every pair
     filtered = True
 
     @ti.func
@@ -230,6 +230,11 @@ def _store(contacts, k, a, b, normal, gap, toi):
 
 @ti.kernel
 def _pair_count_kernel(grid: ti.template(), visitor: ti.template()):
+    _pair_count_pass(grid, visitor)
+
+
+@ti.func
+def _pair_count_pass(grid: ti.template(), visitor: ti.template()):
     # pass 1: count owner i's contacts, keep the first OWNER_LIST partners
     narrow = visitor.narrow
     for i in range(grid.particle_total[None]):
@@ -238,8 +243,8 @@ def _pair_count_kernel(grid: ti.template(), visitor: ti.template()):
         narrow.owner_end[i] = narrow.owners.slot[i]          # the count, until pass 2
 
 
-@ti.kernel
-def _pair_write_kernel(grid: ti.template(), visitor: ti.template()):
+@ti.func
+def _pair_write_pass(grid: ti.template(), visitor: ti.template()):
     # pass 2 (after the scan: slot[i] = first index of owner i): from the list, or for owners
     # with more than OWNER_LIST contacts by scanning the grid again
     narrow = visitor.narrow
@@ -328,11 +333,12 @@ def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         extent[i] = ti.cast(0.5 * shell, extent.dtype) * ri + ti.cast(reach_factor, extent.dtype) * hh * S.norm()
 
 
-@ti.kernel
-def _collider_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
-                     colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
-                     h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(), start: ti.template(),
-                     changed: ti.template(), write: ti.template(), serial: ti.template()):
+@ti.func
+def _collider_pass(x: ti.template(), v: ti.template(), radius: ti.template(), count: ti.template(),
+                   colliders: ti.template(), contacts: ti.template(), owners: ti.template(),
+                   h, margin, shell, mode: ti.template(), start: ti.template(),
+                   changed: ti.template(), write: ti.template(), serial: ti.template()):
+    # the particle-collider contacts of owners [n, 2n) (count or write), one top-level loop
     hh = ti.cast(h, colliders.real)
     mm = ti.cast(margin, colliders.real)
     sh = ti.cast(shell, colliders.real)
@@ -430,22 +436,23 @@ class NarrowPhase:
                          colliders if with_colliders else self, self.particle_approach, self.particle_reach,
                          float(h), float(reach), float(shell), with_colliders, self.serial)
 
-    @ti.kernel
-    def _mark(self, x: ti.template(), v: ti.template(), count: ti.template(), grid: ti.template(),
-              incremental: ti.template(), serial: ti.template()):
-        """``particle_changed``: 1 for every particle (a full detection), or (incremental) where
-        x, v or ``particle_start`` differ from what the last detection saw, with the grid
-        cells that hold such a particle stamped; then what this detection sees is kept."""
-        if ti.static(incremental):
+    @ti.func
+    def _mark_pass(self, x: ti.template(), v: ti.template(), count: ti.template(), grid: ti.template(),
+                   on, incremental):
+        """Where ``on``: ``particle_changed`` = 1 for every particle (a full detection), or
+        (``incremental``) where x, v or ``particle_start`` differ from what the last detection
+        saw, with the grid cells around such a particle stamped; then what this detection
+        sees is kept.  Runtime flags: one compiled count pass serves every detection."""
+        if incremental != 0:
             self.changed_stamp[None] += 1
         stamp = self.changed_stamp[None]
-        ti.loop_config(serialize=serial)
-        for i in range(count[None]):
+        ti.loop_config(serialize=self.serial)
+        for i in range(count[None] * on):
             xi = x[i]
             vi = v[i]
             si = self.particle_start[i]
             changed = 1
-            if ti.static(incremental):
+            if incremental != 0:
                 changed = 0
                 if (xi != self.seen_x[i]).any() or (vi != self.seen_v[i]).any() or si != self.seen_start[i]:
                     changed = 1
@@ -454,6 +461,30 @@ class NarrowPhase:
             self.seen_x[i] = xi
             self.seen_v[i] = vi
             self.seen_start[i] = si
+
+    @ti.kernel
+    def _count_kernel(self, grid: ti.template(), visitor: ti.template(), colliders: ti.template(),
+                      count: ti.template(), h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(),
+                      with_colliders: ti.template(), keeps: ti.template(), mark: ti.i32, incremental: ti.i32):
+        # pass 1 in one launch: the change mark, the kept contacts (``keeps``: a buffer with
+        # keep_pass's fields), the pair counts, the collider counts (top-level loops, in order)
+        self._mark_pass(visitor.x, visitor.v, count, grid, mark, incremental)
+        if ti.static(keeps):
+            visitor.contacts.keep_pass(self.particle_changed, incremental)
+        _pair_count_pass(grid, visitor)
+        if ti.static(with_colliders):
+            _collider_pass(visitor.x, visitor.v, visitor.radius, count, colliders, visitor.contacts, self.owners,
+                           h, margin, shell, mode, self.particle_start, self.particle_changed, False, self.serial)
+
+    @ti.kernel
+    def _write_kernel(self, grid: ti.template(), visitor: ti.template(), colliders: ti.template(),
+                      count: ti.template(), h: ti.f64, margin: ti.f64, shell: ti.f64, mode: ti.template(),
+                      with_colliders: ti.template()):
+        # pass 2 in one launch: pair contacts, then collider contacts
+        _pair_write_pass(grid, visitor)
+        if ti.static(with_colliders):
+            _collider_pass(visitor.x, visitor.v, visitor.radius, count, colliders, visitor.contacts, self.owners,
+                           h, margin, shell, mode, self.particle_start, self.particle_changed, True, self.serial)
 
     def detect(self, state, model, grid, colliders, contacts, h: float, ccd_mode: str = "auto",
                margin: float = 0.0, clear: bool = True, reach: float = 0.0, shell: float = 0.0,
@@ -465,7 +496,7 @@ class NarrowPhase:
         particles' x, v or ``particle_start`` have changed since (a recheck pass,
         ``sim.world``).  A pair test reads only its two particles, so a contact of two
         unchanged particles is what a new detection would find, bit for bit: those are kept
-        (``Contacts.keep_unchanged``), and only pairs with a changed particle are tested,
+        (``Contacts.keep_pass``), and only pairs with a changed particle are tested,
         the grid skipping cells without one (``Grid._wanted``).  The same contact set as a
         full detection (tests/test_recheck.py), in another order: the kept contacts first.
         ``remember``: a full detection keeps what it saw, so that the next may be incremental
@@ -488,31 +519,28 @@ class NarrowPhase:
         self.step_reach[None] = reach
         self.step_shell[None] = shell
         with_colliders = colliders is not None and colliders.count > 0
-        args = (state.particle_x, state.particle_v, model.particle_radius, state.particle_count, colliders,
-                contacts, self.owners, float(h), float(margin), float(shell), mode, self.particle_start,
-                self.particle_changed)
         # incremental only over this detector's last detection into the same buffer and grid,
         # if it remembered what it saw
         incremental = incremental and clear and self._last == (id(contacts), id(grid))
         self._last = (id(contacts), id(grid)) if remember or incremental else None
-        if incremental or remember or not self._all_changed:
-            self._mark(state.particle_x, state.particle_v, state.particle_count, grid, incremental, self.serial)
+        mark = incremental or remember or not self._all_changed
+        if mark:
             self._all_changed = not incremental
-        if incremental:     # the unchanged particles' contacts stay, in buffer order
-            contacts.keep_unchanged(self.particle_changed)
-        # pass 1: contacts per owner
-        _pair_count_kernel(grid, self._visitor(state, model, contacts, mode, False))
-        if with_colliders:
-            _collider_kernel(*args, False, self.serial)
+        if remember or incremental:
+            contacts.allocate_keep()
+        scalars = (state.particle_count, float(h), float(margin), float(shell), mode, with_colliders)
+        # pass 1: the change mark, the kept contacts (incremental: the unchanged particles'
+        # contacts stay, in buffer order), contacts per owner
+        self._count_kernel(grid, self._visitor(state, model, contacts, mode, False), colliders if with_colliders else self,
+                           *scalars, contacts.keeps, int(mark), int(incremental))
         # offsets; contact_count <- base + total (may exceed the capacity: overflow)
         if incremental:
             self.owners.exclusive_after(state.particle_count, 2 if with_colliders else 1, contacts.contact_count)
         else:
             self.owners.exclusive(state.particle_count, 2 if with_colliders else 1, contacts.contact_count, base)
         # pass 2: the same tests, each contact written at its owner's next slot
-        _pair_write_kernel(grid, self._visitor(state, model, contacts, mode, True))
-        if with_colliders:
-            _collider_kernel(*args, True, self.serial)
+        self._write_kernel(grid, self._visitor(state, model, contacts, mode, True), colliders if with_colliders else self,
+                           *scalars)
 
 
 def _default_narrow(grid) -> NarrowPhase:

@@ -72,14 +72,14 @@ class ShockPass:
     def _height(self, x):
         return x.dot(ti.Vector([self.parameter[2], self.parameter[3], self.parameter[4]]))
 
-    @ti.kernel
+    @ti.func
     def _band_low(self, state: ti.template()):
         self.band_low[None] = 2147483647
         for i in range(state.particle_count[None]):
             ti.atomic_min(self.band_low[None], ti.cast(ti.floor(self._height(state.particle_x[i]) / self.parameter[1]),
                                                        ti.i32))
 
-    @ti.kernel
+    @ti.func
     def _band_count(self, state: ti.template()):
         for b in range(MAX_BANDS):
             self.band_fill[b] = 0
@@ -91,22 +91,22 @@ class ShockPass:
             if b >= 0:
                 ti.atomic_add(self.band_fill[b], 1)
 
-    @ti.kernel
+    @ti.func
     def _band_scan(self):
         # band_start = band_fill = exclusive prefix sum of the band counts (sim.scan)
         self.scan.exclusive_in_kernel(self._band_counts, 0, MAX_BANDS, 0)
         self.band_start[MAX_BANDS] = self.scan.total[0]
         self.band_count[None] = self.scan.used[0]
 
-    @ti.kernel
+    @ti.func
     def _band_scatter(self, state: ti.template()):
         for i in range(state.particle_count[None]):
             b = self.particle_band[i]
             if b >= 0:
                 self.band_order[ti.atomic_add(self.band_fill[b], 1)] = i
 
-    @ti.kernel
-    def _ground(self, state: ti.template(), contacts: ti.template(), clusters: ti.template(), m: ti.i32):
+    @ti.func
+    def _ground(self, state: ti.template(), contacts: ti.template(), clusters: ti.template(), m):
         for i in range(state.particle_count[None]):
             self.label_grounded[i] = 0
         for k in range(m):            # every writer stores the same 1: no race on the value
@@ -151,11 +151,31 @@ class ShockPass:
                 state.particle_v[i] = v
                 ti.atomic_add(self.changed[None], 1)
 
-    @ti.kernel
+    @ti.func
     def _solve_serial(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template()):
         ti.loop_config(serialize=True)
         for j in range(self.band_start[self.band_count[None]]):
             self._project(state, model, contacts, clusters, self.band_order[j])
+
+    @ti.kernel
+    def _bands(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
+               m: ti.i32, h: ti.f64, w: ti.f64, up0: ti.f64, up1: ti.f64, up2: ti.f64, serial: ti.template()):
+        # the parameters (kernel arguments: no host write), the grounded clusters, the band
+        # sort and (``serial``: one thread) the projection, in one launch (top-level loops in
+        # this order, as six launches did)
+        self.parameter[0] = h
+        self.parameter[1] = w
+        self.parameter[2] = up0
+        self.parameter[3] = up1
+        self.parameter[4] = up2
+        self.changed[None] = 0
+        self._ground(state, contacts, clusters, m)
+        self._band_low(state)
+        self._band_count(state)
+        self._band_scan()
+        self._band_scatter(state)
+        if ti.static(serial):
+            self._solve_serial(state, model, contacts, clusters)
 
     @ti.kernel
     def _solve_band(self, state: ti.template(), model: ti.template(), contacts: ti.template(), clusters: ti.template(),
@@ -166,20 +186,9 @@ class ShockPass:
     def velocities(self, state, model, contacts, clusters, *, h: float, up, band_width: float) -> None:
         """Sort the particles into bands and project their velocities onto their supports,
         bottom band first (``changed_count()`` says how many it changed)."""
-        p = self.parameter
-        p[0] = h
-        p[1] = band_width
-        for d in range(3):
-            p[2 + d] = float(up[d])
-        self.changed[None] = 0
-        self._ground(state, contacts, clusters, clusters.contact_stored)
-        self._band_low(state)
-        self._band_count(state)
-        self._band_scan()
-        self._band_scatter(state)
-        if self.serial:
-            self._solve_serial(state, model, contacts, clusters)
-        else:
+        self._bands(state, model, contacts, clusters, clusters.contact_stored, float(h), float(band_width),
+                    float(up[0]), float(up[1]), float(up[2]), self.serial)
+        if not self.serial:
             starts = self.band_start.to_numpy()[: int(self.band_count[None]) + 1]
             for b in range(len(starts) - 1):
                 if starts[b + 1] > starts[b]:

@@ -100,7 +100,8 @@ def _blocks(incremental: bool):
 def test_incremental_recheck_under_gravity_with_walls_gives_the_same_bits():
     # The set at every recheck equals the full detection's (the reference, as above).  And
     # since the clusters order the contacts by key (a, b, gap, normal) whatever order the
-    # buffer holds them in (sim.clusters), every later stage sees the same sequence: the
+    # buffer holds them in (sim.clusters, deterministic mode: the cpu default), every later
+    # stage sees the same sequence: the
     # World with incremental rechecks must end bit for bit where the full rechecks end.
     runtime_for("cpu", "f32")
     worlds = [_blocks(False), _blocks(True)]
