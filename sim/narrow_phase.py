@@ -185,8 +185,9 @@ class _PairVisitor:
             gap -= back.dot(normal)                       # carried back to t = 0
         return hit, a, b, normal, gap, toi
 
-    # the grid's filter (``Grid._wanted``): pairs with a changed particle only.  A full
-    # detection marks every particle changed (``NarrowPhase._mark_pass``), so it visits every pair
+    # the grid's filter (``Grid._owner_wanted``, ``Grid._cells_wanted``): pairs with a changed
+    # particle only.  A full detection marks every particle changed (``NarrowPhase._mark_pass``),
+    # so it visits every pair
     filtered = True
 
     @ti.func
