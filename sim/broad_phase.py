@@ -224,24 +224,24 @@ class Grid:
     @ti.func
     def _scan_cell(self, lvl, i, q, owner_only, visitor: ti.template()):
         """Visit candidates j in cell q of level lvl (only j > i when owner_only)."""
-        if self.cell_valid(lvl, q) and self._cells_wanted(lvl, i, self.cell_id(lvl, q), self.cell_id(lvl, q),
-                                                          visitor):
+        if self.cell_valid(lvl, q):
             cid = self.cell_id(lvl, q)
-            start = self.cell_start[lvl, cid]
-            xi = self.particle_mid[i]
-            ei = self.particle_extent[i]
-            base = lvl * self.level_count[0]
-            for k in range(start, start + self.cell_count[lvl, cid]):
-                j = self.cell_entries[lvl, k]
-                take = j != i                     # all of a forward cell / other level
-                if owner_only:
-                    take = j > i                  # own cell: the lower index owns the pair
-                if take and self._near(xi, ei, base + k):
-                    # a hashed slot may be shared by another cell: not ours (only hashed
-                    # levels come here, dense ones scan rows); tested second, as it reads
-                    # particle j's own row
-                    if (self.particle_cell_q[lvl, j] == q).all():
-                        visitor.visit(i, j)
+            if self._cells_wanted(lvl, i, cid, cid, visitor):
+                start = self.cell_start[lvl, cid]
+                xi = self.particle_mid[i]
+                ei = self.particle_extent[i]
+                base = lvl * self.level_count[0]
+                for k in range(start, start + self.cell_count[lvl, cid]):
+                    j = self.cell_entries[lvl, k]
+                    take = j != i                     # all of a forward cell / other level
+                    if owner_only:
+                        take = j > i                  # own cell: the lower index owns the pair
+                    if take and self._near(xi, ei, base + k):
+                        # a hashed slot may be shared by another cell: not ours (only hashed
+                        # levels come here, dense ones scan rows); tested second, as it reads
+                        # particle j's own row
+                        if (self.particle_cell_q[lvl, j] == q).all():
+                            visitor.visit(i, j)
 
     @ti.func
     def _near(self, xi, ei, e):
