@@ -200,6 +200,12 @@ class Grid:
         return cid
 
     @ti.func
+    def _neighbour(self, o):
+        """Offset of neighbour o in 0..26 of a cell (o = 13: the cell itself; 14..26 the
+        lexicographically forward ones)."""
+        return ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
+
+    @ti.func
     def cell_valid(self, lvl, q):
         ok = True
         if ti.static(not self.hashed):
@@ -337,7 +343,7 @@ class Grid:
         q = self.particle_cell_q[lvl, i]
         self.cell_held_stamp[lvl, self.particle_cell[i]] = stamp
         for o in range(27):
-            qq = q + ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
+            qq = q + self._neighbour(o)
             ok = True
             if self._dense(lvl):                 # no neighbour past a dense box's faces
                 ok = (qq >= 0).all() and (qq < self.level_dims[lvl]).all()
@@ -366,8 +372,7 @@ class Grid:
                     if not owner_only:
                         o_first = 0
                     for o in range(o_first, 27):
-                        off = ti.Vector([o // 9 - 1, (o // 3) % 3 - 1, o % 3 - 1])
-                        self._scan_cell(lvl, i, q + off, owner_only and o == 13, visitor)
+                        self._scan_cell(lvl, i, q + self._neighbour(o), owner_only and o == 13, visitor)
 
     # ------------------------------------------------------------------ build passes (one kernel: _build_kernel)
     @ti.func
