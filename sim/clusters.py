@@ -126,7 +126,8 @@ class Clusters:
       included), and for ``c < cluster_count``: ``cluster_root[c]`` (its label),
       ``cluster_start[c]``, ``cluster_contact_count[c]``, ``cluster_size[c]`` (particles);
     * ``cluster_size_histogram[i]``: clusters of ``2**i <= size < 2**(i+1)`` particles;
-      ``cluster_largest[None]``: particles in the largest cluster.
+      ``cluster_largest[None]``: particles in the largest cluster;
+      ``cluster_most_contacts[None]``: contacts of the cluster with the most.
 
     ``deterministic=False`` skips the per-particle key sort: cheaper, but the key ranks,
     the order inside a cluster and the colouring then follow the push order.
@@ -156,6 +157,7 @@ class Clusters:
         self.cluster_size = ti.field(ti.i32, C)                # particles of cluster c
         self.cluster_count = ti.field(ti.i32, ())
         self.cluster_largest = ti.field(ti.i32, ())
+        self.cluster_most_contacts = ti.field(ti.i32, ())
         self.cluster_size_histogram = ti.field(ti.i32, HISTOGRAM_BINS)
         self.changed = ti.field(ti.i32, ())
         self.scan = PrefixScan(max(P + 1, C + 1, RADIX * _blocks(C) + 1), block=BLOCK, serial=self.serial)
@@ -359,9 +361,12 @@ class Clusters:
         for b in range(HISTOGRAM_BINS):
             self.cluster_size_histogram[b] = 0
         self.cluster_largest[None] = 0
+        self.cluster_most_contacts[None] = 0
         ti.loop_config(serialize=self.serial)
         for c in range(self.cluster_count[None]):
-            self.cluster_contact_count[c] = self.cluster_start[c + 1] - self.cluster_start[c]
+            count = self.cluster_start[c + 1] - self.cluster_start[c]
+            self.cluster_contact_count[c] = count
+            ti.atomic_max(self.cluster_most_contacts[None], count)
             size = self.particle_label_size[self.cluster_root[c]]
             self.cluster_size[c] = size
             bin_ = 0
@@ -444,6 +449,7 @@ class Clusters:
     def _clear_statistics(self):
         self.cluster_count[None] = 0
         self.cluster_largest[None] = 0
+        self.cluster_most_contacts[None] = 0
         self.cluster_start[0] = 0
         ti.loop_config(serialize=True)          # 32 bins: no dispatch to the thread pool
         for b in range(HISTOGRAM_BINS):

@@ -319,8 +319,8 @@ class GaussSeidel:
         # None: one thread per cluster whatever its size (Vulkan, or asked for)
         self.slabs = slabs
         self.has_slabs = slabs is not None
-        # host: sweep big clusters in slabs this solve (``note_largest_cluster`` turns it off
-        # while the last frame had no cluster near the size: small scenes skip the launches);
+        # host: sweep big clusters in slabs this solve (``note_most_contacts`` turns it off
+        # while the last frame had no cluster of more than the threshold: no slab launches);
         # device: the same for the kernels (a big cluster is swept by one or the other)
         self.use_slabs = self.has_slabs
         self.slabs_on = ti.field(ti.i32, ())
@@ -433,14 +433,16 @@ class GaussSeidel:
                     for c in range(c0, c1):
                         self._cluster(op, state, model, contacts, clusters, extra, c, iterations, True)
 
-    def note_largest_cluster(self, particles: int) -> None:
-        """The slab hint, from the host's last copy of the cluster events (once a frame):
-        the slab sweeps run while a cluster of ``particles`` may hold more than their
-        threshold of contacts, else their launches are skipped.  0 (no cluster: free fall, no
-        solve at all) keeps the last choice, so a falling pile sweeps in slabs from its first
-        contact."""
-        if self.has_slabs and particles > 0:
-            self.use_slabs = particles * slabs_module.MAX_CONTACTS_PER_PARTICLE > self.slabs.big_cluster
+    def note_most_contacts(self, contacts: int) -> None:
+        """The slab hint, from the host's last copy of the cluster events (once a frame): the
+        slab sweeps (and their order's build) run while the last frame had a cluster of more
+        than their threshold of contacts, else their launches are skipped (a fountain's pool
+        of 41k contacts paid ~10 ms a step for slab launches with nothing in them).  A cluster
+        that grows past the threshold within a frame is swept in the cluster order until the
+        next copy, which is correct, only slower.  0 (no cluster: free fall, no solve at all)
+        keeps the last choice, so a falling block sweeps in slabs from its first contact."""
+        if self.has_slabs and contacts > 0:
+            self.use_slabs = contacts > self.slabs.big_cluster
 
     @ti.kernel
     def sweep_slabs(self, op: ti.template(), state: ti.template(), model: ti.template(),

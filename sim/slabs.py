@@ -62,9 +62,6 @@ _BOUNDS_BLOCK = 64    # particles per block of the bounds reduction (100k: 1,563
 # the work on every SPREAD-th, each thread gets its half of the slabs (measured on the
 # 2-core VM: 17 equal tasks 60 -> 31 ms).
 SPREAD = 512
-# Contacts a cluster may have per particle (a particle has at most ~12 touching neighbours, a
-# dense cluster ~6 contacts a particle): the slab hint (``GaussSeidel.note_largest_cluster``)
-MAX_CONTACTS_PER_PARTICLE = 12
 
 
 @data_oriented

@@ -194,9 +194,11 @@ def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.templat
 
 @ti.kernel
 def _log_clusters(clusters: ti.template(), log: ti.template(), row: ti.i32):
-    """Row ``row`` of the device-side cluster event log: count, largest, log2 size histogram."""
+    """Row ``row`` of the device-side cluster event log: count, largest, log2 size histogram,
+    and (last, for the slab hint, not an event) the most contacts of a cluster."""
     log[row, 0] = clusters.cluster_count[None]
     log[row, 1] = clusters.cluster_largest[None]
+    log[row, 2 + HISTOGRAM_BINS] = clusters.cluster_most_contacts[None]
     for b in range(HISTOGRAM_BINS):
         log[row, 2 + b] = clusters.cluster_size_histogram[b]
 
@@ -288,7 +290,7 @@ class World:
         self.narrow = NarrowPhase(real, n)
         self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step
         self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
-        self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 2 + HISTOGRAM_BINS))
+        self.cluster_log = ti.field(ti.i32, (LOG_ROWS, 3 + HISTOGRAM_BINS))
         self._gate = ti.field(ti.i32, 2)               # contacts found, live (``_gate_kernel``)
         self._calm_proof = None
         self._set_gate()
@@ -625,11 +627,11 @@ class World:
         if not self._log_rows:
             return
         rows = self.cluster_log.to_numpy()[: self._log_rows]
-        self.cluster_events.extend(self._log_steps, rows)
+        self.cluster_events.extend(self._log_steps, rows[:, : 2 + HISTOGRAM_BINS])
         self._log_rows = 0
         self._log_steps = []
         if getattr(self, "solver", None) is not None:
-            self.solver.gauss_seidel.note_largest_cluster(int(rows[:, 1].max()))
+            self.solver.gauss_seidel.note_most_contacts(int(rows[:, 2 + HISTOGRAM_BINS].max()))
 
     def _check(self, stage: str) -> None:
         bad = self.health_probe.first_bad_particle(self.state, self.position_limit, self.cfg.speed_limit)

@@ -62,6 +62,43 @@ def test_momentum_conserved_by_particle_collisions(precision, rtol):
     assert np.all(np.abs(p - p0) <= rtol * scale), (p - p0) / scale
 
 
+def test_slab_hint_follows_the_cluster_with_most_contacts(monkeypatch):
+    # Reference: the slab sweeps run while the last frame's host copy of the cluster log had
+    # a cluster of more than the slab threshold of contacts (sim.impulses
+    # ``note_most_contacts``); the log's last column is max_c cluster_contact_count[c] of the
+    # step, compared exactly with numpy over the cluster fields after each step.
+    runtime_for("cpu", "f32")
+    from sim import slabs
+    from sim.clusters import HISTOGRAM_BINS
+    from sim.world import World, WorldConfig
+    monkeypatch.setattr(slabs, "BIG_CLUSTER", 24)
+    rng = np.random.default_rng(5)
+    n, r = 120, 0.02
+    x = rng.normal(0.0, 0.05, (n, 3))
+    v = rng.normal(0.0, 0.6, (n, 3))
+    cfg = WorldConfig(dt=1 / 240, gravity=(0.0, 0.0, 0.0), restitution=0.7, domain_min=(-5, -5, -5),
+                      domain_max=(5, 5, 5), stages={"contact_impulses": True})
+    w = World(cfg, x, v, np.full(n, r), np.ones(n))
+    gs = w.solver.gauss_seidel
+    assert gs.slabs.big_cluster == 24 and gs.use_slabs
+    seen = set()
+    for frame in range(12):
+        most = []
+        for _ in range(4):
+            w.step()
+            cl = w.clusters
+            count = int(cl.cluster_count[None])
+            ref = int(cl.cluster_contact_count.to_numpy()[:count].max()) if count else 0
+            assert int(w.cluster_log[w._log_rows - 1, 2 + HISTOGRAM_BINS]) == ref
+            most.append(ref)
+        before = gs.use_slabs
+        w.flush_events()
+        expected = before if max(most) == 0 else max(most) > 24
+        assert gs.use_slabs == expected, (frame, most)
+        seen.add(gs.use_slabs)
+    assert seen == {True, False}     # the ball spreads: its clusters fall under the threshold
+
+
 def _run(tmp_path, name, frames, *extra):
     out = tmp_path / name
     p = sandbox("run", SCENES / "test_small.toml", "--headless", "--frames", frames, "--out", out, "--no-png", *extra)
