@@ -295,6 +295,94 @@ class ContactColouring:
         return self.colouring_ok
 
 
+# ==================================================================== gathered big clusters
+def _packs(op) -> bool:
+    """Whether ``op`` has a sweep from gathered fields (``apply_packed``)."""
+    return bool(getattr(op, "packs", False))
+
+
+STREAMS = 4         # interleaved runs of a big cluster's key order (bench/bench_sweep_order.py)
+PACKED_MIN = 256    # contacts from which a cluster's sweeps read gathered fields
+
+
+@data_oriented
+class PackedClusters:
+    """The cluster order's big clusters (at least ``min_contacts`` contacts, not swept in
+    slabs) gathered for their sweeps: cluster c's contacts at positions ``cluster_start[c]``
+    on, in its *visit order*, ``STREAMS`` interleaved runs of its key order (visit u = t S +
+    s is key-order position s q + t, q = ceil(L / S); the last run is the short one).  A
+    serial sweep in key order waits at every contact for the last one's store of the shared
+    particle's velocity; in the visit order consecutive updates rarely share a particle, so
+    the CPU overlaps them, and the fields read are consecutive (measured 1.7x a sweep at the
+    same residual: docs/benchmarks.md, "What bounds the giant cluster's sweeps").  The visit
+    order is another Gauss-Seidel order of the same contacts (``tests/test_impulses.py``
+    sweeps it in numpy)."""
+
+    def __init__(self, contact_capacity: int, real, min_contacts: int = PACKED_MIN):
+        C = int(contact_capacity)
+        self.min_contacts = max(int(min_contacts), STREAMS * STREAMS)   # (S - 1) q < L: one short run
+        self.k = ti.field(ti.i32, C)              # the buffer index of gathered position j
+        self.a = ti.field(ti.i32, C)
+        self.b = ti.field(ti.i32, C)
+        self.normal = ti.Vector.field(3, real, C)
+        self.gap = ti.field(real, C)
+        self.w = ti.Vector.field(2, real, C)      # inverse masses of a and b (0: a collider)
+        self.acc = ti.field(real, C)              # the operation's accumulator at position j
+
+    @ti.func
+    def visit(self, pos, L):
+        """Position in the visit order of key-order position ``pos`` of a cluster of L contacts
+        (the S - 1 full runs have q contacts, the last r = L - (S - 1) q; visits of the last
+        run past r are holes, and the t - r of them before visit u = t S + s are skipped)."""
+        q = (L + STREAMS - 1) // STREAMS
+        s = pos // q
+        t = pos - s * q
+        return t * STREAMS + s - ti.max(0, t - (L - (STREAMS - 1) * q))
+
+    @ti.func
+    def gathers(self, gs: ti.template(), c, L):
+        """1 where cluster c (L contacts) is swept from the gathered fields."""
+        on = 0
+        if L >= self.min_contacts:
+            on = 1
+            if ti.static(gs.has_slabs):
+                if gs.slabs_on[None] == 1 and L > gs.slabs.big_cluster:
+                    on = 0
+        return on
+
+    @ti.kernel
+    def gather(self, gs: ti.template(), op: ti.template(), model: ti.template(), contacts: ti.template(),
+               clusters: ti.template()):
+        for c in range(clusters.cluster_count[None]):
+            lo = clusters.cluster_start[c]
+            L = clusters.cluster_contact_count[c]
+            if self.gathers(gs, c, L) == 1:
+                for pos in range(L):
+                    k = clusters.contact_order[lo + pos]
+                    j = lo + self.visit(pos, L)
+                    a = contacts.contact_a[k]
+                    b = contacts.contact_b[k]
+                    self.k[j] = k
+                    self.a[j] = a
+                    self.b[j] = b
+                    self.normal[j] = contacts.contact_normal[k]
+                    self.gap[j] = contacts.contact_gap[k]
+                    wb = ti.cast(0.0, self.gap.dtype)
+                    if b >= 0:
+                        wb = model.particle_inv_mass[b]
+                    self.w[j] = ti.Vector([model.particle_inv_mass[a], wb])
+                    self.acc[j] = op.accumulator[k]
+
+    @ti.kernel
+    def scatter(self, gs: ti.template(), op: ti.template(), clusters: ti.template()):
+        for c in range(clusters.cluster_count[None]):
+            lo = clusters.cluster_start[c]
+            L = clusters.cluster_contact_count[c]
+            if self.gathers(gs, c, L) == 1:
+                for j in range(lo, lo + L):
+                    op.accumulator[self.k[j]] = self.acc[j]
+
+
 # ==================================================================== Gauss-Seidel sweeps
 @data_oriented
 class GaussSeidel:
@@ -308,8 +396,13 @@ class GaussSeidel:
     ``extra``: a field the operation reads (the collider restitution), or any field.
     """
 
-    def __init__(self, colouring: ContactColouring, particle_capacity: int, slabs=None, workers: int = 0):
+    def __init__(self, colouring: ContactColouring, particle_capacity: int, slabs=None, workers: int = 0,
+                 packed=None):
         self.colouring = colouring
+        # the cluster order's big clusters swept from gathered fields (``PackedClusters``;
+        # None: every cluster through ``contact_order``)
+        self.packed = packed
+        self.has_packed = packed is not None
         self.serial = serial_loops(particle_capacity)   # light loops on one thread (sim.runtime)
         # CPU threads the cluster order balances its clusters over (0: one loop iteration
         # per cluster, as on a GPU): Taichi's CPU backend runs a loop of up to 512 clusters on
@@ -395,9 +488,18 @@ class GaussSeidel:
             if ti.static(self.has_slabs):
                 if self.slabs_on[None] == 1 and hi - lo > self.slabs.big_cluster:
                     rounds = 0                   # swept in slabs (``sweep_slabs``)
+        gathered = 0
+        if ti.static(skip_dead and self.has_packed and _packs(op)):
+            gathered = self.packed.gathers(self, c, hi - lo)
         for _ in range(rounds):
             hits = 0
-            for j in range(lo, hi):
+            first = lo                           # of the key-order loop
+            if ti.static(skip_dead and self.has_packed and _packs(op)):
+                if gathered == 1:                # (PackedClusters: gathered in the visit order)
+                    for j in range(lo, hi):
+                        hits += op.apply_packed(state, self.packed, j)
+                    first = hi
+            for j in range(first, hi):
                 hits += op.apply(state, model, contacts, extra, clusters.contact_order[j])
             sweeps += 1
             if ti.static(op.until_settled):
@@ -493,8 +595,13 @@ class GaussSeidel:
             if self.has_slabs and int(slabs) != self._slabs_on_host:
                 self.slabs_on[None] = int(slabs)       # a host write, no read
                 self._slabs_on_host = int(slabs)
+            packed = mode == "cluster" and self.has_packed and _packs(op)
+            if packed:
+                self.packed.gather(self, op, model, contacts, clusters)
             self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
                                 int(iterations))
+            if packed:
+                self.packed.scatter(self, op, clusters)
             if slabs:
                 # an until-settled operation's flags and counts start at 0 (its ``begin``)
                 self.slabs.ensure(state, model, contacts, clusters)
@@ -686,6 +793,7 @@ class ContactImpulses:
     """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
 
     until_settled = False
+    packs = True          # big clusters sweep gathered fields (``PackedClusters``)
 
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
@@ -702,25 +810,20 @@ class ContactImpulses:
         self.previous_particles = ti.field(ti.i32, ())         # particles of the last stored step
         self.held = ti.field(ti.i32, ())                       # 1: a stored impulse is > 0 (World's inert gate)
         self.has_previous = False                              # host: a step was stored since forget()
+        self.accumulator = self.contact_impulse                # what ``PackedClusters`` gathers
 
     def set_parameters(self, h, warm_start) -> None:
         self._held = _set_parameters(self.parameter, (h, warm_start), self._held)
 
     @ti.func
-    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-              extra: ti.template(), k):
-        """One projected Gauss-Seidel update of contact k's accumulated impulse (Eq. 11)."""
+    def _update(self, state: ti.template(), a, b, n, gap, wa, wb, old):
+        """One projected Gauss-Seidel update of a contact's accumulated impulse ``old``
+        (Eq. 11); writes v_a, v_b and returns the new impulse."""
         h = self.parameter[0]
-        a = contacts.contact_a[k]
-        b = contacts.contact_b[k]
-        n = contacts.contact_normal[k]
-        gap = contacts.contact_gap[k]
-        wa = model.particle_inv_mass[a]
+        new = old
         va = state.particle_v[a]
-        wb = ti.cast(0.0, self.real)
         vb = ti.Vector.zero(self.real, 3)
         if b >= 0:
-            wb = model.particle_inv_mass[b]
             vb = state.particle_v[b]
         if wa + wb > 0:
             # v_ab.n >= -gap/h: a gap may close by the step's end, no more; a penetration
@@ -728,13 +831,32 @@ class ContactImpulses:
             # adds no kinetic energy and does not feed back through the warm start.
             target = -ti.max(gap, 0.0) / h
             vn = (va - vb).dot(n)
-            old = self.contact_impulse[k]
             new = ti.max(old + (target - vn) / (wa + wb), 0.0)  # accumulated impulse >= 0
             dj = new - old
-            self.contact_impulse[k] = new
             state.particle_v[a] = va + (dj * wa) * n
             if b >= 0:
                 state.particle_v[b] = vb - (dj * wb) * n
+        return new
+
+    @ti.func
+    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+              extra: ti.template(), k):
+        """Eq. 11 on contact k of the detection's buffer."""
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        wb = ti.cast(0.0, self.real)
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+        self.contact_impulse[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
+                                               model.particle_inv_mass[a], wb, self.contact_impulse[k])
+        return 0
+
+    @ti.func
+    def apply_packed(self, state: ti.template(), packed: ti.template(), j):
+        """Eq. 11 on position j of the gathered clusters (``PackedClusters``)."""
+        w = packed.w[j]
+        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
+                                     w[0], w[1], packed.acc[j])
         return 0
 
     @ti.kernel
@@ -822,6 +944,7 @@ class PushOut:
     """Split-impulse push-out of penetrations on positions (velocities untouched)."""
 
     until_settled = False
+    packs = True          # big clusters sweep gathered fields (``PackedClusters``)
 
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
@@ -831,6 +954,7 @@ class PushOut:
         self._held = None                                      # the values ``parameter`` holds (host copy)
         self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
         self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
+        self.accumulator = self.contact_push                   # what ``PackedClusters`` gathers
 
     def set_parameters(self, h, max_push_speed, slop) -> None:
         self._held = _set_parameters(self.parameter, (h, max_push_speed, slop), self._held)
@@ -848,32 +972,45 @@ class PushOut:
         the velocity solve allows no approach, and the pile does not turn sub-slop gaps
         into velocity ``gap / h`` every step (jitter).
         """
-        h = self.parameter[0]
         a = contacts.contact_a[k]
         b = contacts.contact_b[k]
-        n = contacts.contact_normal[k]
-        wa = model.particle_inv_mass[a]
+        wb = ti.cast(0.0, self.real)
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+        self.contact_push[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
+                                            model.particle_inv_mass[a], wb, self.contact_push[k])
+        return 0
+
+    @ti.func
+    def apply_packed(self, state: ti.template(), packed: ti.template(), j):
+        """The push-out on position j of the gathered clusters (``PackedClusters``)."""
+        w = packed.w[j]
+        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
+                                     w[0], w[1], packed.acc[j])
+        return 0
+
+    @ti.func
+    def _update(self, state: ti.template(), a, b, n, gap, wa, wb, old):
+        """One update of a contact's accumulated push ``old``; writes the pushes of a and b
+        where it changed and returns the new push."""
+        h = self.parameter[0]
+        new = old
         da = self.particle_push[a]
         va = state.particle_v[a]
-        wb = ti.cast(0.0, self.real)
         db = ti.Vector.zero(self.real, 3)
         vb = ti.Vector.zero(self.real, 3)
         if b >= 0:
-            wb = model.particle_inv_mass[b]
             db = self.particle_push[b]
             vb = state.particle_v[b]
         if wa + wb > 0:
-            predicted = contacts.contact_gap[k] + h * (va - vb).dot(n)
+            predicted = gap + h * (va - vb).dot(n)
             target = ti.min(-(predicted + self.parameter[2]), h * self.parameter[1])
-            old = self.contact_push[k]
             new = ti.max(old + (target - (da - db).dot(n)) / (wa + wb), 0.0)
             dj = new - old
-            if dj != 0.0:
-                self.contact_push[k] = new
-                self.particle_push[a] = da + (dj * wa) * n
-                if b >= 0:
-                    self.particle_push[b] = db - (dj * wb) * n
-        return 0
+            self.particle_push[a] = da + (dj * wa) * n
+            if b >= 0:
+                self.particle_push[b] = db - (dj * wb) * n
+        return new
 
     @ti.kernel
     def begin(self, state: ti.template(), m: ti.i32):
@@ -901,7 +1038,8 @@ class ImpulseSolver:
     ``solve_contacts(...)``.
     """
 
-    def __init__(self, particle_capacity: int, contact_capacity: int, real, big_cluster: int | None = None):
+    def __init__(self, particle_capacity: int, contact_capacity: int, real, big_cluster: int | None = None,
+                 packed_min: int | None = None):
         self.particle_capacity = int(particle_capacity)
         self.contact_capacity = int(contact_capacity)
         self.real = real
@@ -917,7 +1055,12 @@ class ImpulseSolver:
         if rt.arch != "vulkan" and big_cluster > 0:
             slabs = SlabOrder(self.particle_capacity, self.contact_capacity, real, big_cluster,
                               workers=workers or 64)
-        self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity, slabs, workers=workers)
+        # The cluster order's clusters of at least ``packed_min`` contacts (default PACKED_MIN;
+        # 0: none) sweep their contact and push-out updates from gathered fields.
+        packed_min = PACKED_MIN if packed_min is None else int(packed_min)
+        packed = PackedClusters(self.contact_capacity, real, packed_min) if packed_min > 0 else None
+        self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity, slabs, workers=workers,
+                                        packed=packed)
         self.collision_impulses = CollisionImpulses(real, self.particle_capacity)
         self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
         self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)

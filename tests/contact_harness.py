@@ -94,7 +94,7 @@ def _pow2(n: int) -> int:
 _BUFFERS: dict = {}
 
 
-def _buffers(particle_capacity, contact_capacity, deterministic, big_cluster=None):
+def _buffers(particle_capacity, contact_capacity, deterministic, big_cluster=None, packed_min=None):
     """Model/State/Contacts/Clusters/ImpulseSolver reused across harnesses of one runtime.
 
     Every new data-oriented instance compiles its kernels again (about a second), so tests
@@ -110,8 +110,10 @@ def _buffers(particle_capacity, contact_capacity, deterministic, big_cluster=Non
 
     rt = current()
     from sim import slabs
+    from sim.impulses import PACKED_MIN
     big_cluster = slabs.BIG_CLUSTER if big_cluster is None else int(big_cluster)
-    key = (particle_capacity, contact_capacity, deterministic, big_cluster)
+    packed_min = PACKED_MIN if packed_min is None else int(packed_min)
+    key = (particle_capacity, contact_capacity, deterministic, big_cluster, packed_min)
     if _BUFFERS.get("runtime") is not rt:
         _BUFFERS.clear()
         _BUFFERS["runtime"] = rt
@@ -121,7 +123,8 @@ def _buffers(particle_capacity, contact_capacity, deterministic, big_cluster=Non
         _BUFFERS[key] = (Model(particle_capacity, real), State(particle_capacity, real),
                          Contacts(contact_capacity, real),
                          Clusters(particle_capacity, contact_capacity, deterministic=deterministic),
-                         ImpulseSolver(particle_capacity, contact_capacity, real, big_cluster), restitution)
+                         ImpulseSolver(particle_capacity, contact_capacity, real, big_cluster, packed_min),
+                         restitution)
     return _BUFFERS[key]
 
 
@@ -132,7 +135,7 @@ class ContactHarness:
                  restitution=0.0, wall_restitution=0.0, iterations=8, contact_iterations=None,
                  threshold=0.0, max_push_speed=0.05, margin=None, mode="parallel",
                  shuffle_seed=None, contact_capacity=None, deterministic=True, warm_start=1.0, slop=None,
-                 big_cluster=None):
+                 big_cluster=None, packed_min=None):
         from sim.runtime import current
 
         self.real = current().real
@@ -154,7 +157,7 @@ class ContactHarness:
         self.mode = mode
         self.rng = None if shuffle_seed is None else np.random.default_rng(shuffle_seed)
         cap = int(contact_capacity or max(64, 16 * n))
-        parts = _buffers(_pow2(n), _pow2(cap), deterministic, big_cluster)
+        parts = _buffers(_pow2(n), _pow2(cap), deterministic, big_cluster, packed_min)
         self.model, self.state, self.contacts, self.clusters, self.solver, self.collider_restitution = parts
         P = self.model.capacity
         pad = P - n

@@ -216,13 +216,16 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
 
 
 # ---------------------------------------------------------------------------- slab order (sim.slabs)
-def _slab_pile(mode="cluster", big_cluster=8):
+def _slab_pile(mode="cluster", big_cluster=8, packed_min=None, squeeze=1.0):
     """The pile snapshot in the cluster order, its clusters of more than ``big_cluster``
-    contacts swept in slabs (the World's threshold is 4096; 8 puts this pile's one cluster there)."""
+    contacts swept in slabs (the World's threshold is 4096; 8 puts this pile's one cluster there);
+    ``squeeze`` < 1 moves the particles towards their centre (penetrations)."""
     x, r = pile_snapshot()
+    x = x.mean(axis=0) + (x - x.mean(axis=0)) * squeeze
     h = 1 / 600
     hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
-                        mode=mode, max_push_speed=0.05, margin=0.1 * r, big_cluster=big_cluster)
+                        mode=mode, max_push_speed=0.05, margin=0.1 * r, big_cluster=big_cluster,
+                        packed_min=packed_min)
     v = np.zeros_like(x)
     v[:, 1] = -G * h * np.linspace(1, 3, len(x))   # uneven approach: every contact live
     v[:, 0] = 0.3 * G * h * np.sin(np.arange(len(x)))
@@ -304,6 +307,70 @@ def test_slab_sweep_is_gauss_seidel_in_slab_order():
             v[b[k]] -= dj * wb * nrm[k]
     assert len(small) < 0.1 * m
     np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * rt.eps * np.abs(v).max())
+
+
+@pytest.mark.parametrize("arch_name,push", [("cpu", False), ("cpu", True), ("vulkan", False)])
+def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push):
+    # Reference (sim.impulses PackedClusters): a cluster of at least ``packed_min`` contacts
+    # is swept in its visit order, S = STREAMS interleaved runs of its key order: visit
+    # u = t S + s is key-order position s q + t (q = ceil(L / S); positions >= L skipped);
+    # smaller clusters in key order.  One sweep (cold start) in numpy in that order: Eq. 11,
+    # J_k = max(J_k + (-max(gap, 0)/h - v_ab.n) / (w_a + w_b), 0), v_a += w_a dJ n,
+    # v_b -= w_b dJ n; or (push) the push-out's split impulse on displacements d with the
+    # predicted gap p = gap + h v_ab.n, P_k = max(P_k + (min(-(p + slop), h u_max) - d_ab.n) /
+    # (w_a + w_b), 0).  Each particle takes at most ~12 updates of a few roundings (f64 on
+    # the cpu, f32 on Vulkan), so 64 eps of the largest speed (or push).
+    from sim.impulses import STREAMS
+    rt = runtime_for(arch_name, "f64" if arch_name == "cpu" else "f32")
+    # no slabs; clusters of >= 16 contacts gathered; squeezed to 1.99 r apart for the push-out
+    hn, h = _slab_pile(big_cluster=0, packed_min=16, squeeze=0.97 if push else 1.0)
+    cl, co = hn.clusters, hn.contacts
+    m = cl.contact_stored
+    v = hn.v().copy()
+    x0 = hn.x().copy()
+    u_max, slop = 0.05, 0.0
+    if push:
+        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=u_max,
+                                 slop=slop, mode="cluster", velocities=False)
+    else:
+        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=0.0, mode="cluster")
+    order = cl.contact_order.to_numpy()[:m]
+    starts = cl.cluster_start.to_numpy()
+    counts = cl.cluster_contact_count.to_numpy()[:int(cl.cluster_count[None])]
+    seq, gathered = [], 0
+    for c, L in enumerate(counts):
+        keys = order[starts[c]:starts[c] + L]
+        if L >= 16:
+            q = -(-L // STREAMS)
+            keys = [keys[s * q + t] for t in range(q) for s in range(STREAMS) if s * q + t < L]
+            gathered += L
+        seq.extend(keys)
+    assert gathered > 0.9 * m                          # the pile is one big cluster
+    a, b = co.contact_a.to_numpy()[:m], co.contact_b.to_numpy()[:m]
+    nrm = co.contact_normal.to_numpy()[:m].astype(np.float64)
+    gap = co.contact_gap.to_numpy()[:m].astype(np.float64)
+    w = 1.0 / hn.mass
+    J = np.zeros(m)
+    d = np.zeros_like(v)
+    for k in seq:
+        wa, wb = w[a[k]], (w[b[k]] if b[k] >= 0 else 0.0)
+        vab = v[a[k]] - (v[b[k]] if b[k] >= 0 else 0.0)
+        if push:
+            target = min(-(gap[k] + h * (vab @ nrm[k]) + slop), h * u_max)
+            dab = d[a[k]] - (d[b[k]] if b[k] >= 0 else 0.0)
+            new = max(J[k] + (target - dab @ nrm[k]) / (wa + wb), 0.0)
+        else:
+            new = max(J[k] + (-max(gap[k], 0.0) / h - vab @ nrm[k]) / (wa + wb), 0.0)
+        dj, J[k] = new - J[k], new
+        moved = d if push else v
+        moved[a[k]] += dj * wa * nrm[k]
+        if b[k] >= 0:
+            moved[b[k]] -= dj * wb * nrm[k]
+    if push:
+        assert np.abs(d).max() > 0                     # the pile penetrates: something to push
+        np.testing.assert_allclose(hn.x() - x0, d, rtol=0, atol=64 * rt.eps * np.abs(x0).max())
+    else:
+        np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * rt.eps * np.abs(v).max())
 
 
 def test_slab_order_converges_to_sequential():
