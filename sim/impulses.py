@@ -788,12 +788,38 @@ class CollisionImpulses:
 
 
 # ==================================================================== contact impulses
+class _AccumulatedUpdates:
+    """``apply`` and ``apply_packed`` of an operation with one accumulated value per contact
+    (``accumulator``) and ``_update(state, a, b, n, gap, w_a, w_b, old) -> new``: on contact k
+    of the detection's buffer, or on position j of the gathered clusters (``PackedClusters``)."""
+
+    packs = True          # big clusters sweep gathered fields
+
+    @ti.func
+    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
+              extra: ti.template(), k):
+        a = contacts.contact_a[k]
+        b = contacts.contact_b[k]
+        wb = ti.cast(0.0, self.real)
+        if b >= 0:
+            wb = model.particle_inv_mass[b]
+        self.accumulator[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
+                                           model.particle_inv_mass[a], wb, self.accumulator[k])
+        return 0
+
+    @ti.func
+    def apply_packed(self, state: ti.template(), packed: ti.template(), j):
+        w = packed.w[j]
+        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
+                                     w[0], w[1], packed.acc[j])
+        return 0
+
+
 @data_oriented
-class ContactImpulses:
+class ContactImpulses(_AccumulatedUpdates):
     """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
 
     until_settled = False
-    packs = True          # big clusters sweep gathered fields (``PackedClusters``)
 
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
@@ -837,27 +863,6 @@ class ContactImpulses:
             if b >= 0:
                 state.particle_v[b] = vb - (dj * wb) * n
         return new
-
-    @ti.func
-    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-              extra: ti.template(), k):
-        """Eq. 11 on contact k of the detection's buffer."""
-        a = contacts.contact_a[k]
-        b = contacts.contact_b[k]
-        wb = ti.cast(0.0, self.real)
-        if b >= 0:
-            wb = model.particle_inv_mass[b]
-        self.contact_impulse[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
-                                               model.particle_inv_mass[a], wb, self.contact_impulse[k])
-        return 0
-
-    @ti.func
-    def apply_packed(self, state: ti.template(), packed: ti.template(), j):
-        """Eq. 11 on position j of the gathered clusters (``PackedClusters``)."""
-        w = packed.w[j]
-        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
-                                     w[0], w[1], packed.acc[j])
-        return 0
 
     @ti.kernel
     def cold_start(self, m: ti.i32):
@@ -940,11 +945,19 @@ class ContactImpulses:
 
 # ==================================================================== push-out
 @data_oriented
-class PushOut:
-    """Split-impulse push-out of penetrations on positions (velocities untouched)."""
+class PushOut(_AccumulatedUpdates):
+    """Split-impulse push-out of penetrations on positions (velocities untouched).
+
+    One PGS update on displacements (``_update``).  With the end-of-step gap the velocities
+    predict, ``p = gap + h v_ab.n``: ``(dx_a - dx_b).n >= min(-(p + slop), h max_push_speed)``,
+    accumulated >= 0.  A penetration deeper than ``slop`` shrinks by at most ``h
+    max_push_speed`` per step, and a push never drives a particle into a neighbour
+    (contacts with p > 0 bound it too).  Resting contacts keep a penetration of about
+    ``slop``: their gap is < 0, so the velocity solve allows no approach, and the pile does
+    not turn sub-slop gaps into velocity ``gap / h`` every step (jitter).
+    """
 
     until_settled = False
-    packs = True          # big clusters sweep gathered fields (``PackedClusters``)
 
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
@@ -960,39 +973,10 @@ class PushOut:
         self._held = _set_parameters(self.parameter, (h, max_push_speed, slop), self._held)
 
     @ti.func
-    def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-              extra: ti.template(), k):
-        """Split-impulse push-out: one PGS update on displacements (positions only).
-
-        With the end-of-step gap the velocities predict, ``p = gap + h v_ab.n``:
-        ``(dx_a - dx_b).n >= min(-(p + slop), h max_push_speed)``, accumulated >= 0.  A
-        penetration deeper than ``slop`` shrinks by at most ``h max_push_speed`` per step,
-        and a push never drives a particle into a neighbour (contacts with p > 0 bound it
-        too).  Resting contacts keep a penetration of about ``slop``: their gap is < 0, so
-        the velocity solve allows no approach, and the pile does not turn sub-slop gaps
-        into velocity ``gap / h`` every step (jitter).
-        """
-        a = contacts.contact_a[k]
-        b = contacts.contact_b[k]
-        wb = ti.cast(0.0, self.real)
-        if b >= 0:
-            wb = model.particle_inv_mass[b]
-        self.contact_push[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
-                                            model.particle_inv_mass[a], wb, self.contact_push[k])
-        return 0
-
-    @ti.func
-    def apply_packed(self, state: ti.template(), packed: ti.template(), j):
-        """The push-out on position j of the gathered clusters (``PackedClusters``)."""
-        w = packed.w[j]
-        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
-                                     w[0], w[1], packed.acc[j])
-        return 0
-
-    @ti.func
     def _update(self, state: ti.template(), a, b, n, gap, wa, wb, old):
         """One update of a contact's accumulated push ``old``; writes the pushes of a and b
-        where it changed and returns the new push."""
+        (at every update, also where dj = 0, which leaves them as they were: a chain of
+        stores the visit order overlaps) and returns the new push."""
         h = self.parameter[0]
         new = old
         da = self.particle_push[a]
