@@ -10,12 +10,13 @@ script.  Then it times ``sweeps`` serial sweeps of Eq. 11 (sim.impulses ``Contac
 ``j_new = max(j + (-max(gap, 0)/h - v_ab.n) / (w_a + w_b), 0)``) over that cluster, from the
 same start each repeat, in these orders and layouts:
 
-* ``key, indirect``: the World's sweep: key order, each contact's fields read through
-  ``contact_order`` from the detection's buffer;
+* ``key, indirect``: key order, each contact's fields read through ``contact_order`` from
+  the detection's buffer (the World's sweep of a cluster under ``PACKED_MIN`` contacts, and
+  of every cluster before 2026-12-24);
 * ``key, packed``: the same order, the fields gathered into sweep order first;
 * ``streams S, packed``: S interleaved runs of the key order (contact t*S + s of the visit
   is key-order contact s*q + t, q = ceil(L / S)), so that consecutive updates rarely share a
-  particle;
+  particle (S = 4: what the World's ``PackedClusters`` does for a big cluster);
 * ``streams S, packed, 1/(w_a + w_b)``: also the division replaced by a stored reciprocal.
 
 and prints the median ms, ns per contact update, and the complementarity residual after the
@@ -180,7 +181,7 @@ def main() -> None:
               f"residual max {rmax:.3e} mean {rmean:.3e} m/s")
 
     ms = run(lambda: indirect(a.sweeps), lambda: I.from_numpy(imp0))
-    row("key, indirect (the World's)", ms, order[lo:hi], I.to_numpy()[order[lo:hi]])
+    row("key, indirect", ms, order[lo:hi], I.to_numpy()[order[lo:hi]])
     for streams in (1, 2, 4, 8):
         k = load(visit(streams))
         for reciprocal in (False, True):
