@@ -251,12 +251,15 @@ def load_into_world(world, built: InitialState, scene: Scene, deterministic: boo
 
     What a World derives at build from more than plain field values, and so must not change:
     the particle count (every capacity), the radii (the grid's cell, the contact margin, the
-    push-out cap and slop, the shock band), the emission schedule and the configuration (the
-    stage plan, the colliders' shapes, the shock pass) apart from the settings it takes between
-    runs (``World.RECONFIGURABLE``) and the restitution.  Mass, colour tags, positions,
-    velocities and the restitution (a kernel argument, the walls' and colliders' values in their
-    field) are plain writes.  Gravity and restitution go back to the scene's values (the panel
-    may have moved them), as does the set of enabled stages (the panel may have toggled some)."""
+    push-out cap and slop, the shock band), whether anything is emitted after t = 0 (the stage
+    plan) and the configuration (the stage plan, the colliders' shapes, the shock pass) apart
+    from the settings it takes between runs (``World.RECONFIGURABLE``) and the restitution.
+    Mass, colour tags, positions, velocities, the emission schedule (times, spawn points,
+    nozzle boxes: ``Emitter.load``, where its candidates fit the emitter's buffers) and the
+    restitution (a kernel argument, the walls' and colliders' values in their field) are plain
+    writes.  A live session's slots are filled as the sound arrives (app.live): a new World.
+    Gravity and restitution go back to the scene's values (the panel may have moved them), as
+    does the set of enabled stages (the panel may have toggled some)."""
     from sim.runtime import current
     from sim.world import World
 
@@ -264,15 +267,24 @@ def load_into_world(world, built: InitialState, scene: Scene, deterministic: boo
     rt = current()
     cfg = world_config(scene, _deterministic(scene, deterministic, rt.arch), rt.arch)
     kept = {k: getattr(world.cfg, k) for k in World.RECONFIGURABLE + ("restitution",)}
-    if not same_value(dataclasses.replace(cfg, **kept), world.cfg):
+    if not same_value(dataclasses.replace(cfg, **kept), world.cfg) or live or getattr(world, "live_slots_from", None):
         return None
-    if any(s.name == "emission" and s.enabled for s in world.plan) or scene.emitters or live:
-        return None        # emission keeps an emitter with nozzles and a release schedule: a new World
     init = initial_state(scene, live=live)
     n = world.capacity
     if init.x.shape[0] != n or not np.array_equal(init.radius, built.radius) \
-            or not np.array_equal(init.emit_time, built.emit_time) or np.any(init.emit_time > 0):
+            or np.any(init.emit_time > 0) != np.any(built.emit_time > 0):
         return None
+    emitter = getattr(world, "emitter", None)
+    if emitter is not None:     # the schedule first: where it does not fit, the world stays untouched
+        from sim.emission import tolerance_for
+        real = np.float64 if rt.precision == "f64" else np.float32
+        radius = world.model.particle_radius.to_numpy().astype(np.float64)
+        first_streamed = np.flatnonzero(init.streamed)
+        if not emitter.load(init.emit_time, init.x.astype(real).astype(np.float64), radius, tolerance_for(cfg, radius),
+                            init.nozzle_lo, init.nozzle_hi, int(first_streamed[0]) if first_streamed.size else None,
+                            h=cfg.dt):
+            return None
+    world.emit_time[:] = init.emit_time        # (the emitter's array too: they share it)
     world.model.load(init.radius, init.mass, init.emit_time, init.tag)
     world.rewind(init.x, init.v)
     changes = {k: getattr(cfg, k) for k in World.RECONFIGURABLE if getattr(cfg, k) != kept[k]}

@@ -129,9 +129,14 @@ def window(args):
 
 
 def reload(args):
+    # the copy that is edited keeps the scene's relative asset paths (../assets/...) working
+    scene = Path(args.scene).resolve()
     tmp = Path(tempfile.mkdtemp())
-    path = tmp / Path(args.scene).name
-    shutil.copy(args.scene, path)
+    (tmp / scene.parent.name).mkdir()
+    path = tmp / scene.parent.name / scene.name
+    shutil.copy(scene, path)
+    if (scene.parent.parent / "assets").is_dir():
+        shutil.copytree(scene.parent.parent / "assets", tmp / "assets")   # (a link would resolve outside)
     v, win = _viewer(path, args.width, args.height)
     for _ in range(2):
         v.frame([], set(), (0.5, 0.5), 1 / 60)

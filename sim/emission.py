@@ -55,6 +55,21 @@ def overlaps(a, ra, b, rb, tol):
     return reach > 0 and d.dot(d) < reach * reach
 
 
+def tolerance_for(cfg, radius) -> float:
+    """[m] how far a released particle may overlap another: the contact slop of ``cfg`` (a
+    WorldConfig), 0.5 % of the smallest radius unless configured."""
+    return float(cfg.contact_slop) if cfg.contact_slop >= 0 else 0.005 * float(np.min(radius))
+
+
+def _max_due_per_step(emit_time: np.ndarray, h: float) -> int:
+    finite = emit_time[np.isfinite(emit_time)]
+    if finite.size == 0:
+        return BATCH_MAX
+    steps = int(np.ceil(finite[-1] / h)) + 2
+    due = np.searchsorted(emit_time, (np.arange(steps) + 0.5) * h, side="right")
+    return int(np.max(np.diff(due, prepend=0)))
+
+
 @data_oriented
 class Emitter:
     """Preallocated candidate buffers plus each particle's spawn point and nozzle box."""
@@ -63,55 +78,77 @@ class Emitter:
                  box_lo=None, box_hi=None, recheck_from: int | None = None, batch: int | None = None,
                  h: float = 0.0):
         n = self.capacity = int(capacity)
-        np_real = np.float64 if real == ti.f64 else np.float32
+        self.real = real
         self.emit_time = np.asarray(emit_time, np.float64).reshape(n)
-        spawn_x = np.asarray(spawn_x, np.float64).reshape(n, 3)
-        box_lo = spawn_x if box_lo is None else np.asarray(box_lo, np.float64).reshape(n, 3)
-        box_hi = spawn_x if box_hi is None else np.asarray(box_hi, np.float64).reshape(n, 3)
-        self.tolerance = float(tolerance)                     # [m]
-        self.r_max = float(np.max(radius))                    # [m]
-        self.trials = TRIALS_WITH_NOZZLE if np.any(box_hi > box_lo) else 1
-        # particles live from t = 0 at index >= recheck_from are released again at step 0, with
-        # the room check (a stream's first frame); None: those live from the start stay live
-        self.recheck_from = n if recheck_from is None else int(recheck_from)
-        self.initial = self.due(0.0, 0.0)                     # live from the start (t_emit <= 0)
-        if batch is None:
-            batch = min(BATCH_MAX, self.max_due_per_step(h)) if h > 0 else BATCH_MAX
-        self.batch = int(min(n, max(BATCH_MIN, batch)))
+        plan = self._plan(self.emit_time, spawn_x, radius, tolerance, box_lo, box_hi, recheck_from, batch, h)
+        self.trial_slots = plan["batch"] * plan["trials"]      # what the candidate buffers hold
         self.spawn_x = ti.Vector.field(3, real, n)                          # [m] scheduled spawn point, (capacity, 3)
         self.box_lo = ti.Vector.field(3, real, n)                           # [m] nozzle box, (capacity, 3)
         self.box_hi = ti.Vector.field(3, real, n)                           # [m] (capacity, 3)
-        self.trial_x = ti.Vector.field(3, real, self.batch * self.trials)   # [m] (batch * trials, 3)
-        self.trial_blocked = ti.field(ti.i32, self.batch * self.trials)     # 1: a live particle is there
+        self.trial_x = ti.Vector.field(3, real, self.trial_slots)           # [m] (batch * trials, 3)
+        self.trial_blocked = ti.field(ti.i32, self.trial_slots)             # 1: a live particle is there
         self.near = ti.field(ti.i32, n)                                     # live particles a trial can touch
         self.near_count = ti.field(ti.i32, ())
         self.candidate_count = ti.field(ti.i32, ())
         self.waiting = ti.field(ti.i32, ())                                 # due but held back, after the step
         self.reach_lo = ti.Vector.field(3, real, ())                        # [m] box the trials can touch
         self.reach_hi = ti.Vector.field(3, real, ())
-        self.spawn_x.from_numpy(spawn_x.astype(np_real))
-        self.box_lo.from_numpy(np.minimum(box_lo, spawn_x).astype(np_real))
-        self.box_hi.from_numpy(np.maximum(box_hi, spawn_x).astype(np_real))
+        self._take(plan)
+
+    def load(self, emit_time, spawn_x, radius, tolerance: float, box_lo=None, box_hi=None,
+             recheck_from: int | None = None, batch: int | None = None, h: float = 0.0) -> bool:
+        """Take another schedule of the same capacity (a scene loaded into the running World,
+        ``app.builder.load_into_world``) by field writes, as a new Emitter built from it would
+        hold it: True.  False, and nothing changed, where its candidates (batch x trials) would
+        not fit the buffers this one was built with: then it needs a new Emitter, whose fields
+        Taichi would compile every kernel for again.  Batch, trials, tolerance and r_max are
+        kernel arguments, so a smaller batch or fewer trials need no new kernel."""
+        emit_time = np.asarray(emit_time, np.float64).reshape(self.capacity)
+        plan = self._plan(emit_time, spawn_x, radius, tolerance, box_lo, box_hi, recheck_from, batch, h)
+        if plan["batch"] * plan["trials"] > self.trial_slots:
+            return False
+        self.emit_time[:] = emit_time             # in place: the World shares this array
+        self._take(plan)
+        return True
+
+    def _plan(self, emit_time, spawn_x, radius, tolerance, box_lo, box_hi, recheck_from, batch, h) -> dict:
+        """Everything the emitter derives from a schedule on the host: spawn points, nozzle
+        boxes, trials, the step-0 recheck, the particles live from the start and the batch."""
+        n = self.capacity
+        spawn_x = np.asarray(spawn_x, np.float64).reshape(n, 3)
+        box_lo = spawn_x if box_lo is None else np.asarray(box_lo, np.float64).reshape(n, 3)
+        box_hi = spawn_x if box_hi is None else np.asarray(box_hi, np.float64).reshape(n, 3)
+        if batch is None:
+            batch = min(BATCH_MAX, _max_due_per_step(emit_time, h)) if h > 0 else BATCH_MAX
+        return {"spawn_x": spawn_x, "box_lo": np.minimum(box_lo, spawn_x), "box_hi": np.maximum(box_hi, spawn_x),
+                "tolerance": float(tolerance),                              # [m]
+                "r_max": float(np.max(radius)),                             # [m]
+                "trials": TRIALS_WITH_NOZZLE if np.any(box_hi > box_lo) else 1,
+                # particles live from t = 0 at index >= recheck_from are released again at step 0, with
+                # the room check (a stream's first frame); None: those live from the start stay live
+                "recheck_from": n if recheck_from is None else int(recheck_from),
+                "initial": int(np.searchsorted(emit_time, 0.0, side="right")),   # live from the start (t_emit <= 0)
+                "batch": int(min(n, max(BATCH_MIN, batch)))}
+
+    def _take(self, plan: dict) -> None:
+        np_real = np.float64 if self.real == ti.f64 else np.float32
+        for key in ("tolerance", "r_max", "trials", "recheck_from", "initial", "batch"):
+            setattr(self, key, plan[key])
+        for key in ("spawn_x", "box_lo", "box_hi"):
+            getattr(self, key).from_numpy(plan[key].astype(np_real))
 
     @classmethod
     def for_world(cls, world, box_lo=None, box_hi=None, recheck_from=None):
         """An emitter for ``world`` (its spawn points are the positions it was built with, and
         its tolerance the contact slop: 0.5 % of the smallest radius unless configured)."""
         radius = world.model.particle_radius.to_numpy().astype(np.float64)
-        cfg = world.cfg
-        tol = cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * float(radius.min())
-        return cls(world.capacity, world.runtime.real, world.emit_time,
-                   world.state.particle_x.to_numpy(), radius, tol, box_lo, box_hi, recheck_from, h=world.h)
+        return cls(world.capacity, world.runtime.real, world.emit_time, world.state.particle_x.to_numpy(),
+                   radius, tolerance_for(world.cfg, radius), box_lo, box_hi, recheck_from, h=world.h)
 
     def max_due_per_step(self, h: float) -> int:
         """Most particles the schedule makes due in one step of length h (slots kept for live
         emission, at t = inf, are not counted)."""
-        finite = self.emit_time[np.isfinite(self.emit_time)]
-        if finite.size == 0:
-            return BATCH_MAX
-        steps = int(np.ceil(finite[-1] / h)) + 2
-        due = np.searchsorted(self.emit_time, (np.arange(steps) + 0.5) * h, side="right")
-        return int(np.max(np.diff(due, prepend=0)))
+        return _max_due_per_step(self.emit_time, h)
 
     def due(self, time: float, h: float) -> int:
         """Particles whose emission time has passed at the step starting at ``time``."""

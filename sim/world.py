@@ -538,10 +538,11 @@ class World:
             self.max_push_speed = 0.01 * r_min / self.h
 
     def rewind(self, x, v) -> None:
-        """Start again at step 0 from positions ``x`` and velocities ``v`` (every particle live),
-        without warm-start impulses, recorded cluster events or timings."""
+        """Start again at step 0 from positions ``x`` and velocities ``v`` (the particles due at
+        t = 0 live, as at build: every particle where nothing is emitted later), without
+        warm-start impulses, recorded cluster events or timings."""
         self.flush_events()
-        self.state.load(x, v, self.capacity)
+        self.state.load(x, v, int(np.searchsorted(self.emit_time, 0.0, side="right")))
         self.state.particle_v_impact.fill(0)
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0

@@ -6,16 +6,19 @@ on be that fresh World: the same initial state, the same settings, and bitwise t
 positions, velocities, cluster events and health figures after every frame (f64, cpu: the
 deterministic solver order), because it runs the same kernels on the same values.  Where B needs
 other fields (another particle count, other radii, domain or gravity), the World is left as it
-was and a new one is built.  Each World compiles its kernels anew, so the tests build as few as
+was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
+the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
 they can.
 """
 import dataclasses
+import shutil
 
 import numpy as np
 
 from tests.conftest import SCENES, runtime_for
 
 SMALL = (SCENES / "test_small.toml").read_text()
+STREAM = (SCENES / "test_audio.toml").read_text().replace('file = "../assets/chord.wav"', 'file = "chord.wav"')
 
 
 def scene_from(tmp_path, name, text):
@@ -69,6 +72,54 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
     ours, theirs = world.cluster_events, fresh.cluster_events
     for column in ("step", "cluster_count", "cluster_largest", "histogram"):
         assert np.array_equal(getattr(ours, column).values, getattr(theirs, column).values), column
+
+
+def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_build(tmp_path):
+    # The audio stream: 400 particles released over ~1.9 s through the room check (sim.emission).
+    runtime_for("cpu", "f64")
+    from app.builder import build_world, load_into_world
+    shutil.copy(SCENES.parent / "assets" / "chord.wav", tmp_path)       # beside the scenes, as a user has it
+    a = scene_from(tmp_path, "a", STREAM)
+    b = scene_from(tmp_path, "b", STREAM.replace("seed = 2", "seed = 3")
+                   .replace("velocity_max = [0.0, 4.0, 0.0]", "velocity_max = [0.3, 5.0, 0.0]")
+                   .replace("[physics]", "[physics]\nrestitution = 0.4"))
+    world, built = build_world(a)
+    assert "emission" in world.enabled and world.emitter.batch * world.emitter.trials == world.emitter.trial_slots
+    for _ in range(8):                          # emitted particles, contacts and impulses in the buffers
+        world.advance(2)
+    assert 0 < world.state.count() < world.capacity
+    x0, count0 = world.state.particle_x.to_numpy(), world.state.count()
+    emit0 = world.emit_time.copy()
+    # h = 0.2 s makes ~40 particles due a step: more candidates than the emitter's 16-slot batch
+    # holds, so its buffers (Taichi fields, sized at build) would have to grow
+    others = {"count": STREAM.replace("count = 400", "count = 401"),
+              "a bigger batch": STREAM.replace("fps = 30", "fps = 5").replace("substeps = 2", "substeps = 1"),
+              "nothing emitted later": STREAM.replace('emit = "stream"', 'emit = "start"')}
+    for what, text in others.items():
+        assert load_into_world(world, built, scene_from(tmp_path, "other", text)) is None, what
+        assert np.array_equal(world.state.particle_x.to_numpy(), x0) and world.state.count() == count0, what
+        assert np.array_equal(world.emit_time, emit0) and np.shares_memory(world.emitter.emit_time, world.emit_time), what
+    loaded = load_into_world(world, built, b)
+    assert loaded is not None
+    fresh, expected = build_world(b)
+    for key in ("x", "v", "emit_time", "nozzle_lo", "nozzle_hi"):
+        assert np.array_equal(getattr(loaded, key), getattr(expected, key)), key
+    assert not np.array_equal(loaded.v, built.v)
+    for attr in ("batch", "trials", "initial", "recheck_from", "tolerance", "r_max"):
+        assert getattr(world.emitter, attr) == getattr(fresh.emitter, attr), attr
+    for f in ("spawn_x", "box_lo", "box_hi"):
+        assert np.array_equal(getattr(world.emitter, f).to_numpy(), getattr(fresh.emitter, f).to_numpy()), f
+    assert np.array_equal(world.emitter.emit_time, fresh.emitter.emit_time)
+    assert world.state.count() == fresh.state.count()
+    for frame in range(10):
+        world.advance(b.meta.substeps)
+        fresh.advance(b.meta.substeps)
+        assert world.state.count() == fresh.state.count(), frame
+        for f in ("particle_x", "particle_v"):
+            assert np.array_equal(getattr(world.state, f).to_numpy(), getattr(fresh.state, f).to_numpy()), (frame, f)
+        assert world.health() == fresh.health(), frame
+    assert world.state.count() > count0 // 2          # the stream ran: particles entered after the load
+    assert world.cluster_report() == fresh.cluster_report()
 
 
 def test_reset_reuses_world_and_renderer_and_draws_frame_2_again_to_the_level(tmp_path):
