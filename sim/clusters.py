@@ -17,7 +17,10 @@ are exact, found in parallel on every arch by hooking and pointer jumping:
 
 Labels only decrease and always name a particle of the same component, so at the fixed
 point every component carries one label, and it is its smallest particle index (the
-canonical, deterministic label).
+canonical, deterministic label).  Where the light loops run on one thread (the cpu arch at
+most ``sim.runtime.SERIAL_PARTICLES``), a serial union-find gives the same labels in one pass
+with no host read (``_union_find_serial``), and one counting sort by label, fused with the
+ranking, replaces the radix sort below (``_rank_and_group_serial``).
 
 Contacts are then ordered by key, deterministically, whatever order the narrow phase
 pushed them in (atomic pushes): an incidence list per particle (CSR: counting sort by
@@ -148,6 +151,7 @@ class Clusters:
         self.contact_order = ti.field(ti.i32, C)               # buffer index, (cluster, key) order
         self.contact_label = ti.field(ti.i32, C)               # label of contact_order[j], (C,)
         self.sort_key = ti.field(ti.i32, C)                    # radix ping-pong scratch
+        self.label_cursor = ti.field(ti.i32, P if self.serial else 1)   # next slot per label (serial order)
         self.sort_value = ti.field(ti.i32, C)
         self.radix_histogram = ti.field(ti.i32, RADIX * _blocks(C) + 1)  # (digit, block) counts
         self.cluster_mark = ti.field(ti.i32, C + 1)            # scan of "starts a cluster" flags
@@ -165,7 +169,7 @@ class Clusters:
         self._contact_starts, self._key_starts = Counts(self.particle_contact_start), Counts(self.particle_key_start)
         self._radix_counts, self._cluster_marks = Counts(self.radix_histogram), Counts(self.cluster_mark)
         self.radix_passes = max(1, ((max(P - 1, 1)).bit_length() + RADIX_BITS - 1) // RADIX_BITS)
-        self.hook_rounds = 0        # rounds the last build needed (for tests and statistics)
+        self.hook_rounds = 0        # rounds the last build needed (for tests and statistics; 0: union-find)
         self.contact_stored = 0     # m of the last build
         self.build_serial = 0       # increments every build (solvers re-colour when it changes)
 
@@ -221,6 +225,36 @@ class Clusters:
                     break
                 root = parent
             self.particle_cluster[i] = root
+
+    @ti.func
+    def _find(self, x):
+        """Root of x, halving its path (every parent is smaller than its child: below)."""
+        while self.particle_cluster[x] != x:
+            up = self.particle_cluster[self.particle_cluster[x]]
+            self.particle_cluster[x] = up
+            x = up
+        return x
+
+    @ti.func
+    def _union_find_serial(self, contacts: ti.template(), m, n):
+        """The components on one thread (light loops, ``sim.runtime.serial_loops``), after the
+        reset: one pass of union-find over the contacts, each union hanging the larger root
+        under the smaller, so a root is its set's smallest particle and every parent is
+        smaller than its child; then, in index order, each particle takes its parent's label,
+        final already.  The same labels as hooking and jumping (the smallest index of each
+        component), in m finds and n copies where the rounds take (rounds + 1) (m + n) and a
+        host read."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            for k in range(m):
+                b = contacts.contact_b[k]
+                if b >= 0:  # static-collider contacts never merge clusters
+                    ra = self._find(contacts.contact_a[k])
+                    rb = self._find(b)
+                    if ra != rb:
+                        self.particle_cluster[ti.max(ra, rb)] = ti.min(ra, rb)
+            for i in range(n):
+                self.particle_cluster[i] = self.particle_cluster[self.particle_cluster[i]]
 
     # ---------------------------------------------------------------- key order
     @ti.func
@@ -305,6 +339,40 @@ class Clusters:
                     self.sort_value[r] = k
                     self.sort_key[r] = self.particle_cluster[i]
                     r += 1
+
+    @ti.func
+    def _rank_and_group_serial(self, contacts: ti.template(), n: ti.i32):
+        """``_rank_keys`` and the radix sort by label in one serial pass (light loops on one
+        thread, ``sim.runtime.serial_loops``): the contacts each label holds, their offsets,
+        then every particle i in index order sends its own contacts (a == i, in key order) to
+        its label's next slots.  Key order sorts by a first, so each label's contacts arrive in
+        key order: the radix sort's (label, key) order, in n + n + m steps where its passes
+        take 4 m + 2 RADIX m / BLOCK each."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            for i in range(n):
+                self.label_cursor[i] = 0
+            for i in range(n):
+                self.label_cursor[self.particle_cluster[i]] += self.particle_key_start[i + 1] - \
+                    self.particle_key_start[i]
+            total = 0
+            for label in range(n):
+                count = self.label_cursor[label]
+                self.label_cursor[label] = total
+                total += count
+            for i in range(n):
+                label = self.particle_cluster[i]
+                r = self.particle_key_start[i]
+                pos = self.label_cursor[label]
+                for j in range(self.particle_contact_start[i], self.particle_contact_start[i + 1]):
+                    k = self.particle_contact_list[j]
+                    if contacts.contact_a[k] == i:
+                        self.contact_key_rank[k] = r
+                        self.contact_order[pos] = k
+                        self.contact_label[pos] = label
+                        r += 1
+                        pos += 1
+                self.label_cursor[label] = pos
 
     # ---------------------------------------------------------------- radix sort by label
     @ti.func
@@ -400,6 +468,10 @@ class Clusters:
         # changes nothing, so the extra rounds of a batch only cost their launch and pass.
         # ``changed`` holds 1 + the last round that hooked anything.  The first round's
         # launch starts with the reset (every particle its own root, ``changed`` 0).
+        if self.serial:     # components by a serial union-find, in the grouping's launch
+            self.hook_rounds = 0
+            self._group_kernel(contacts, m, n)
+            return
         rounds = 0
         batch = max(1, self.hook_rounds)
         while True:
@@ -421,6 +493,9 @@ class Clusters:
         # Everything after the components in one launch (its top-level loops run in this
         # order, each after the one before it, as 17 launches did: a launch costs ~25 us of
         # Taichi's front end, and the World builds clusters once per collision pass).
+        if ti.static(self.serial):
+            self._reset_loop(n, 1)
+            self._union_find_serial(contacts, m, n)
         # Incidence lists (counting sort by particle) and the key order.
         self._count_incidence(contacts, m)
         self.scan.exclusive_in_kernel(self._contact_starts, 0, n + 1, 0)
@@ -429,17 +504,22 @@ class Clusters:
         self._fill_incidence(contacts, m)
         if ti.static(self.deterministic):
             self._sort_incidence(contacts, n)
-        self._rank_keys(contacts, n)
-        # Stable LSD radix sort of the key-ordered contacts by cluster label.
-        nb = ti.max(1, (m + BLOCK - 1) // BLOCK)           # _blocks(m)
         pair = ti.static(((self.sort_key, self.sort_value), (self.contact_label, self.contact_order)))
-        for p in ti.static(range(self.radix_passes)):       # ping-pong between the two pairs
-            src, dst = ti.static(pair[p % 2], pair[(p + 1) % 2])
-            self._radix_count(src[0], m, p * RADIX_BITS, nb)
-            self.scan.exclusive_in_kernel(self._radix_counts, 0, RADIX * nb, 0)
-            self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
+        # where the (label, key) order lands (chosen here: a Taichi branch scopes its assignments)
+        out = ti.static(pair[1] if self.serial else pair[self.radix_passes % 2])
+        if ti.static(self.serial):
+            # One thread: a counting sort by label in one pass, fused with the ranking.
+            self._rank_and_group_serial(contacts, n)
+        else:
+            self._rank_keys(contacts, n)
+            # Stable LSD radix sort of the key-ordered contacts by cluster label.
+            nb = ti.max(1, (m + BLOCK - 1) // BLOCK)           # _blocks(m)
+            for p in ti.static(range(self.radix_passes)):       # ping-pong between the two pairs
+                src, dst = ti.static(pair[p % 2], pair[(p + 1) % 2])
+                self._radix_count(src[0], m, p * RADIX_BITS, nb)
+                self.scan.exclusive_in_kernel(self._radix_counts, 0, RADIX * nb, 0)
+                self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
         # Cluster ranges: a cluster starts where the label changes.
-        out = ti.static(pair[self.radix_passes % 2])
         self._mark_cluster_starts(out[0], m)
         self.scan.exclusive_in_kernel(self._cluster_marks, 0, m + 1, 0)
         self._cluster_ranges(out[0], out[1], m)

@@ -149,3 +149,33 @@ def test_arch_matrix(arch):
     check_against_reference(n, a, b)
     chain = np.arange(199, dtype=np.int32)
     check_against_reference(200, chain[::-1].copy(), chain[::-1] + 1)
+
+
+def test_serial_grouping_orders_as_the_radix_sort():
+    # Reference: the parallel path (per-particle ranks, then the stable LSD radix sort by label),
+    # which a world above SERIAL_PARTICLES runs; a smaller world groups on one thread by a
+    # counting sort fused with the ranking.  Both must give every field the solvers read, exactly.
+    runtime_for("cpu", "f32")
+    from sim.clusters import Clusters
+    from sim.contacts import Contacts
+    from sim.runtime import SERIAL_PARTICLES, current
+    rng = np.random.default_rng(11)
+    n, m = 3000, 5000
+    a, b = random_graph(rng, n, m)
+    a, b = np.concatenate([a, a[:50]]), np.concatenate([b, b[:50]])      # duplicate pairs: equal (a, b)
+    m = a.size
+    contacts = Contacts(m, current().real)
+    load_contacts(contacts, a, b, rng.normal(size=(m, 3)), rng.normal(size=m) * 1e-3, np.zeros(m))
+    built = []
+    for capacity in (n, SERIAL_PARTICLES + 1):
+        clusters = Clusters(capacity, m)
+        assert clusters.serial == (capacity == n)
+        clusters.build(contacts, n)
+        built.append(clusters)
+    count = int(built[0].cluster_count[None])
+    assert count == int(built[1].cluster_count[None]) and count > 50
+    for name, size in (("contact_order", m), ("contact_label", m), ("contact_key_rank", m),
+                       ("cluster_start", count + 1), ("cluster_root", count), ("cluster_contact_count", count),
+                       ("cluster_size", count), ("particle_cluster", n), ("particle_contact_list", 2 * m)):
+        np.testing.assert_array_equal(getattr(built[0], name).to_numpy()[:size],
+                                      getattr(built[1], name).to_numpy()[:size], err_msg=name)
