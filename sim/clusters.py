@@ -347,7 +347,8 @@ class Clusters:
         then every particle i in index order sends its own contacts (a == i, in key order) to
         its label's next slots.  Key order sorts by a first, so each label's contacts arrive in
         key order: the radix sort's (label, key) order, in n + n + m steps where its passes
-        take 4 m + 2 RADIX m / BLOCK each."""
+        take 4 m + 2 RADIX m / BLOCK each.  The labels holding contacts, in label order, are
+        the clusters: their ranges come with the offsets (no marks and scan over m)."""
         ti.loop_config(serialize=True)
         for _ in range(1):
             for i in range(n):
@@ -356,10 +357,17 @@ class Clusters:
                 self.label_cursor[self.particle_cluster[i]] += self.particle_key_start[i + 1] - \
                     self.particle_key_start[i]
             total = 0
+            clusters = 0
             for label in range(n):
                 count = self.label_cursor[label]
                 self.label_cursor[label] = total
+                if count > 0:           # a cluster: its label's contacts, from ``total`` on
+                    self.cluster_root[clusters] = label
+                    self.cluster_start[clusters] = total
+                    clusters += 1
                 total += count
+            self.cluster_count[None] = clusters
+            self.cluster_start[clusters] = total
             for i in range(n):
                 label = self.particle_cluster[i]
                 r = self.particle_key_start[i]
@@ -519,10 +527,12 @@ class Clusters:
                 self._radix_count(src[0], m, p * RADIX_BITS, nb)
                 self.scan.exclusive_in_kernel(self._radix_counts, 0, RADIX * nb, 0)
                 self._radix_scatter(src[0], src[1], dst[0], dst[1], m, p * RADIX_BITS, nb)
-        # Cluster ranges: a cluster starts where the label changes.
-        self._mark_cluster_starts(out[0], m)
-        self.scan.exclusive_in_kernel(self._cluster_marks, 0, m + 1, 0)
-        self._cluster_ranges(out[0], out[1], m)
+        # Cluster ranges: a cluster starts where the label changes (serial: found with the
+        # labels' offsets, in label order).
+        if ti.static(not self.serial):
+            self._mark_cluster_starts(out[0], m)
+            self.scan.exclusive_in_kernel(self._cluster_marks, 0, m + 1, 0)
+            self._cluster_ranges(out[0], out[1], m)
         self._cluster_statistics(n)
 
     @ti.kernel
