@@ -207,7 +207,8 @@ def report(results):
     any_ = p1["parallel"]
     print(f"## pile: {any_['particles']} particles, {any_['contacts']} contacts, largest cluster "
           f"{any_['largest']} ({100 * any_['largest'] / any_['particles']:.1f}%), {any_['colours']} colours "
-          f"({any_['colour_rounds']} Jones-Plassmann rounds, {any_['hook_rounds']} hook rounds)\n")
+          f"({any_['colour_rounds']} Jones-Plassmann rounds, "
+          f"{str(any_['hook_rounds']) + ' hook rounds' if any_['hook_rounds'] else 'components by a serial union-find'})\n")
     print("| mode | threads | clusters (+colouring) ms | collisions ms | contacts ms | solver total ms |")
     print("|---|---|---|---|---|---|")
     for mode in ("sequential", "cluster", "parallel"):
