@@ -31,9 +31,9 @@ def main() -> None:
         field.from_numpy(np.array(values, np.float64 if field.dtype == ti.f64 else np.float32))
         return None
 
-    def old_found(self):
+    def old_found(self, live=True):
         world._gate_kernel(self.contacts, self.state, self.solver.contact_impulses.held, self.h, self._gate,
-                           self.grid.serial)
+                           self.grid.serial, 1)
         found, live = (int(c) for c in self._gate.to_numpy())
         return found, live
 

@@ -174,19 +174,21 @@ def _penetration(contacts: ti.template(), model: ti.template(), step: ti.templat
 
 @ti.kernel
 def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.template(), h: ti.f64,
-                 gate: ti.template(), serial: ti.template()) -> ti.i64:
+                 gate: ti.template(), serial: ti.template(), scan: ti.i32) -> ti.i64:
     """gate[0] = contacts found by the detection (may exceed the capacity: overflow);
     gate[1] = 1 when the step has anything to solve: a stored contact is *live* under the
     step's velocities, ``gap + h min(v_ab.n, 0) < 0`` (it closes within the step or already
     overlaps: ``GaussSeidel.mark_live``'s test), or the last stored contact impulses are not
     all zero (``held``: they would warm-start this step).  Every writer of gate[1] stores 1.
     Returns 2 gate[0] + gate[1]: the host's one read, as the kernel's return value (a
-    ``to_numpy`` of the two values cost ~0.25 ms on the 2-core VM, once per detection)."""
+    ``to_numpy`` of the two values cost ~0.25 ms on the 2-core VM, once per detection).
+    ``scan`` 0: the count alone (gate[1] is then ``held`` only), for a recheck's detection,
+    which reads no liveness (a runtime flag: one compiled kernel)."""
     gate[0] = contacts.contact_count[None]
     gate[1] = held[None]
     hh = ti.cast(h, contacts.contact_gap.dtype)
     ti.loop_config(serialize=serial)
-    for k in range(ti.min(contacts.contact_count[None], contacts.capacity)):
+    for k in range(ti.min(contacts.contact_count[None], contacts.capacity) * scan):
         if closes_or_overlaps(state, contacts, k, hh):
             gate[1] = 1
     return ti.cast(gate[0], ti.i64) * 2 + gate[1]
@@ -375,9 +377,10 @@ class World:
                            self.cfg.ccd, self.margin, reach=self.cfg.speculative_reach,
                            shell=self.cfg.speculative_shell, incremental=incremental, remember=remember)
 
-    def _found(self) -> tuple:
+    def _found(self, live: bool = True) -> tuple:
         """Contacts the last detection found, and whether any is live (1) or the step is
-        inert (0), in one host read.
+        inert (0), in one host read (``live`` False: the count alone, the second value then
+        meaningless; a recheck pass reads no more).
 
         *Inert*: no stored contact closes within the step or overlaps, and the last stored
         contact impulses are all zero.  Then every operation of the clusters, collision and
@@ -387,7 +390,7 @@ class World:
         stages leave no clusters (``cluster_count`` 0: no particle touches or approaches
         another), every impact time 0, and last stored impulses as they were (all zero)."""
         held = self.solver.contact_impulses.held
-        packed = int(_gate_kernel(self.contacts, self.state, held, self.h, self._gate, self.grid.serial))
+        packed = int(_gate_kernel(self.contacts, self.state, held, self.h, self._gate, self.grid.serial, int(live)))
         return packed >> 1, packed & 1      # the step's one read here
 
     def _stage_narrow_phase(self, report: bool = True):
@@ -400,14 +403,14 @@ class World:
             return
         # a recheck (report False) keeps the contacts of the particles its pass left unchanged
         self._detect(incremental=not report and self.cfg.incremental_recheck)
-        pushed, live = self._found()
+        pushed, live = self._found(live=report)
         if pushed > self.contacts.capacity:
             # never drop contacts: a bigger buffer (and the buffers sized from it), then detect again
             # (in full: the new buffer holds no last detection)
             self.contact_grows += 1
             self._allocate_contacts(2 * pushed)
             self._detect()
-            pushed, live = self._found()
+            pushed, live = self._found(live=report)
             if pushed > self.contacts.capacity:  # pragma: no cover - the grown buffer holds them
                 raise RuntimeError(f"contact buffer overflow after growing ({pushed} > {self.contacts.capacity})")
         self.contact_max = max(self.contact_max, pushed)
