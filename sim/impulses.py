@@ -352,11 +352,16 @@ class PackedClusters:
 
     @ti.kernel
     def gather(self, gs: ti.template(), op: ti.template(), model: ti.template(), contacts: ti.template(),
-               clusters: ti.template()):
+               clusters: ti.template(), geometry: ti.i32):
+        # ``geometry`` 0: the contacts, masses and clusters are those of the last gather (a
+        # later operation of the same solve), so only the accumulator is gathered
         for c in range(clusters.cluster_count[None]):
             lo = clusters.cluster_start[c]
             L = clusters.cluster_contact_count[c]
-            if self.gathers(gs, c, L) == 1:
+            if self.gathers(gs, c, L) == 1 and geometry == 0:
+                for j in range(lo, lo + L):
+                    self.acc[j] = op.accumulator[self.k[j]]
+            elif self.gathers(gs, c, L) == 1:
                 for pos in range(L):
                     k = clusters.contact_order[lo + pos]
                     j = lo + self.visit(pos, L)
@@ -582,10 +587,13 @@ class GaussSeidel:
                 if op.hits[None] == 0:
                     op.settled[None] = 1
 
-    def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra) -> None:
+    def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra,
+              gathered: bool = False) -> None:
         """``iterations`` sweeps of ``op`` in the order of ``mode`` (colours: coloured first).
         Parallel and cluster orders visit the live clusters only (``mark_live`` first); the
-        cluster order sweeps its big clusters in slabs (``sweep_slabs``, after the others)."""
+        cluster order sweeps its big clusters in slabs (``sweep_slabs``, after the others).
+        ``gathered``: the last sweep call packed these same contacts, masses and clusters
+        (an earlier operation of the same solve), so its gathered geometry is reused."""
         if mode == "parallel":
             colours = self.colouring.sweep_colours()
             for _ in range(int(iterations)):
@@ -597,7 +605,7 @@ class GaussSeidel:
                 self._slabs_on_host = int(slabs)
             packed = mode == "cluster" and self.has_packed and _packs(op)
             if packed:
-                self.packed.gather(self, op, model, contacts, clusters)
+                self.packed.gather(self, op, model, contacts, clusters, int(not gathered))
             self.sweep_clusters(op, mode == "sequential", state, model, contacts, clusters, extra,
                                 int(iterations))
             if packed:
@@ -1156,15 +1164,18 @@ class ImpulseSolver:
         op.has_previous = True
         self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0
         self._push(state, model, contacts, clusters, h, max_push_speed, slop,
-                   int(iterations if push_iterations is None else push_iterations), mode, m)
+                   int(iterations if push_iterations is None else push_iterations), mode, m, gathered=True)
 
-    def _push(self, state, model, contacts, clusters, h, max_push_speed, slop, push_iterations, mode, m) -> None:
-        """The push-out sweeps on positions (``PushOut``), after the clusters were marked live."""
+    def _push(self, state, model, contacts, clusters, h, max_push_speed, slop, push_iterations, mode, m,
+              gathered: bool = False) -> None:
+        """The push-out sweeps on positions (``PushOut``), after the clusters were marked live;
+        ``gathered``: the Eq. 11 sweeps of this solve packed its big clusters (the push-out
+        gathers its accumulator only: the contacts, masses and clusters are the same)."""
         if max_push_speed > 0 and push_iterations > 0:
             self.push_out.set_parameters(h, max_push_speed, slop)
             self.push_out.begin(state, m)
             self.gauss_seidel.sweep(self.push_out, mode, push_iterations, state, model, contacts, clusters,
-                                    self.no_collider_restitution)
+                                    self.no_collider_restitution, gathered=gathered)
             self.push_out.finish(state)
 
     def forget(self) -> None:

@@ -309,6 +309,36 @@ def test_slab_sweep_is_gauss_seidel_in_slab_order():
     np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * rt.eps * np.abs(v).max())
 
 
+def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
+    # Reference: the same contact solve (Eq. 11, then the push-out) with the push-out gathering
+    # its big cluster's contacts and masses again, as it did before it reused the Eq. 11 sweeps'
+    # gather.  Nothing between the two writes a contact, a mass or a cluster, so the x and v
+    # must agree bit for bit (f64, cpu), and the push-out must have moved something.
+    runtime_for("cpu", "f64")
+    from sim.impulses import GaussSeidel
+    hn, h = _slab_pile(big_cluster=0, packed_min=16, squeeze=0.97)
+    x0, v0 = hn.x().copy(), hn.v().copy()
+
+    def solve():
+        hn.solver.forget()
+        hn.state.particle_x.from_numpy(x0.astype(hn.np_real))
+        hn.state.particle_v.from_numpy(v0.astype(hn.np_real))
+        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=4,
+                                 max_push_speed=0.05, slop=0.0, mode="cluster")
+        return hn.x().copy(), hn.v().copy()
+    x1, v1 = solve()
+    sweep = GaussSeidel.sweep
+    calls = []
+
+    def gather_again(self, *args, gathered=False, **kw):
+        calls.append(gathered)
+        return sweep(self, *args, gathered=False, **kw)
+    monkeypatch.setattr(GaussSeidel, "sweep", gather_again)
+    x2, v2 = solve()
+    assert calls == [False, True]                 # Eq. 11 gathers, the push-out would reuse it
+    assert np.abs(x1 - x0).max() > 0              # the squeezed pile is pushed apart
+    assert np.array_equal(x1, x2) and np.array_equal(v1, v2)
+
 @pytest.mark.parametrize("arch_name,push", [("cpu", False), ("cpu", True), ("vulkan", False)])
 def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push):
     # Reference (sim.impulses PackedClusters): a cluster of at least ``packed_min`` contacts
