@@ -330,15 +330,24 @@ class Clusters:
     def _rank_keys(self, contacts: ti.template(), n: ti.i32):
         ti.loop_config(serialize=self.serial)
         for i in range(n):
-            # Contacts with a == i are contiguous in i's sorted list and in key order.
-            r = self.particle_key_start[i]
-            for j in range(self.particle_contact_start[i], self.particle_contact_start[i + 1]):
-                k = self.particle_contact_list[j]
-                if contacts.contact_a[k] == i:
-                    self.contact_key_rank[k] = r
-                    self.sort_value[r] = k
-                    self.sort_key[r] = self.particle_cluster[i]
-                    r += 1
+            self._rank_own(contacts, i, self.sort_value, self.sort_key, self.particle_key_start[i])
+
+    @ti.func
+    def _rank_own(self, contacts: ti.template(), i, value: ti.template(), key: ti.template(), pos):
+        """Particle i's own contacts (a == i: contiguous in i's sorted list, in key order) get
+        their key ranks from ``particle_key_start[i]`` on, and (``value``, ``key``) = (the
+        contact, i's label) from ``pos`` on; returns the position after them."""
+        r = self.particle_key_start[i]
+        label = self.particle_cluster[i]
+        for j in range(self.particle_contact_start[i], self.particle_contact_start[i + 1]):
+            k = self.particle_contact_list[j]
+            if contacts.contact_a[k] == i:
+                self.contact_key_rank[k] = r
+                value[pos] = k
+                key[pos] = label
+                r += 1
+                pos += 1
+        return pos
 
     @ti.func
     def _rank_and_group_serial(self, contacts: ti.template(), n: ti.i32):
@@ -370,17 +379,8 @@ class Clusters:
             self.cluster_start[clusters] = total
             for i in range(n):
                 label = self.particle_cluster[i]
-                r = self.particle_key_start[i]
-                pos = self.label_cursor[label]
-                for j in range(self.particle_contact_start[i], self.particle_contact_start[i + 1]):
-                    k = self.particle_contact_list[j]
-                    if contacts.contact_a[k] == i:
-                        self.contact_key_rank[k] = r
-                        self.contact_order[pos] = k
-                        self.contact_label[pos] = label
-                        r += 1
-                        pos += 1
-                self.label_cursor[label] = pos
+                self.label_cursor[label] = self._rank_own(contacts, i, self.contact_order, self.contact_label,
+                                                          self.label_cursor[label])
 
     # ---------------------------------------------------------------- radix sort by label
     @ti.func
