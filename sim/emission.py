@@ -61,7 +61,15 @@ def tolerance_for(cfg, radius) -> float:
     return float(cfg.contact_slop) if cfg.contact_slop >= 0 else 0.005 * float(np.min(radius))
 
 
+def due_count(emit_time: np.ndarray, time: float) -> int:
+    """Particles of a schedule ordered by emission time whose time is at most ``time``
+    (``time`` = 0: those live from the start)."""
+    return int(np.searchsorted(emit_time, time, side="right"))
+
+
 def _max_due_per_step(emit_time: np.ndarray, h: float) -> int:
+    """Most particles the schedule makes due in one step of length h (slots kept for live
+    emission, at t = inf, are not counted)."""
     finite = emit_time[np.isfinite(emit_time)]
     if finite.size == 0:
         return BATCH_MAX
@@ -127,7 +135,7 @@ class Emitter:
                 # particles live from t = 0 at index >= recheck_from are released again at step 0, with
                 # the room check (a stream's first frame); None: those live from the start stay live
                 "recheck_from": n if recheck_from is None else int(recheck_from),
-                "initial": int(np.searchsorted(emit_time, 0.0, side="right")),   # live from the start (t_emit <= 0)
+                "initial": due_count(emit_time, 0.0),                       # live from the start (t_emit <= 0)
                 "batch": int(min(n, max(BATCH_MIN, batch)))}
 
     def _take(self, plan: dict) -> None:
@@ -145,14 +153,9 @@ class Emitter:
         return cls(world.capacity, world.runtime.real, world.emit_time, world.state.particle_x.to_numpy(),
                    radius, tolerance_for(world.cfg, radius), box_lo, box_hi, recheck_from, h=world.h)
 
-    def max_due_per_step(self, h: float) -> int:
-        """Most particles the schedule makes due in one step of length h (slots kept for live
-        emission, at t = inf, are not counted)."""
-        return _max_due_per_step(self.emit_time, h)
-
     def due(self, time: float, h: float) -> int:
         """Particles whose emission time has passed at the step starting at ``time``."""
-        return int(np.searchsorted(self.emit_time, time + 0.5 * h, side="right"))
+        return due_count(self.emit_time, time + 0.5 * h)
 
     def release(self, state, model, time: float, h: float, step_index: int) -> None:
         """Release the due particles that have room (device only: no host read)."""

@@ -22,6 +22,7 @@ from . import dynamics
 from .health import HealthProbe
 from .model import Model, State
 from .clusters import HISTOGRAM_BINS, ClusterEvents
+from .emission import due_count
 from .impulses import closes_or_overlaps
 from .runtime import current
 
@@ -231,7 +232,7 @@ class World:
         self.model = Model(n, rt.real)
         self.state = State(n, rt.real)
         self.model.load(radius, mass, emit_time, tag)
-        initial = int(np.searchsorted(emit_time, 0.0, side="right"))
+        initial = due_count(emit_time, 0.0)
         self.state.load(x, v, initial)
         self.health_probe = HealthProbe(rt.real)
         self._backup_x = ti.Vector.field(3, rt.real, n)   # [m] snapshot for replaying a failed frame
@@ -545,7 +546,7 @@ class World:
         t = 0 live, as at build: every particle where nothing is emitted later), without
         warm-start impulses, recorded cluster events or timings."""
         self.flush_events()
-        self.state.load(x, v, int(np.searchsorted(self.emit_time, 0.0, side="right")))
+        self.state.load(x, v, due_count(self.emit_time, 0.0))
         self.state.particle_v_impact.fill(0)
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
