@@ -221,6 +221,14 @@ def _deterministic(scene: Scene, deterministic: bool | None, arch: str) -> bool:
     return scene.physics.deterministic if scene.physics.deterministic is not None else (arch == "cpu")
 
 
+def _recheck_from(init: InitialState) -> int | None:
+    """The first streamed particle (an emit = "stream" group or an emitter): from it on, the
+    particles live at t = 0 are released again at step 0 with the room check (the stream's first
+    frame); None where nothing streams."""
+    first = np.flatnonzero(init.streamed)
+    return int(first[0]) if first.size else None
+
+
 def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
     ``live``: emitters get free slots that app.live fills as the sound arrives."""
@@ -234,9 +242,7 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check
         from sim.emission import Emitter
-        first_streamed = np.flatnonzero(init.streamed)
-        world.emitter = Emitter.for_world(world, init.nozzle_lo, init.nozzle_hi,
-                                          recheck_from=int(first_streamed[0]) if first_streamed.size else None)
+        world.emitter = Emitter.for_world(world, init.nozzle_lo, init.nozzle_hi, recheck_from=_recheck_from(init))
         world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init
 
@@ -279,10 +285,8 @@ def load_into_world(world, built: InitialState, scene: Scene, deterministic: boo
         from sim.emission import tolerance_for
         real = np.float64 if rt.precision == "f64" else np.float32
         radius = world.model.particle_radius.to_numpy().astype(np.float64)
-        first_streamed = np.flatnonzero(init.streamed)
         if not emitter.load(init.emit_time, init.x.astype(real).astype(np.float64), radius, tolerance_for(cfg, radius),
-                            init.nozzle_lo, init.nozzle_hi, int(first_streamed[0]) if first_streamed.size else None,
-                            h=cfg.dt):
+                            init.nozzle_lo, init.nozzle_hi, _recheck_from(init), h=cfg.dt):
             return None
     world.emit_time[:] = init.emit_time        # (the emitter's array too: they share it)
     world.model.load(init.radius, init.mass, init.emit_time, init.tag)
