@@ -358,25 +358,26 @@ class PackedClusters:
         for c in range(clusters.cluster_count[None]):
             lo = clusters.cluster_start[c]
             L = clusters.cluster_contact_count[c]
-            if self.gathers(gs, c, L) == 1 and geometry == 0:
-                for j in range(lo, lo + L):
-                    self.acc[j] = op.accumulator[self.k[j]]
-            elif self.gathers(gs, c, L) == 1:
-                for pos in range(L):
-                    k = clusters.contact_order[lo + pos]
-                    j = lo + self.visit(pos, L)
-                    a = contacts.contact_a[k]
-                    b = contacts.contact_b[k]
-                    self.k[j] = k
-                    self.a[j] = a
-                    self.b[j] = b
-                    self.normal[j] = contacts.contact_normal[k]
-                    self.gap[j] = contacts.contact_gap[k]
-                    wb = ti.cast(0.0, self.gap.dtype)
-                    if b >= 0:
-                        wb = model.particle_inv_mass[b]
-                    self.w[j] = ti.Vector([model.particle_inv_mass[a], wb])
-                    self.acc[j] = op.accumulator[k]
+            if self.gathers(gs, c, L) == 1:
+                if geometry == 0:
+                    for j in range(lo, lo + L):
+                        self.acc[j] = op.accumulator[self.k[j]]
+                else:
+                    for pos in range(L):
+                        k = clusters.contact_order[lo + pos]
+                        j = lo + self.visit(pos, L)
+                        a = contacts.contact_a[k]
+                        b = contacts.contact_b[k]
+                        self.k[j] = k
+                        self.a[j] = a
+                        self.b[j] = b
+                        self.normal[j] = contacts.contact_normal[k]
+                        self.gap[j] = contacts.contact_gap[k]
+                        wb = ti.cast(0.0, self.gap.dtype)
+                        if b >= 0:
+                            wb = model.particle_inv_mass[b]
+                        self.w[j] = ti.Vector([model.particle_inv_mass[a], wb])
+                        self.acc[j] = op.accumulator[k]
 
     @ti.kernel
     def scatter(self, gs: ti.template(), op: ti.template(), clusters: ti.template()):
