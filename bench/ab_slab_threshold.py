@@ -12,7 +12,6 @@ deepest overlap per frame (``contact_report()['penetration_frame_max']``, depth 
 median and max over the timed frames.  The slab order is another Gauss-Seidel order, so the
 states differ.  cpu arch, the scene's precision.
 """
-import argparse
 import os
 import sys
 from pathlib import Path
@@ -21,13 +20,8 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import alternate, start_scene
-    p = argparse.ArgumentParser()
-    p.add_argument("scene")
-    p.add_argument("--skip", type=int, default=118)
-    p.add_argument("--frames", type=int, default=8)
-    p.add_argument("--threshold", type=int, default=4096)
-    a = p.parse_args()
+    from timing import alternate, scene_frames_args, start_scene
+    a = scene_frames_args(threshold=True)
     import numpy as np
 
     from app.builder import build_world

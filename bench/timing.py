@@ -42,10 +42,11 @@ def timed_together(cases: dict, repeats: int) -> dict:
     return {name: (first[name], statistics.median(wall[name]), statistics.median(cpu[name])) for name in cases}
 
 
-def scene_frames_args(threads: bool = False, passes: bool = False):
+def scene_frames_args(threads: bool = False, passes: bool = False, threshold: bool = False):
     """The command line of the one-process A/B scripts (``bench/ab_*.py``): SCENE [--skip S] [--frames F]
     (and [--threads T] with ``threads``: the cpu threads, default all cores; [--passes P] with
-    ``passes``: the collision passes a step, default the scene's)."""
+    ``passes``: the collision passes a step, default the scene's; [--threshold T] with
+    ``threshold``: the slab threshold in contacts, default 4096)."""
     import argparse
     ap = argparse.ArgumentParser()
     ap.add_argument("scene")
@@ -55,6 +56,8 @@ def scene_frames_args(threads: bool = False, passes: bool = False):
         ap.add_argument("--threads", type=int, default=None)
     if passes:
         ap.add_argument("--passes", type=int, default=0)
+    if threshold:
+        ap.add_argument("--threshold", type=int, default=4096)
     return ap.parse_args()
 
 
