@@ -259,29 +259,51 @@ def grid_box(domain_min, domain_max, points: np.ndarray):
 class OcclusionGrid:
     """A coarse voxel grid of particle occupancy (fraction of a cell's volume) and of the
     light that reaches each cell from straight above: T = exp(-SKY_SIGMA * sum of occupancy
-    above, half of the own cell).  Allocated once; two kernels per frame."""
+    above, half of the own cell).  Allocated once; four kernels per frame."""
 
     def __init__(self, capacity: int, lo, hi, radius: float):
+        # fields for the largest layout: a scene loaded into the running World (the window's
+        # reload) takes another box or radius by field writes (``set_layout``), no compile
+        full = (GRID_MAX, GRID_MAX, GRID_MAX)
+        self.occupancy = ti.field(ti.f32, full)    # [-] sphere volume / cell volume, cells [0, dims)
+        self.sky = ti.field(ti.f32, full)          # [-] light from above, 0..1
+        self.particle_light = ti.Vector.field(3, ti.f32, capacity)   # (sky at top, sky at centre, ao)
+        self.corner_cell = ti.field(ti.f32, 4)     # [m] the grid's low corner (x, y, z) and its cell size
+        self.shape = ti.Vector.field(3, ti.i32, ())   # cells per axis in use
+        self.set_layout(lo, hi, radius)
+
+    @staticmethod
+    def layout(lo, hi, radius: float) -> tuple:
+        """(corner, cells per axis, cell size) of the grid over the box lo..hi for particles of
+        ``radius``: cells of 2.5 r, at most GRID_MAX along the longest side."""
         lo, hi = np.asarray(lo, float), np.asarray(hi, float)
         ext = np.maximum(hi - lo, 1e-6)
         cell = max(float(ext.max()) / GRID_MAX, 2.5 * float(radius))
-        self.dims = tuple(int(max(1, min(GRID_MAX, math.ceil(e / cell)))) for e in ext)
-        self.lo = tuple(map(float, lo))
-        self.cell = cell
-        self.occupancy = ti.field(ti.f32, self.dims)   # [-] sphere volume / cell volume
-        self.sky = ti.field(ti.f32, self.dims)         # [-] light from above, 0..1
-        self.particle_light = ti.Vector.field(3, ti.f32, capacity)   # (sky at top, sky at centre, ao)
+        dims = tuple(int(max(1, min(GRID_MAX, math.ceil(e / cell)))) for e in ext)
+        return tuple(map(float, lo)), dims, cell
+
+    def set_layout(self, lo, hi, radius: float) -> None:
+        """Lay the grid over the box lo..hi for particles of ``radius`` (``layout``)."""
+        self.lo, self.dims, self.cell = self.layout(lo, hi, radius)
+        self.corner_cell.from_numpy(np.array(self.lo + (self.cell,), np.float32))
+        self.shape[None] = self.dims
+
+    @ti.func
+    def _corner(self):
+        return ti.Vector([self.corner_cell[0], self.corner_cell[1], self.corner_cell[2]])
 
     @ti.kernel
     def _clear(self):
-        for I in ti.grouped(self.occupancy):
+        d = self.shape[None]
+        for I in ti.grouped(ti.ndrange(d[0], d[1], d[2])):
             self.occupancy[I] = 0.0
 
     @ti.kernel
     def _splat(self, state: ti.template(), model: ti.template()):
         """Trilinear splat of each sphere's volume (so the terms move smoothly)."""
-        lo = ti.Vector(self.lo)
-        inv = 1.0 / self.cell
+        lo = self._corner()
+        inv = 1.0 / self.corner_cell[3]
+        d = self.shape[None]
         for i in range(state.particle_count[None]):
             g = (ti.cast(state.particle_x[i], ti.f32) - lo) * inv - 0.5
             r = ti.cast(model.particle_radius[i], ti.f32) * inv
@@ -293,15 +315,16 @@ class OcclusionGrid:
                 w = 1.0
                 for a in ti.static(range(3)):
                     w *= f[a] if o[a] == 1 else 1.0 - f[a]
-                if 0 <= c[0] < self.dims[0] and 0 <= c[1] < self.dims[1] and 0 <= c[2] < self.dims[2]:
+                if 0 <= c[0] < d[0] and 0 <= c[1] < d[1] and 0 <= c[2] < d[2]:
                     ti.atomic_add(self.occupancy[c], w * vol)
 
     @ti.kernel
     def _sky(self):
-        for ix, iz in ti.ndrange(self.dims[0], self.dims[2]):
+        d = self.shape[None]
+        for ix, iz in ti.ndrange(d[0], d[2]):
             acc = 0.0
-            for k in range(self.dims[1]):           # serial down the column
-                iy = self.dims[1] - 1 - k
+            for k in range(d[1]):                   # serial down the column
+                iy = d[1] - 1 - k
                 occ = self.occupancy[ix, iy, iz]
                 depth = acc + 0.5 * occ
                 light = 1.0                         # exp(0): open sky, no exp (most cells above the particles)
@@ -321,10 +344,10 @@ class OcclusionGrid:
         """Where world point p falls for trilinear sampling: (cell, f), the lowest of the 8 cells
         packed as ix | iy << 10 | iz << 20 (GRID_MAX <= 1023) and the weights' fractions, or cell
         -1 beyond the grid.  Every field sampled at one point shares it (``sample_at``)."""
-        g = (p - ti.Vector(self.lo)) / self.cell - 0.5
+        g = (p - self._corner()) / self.corner_cell[3] - 0.5
         cell = -1
         f = ti.Vector([0.0, 0.0, 0.0])
-        hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
+        hi = self.shape[None]
         if (g[0] > -1.0 and g[1] > -1.0 and g[2] > -1.0 and g[0] < hi[0] and g[1] < hi[1]
                 and g[2] < hi[2]):
             gc = ti.min(ti.max(g, 0.0), ti.cast(hi - 1, ti.f32))
@@ -339,7 +362,7 @@ class OcclusionGrid:
         """Trilinear value of ``field`` at a point ``locate`` gave (``outside`` beyond the grid)."""
         val = outside
         if cell >= 0:
-            hi = ti.Vector([self.dims[0], self.dims[1], self.dims[2]])
+            hi = self.shape[None]
             base = ti.Vector([cell & 1023, (cell >> 10) & 1023, cell >> 20])
             val = 0.0
             for o in ti.static(ti.grouped(ti.ndrange(2, 2, 2))):
@@ -366,7 +389,7 @@ class OcclusionGrid:
     @ti.func
     def light_point(self, p, n):
         """The point whose light a surface point p with normal n takes: half a cell out along n."""
-        return p + n * (0.6 * self.cell)
+        return p + n * (0.6 * self.corner_cell[3])
 
     @ti.func
     def light_terms(self, p, n):
@@ -381,7 +404,7 @@ class OcclusionGrid:
         occupancy around it beyond its own share)."""
         for i in range(state.particle_count[None]):
             p = ti.cast(state.particle_x[i], ti.f32)
-            top = self.sample(self.sky, p + ti.Vector([0.0, 0.6 * self.cell, 0.0]), 1.0)
+            top = self.sample(self.sky, p + ti.Vector([0.0, 0.6 * self.corner_cell[3], 0.0]), 1.0)
             cell, f = self.locate(p)
             mid = self.sample_at(self.sky, cell, f, 1.0)
             occ = self.sample_at(self.occupancy, cell, f, 0.0)

@@ -150,15 +150,16 @@ class Session:
         """Replace the renderer (the window attaches its own GGUI one to a session built elsewhere).
         ``reuse``: the session this one reused the world of (``Session(reuse=...)``): its renderer,
         colours and occlusion grid are taken over when they would be built the same (same world,
-        kind, window or size, background and grid box), so their kernels do not compile again."""
+        kind, window or size and background; the grid takes the new scene's box and radii), so
+        their kernels do not compile again."""
         r = self.scene.render
         w, h = (window.get_window_shape() if window is not None else (r.width, r.height))
         old = reuse.renderer if reuse is not None else None
         if old is not None and reuse.world is self.world and reuse.renderer_kind == kind \
                 and (kind != "ggui" or getattr(old, "window", None) is window) and (old.width, old.height) == (w, h) \
-                and tuple(reuse.scene.render.background) == tuple(r.background) \
-                and reuse._grid_box() == self._grid_box():
+                and tuple(reuse.scene.render.background) == tuple(r.background):
             self.renderer, self.colors, self.grid, self.renderer_kind = old, reuse.colors, reuse.grid, kind
+            self.grid.set_layout(*self._grid_box())       # the new scene's box and radii
         else:
             self.renderer = self._make_renderer(kind, w, h, window)
         if self.color_by == "emitter":
