@@ -50,10 +50,10 @@ def bench_one(scene_path: str, arch: str, frames: int, repeats: int, precision, 
     stage_ms = {k: statistics.median(r["stage_ms"][k] for r in runs) for k in runs[0]["stage_ms"]}
     return {
         "arch": s.runtime.arch, "precision": s.runtime.precision, "threads": s.runtime.threads,
-        "particles": s.world.capacity, "frames": frames, "steps": steps, "repeats": repeats,
+        "particles": s.world.particle_total, "frames": frames, "steps": steps, "repeats": repeats,
         "first_frame_s": compile_s, "wall_s_median": wall,
         "ms_per_step": 1e3 * wall / max(1, steps),
-        "particle_steps_per_s": s.world.capacity * steps / wall if wall > 0 else None,
+        "particle_steps_per_s": s.world.particle_total * steps / wall if wall > 0 else None,
         "stage_ms": stage_ms, "stages_run": [x.name for x in s.world.plan if x.enabled],
         "health": s.world.health(),
     }

@@ -229,41 +229,51 @@ def _recheck_from(init: InitialState) -> int | None:
     return int(first[0]) if first.size else None
 
 
-def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False):
+def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False, headroom: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
-    ``live``: emitters get free slots that app.live fills as the sound arrives."""
+    ``live``: emitters get free slots that app.live fills as the sound arrives.  ``headroom``:
+    slots for more particles than the scene has (``sim.world.headroom_capacity``), so that a
+    reload with more of them can keep the World (the window)."""
     from sim.runtime import current
-    from sim.world import World
+    from sim.world import World, headroom_capacity, padded
     rt = current()
     det = _deterministic(scene, deterministic, rt.arch)
     init = initial_state(scene, live=live)
-    world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag)
+    n = init.x.shape[0]
+    world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag,
+                  capacity=headroom_capacity(n) if headroom and not live else n)
     if "emission" in world.enabled:
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check
         from sim.emission import Emitter
-        world.emitter = Emitter.for_world(world, init.nozzle_lo, init.nozzle_hi, recheck_from=_recheck_from(init))
+        lo, hi = (None if a is None else padded(a, world.capacity) for a in (init.nozzle_lo, init.nozzle_hi))
+        world.emitter = Emitter.for_world(world, lo, hi, recheck_from=_recheck_from(init))
         world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init
 
 
-def load_into_world(world, built: InitialState, scene: Scene, deterministic: bool | None = None,
+def load_into_world(world, scene: Scene, deterministic: bool | None = None,
                     live: bool = False) -> InitialState | None:
-    """Load ``scene`` into ``world`` (built from ``built``) in place of a new World, when the new
+    """Load ``scene`` into ``world`` in place of a new World, when the new
     world would hold nothing but other values in the same fields: returns the scene's initial
     state once loaded, None (``world`` untouched) when it needs a new World.  A new World
     allocates new fields, for which Taichi compiles every kernel again (~12 s on the 2-core VM
     with a warm cache, docs/benchmarks.md); loading takes field writes.
 
     What a World derives at build from more than plain field values, and so must not change:
-    the particle count (every capacity), the radii (the grid's cell, the contact margin, the
-    push-out cap and slop, the shock band), whether anything is emitted after t = 0 (the stage
-    plan) and the configuration (the stage plan, the colliders' shapes, the shock pass) apart
-    from the settings it takes between runs (``World.RECONFIGURABLE``) and the restitution.
-    Mass, colour tags, positions, velocities, the emission schedule (times, spawn points,
-    nozzle boxes: ``Emitter.load``, where its candidates fit the emitter's buffers) and the
-    restitution (a kernel argument, the walls' and colliders' values in their field) are plain
-    writes.  A live session's slots are filled as the sound arrives (app.live): a new World.
+    its capacity (every field's size: the scene may have fewer particles, ``World.takes``, the
+    rest of the slots never live), whether anything is emitted after t = 0 (the stage plan),
+    whether the grid is dense or hashed (from the radii and the domain) and the configuration
+    (the stage plan, the colliders' shapes, the shock pass) apart from the settings it takes
+    between runs (``World.RECONFIGURABLE``), the restitution and gravity (a kernel argument,
+    as the panel's slider moves it: on or off, though, decides the stage plan and whether the
+    shock pass has fields, so gravity may not turn on or off).  Radii and what follows from
+    them (the grid's cell floor, the contact margin, the push-out cap and slop, the shock band:
+    kernel arguments), mass, colour tags, positions, velocities, the emission schedule (times,
+    spawn points, nozzle boxes: ``Emitter.load``, where its candidates fit the emitter's
+    buffers) and the restitution (a kernel argument, the walls' and colliders' values in their
+    field) are plain writes.  A live session's slots are filled as the sound arrives (app.live):
+    a new World.
     Gravity and restitution go back to the scene's values (the panel may have moved them), as
     does the set of enabled stages (the panel may have toggled some)."""
     from sim.runtime import current
@@ -273,23 +283,25 @@ def load_into_world(world, built: InitialState, scene: Scene, deterministic: boo
     rt = current()
     cfg = world_config(scene, _deterministic(scene, deterministic, rt.arch), rt.arch)
     kept = {k: getattr(world.cfg, k) for k in World.RECONFIGURABLE + ("restitution",)}
+    if (np.linalg.norm(cfg.gravity) > 0) == (np.linalg.norm(world.cfg.gravity) > 0):
+        kept["gravity"] = world.cfg.gravity
     if not same_value(dataclasses.replace(cfg, **kept), world.cfg) or live or getattr(world, "live_slots_from", None):
         return None
     init = initial_state(scene, live=live)
-    n = world.capacity
-    if init.x.shape[0] != n or not np.array_equal(init.radius, built.radius) \
-            or np.any(init.emit_time > 0) != np.any(built.emit_time > 0):
+    if not world.takes(init.radius, init.emit_time):
         return None
     emitter = getattr(world, "emitter", None)
     if emitter is not None:     # the schedule first: where it does not fit, the world stays untouched
         from sim.emission import tolerance_for
+        from sim.world import padded, padded_schedule
         real = np.float64 if rt.precision == "f64" else np.float32
-        radius = world.model.particle_radius.to_numpy().astype(np.float64)
-        if not emitter.load(init.emit_time, init.x.astype(real).astype(np.float64), radius, tolerance_for(cfg, radius),
-                            init.nozzle_lo, init.nozzle_hi, _recheck_from(init), h=cfg.dt):
+        rounded = lambda a: padded(np.asarray(a).astype(real).astype(np.float64), world.capacity)  # noqa: E731  as the fields hold them
+        radius = rounded(init.radius)
+        lo, hi = (None if a is None else padded(a, world.capacity) for a in (init.nozzle_lo, init.nozzle_hi))
+        if not emitter.load(padded_schedule(init.emit_time, world.capacity), rounded(init.x), radius,
+                            tolerance_for(cfg, radius), lo, hi, _recheck_from(init), h=cfg.dt):
             return None
-    world.emit_time[:] = init.emit_time        # (the emitter's array too: they share it)
-    world.model.load(init.radius, init.mass, init.emit_time, init.tag)
+    world.load_particles(init.radius, init.mass, init.emit_time, init.tag)   # (the emitter's times too: shared)
     world.rewind(init.x, init.v)
     changes = {k: getattr(cfg, k) for k in World.RECONFIGURABLE if getattr(cfg, k) != kept[k]}
     if changes:

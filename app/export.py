@@ -762,7 +762,7 @@ class _Export:
             "arch": session.runtime.arch,
             "precision": session.runtime.precision,
             "threads": session.runtime.threads,
-            "particle_count": world.capacity,
+            "particle_count": world.particle_total,
             "frames_requested": self.frames_requested,
             "every": self.every,
             "substeps": scene.meta.substeps,
@@ -823,7 +823,7 @@ def run_report(session: Session, frames: int, wall_s: float, render_s: float, se
         "arch": session.runtime.arch,
         "precision": session.runtime.precision,
         "threads": session.runtime.threads,
-        "particle_count": world.capacity,
+        "particle_count": world.particle_total,
         "live_particles": world.state.count(),
         "frames": frames,
         "steps": steps,
@@ -863,8 +863,8 @@ def resolved_config_report(session: Session) -> dict:
     from sim.world import resolved_settings
     world = session.world
     r_min, r_max = radius_range(session.scene)
-    doc = {"arch": session.runtime.arch, "precision": session.runtime.precision, "particles": world.capacity}
-    doc.update(resolved_settings(world.cfg, world.capacity, r_min, r_max, emits="emission" in world.enabled))
+    doc = {"arch": session.runtime.arch, "precision": session.runtime.precision, "particles": world.particle_total}
+    doc.update(resolved_settings(world.cfg, world.particle_total, r_min, r_max, emits="emission" in world.enabled))
     return doc
 
 
@@ -886,7 +886,7 @@ def run_identity(session: Session, frames: int, every: int, png: bool) -> dict:
     rt = session.runtime
     return {"scene": str(Path(scene.path).resolve()), "scene_sha256": digest, "arch": rt.arch,
             "precision": rt.precision, "threads": rt.threads, "frames": frames, "every": every, "png": png,
-            "deterministic": session.world.cfg.deterministic, "particles": session.world.capacity}
+            "deterministic": session.world.cfg.deterministic, "particles": session.world.particle_total}
 
 
 @dataclass

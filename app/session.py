@@ -18,16 +18,19 @@ class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
                  width: int | None = None, height: int | None = None, live: bool = False,
-                 renderer: str = "software", window=None, reuse_runtime: bool = False, reuse=None):
+                 renderer: str = "software", window=None, reuse_runtime: bool = False, reuse=None,
+                 headroom: bool = False):
         """``renderer``: "software" (app.render, any arch, no display), "ggui" (app.ggui_render:
         Taichi GGUI, needs Vulkan; offscreen unless ``window``, a ti.ui.Window, is given) or
         "auto" (ggui on a hardware Vulkan device, else software: on lavapipe, Vulkan on the CPU,
         GGUI is the slower of the two).  ``reuse_runtime``: build in the running
         Taichi runtime instead of starting one (the window reloads a scene so: ``ti.init`` would
         drop the window's fields).  ``reuse``: a Session of this runtime whose World takes this
-        scene by field writes where it can (app.builder.load_into_world: same particle count,
-        radii and structure), so no kernel compiles again; ``reused`` says whether it did.
-        The old session must not step after that: the world is this one's now."""
+        scene by field writes where it can (app.builder.load_into_world: as many particles as
+        its capacity or fewer, and the same structure), so no kernel compiles again; ``reused``
+        says whether it did.  The old session must not step after that: the world is this one's
+        now.  ``headroom``: a World built here gets slots for more particles than the scene has
+        (app.builder.build_world), for later reloads (the window)."""
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
@@ -35,12 +38,12 @@ class Session:
                         runtime.init(arch or scene.meta.arch, precision or scene.meta.precision, threads=threads))
         init = None
         if reuse is not None:
-            init = load_into_world(reuse.world, reuse.initial, scene, deterministic=deterministic, live=live)
+            init = load_into_world(reuse.world, scene, deterministic=deterministic, live=live)
         self.reused = init is not None
         if self.reused:
             self.world, self.initial = reuse.world, init
         else:
-            self.world, self.initial = build_world(scene, deterministic=deterministic, live=live)
+            self.world, self.initial = build_world(scene, deterministic=deterministic, live=live, headroom=headroom)
         self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0

@@ -183,13 +183,13 @@ class Viewer:
 
     def rebuild(self, scene) -> None:
         """A new session for ``scene`` in the running runtime (reload, reset); the camera stays.
-        Where the running World takes the scene by field writes (same particle count, radii and
-        structure: app.builder.load_into_world) it is reused, with the renderer, so nothing
+        Where the running World takes the scene by field writes (no more particles than its
+        capacity, the same structure: app.builder.load_into_world) it is reused, with the renderer, so nothing
         compiles again; else a new World is built.  A live session stays live: a new driver
         (app.live) reads on from the same source."""
         from .session import Session
         old = self.session
-        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None, reuse=old)
+        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None, reuse=old, headroom=True)
         if old.live is not None:
             from .live import LiveDriver
             session.live = LiveDriver(session, old.live.source)
@@ -415,7 +415,7 @@ def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, sess
     from .scene import load_scene
     from .session import Session
     if session is None:
-        session = Session(scene, arch=arch, precision=precision, threads=threads, render=False)
+        session = Session(scene, arch=arch, precision=precision, threads=threads, render=False, headroom=True)
     r = scene.render
     size = (int(width or r.width), int(height or r.height))
     window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", size, vsync=False, fps_limit=120)

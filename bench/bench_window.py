@@ -9,7 +9,7 @@
 
     PYTHONPATH=. python bench/bench_window.py export [SCENE] [--frames N]
     PYTHONPATH=. xvfb-run -a python bench/bench_window.py window [SCENE] [--renderer ggui|software|auto]
-    PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild | --reset]
+    PYTHONPATH=. xvfb-run -a python bench/bench_window.py reload [SCENE] [--rebuild | --reset] [--replace OLD NEW]
     PYTHONPATH=. python bench/bench_window.py rebuild scenes/test_small.toml --width 320 --height 200
 """
 import argparse
@@ -94,7 +94,7 @@ def _viewer(scene_path, width, height, renderer="auto"):
     from app.session import Session
     from app.viewer import Viewer
     scene = load(scene_path)
-    session = Session(scene, arch="cpu", render=False)
+    session = Session(scene, arch="cpu", render=False, headroom=True)     # as app.viewer.run_viewer builds it
     window = ti.ui.Window("particle-sandbox - bench", (width, height), vsync=False, fps_limit=1000)
     return Viewer(scene, window, session, tempfile.mkdtemp(), load, renderer=renderer), window
 
@@ -138,7 +138,7 @@ def reload(args):
     if (scene.parent.parent / "assets").is_dir():
         shutil.copytree(scene.parent.parent / "assets", tmp / "assets")   # (a link would resolve outside)
     v, win = _viewer(path, args.width, args.height)
-    for _ in range(2):
+    for _ in range(args.warm):                   # (what the scene's first frames compile: its contacts' kernels)
         v.frame([], set(), (0.5, 0.5), 1 / 60)
         win.show()
     text = path.read_text()
@@ -155,13 +155,19 @@ def reload(args):
         edit = text.replace("restitution = ", f"restitution = 0.{k + 1}0 #", 1)   # live: a parameter
         if args.rebuild:                                                          # new particles
             edit = edit.replace("seed = ", f"seed = {k + 100} #", 1)
+        for old, new in args.replace:                                             # e.g. the count, the radius
+            if old not in text:
+                sys.exit(f"--replace: {old!r} is not in {scene.name}")
+            edit = edit.replace(old, new.replace("{k}", str(k)), 1)
         path.write_text(edit)
         t_save = time.perf_counter()
         while not v.reload_if_saved(time.monotonic()):
             time.sleep(0.01)
         v.frame([], set(), (0.5, 0.5), 1 / 60)
         win.show()
-        print(f"reload {k} ({v.note}): {time.perf_counter() - t_save:.3f} s from the save to the new scene drawn "
+        w = v.session.world
+        print(f"reload {k} ({v.note}; {w.particle_total} particles in {w.capacity} slots): "
+              f"{time.perf_counter() - t_save:.3f} s from the save to the new scene drawn "
               f"(poll {v.watcher.poll_s} s); load {os.getloadavg()[0]:.2f}")
 
 
@@ -200,6 +206,10 @@ def main():
     p.add_argument("--video", action="store_true", help="export: also stream each frame into ffmpeg (H.264)")
     p.add_argument("--rebuild", action="store_true", help="reload: edit the seed too (new particles: a rebuild)")
     p.add_argument("--reset", action="store_true", help="reload: press r instead of editing the file")
+    p.add_argument("--warm", type=int, default=2, help="reload: frames the window runs before the first edit")
+    p.add_argument("--replace", nargs=2, action="append", default=[], metavar=("OLD", "NEW"),
+                   help="reload: also replace the text OLD by NEW ({k}: the reload's number), e.g. "
+                        "--replace 'count = 12000' 'count = 1300{k}' --replace 'radius = 0.02' 'radius = 0.021'")
     p.add_argument("--renderer", default="auto", choices=("ggui", "software", "auto"), help="window: the renderer")
     args = p.parse_args()
     {"export": export, "window": window, "reload": reload, "rebuild": rebuild}[args.what](args)

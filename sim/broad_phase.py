@@ -96,14 +96,9 @@ class Grid:
         self.real = real
         self.serial = serial_loops(self.capacity)   # light loops on one thread (sim.runtime)
         bounded = domain_min is not None and domain_max is not None
-        self.cell_budget = int(cell_budget or max(4096, 4 * _next_pow2(self.capacity)))
+        self.cell_budget = int(cell_budget or self.default_budget(self.capacity))
         if hashed is None:
-            # dense only where a bounded box at the hinted cell size fits the budget
-            hashed = True
-            if bounded and cell_size_hint:
-                span = np.asarray(domain_max, float) - np.asarray(domain_min, float)
-                cells = np.prod(np.maximum(1, np.ceil(span / float(cell_size_hint))))
-                hashed = bool(cells > self.cell_budget)
+            hashed = self.chooses_hashed(self.capacity, domain_min, domain_max, cell_size_hint, self.cell_budget)
         if not hashed and not bounded:
             raise ValueError("a dense grid needs domain_min and domain_max")
         self.hashed = bool(hashed)
@@ -161,6 +156,20 @@ class Grid:
         self.block_hi = ti.Vector.field(3, real, blocks)
         self.block_sum = ti.field(real, (blocks, 2))        # [m/s] per-block sums of both frames
         self.no_reach = ti.field(real, n)                   # zero speculative extent (build default)
+
+    @staticmethod
+    def default_budget(capacity: int) -> int:
+        return max(4096, 4 * _next_pow2(capacity))
+
+    @staticmethod
+    def chooses_hashed(capacity: int, domain_min, domain_max, cell_size_hint, cell_budget: int | None = None) -> bool:
+        """The grid's default kind (compiled in): dense only where a bounded box at the hinted
+        cell size fits the cell budget, else hashed."""
+        if domain_min is None or domain_max is None or not cell_size_hint:
+            return True
+        span = np.asarray(domain_max, float) - np.asarray(domain_min, float)
+        cells = np.prod(np.maximum(1, np.ceil(span / float(cell_size_hint))))
+        return bool(cells > (cell_budget or Grid.default_budget(capacity)))
 
     # ------------------------------------------------------------------ cell maths (funcs)
     @ti.func

@@ -216,7 +216,10 @@ def _copy_xv(src_x: ti.template(), src_v: ti.template(), dst_x: ti.template(), d
 class World:
     """Model + State + stage plan for one scene; fields are allocated here, once."""
 
-    def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None):
+    def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None, capacity: int | None = None):
+        """``capacity``: slots for this many particles (default: the scene's ``n``).  Slots past
+        ``n`` are never live (emission time inf) and cost no step work: they are headroom for a
+        scene with more particles loaded later (``load_particles``; the window's reload)."""
         rt = current()
         self.cfg = cfg
         self.runtime = rt
@@ -227,16 +230,20 @@ class World:
         emit_time = np.zeros(n) if emit_time is None else np.asarray(emit_time, np.float64)
         if np.any(emit_time[1:] < emit_time[:-1]):       # (inf - inf would warn in np.diff: live slots)
             raise ValueError("particles must be ordered by emission time")
-        self.capacity = n
-        self.emit_time = emit_time
-        self.model = Model(n, rt.real)
-        self.state = State(n, rt.real)
-        self.model.load(radius, mass, emit_time, tag)
-        initial = due_count(emit_time, 0.0)
-        self.state.load(x, v, initial)
+        cap = n if capacity is None else int(capacity)
+        if cap < n:
+            raise ValueError(f"capacity {cap} is below the scene's {n} particles")
+        self.capacity = cap
+        self.particle_total = n         # the scene's particles (the rest of the capacity is headroom)
+        self.emit_time = padded_schedule(emit_time, cap)
+        self.model = Model(cap, rt.real)
+        self.state = State(cap, rt.real)
+        self.model.load(padded(radius, cap), padded(mass, cap), self.emit_time, None if tag is None else padded(tag, cap))
+        initial = due_count(self.emit_time, 0.0)
+        self.state.load(padded(x, cap), padded(v, cap), initial)
         self.health_probe = HealthProbe(rt.real)
-        self._backup_x = ti.Vector.field(3, rt.real, n)   # [m] snapshot for replaying a failed frame
-        self._backup_v = ti.Vector.field(3, rt.real, n)   # [m/s]
+        self._backup_x = ti.Vector.field(3, rt.real, cap)   # [m] snapshot for replaying a failed frame
+        self._backup_v = ti.Vector.field(3, rt.real, cap)   # [m/s]
         self.plan = build_plan(cfg, n, emits=initial < n)
         self.enabled = {s.name for s in self.plan if s.enabled}
         self.h = float(cfg.dt)
@@ -250,17 +257,17 @@ class World:
         self.stage_counts = {s: 0 for s in self.stage_seconds}
         self.stage_first_call_s = {}   # first call of each stage: kernel compile / cache load
         # the paper's "cluster events" (Fig. 2), one entry per step (columns of equal length)
-        self.cluster_events = ClusterEvents(n)
+        self.cluster_events = ClusterEvents(cap)
         self._log_rows = 0          # rows of cluster_log not yet copied to cluster_events
         self._log_steps = []
         self.profile = False        # sync after every stage (sandbox bench, run --profile)
-        self.max_radius = float(np.max(radius))
+        self._take_radii(np.asarray(radius, np.float64))
         self.inert = False          # this step has nothing to solve (``_found``)
         self.inert_steps = 0        # steps whose clusters and solves were skipped
         self.detections_skipped = 0  # inert steps whose broad and narrow phases were skipped too (sim.calm)
         self.collision_passes_run = 0   # collision passes solved (a step's first + its rechecks)
         self._gated = False         # the inert gate applies (``_init_detection``)
-        self._init_detection(n, np.asarray(radius, np.float64))
+        self._init_detection(cap, np.asarray(radius, np.float64))
         self.position_limit = position_limit(cfg, x)
 
     # ------------------------------------------------------------------ detection + solver buffers
@@ -286,10 +293,7 @@ class World:
         for c in cfg.colliders:
             specs.append(dict(c, restitution=collider_restitution(cfg, c)))
         self.colliders = Colliders(specs, real) if specs else None
-        r_max = float(radius.max())
-        self.margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * r_max
-        self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max,
-                         cell_size_hint=smallest_cell(cfg, r_max, self.margin, self.enabled))
+        self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=self.cell_size_floor)
         self.narrow = NarrowPhase(real, n)
         self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step
         self.penetration_frame = ti.field(ti.f64, 3)   # the same accumulated since the last report
@@ -298,11 +302,6 @@ class World:
         self._calm_proof = None
         self._set_gate()
         self._skip_detection = False    # this step's broad and narrow phases are skipped (calm)
-        r_min = float(radius.min())
-        # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
-        # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
-        self.max_push_speed = cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * r_min / self.h
-        self.slop = cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * r_min
         self._allocate_contacts(cfg.contact_capacity or max(1024, 8 * n))
         self.shock = None
         g = np.asarray(cfg.gravity, np.float64)
@@ -310,7 +309,19 @@ class World:
             from .shock import ShockPass
             self.shock = ShockPass(n, real, serial=self.runtime.arch == "cpu")
             self.up = tuple(-g / np.linalg.norm(g))
-            self.band_width = 0.25 * r_min
+
+    def _take_radii(self, radius: np.ndarray) -> None:
+        """What the World derives from the scene's radii (at build, and for a scene loaded into
+        it: ``load_particles``): none of it is compiled into a kernel."""
+        r_min, r_max = float(radius.min()), float(radius.max())
+        self.min_radius, self.max_radius = r_min, r_max
+        d = radius_settings(self.cfg, r_min, r_max, self.planned)
+        self.margin, self.cell_size_floor, self.slop = d["contact_margin"], d["cell_size"], d["contact_slop"]
+        self.max_push_speed, self.band_width = d["max_push_speed"], d["band_width"]
+        if getattr(self, "grid", None) is not None:
+            self.grid.cell_size_min = self.cell_size_floor
+        if getattr(self, "_calm_proof", None) is not None:
+            self._calm_proof.margin, self._calm_proof.radius_max = self.margin, r_max
 
     def _set_gate(self) -> None:
         """The inert gate and the calm proof from ``cfg`` (at build and on ``reconfigure``)."""
@@ -538,15 +549,14 @@ class World:
         if self.contacts is not None and {"skip_inert_steps", "skip_calm_detection"} & set(changes):
             self._set_gate()
         if self.contacts is not None and self.cfg.max_push_speed < 0:
-            r_min = float(self.model.particle_radius.to_numpy()[: self.capacity].min())
-            self.max_push_speed = 0.01 * r_min / self.h
+            self.max_push_speed = 0.01 * self.min_radius / self.h
 
     def rewind(self, x, v) -> None:
         """Start again at step 0 from positions ``x`` and velocities ``v`` (the particles due at
         t = 0 live, as at build: every particle where nothing is emitted later), without
         warm-start impulses, recorded cluster events or timings."""
         self.flush_events()
-        self.state.load(x, v, due_count(self.emit_time, 0.0))
+        self.state.load(padded(x, self.capacity), padded(v, self.capacity), due_count(self.emit_time, 0.0))
         self.state.particle_v_impact.fill(0)
         self.state.particle_impact_toi.fill(0)
         self.step_index, self.time = 0, 0.0
@@ -562,15 +572,50 @@ class World:
         self._last_momentum = None
         self.reset_timers()
 
+    @property
+    def planned(self) -> set:
+        """The stages the plan built (``enabled`` may have fewer: the panel's toggles)."""
+        return {s.name for s in self.plan if s.enabled}
+
+    def takes(self, radius, emit_time) -> bool:
+        """Whether ``load_particles`` can take a scene of these radii and emission times into
+        this World's fields: at most ``capacity`` particles, emitted later where this World's
+        were (the stage plan), and a grid that stays dense or hashed (a compile-time choice)."""
+        radius = np.asarray(radius, np.float64).reshape(-1)
+        n = radius.size
+        if not 0 < n <= self.capacity or (due_count(np.asarray(emit_time, np.float64), 0.0) < n) != \
+                ("emission" in self.planned):
+            return False
+        if self.contacts is None:
+            return True
+        from .broad_phase import Grid
+        cfg = self.cfg
+        floor = radius_settings(cfg, float(radius.min()), float(radius.max()), self.planned)["cell_size"]
+        return Grid.chooses_hashed(self.capacity, cfg.domain_min, cfg.domain_max, floor) == self.grid.hashed
+
+    def load_particles(self, radius, mass, emit_time, tag=None) -> None:
+        """A scene's particles (``takes`` them) in place of this World's: radii, masses, emission
+        times and colour tags by field writes, and what the World derives from the radii.  Then
+        ``rewind`` with their positions and velocities (``app.builder.load_into_world``)."""
+        radius = np.asarray(radius, np.float64).reshape(-1)
+        cap = self.capacity
+        self.particle_total = radius.size
+        self.emit_time[:] = padded_schedule(emit_time, cap)     # in place: an emitter shares it
+        self.model.load(padded(radius, cap), padded(mass, cap), self.emit_time,
+                        None if tag is None else padded(tag, cap))
+        self._take_radii(radius)
+
     def adopt(self, cfg: WorldConfig, x) -> None:
         """Take ``cfg`` for a scene loaded into this World in place of a new one (app.builder.
         load_into_world, after ``rewind`` and ``reconfigure``): ``cfg`` may differ from the
-        built one only in ``RECONFIGURABLE`` settings and the restitution, so the stage plan and
-        every field stay.  Gravity, the restitution (the particles', the walls' and each
-        collider's, as at build) and the enabled stages go back to ``cfg``'s (live controls may
-        have moved them); the blow-up limit follows the new positions ``x``."""
+        built one only in ``RECONFIGURABLE`` settings, the restitution and gravity (not whether
+        there is any), so the stage plan and every field stay.  Gravity (and the restitution
+        threshold it sets), the restitution (the particles', the walls' and each collider's, as
+        at build) and the enabled stages go back to ``cfg``'s (live controls may have moved
+        them); the blow-up limit follows the new positions ``x``."""
         self.cfg = cfg
         self.set_parameters(gravity=cfg.gravity, restitution=cfg.restitution)
+        self.threshold = cfg.auto_threshold()           # (2 |g| h where left on auto)
         self.wall_restitution = wall_restitution(cfg)
         if self.colliders is not None:
             values = ([self.wall_restitution] if cfg.has_domain else []) + \
@@ -685,7 +730,7 @@ class World:
         (``momentum_free_axes``): along those, only walls and colliders change the momentum, so
         a frame without collider contact must keep it to rounding."""
         lo = self.cfg.domain_min
-        slack = getattr(self, "slop", 0.0) + 1e-6 * self.max_radius
+        slack = (self.slop if self.contacts is not None else 0.0) + 1e-6 * self.max_radius
         doc = self.health_probe.measure(self.state, self.model, self.gravity, lo, self.cfg.domain_max, slack)
         p = np.asarray(doc["linear_momentum"])
         last = getattr(self, "_last_momentum", None)
@@ -806,6 +851,41 @@ class World:
         self._log_rows, self._log_steps = 0, []
 
 
+def padded(a, capacity: int) -> np.ndarray:
+    """Per-particle rows ``a`` (n rows) filled to ``capacity`` rows with copies of the last one:
+    the never-live headroom slots hold a real particle's values, so min / max over the slots
+    are the scene's."""
+    a = np.asarray(a)
+    if a.shape[0] == capacity:
+        return a
+    if a.shape[0] > capacity:
+        raise ValueError(f"{a.shape[0]} particles do not fit a capacity of {capacity}")
+    return np.concatenate([a, np.repeat(a[-1:], capacity - a.shape[0], axis=0)])
+
+
+def padded_schedule(emit_time, capacity: int) -> np.ndarray:
+    """Emission times filled to ``capacity`` with inf: headroom slots are never due."""
+    t = np.asarray(emit_time, np.float64).reshape(-1)
+    if t.size > capacity:
+        raise ValueError(f"{t.size} particles do not fit a capacity of {capacity}")
+    return np.concatenate([t, np.full(capacity - t.size, np.inf)])
+
+
+def headroom_capacity(n: int) -> int:
+    """Slots a World built for reloading (the window) gets for a scene of ``n`` particles: room
+    for a third more, rounded up to a power of two where that stays within the same grid
+    budget (``sim.broad_phase``), and never across ``SERIAL_PARTICLES`` (the light loops' thread
+    choice is compiled in)."""
+    from .broad_phase import _next_pow2
+    from .runtime import SERIAL_PARTICLES
+    cap = max(n, _next_pow2(n))
+    if cap < n + n // 3:
+        cap = _next_pow2(n + n // 3)
+    if n <= SERIAL_PARTICLES < cap:
+        cap = SERIAL_PARTICLES
+    return cap
+
+
 def wall_restitution(cfg: WorldConfig) -> float:
     """The domain walls' restitution: the domain's own, else the particles'."""
     return float(cfg.restitution if cfg.domain_restitution is None else cfg.domain_restitution)
@@ -834,23 +914,36 @@ def smallest_cell(cfg: WorldConfig, radius_max: float, margin: float, enabled) -
     return 2.0 * radius_max * (1.0 + 0.5 * shell) + margin
 
 
+def radius_settings(cfg: WorldConfig, radius_min: float, radius_max: float, enabled) -> dict:
+    """[m], [m/s] What a world derives from its radii (``World._take_radii``): the contact
+    margin, the grid's cell-size floor, the contact slop, the push-out speed cap and the shock
+    pass's layer height, each from ``cfg`` where set, else from the radii."""
+    margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * radius_max
+    return {
+        "contact_margin": float(margin),
+        "cell_size": float(smallest_cell(cfg, radius_max, margin, enabled)),
+        # measured on a 24k close-packed pile (docs/solver.md): a push of 0.05 r a step with no
+        # slop keeps the pile jittering; 0.01 r a step and a slop of 0.5 % r let it rest
+        "contact_slop": float(cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * radius_min),
+        "max_push_speed": float(cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * radius_min / cfg.dt),
+        "band_width": 0.25 * radius_min,
+    }
+
+
 def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, radius_max: float,
                       emits: bool) -> dict:
     """Every value a world derives from its configuration, without allocating it (``sandbox
     validate`` prints it, run.json records it under ``resolved_config``): the restitution
     threshold, contact margin, grid cell size, slop, push-out speed cap, contact capacity and
-    the stage plan.  The same formulas as ``World.__init__`` / ``_init_detection``;
+    the stage plan.  The radii's share is ``radius_settings``, as the World takes it;
     tests/test_reliability.py checks that a built world holds these values."""
     plan = build_plan(cfg, particle_count, emits)
-    margin = cfg.contact_margin if cfg.contact_margin > 0 else 0.02 * radius_max
+    d = radius_settings(cfg, radius_min, radius_max, {s.name for s in plan if s.enabled})
     return {
         "dt": float(cfg.dt),
         "restitution_threshold": float(cfg.auto_threshold()),
         "restitution_threshold_auto": cfg.restitution_threshold < 0,
-        "contact_margin": float(margin),
-        "cell_size": float(smallest_cell(cfg, radius_max, margin, {s.name for s in plan if s.enabled})),
-        "contact_slop": float(cfg.contact_slop if cfg.contact_slop >= 0 else 0.005 * radius_min),
-        "max_push_speed": float(cfg.max_push_speed if cfg.max_push_speed >= 0 else 0.01 * radius_min / cfg.dt),
+        **{k: d[k] for k in ("contact_margin", "cell_size", "contact_slop", "max_push_speed")},
         "contact_capacity": int(cfg.contact_capacity or max(1024, 8 * particle_count)),
         "ccd": cfg.ccd,
         "solver_mode": cfg.solver_mode,

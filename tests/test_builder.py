@@ -4,9 +4,12 @@ Reference: a World built fresh for scene B.  The World built for scene A, steppe
 parameters and stage toggles moved as the panel moves them, then loaded with B, must from there
 on be that fresh World: the same initial state, the same settings, and bitwise the same
 positions, velocities, cluster events and health figures after every frame (f64, cpu: the
-deterministic solver order), because it runs the same kernels on the same values.  Where B needs
-other fields (another particle count, other radii, domain or gravity), the World is left as it
-was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
+deterministic solver order), because it runs the same kernels on the same values.  That holds
+for a B with fewer particles than the World's capacity, or more where the World was built with
+headroom (the window's), and other radii: the slots past B's count are never live, and what the
+World derives from the radii are kernel arguments.  Where B needs other fields (more particles
+than the capacity, another domain, gravity turned on or off), the World is left as it was and a
+new one is built.  A scene that emits (the audio stream) loads its new schedule into
 the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
 they can.
 """
@@ -38,17 +41,16 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
     for _ in range(10):                         # contacts, clusters, warm-start impulses in the buffers
         world.advance(2)
     x0 = world.state.particle_x.to_numpy()
-    others = {"count": SMALL.replace("spacing = 0.05", "spacing = 0.06"),
-              "radii": SMALL.replace("radius = 0.02", "radius = 0.021"),
-              "gravity (the stage plan, the shock pass)": SMALL.replace("gravity = [0.0, -9.81", "gravity = [0.0, -5.0"),
+    others = {"more particles than the capacity": SMALL.replace("min = [-0.2, 0.4", "min = [-0.3, 0.4"),
+              "gravity off (the stage plan, the shock pass)": SMALL.replace("gravity = [0.0, -9.81", "gravity = [0.0, 0.0"),
               "domain": SMALL.replace("max = [0.5, 1.0, 0.5]", "max = [0.5, 1.2, 0.5]")}
     for what, text in others.items():
-        assert load_into_world(world, built, scene_from(tmp_path, "other", text)) is None, what
+        assert load_into_world(world, scene_from(tmp_path, "other", text)) is None, what
         assert np.array_equal(world.state.particle_x.to_numpy(), x0), what      # untouched
     world.set_parameters(gravity=(0.0, -4.0, 0.0), restitution=0.9)      # the panel's sliders
     world.cfg = dataclasses.replace(world.cfg, solver_iterations=3)
     world.enabled.discard("contact_impulses")
-    loaded = load_into_world(world, built, b)
+    loaded = load_into_world(world, b)
     assert loaded is not None
     fresh, expected = build_world(b)
     for key in ("x", "v", "radius", "mass", "tag", "emit_time"):
@@ -74,6 +76,45 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
         assert np.array_equal(getattr(ours, column).values, getattr(theirs, column).values), column
 
 
+def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitwise_as_a_fresh_build(tmp_path):
+    # The window builds its World with headroom (sim.world.headroom_capacity: 729 -> 1024 slots);
+    # B has 810 particles of radius 21 mm instead of 729 of 20 mm, and another gravity (its
+    # direction too: the shock pass's up).  Reference: B built fresh, with
+    # no headroom (its 810 slots); the grid's budget is the same for both (4 x 1024 cells).
+    runtime_for("cpu", "f64")
+    from app.builder import build_world, load_into_world
+    a = scene_from(tmp_path, "a", SMALL)
+    b = scene_from(tmp_path, "b", SMALL.replace("max = [0.2, 0.8, 0.2]", "max = [0.25, 0.8, 0.2]")
+                   .replace("radius = 0.02", "radius = 0.021").replace("seed = 7", "seed = 9")
+                   .replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.5, -5.0, 0.0]"))
+    world, built = build_world(a, headroom=True)
+    assert world.particle_total == built.x.shape[0] == 729 and world.capacity == 1024
+    for _ in range(6):
+        world.advance(2)
+    x0 = world.state.particle_x.to_numpy()
+    assert load_into_world(world, scene_from(tmp_path, "c", SMALL.replace("max = [0.2, 0.8, 0.2]", "max = [0.4, 0.8, 0.2]"))) is None
+    assert np.array_equal(world.state.particle_x.to_numpy(), x0)        # 1,053 particles: untouched
+    loaded = load_into_world(world, b)
+    assert loaded is not None and loaded.x.shape[0] == 810 == world.particle_total == world.state.count()
+    fresh, expected = build_world(b)
+    assert fresh.capacity == 810 and world.grid.cell_budget == fresh.grid.cell_budget
+    for key in ("x", "v", "radius", "mass"):
+        assert np.array_equal(getattr(loaded, key), getattr(expected, key)), key
+    for attr in ("cfg", "gravity", "up", "threshold", "max_push_speed", "slop", "margin", "max_radius", "min_radius",
+                 "band_width", "cell_size_floor", "position_limit", "enabled"):
+        assert getattr(world, attr) == getattr(fresh, attr), attr
+    assert world.grid.cell_size_min == fresh.grid.cell_size_min
+    for frame in range(10):
+        world.advance(b.meta.substeps)
+        fresh.advance(b.meta.substeps)
+        ours, theirs = world.arrays(), fresh.arrays()
+        for key in ("x", "v", "m", "r"):
+            assert np.array_equal(ours[key], theirs[key]), (frame, key)
+        assert world.health() == fresh.health(), frame
+    assert world.cluster_report() == fresh.cluster_report()
+    assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
+
+
 def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_build(tmp_path):
     # The audio stream: 400 particles released over ~1.9 s through the room check (sim.emission).
     runtime_for("cpu", "f64")
@@ -96,10 +137,10 @@ def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_buil
               "a bigger batch": STREAM.replace("fps = 30", "fps = 5").replace("substeps = 2", "substeps = 1"),
               "nothing emitted later": STREAM.replace('emit = "stream"', 'emit = "start"')}
     for what, text in others.items():
-        assert load_into_world(world, built, scene_from(tmp_path, "other", text)) is None, what
+        assert load_into_world(world, scene_from(tmp_path, "other", text)) is None, what
         assert np.array_equal(world.state.particle_x.to_numpy(), x0) and world.state.count() == count0, what
         assert np.array_equal(world.emit_time, emit0) and np.shares_memory(world.emitter.emit_time, world.emit_time), what
-    loaded = load_into_world(world, built, b)
+    loaded = load_into_world(world, b)
     assert loaded is not None
     fresh, expected = build_world(b)
     for key in ("x", "v", "emit_time", "nozzle_lo", "nozzle_hi"):
