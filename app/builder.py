@@ -263,8 +263,9 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     What a World derives at build from more than plain field values, and so must not change:
     its capacity (every field's size: the scene may have fewer particles, ``World.takes``, the
     rest of the slots never live), whether anything is emitted after t = 0 (the stage plan),
-    whether the grid is dense or hashed (from the radii and the domain) and the configuration
-    (the stage plan, the colliders' shapes, the shock pass) apart from the settings it takes
+    whether the grid is dense or hashed (from the radii and the domain), whether there is a
+    domain, how many colliders and of which compiled-in kinds (``Colliders.fits``) and the
+    configuration (the stage plan, the shock pass) apart from the settings it takes
     between runs (``World.RECONFIGURABLE``), the restitution and gravity (a kernel argument,
     as the panel's slider moves it: on or off, though, decides the stage plan and whether the
     shock pass has fields, so gravity may not turn on or off).  Radii and what follows from
@@ -272,8 +273,9 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     kernel arguments), mass, colour tags, positions, velocities, the emission schedule (times,
     spawn points, nozzle boxes: ``Emitter.load``, where its candidates fit the emitter's
     buffers) and the restitution (a kernel argument, the walls' and colliders' values in their
-    field) are plain writes.  A live session's slots are filled as the sound arrives (app.live):
-    a new World.
+    field), the domain's box and the colliders' placements (fields of the grid and of
+    ``sim.colliders``) are plain writes.  A live session's slots are filled as the sound
+    arrives (app.live): a new World.
     Gravity and restitution go back to the scene's values (the panel may have moved them), as
     does the set of enabled stages (the panel may have toggled some)."""
     from sim.runtime import current
@@ -285,10 +287,12 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     kept = {k: getattr(world.cfg, k) for k in World.RECONFIGURABLE + ("restitution",)}
     if (np.linalg.norm(cfg.gravity) > 0) == (np.linalg.norm(world.cfg.gravity) > 0):
         kept["gravity"] = world.cfg.gravity
+    for k in ("domain_min", "domain_max", "domain_restitution", "colliders"):   # where they fit: World.takes
+        kept[k] = getattr(world.cfg, k)
     if not same_value(dataclasses.replace(cfg, **kept), world.cfg) or live or getattr(world, "live_slots_from", None):
         return None
     init = initial_state(scene, live=live)
-    if not world.takes(init.radius, init.emit_time):
+    if not world.takes(init.radius, init.emit_time, cfg):
         return None
     emitter = getattr(world, "emitter", None)
     if emitter is not None:     # the schedule first: where it does not fit, the world stays untouched

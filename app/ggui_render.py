@@ -244,6 +244,7 @@ class GGUIRenderer:
 
     def set_scene(self, domain_min, domain_max, colliders) -> None:
         self.colliders = tuple(colliders)
+        self.walls, self.meshes = [], []        # (another scene's, on a reload into the same renderer)
         if domain_min is not None:
             for w in domain_walls(domain_min, domain_max):
                 f = self._mesh_fields(w["verts"], np.tile(w["normal"], (len(w["verts"]), 1)),

@@ -44,6 +44,8 @@ class Session:
             self.world, self.initial = reuse.world, init
         else:
             self.world, self.initial = build_world(scene, deterministic=deterministic, live=live, headroom=headroom)
+        cfg = self.world.cfg              # what the renderers draw besides the particles (domain min, max,
+        self.geometry = (cfg.domain_min, cfg.domain_max, cfg.colliders)   # colliders): this scene's
         self.live = None                  # an app.live.LiveDriver feeds it, when live
         self.build_seconds = time.perf_counter() - t0
         self.frame_index = 0
@@ -97,7 +99,7 @@ class Session:
             out = Renderer(w.capacity, width, height, r.background, self.colors, self.grid)
         else:
             raise ValueError(f"renderer must be ggui, software or auto (got {kind!r})")
-        out.set_scene(w.cfg.domain_min, w.cfg.domain_max, w.cfg.colliders)
+        out.set_scene(*self.geometry)
         return out
 
     def _initial_color_scale(self) -> tuple[float, float]:
@@ -163,6 +165,9 @@ class Session:
                 and tuple(reuse.scene.render.background) == tuple(r.background):
             self.renderer, self.colors, self.grid, self.renderer_kind = old, reuse.colors, reuse.grid, kind
             self.grid.set_layout(*self._grid_box())       # the new scene's box and radii
+            from .controls import same_value
+            if not same_value(self.geometry, reuse.geometry):
+                old.set_scene(*self.geometry)
         else:
             self.renderer = self._make_renderer(kind, w, h, window)
         if self.color_by == "emitter":
@@ -211,7 +216,7 @@ class Session:
         (the window's frame while the camera moves: app.viewer.Viewer.draw)."""
         w = self.world
         out = Renderer(w.capacity, width, height, self.scene.render.background, self.colors, self.grid)
-        out.set_scene(w.cfg.domain_min, w.cfg.domain_max, w.cfg.colliders)
+        out.set_scene(*self.geometry)
         return out
 
     def draw(self) -> np.ndarray:

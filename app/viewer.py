@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .controls import HELP, InputState, OrbitCamera, SceneWatcher, reload_plan, screenshot_path, try_reload
+from .controls import HELP, InputState, OrbitCamera, SceneWatcher, reload_plan, same_value, screenshot_path, try_reload
 from .render import COLOR_MODES
 
 PANEL = (0.005, 0.01, 0.34, 0.80)       # x, y, width, height as window fractions (y down)
@@ -174,6 +174,8 @@ class Viewer:
         self._drawn = (None, None)     # a new session: everything drawn again
         if old is None or session.renderer is not old.renderer:   # a reused renderer keeps its half-size twin
             self.preview = None
+        elif self.preview is not None and not same_value(session.geometry, old.geometry):
+            self.preview.set_scene(*session.geometry)
         self._last_camera = None
         if not keep_camera:
             self.input = InputState(OrbitCamera.from_eye_target(*session.camera[:2], up=session.camera[2],

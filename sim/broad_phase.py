@@ -104,8 +104,9 @@ class Grid:
         self.hashed = bool(hashed)
         self.split_ratio = float(split_ratio)
         self.cell_size_min = float(cell_size_hint or 0.0)
-        self.domain_min = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
-        self.domain_max = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
+        self.box_lo = ti.Vector.field(3, real, ())          # [m] a dense grid's box (``set_domain``)
+        self.box_hi = ti.Vector.field(3, real, ())
+        self.set_domain(domain_min, domain_max)
         self.slot_count = self.cell_budget if not self.hashed else max(64, 2 * _next_pow2(self.capacity))
         if self.hashed and box_budget is not None:   # room for the dense box asked for
             self.slot_count = max(self.slot_count, _next_pow2(int(box_budget)))
@@ -156,6 +157,14 @@ class Grid:
         self.block_hi = ti.Vector.field(3, real, blocks)
         self.block_sum = ti.field(real, (blocks, 2))        # [m/s] per-block sums of both frames
         self.no_reach = ti.field(real, n)                   # zero speculative extent (build default)
+
+    def set_domain(self, domain_min, domain_max) -> None:
+        """The box a dense grid covers (a field: another domain of the same kind needs no new
+        kernel; ``chooses_hashed`` says whether it is)."""
+        bounded = domain_min is not None and domain_max is not None
+        self.domain_min = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
+        self.domain_max = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
+        self.box_lo[None], self.box_hi[None] = self.domain_min, self.domain_max
 
     @staticmethod
     def default_budget(capacity: int) -> int:
@@ -482,7 +491,7 @@ class Grid:
             for lvl in ti.static(range(2)):
                 c = cs[lvl]
                 if ti.static(not self.hashed):
-                    span = ti.Vector(self.domain_max) - ti.Vector(self.domain_min)
+                    span = self.box_hi[None] - self.box_lo[None]
                     dims = ti.max(1, ti.ceil(span / c).cast(ti.i32))
                     while dims[0] * dims[1] * dims[2] > self.cell_budget:
                         c *= 1.25
@@ -490,7 +499,7 @@ class Grid:
                     self.level_dims[lvl] = dims
                     self.level_cell_total[lvl] = dims[0] * dims[1] * dims[2]
                     self.level_dense[lvl] = 1
-                    self.level_origin[lvl] = ti.Vector(self.domain_min)
+                    self.level_origin[lvl] = self.box_lo[None]
                 else:
                     # dense over the midpoints' box where it fits box_budget cells at c (its
                     # cells counted in floats first: a far outlier must not overflow i32),

@@ -148,6 +148,23 @@ class Colliders:
         self.face_offset = ti.field(real, nf)                     # [m] n . x + o = plane distance
         self._load()
 
+    def fits(self, specs) -> bool:
+        """Whether ``load`` can take these specs into this set's fields: as many colliders,
+        hull vertices and faces within what was allocated, and the same compiled-in choices
+        (any hull, any box / capsule / hull advancing test)."""
+        new = [ColliderSpec(s) for s in specs]
+        return len(new) == self.count and any(s.shape == "convex" for s in new) == self.has_convex \
+            and any(s.shape in ("box", "capsule", "convex") for s in new) == self.has_advancing \
+            and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
+            and sum(len(s.face_offset) for s in new) <= self.face_offset.shape[0]
+
+    def load(self, specs) -> None:
+        """Other colliders (``fits``) by field writes: shapes, placements, restitutions."""
+        if not self.fits(specs):
+            raise ValueError("these colliders need a new Colliders (another count or compiled-in shape)")
+        self.specs = [ColliderSpec(s) for s in specs]
+        self._load()
+
     def _load(self):
         np_real = np.float64 if self.real == ti.f64 else np.float32
         m = max(1, self.count)

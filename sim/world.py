@@ -286,12 +286,7 @@ class World:
         from .colliders import Colliders
         from .narrow_phase import NarrowPhase
         cfg, real = self.cfg, self.runtime.real
-        specs = []
-        if cfg.has_domain:
-            specs.append({"shape": "domain", "min": cfg.domain_min, "max": cfg.domain_max,
-                          "restitution": self.wall_restitution})
-        for c in cfg.colliders:
-            specs.append(dict(c, restitution=collider_restitution(cfg, c)))
+        specs = collider_specs(cfg)
         self.colliders = Colliders(specs, real) if specs else None
         self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=self.cell_size_floor)
         self.narrow = NarrowPhase(real, n)
@@ -577,19 +572,24 @@ class World:
         """The stages the plan built (``enabled`` may have fewer: the panel's toggles)."""
         return {s.name for s in self.plan if s.enabled}
 
-    def takes(self, radius, emit_time) -> bool:
-        """Whether ``load_particles`` can take a scene of these radii and emission times into
-        this World's fields: at most ``capacity`` particles, emitted later where this World's
-        were (the stage plan), and a grid that stays dense or hashed (a compile-time choice)."""
+    def takes(self, radius, emit_time, cfg: WorldConfig | None = None) -> bool:
+        """Whether ``load_particles`` (and ``adopt(cfg)``) can take a scene of these radii and
+        emission times into this World's fields: at most ``capacity`` particles, emitted later
+        where this World's were (the stage plan), a domain where this World has one, colliders
+        that fit its collider fields (``Colliders.fits``) and a grid that stays dense or hashed
+        (a compile-time choice).  ``cfg``: the scene's (default: this World's)."""
+        cfg = self.cfg if cfg is None else cfg
         radius = np.asarray(radius, np.float64).reshape(-1)
         n = radius.size
         if not 0 < n <= self.capacity or (due_count(np.asarray(emit_time, np.float64), 0.0) < n) != \
-                ("emission" in self.planned):
+                ("emission" in self.planned) or cfg.has_domain != self.cfg.has_domain:
             return False
         if self.contacts is None:
             return True
+        specs = collider_specs(cfg)
+        if not (self.colliders.fits(specs) if self.colliders is not None else not specs):
+            return False
         from .broad_phase import Grid
-        cfg = self.cfg
         floor = radius_settings(cfg, float(radius.min()), float(radius.max()), self.planned)["cell_size"]
         return Grid.chooses_hashed(self.capacity, cfg.domain_min, cfg.domain_max, floor) == self.grid.hashed
 
@@ -608,22 +608,20 @@ class World:
     def adopt(self, cfg: WorldConfig, x) -> None:
         """Take ``cfg`` for a scene loaded into this World in place of a new one (app.builder.
         load_into_world, after ``rewind`` and ``reconfigure``): ``cfg`` may differ from the
-        built one only in ``RECONFIGURABLE`` settings, the restitution and gravity (not whether
-        there is any), so the stage plan and every field stay.  Gravity (and the restitution
-        threshold it sets), the restitution (the particles', the walls' and each collider's, as
-        at build) and the enabled stages go back to ``cfg``'s (live controls may have moved
+        built one only in ``RECONFIGURABLE`` settings, the restitution, gravity (not whether
+        there is any) and the domain and colliders where they fit (``takes``), so the stage
+        plan and every field stay.  Gravity (and the restitution threshold it sets), the
+        restitution (the particles', the walls' and each collider's, as at build), the domain
+        and colliders and the enabled stages go back to ``cfg``'s (live controls may have moved
         them); the blow-up limit follows the new positions ``x``."""
         self.cfg = cfg
         self.set_parameters(gravity=cfg.gravity, restitution=cfg.restitution)
         self.threshold = cfg.auto_threshold()           # (2 |g| h where left on auto)
         self.wall_restitution = wall_restitution(cfg)
-        if self.colliders is not None:
-            values = ([self.wall_restitution] if cfg.has_domain else []) + \
-                [collider_restitution(cfg, c) for c in cfg.colliders]
-            field = self.colliders.collider_restitution
-            held = field.to_numpy()
-            held[:len(values)] = values
-            field.from_numpy(held)
+        if self.colliders is not None:          # the domain's walls and the colliders (``takes``)
+            self.colliders.load(collider_specs(cfg))
+        if getattr(self, "grid", None) is not None:
+            self.grid.set_domain(cfg.domain_min, cfg.domain_max)
         self.enabled = {s.name for s in self.plan if s.enabled}
         self.inert = False
         self.position_limit = position_limit(cfg, x)
@@ -884,6 +882,16 @@ def headroom_capacity(n: int) -> int:
     if n <= SERIAL_PARTICLES < cap:
         cap = SERIAL_PARTICLES
     return cap
+
+
+def collider_specs(cfg: WorldConfig) -> list:
+    """The static surfaces of ``cfg`` as ``sim.colliders`` specs: the domain's walls first
+    (collider 0), then the colliders, each with its restitution."""
+    specs = []
+    if cfg.has_domain:
+        specs.append({"shape": "domain", "min": cfg.domain_min, "max": cfg.domain_max,
+                      "restitution": wall_restitution(cfg)})
+    return specs + [dict(c, restitution=collider_restitution(cfg, c)) for c in cfg.colliders]
 
 
 def wall_restitution(cfg: WorldConfig) -> float:

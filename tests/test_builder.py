@@ -7,9 +7,10 @@ positions, velocities, cluster events and health figures after every frame (f64,
 deterministic solver order), because it runs the same kernels on the same values.  That holds
 for a B with fewer particles than the World's capacity, or more where the World was built with
 headroom (the window's), and other radii: the slots past B's count are never live, and what the
-World derives from the radii are kernel arguments.  Where B needs other fields (more particles
-than the capacity, another domain, gravity turned on or off), the World is left as it was and a
-new one is built.  A scene that emits (the audio stream) loads its new schedule into
+World derives from the radii are kernel arguments; so does another gravity, domain box or
+collider placement (fields and kernel arguments).  Where B needs other fields (more particles
+than the capacity, a domain or collider more or less, gravity turned on or off), the World is
+left as it was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
 the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
 they can.
 """
@@ -21,6 +22,7 @@ import numpy as np
 from tests.conftest import SCENES, runtime_for
 
 SMALL = (SCENES / "test_small.toml").read_text()
+SPHERE = '\n[[colliders]]\nshape = "sphere"\ncenter = {center}\nradius = {radius}\n'
 STREAM = (SCENES / "test_audio.toml").read_text().replace('file = "../assets/chord.wav"', 'file = "chord.wav"')
 
 
@@ -43,7 +45,7 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
     x0 = world.state.particle_x.to_numpy()
     others = {"more particles than the capacity": SMALL.replace("min = [-0.2, 0.4", "min = [-0.3, 0.4"),
               "gravity off (the stage plan, the shock pass)": SMALL.replace("gravity = [0.0, -9.81", "gravity = [0.0, 0.0"),
-              "domain": SMALL.replace("max = [0.5, 1.0, 0.5]", "max = [0.5, 1.2, 0.5]")}
+              "a collider (none built)": SMALL + SPHERE.format(center="[0.0, 0.2, 0.0]", radius=0.1)}
     for what, text in others.items():
         assert load_into_world(world, scene_from(tmp_path, "other", text)) is None, what
         assert np.array_equal(world.state.particle_x.to_numpy(), x0), what      # untouched
@@ -78,22 +80,30 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
 
 def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitwise_as_a_fresh_build(tmp_path):
     # The window builds its World with headroom (sim.world.headroom_capacity: 729 -> 1024 slots);
-    # B has 810 particles of radius 21 mm instead of 729 of 20 mm, and another gravity (its
-    # direction too: the shock pass's up).  Reference: B built fresh, with
-    # no headroom (its 810 slots); the grid's budget is the same for both (4 x 1024 cells).
+    # B has 810 particles of radius 21 mm instead of 729 of 20 mm, another gravity (its
+    # direction too: the shock pass's up), a bigger domain and its sphere collider moved and
+    # grown, which the block lands on.  Reference: B built fresh, with no headroom (its 810
+    # slots); the grid's budget is the same for both (4 x 1024 cells).
     runtime_for("cpu", "f64")
     from app.builder import build_world, load_into_world
-    a = scene_from(tmp_path, "a", SMALL)
+    a = scene_from(tmp_path, "a", SMALL + SPHERE.format(center="[0.0, 0.2, 0.0]", radius=0.1))
     b = scene_from(tmp_path, "b", SMALL.replace("max = [0.2, 0.8, 0.2]", "max = [0.25, 0.8, 0.2]")
                    .replace("radius = 0.02", "radius = 0.021").replace("seed = 7", "seed = 9")
-                   .replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.5, -5.0, 0.0]"))
+                   .replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.5, -5.0, 0.0]")
+                   .replace("max = [0.5, 1.0, 0.5]", "max = [0.6, 1.2, 0.5]")
+                   + SPHERE.format(center="[0.05, 0.25, 0.0]", radius=0.12))
     world, built = build_world(a, headroom=True)
     assert world.particle_total == built.x.shape[0] == 729 and world.capacity == 1024
     for _ in range(6):
         world.advance(2)
     x0 = world.state.particle_x.to_numpy()
-    assert load_into_world(world, scene_from(tmp_path, "c", SMALL.replace("max = [0.2, 0.8, 0.2]", "max = [0.4, 0.8, 0.2]"))) is None
-    assert np.array_equal(world.state.particle_x.to_numpy(), x0)        # 1,053 particles: untouched
+    a_text = a.path.read_text()
+    others = {"1,053 particles": a_text.replace("max = [0.2, 0.8, 0.2]", "max = [0.4, 0.8, 0.2]"),
+              "no collider": SMALL, "no domain": a_text.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")}
+    assert "[domain]" not in others["no domain"]
+    for what, text in others.items():
+        assert load_into_world(world, scene_from(tmp_path, "c", text)) is None, what
+        assert np.array_equal(world.state.particle_x.to_numpy(), x0), what       # untouched
     loaded = load_into_world(world, b)
     assert loaded is not None and loaded.x.shape[0] == 810 == world.particle_total == world.state.count()
     fresh, expected = build_world(b)
@@ -104,6 +114,8 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
                  "band_width", "cell_size_floor", "position_limit", "enabled"):
         assert getattr(world, attr) == getattr(fresh, attr), attr
     assert world.grid.cell_size_min == fresh.grid.cell_size_min
+    for f in ("collider_shape", "collider_a", "collider_b", "collider_radius", "collider_restitution"):
+        assert np.array_equal(getattr(world.colliders, f).to_numpy(), getattr(fresh.colliders, f).to_numpy()), f
     for frame in range(10):
         world.advance(b.meta.substeps)
         fresh.advance(b.meta.substeps)
@@ -113,6 +125,8 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
         assert world.health() == fresh.health(), frame
     assert world.cluster_report() == fresh.cluster_report()
     assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
+    contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
+    assert np.any(contacts == -2)               # the block rests on the moved sphere (collider 1)
 
 
 def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_build(tmp_path):
