@@ -177,6 +177,34 @@ def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_buil
     assert world.cluster_report() == fresh.cluster_report()
 
 
+def test_an_emitting_world_with_headroom_takes_a_longer_schedule_and_runs_bitwise_as_a_fresh_build(tmp_path):
+    # The audio stream with 450 particles instead of 400, loaded into a World the window built
+    # for 400 (1,024 slots): the emitter takes the longer schedule, padded to its slots at
+    # t = inf.  Reference: the 450-particle stream built fresh (450 slots).
+    runtime_for("cpu", "f64")
+    from app.builder import build_world, load_into_world
+    shutil.copy(SCENES.parent / "assets" / "chord.wav", tmp_path)
+    a = scene_from(tmp_path, "a", STREAM)
+    b = scene_from(tmp_path, "b", STREAM.replace("count = 400", "count = 450").replace("seed = 2", "seed = 3"))
+    world, _ = build_world(a, headroom=True)
+    assert world.capacity == 1024 and world.particle_total == 400
+    for _ in range(6):
+        world.advance(2)
+    assert load_into_world(world, b) is not None and world.particle_total == 450
+    fresh, _ = build_world(b)
+    for attr in ("batch", "trials", "initial", "recheck_from", "tolerance", "r_max"):
+        assert getattr(world.emitter, attr) == getattr(fresh.emitter, attr), attr
+    assert np.all(np.isinf(world.emit_time[450:]))           # the headroom is never due
+    for frame in range(12):
+        world.advance(b.meta.substeps)
+        fresh.advance(b.meta.substeps)
+        assert world.state.count() == fresh.state.count(), frame
+        ours, theirs = world.arrays(), fresh.arrays()
+        for key in ("x", "v", "m", "r"):
+            assert np.array_equal(ours[key], theirs[key]), (frame, key)
+    assert world.state.count() > 50                          # the stream ran
+
+
 def test_reset_reuses_world_and_renderer_and_draws_frame_2_again_to_the_level(tmp_path):
     # Reference: the frame the session drew at frame 2 before the reset (r: the scene from frame 0).
     runtime_for("cpu", "f64")
