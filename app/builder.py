@@ -229,13 +229,19 @@ def _recheck_from(init: InitialState) -> int | None:
     return int(first[0]) if first.size else None
 
 
+def _nozzles(init: InitialState, capacity: int) -> tuple:
+    """The emission nozzle boxes (lo, hi) padded to the World's slots (None where unset)."""
+    from sim.world import padded
+    return tuple(None if a is None else padded(a, capacity) for a in (init.nozzle_lo, init.nozzle_hi))
+
+
 def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False, headroom: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
     ``live``: emitters get free slots that app.live fills as the sound arrives.  ``headroom``:
     slots for more particles than the scene has (``sim.world.headroom_capacity``), so that a
     reload with more of them can keep the World (the window)."""
     from sim.runtime import current
-    from sim.world import World, headroom_capacity, padded
+    from sim.world import World, headroom_capacity
     rt = current()
     det = _deterministic(scene, deterministic, rt.arch)
     init = initial_state(scene, live=live)
@@ -246,8 +252,7 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check
         from sim.emission import Emitter
-        lo, hi = (None if a is None else padded(a, world.capacity) for a in (init.nozzle_lo, init.nozzle_hi))
-        world.emitter = Emitter.for_world(world, lo, hi, recheck_from=_recheck_from(init))
+        world.emitter = Emitter.for_world(world, *_nozzles(init, world.capacity), recheck_from=_recheck_from(init))
         world.live_slots_from = int(np.searchsorted(init.emit_time, np.inf)) if live else None
     return world, init
 
@@ -301,9 +306,8 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
         real = np.float64 if rt.precision == "f64" else np.float32
         rounded = lambda a: padded(np.asarray(a).astype(real).astype(np.float64), world.capacity)  # noqa: E731  as the fields hold them
         radius = rounded(init.radius)
-        lo, hi = (None if a is None else padded(a, world.capacity) for a in (init.nozzle_lo, init.nozzle_hi))
         if not emitter.load(padded_schedule(init.emit_time, world.capacity), rounded(init.x), radius,
-                            tolerance_for(cfg, radius), lo, hi, _recheck_from(init), h=cfg.dt):
+                            tolerance_for(cfg, radius), *_nozzles(init, world.capacity), _recheck_from(init), h=cfg.dt):
             return None
     world.load_particles(init.radius, init.mass, init.emit_time, init.tag)   # (the emitter's times too: shared)
     world.rewind(init.x, init.v)

@@ -162,9 +162,8 @@ class Grid:
         """The box a dense grid covers (a field: another domain of the same kind needs no new
         kernel; ``chooses_hashed`` says whether it is)."""
         bounded = domain_min is not None and domain_max is not None
-        self.domain_min = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
-        self.domain_max = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
-        self.box_lo[None], self.box_hi[None] = self.domain_min, self.domain_max
+        self.box_lo[None] = tuple(float(v) for v in (domain_min if bounded else (0.0, 0.0, 0.0)))
+        self.box_hi[None] = tuple(float(v) for v in (domain_max if bounded else (1.0, 1.0, 1.0)))
 
     @staticmethod
     def default_budget(capacity: int) -> int:

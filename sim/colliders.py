@@ -152,7 +152,9 @@ class Colliders:
         """Whether ``load`` can take these specs into this set's fields: as many colliders,
         hull vertices and faces within what was allocated, and the same compiled-in choices
         (any hull, any box / capsule / hull advancing test)."""
-        new = [ColliderSpec(s) for s in specs]
+        return self._fits([ColliderSpec(s) for s in specs])
+
+    def _fits(self, new: list) -> bool:
         return len(new) == self.count and any(s.shape == "convex" for s in new) == self.has_convex \
             and any(s.shape in ("box", "capsule", "convex") for s in new) == self.has_advancing \
             and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
@@ -160,9 +162,10 @@ class Colliders:
 
     def load(self, specs) -> None:
         """Other colliders (``fits``) by field writes: shapes, placements, restitutions."""
-        if not self.fits(specs):
+        new = [ColliderSpec(s) for s in specs]
+        if not self._fits(new):
             raise ValueError("these colliders need a new Colliders (another count or compiled-in shape)")
-        self.specs = [ColliderSpec(s) for s in specs]
+        self.specs = new
         self._load()
 
     def _load(self):

@@ -245,7 +245,7 @@ class World:
         self._backup_x = ti.Vector.field(3, rt.real, cap)   # [m] snapshot for replaying a failed frame
         self._backup_v = ti.Vector.field(3, rt.real, cap)   # [m/s]
         self.plan = build_plan(cfg, n, emits=initial < n)
-        self.enabled = {s.name for s in self.plan if s.enabled}
+        self.enabled = self.planned
         self.h = float(cfg.dt)
         self.gravity = tuple(float(c) for c in cfg.gravity)
         self.restitution = float(cfg.restitution)       # particle-particle; set_parameters changes both
@@ -544,7 +544,8 @@ class World:
         if self.contacts is not None and {"skip_inert_steps", "skip_calm_detection"} & set(changes):
             self._set_gate()
         if self.contacts is not None and self.cfg.max_push_speed < 0:
-            self.max_push_speed = 0.01 * self.min_radius / self.h
+            self.max_push_speed = radius_settings(self.cfg, self.min_radius, self.max_radius,
+                                                  self.planned)["max_push_speed"]
 
     def rewind(self, x, v) -> None:
         """Start again at step 0 from positions ``x`` and velocities ``v`` (the particles due at
@@ -622,7 +623,7 @@ class World:
             self.colliders.load(collider_specs(cfg))
         if getattr(self, "grid", None) is not None:
             self.grid.set_domain(cfg.domain_min, cfg.domain_max)
-        self.enabled = {s.name for s in self.plan if s.enabled}
+        self.enabled = self.planned
         self.inert = False
         self.position_limit = position_limit(cfg, x)
 
@@ -876,7 +877,7 @@ def headroom_capacity(n: int) -> int:
     choice is compiled in)."""
     from .broad_phase import _next_pow2
     from .runtime import SERIAL_PARTICLES
-    cap = max(n, _next_pow2(n))
+    cap = _next_pow2(n)
     if cap < n + n // 3:
         cap = _next_pow2(n + n // 3)
     if n <= SERIAL_PARTICLES < cap:
