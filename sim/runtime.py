@@ -6,6 +6,7 @@ field and kernel of the process, so a ``World`` must be built after it.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import os
 from dataclasses import dataclass
@@ -214,3 +215,74 @@ def _install_template_keys() -> None:
 
 if _FAST_LAUNCH:
     _install_template_keys()
+
+
+# ---------------------------------------------------------------------------- compile cost
+# Taichi 1.7.4 turns every kernel instance's Python source into its IR on first launch, also when
+# the offline cache then serves the compiled kernel: ``taichi.lang.kernel_impl._get_tree_and_ctx``
+# reads each function's source (``inspect.getsourcelines``, per inlined ``ti.func`` call site) and
+# the AST transformer writes a debug message for every node it builds
+# (``ASTTransformerContext.get_pos_info``: the source line and a caret line, each through
+# ``textwrap.wrap``).  Both are pure functions of what they read, computed again and again for the
+# same functions and nodes: test_small's first frame with a warm cache made 74,221 messages (4.1 s
+# of its 8.8 s in the transformer, cProfile).  The replacements below memoise them, keyed by
+# everything the originals read, so the same messages (the IR's debug info, Taichi's error
+# messages), the same IR and the same offline-cache keys come out (tests/test_runtime.py compares
+# every message of a World's kernels with Taichi's own).  ``SANDBOX_FAST_FRONTEND=0`` turns them off.
+
+_FAST_FRONTEND = os.environ.get("SANDBOX_FAST_FRONTEND", "1") != "0" and tuple(ti.__version__) == (1, 7, 4)
+
+
+def _install_quick_frontend() -> None:
+    import textwrap
+    import types
+
+    from taichi.lang import kernel_impl
+    from taichi.lang.ast import ast_transformer_utils
+
+    context = ast_transformer_utils.ASTTransformerContext
+    if getattr(context, "_sandbox_taichi_get_pos_info", None) is not None:
+        return
+    taichi_pos_info = context.get_pos_info
+    messages: dict = {}
+
+    def get_pos_info(self, node):
+        lo, hi = node.lineno, node.end_lineno
+        body = getattr(node, "body", None)          # (a For / While / If / def: its first line bounds the message)
+        key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent, type(node).__name__, lo, hi,
+               node.col_offset, node.end_col_offset, body[0].lineno if isinstance(body, list) and body else None,
+               tuple(self.src[lo - 1:hi]))
+        msg = messages.get(key)
+        if msg is None:
+            msg = messages[key] = taichi_pos_info(self, node)
+        return msg
+
+    sources: dict = {}
+    files: dict = {}
+    taichi_lines, taichi_file = kernel_impl.getsourcelines, kernel_impl.getsourcefile
+
+    def getsourcelines(obj):
+        # (a function's source as first read: a file edited later in the process is not read
+        # again, where Taichi's reader would take the new text at the old code's line numbers)
+        got = sources.get(obj)
+        if got is None:
+            got = sources[obj] = taichi_lines(obj)
+        return list(got[0]), got[1]
+
+    def getsourcefile(obj):
+        got = files.get(obj, files)
+        if got is files:
+            got = files[obj] = taichi_file(obj)
+        return got
+
+    fill = functools.lru_cache(maxsize=None)(textwrap.fill)   # kernel_impl fills every source line
+
+    context._sandbox_taichi_get_pos_info = taichi_pos_info
+    context.get_pos_info = get_pos_info
+    kernel_impl.getsourcelines = getsourcelines
+    kernel_impl.getsourcefile = getsourcefile
+    kernel_impl.textwrap = types.SimpleNamespace(fill=fill, dedent=textwrap.dedent)
+
+
+if _FAST_FRONTEND:
+    _install_quick_frontend()

@@ -99,3 +99,62 @@ def test_a_launch_with_objects_compiles_one_instance_per_object():
     copy(a, b, 0.5)
     np.testing.assert_array_equal(a.values.to_numpy(), np.full(4, 3.0, np.float32))
     assert len(copy._primal.mapper.mapping) == 2        # (b, a) and (a, b)
+
+
+@pytest.mark.skipif(not runtime._FAST_FRONTEND, reason="quick frontend off (SANDBOX_FAST_FRONTEND=0 or another Taichi)")
+def test_the_memoised_frontend_gives_taichis_messages_sources_and_errors(monkeypatch):
+    # Reference: Taichi's own ``ASTTransformerContext.get_pos_info`` (kept as
+    # ``_sandbox_taichi_get_pos_info``), ``inspect.getsourcelines`` / ``getsourcefile`` and
+    # ``textwrap.fill``: for every node and function that a World's kernels transform (a fresh
+    # program: all of them again, the memo already full from the other tests or not), the
+    # memoised answers equal what the originals compute now.  A compile error still names its
+    # file, line and caret.
+    import inspect
+    import textwrap
+
+    from taichi.lang.ast import ast_transformer_utils
+
+    from app.builder import build_world
+    from app.scene import load_scene
+    from tests.conftest import SCENES
+    context = ast_transformer_utils.ASTTransformerContext
+    memo_pos, taichi_pos = context.get_pos_info, context._sandbox_taichi_get_pos_info
+    memo_lines, memo_file, memo_fill = kernel_impl.getsourcelines, kernel_impl.getsourcefile, kernel_impl.textwrap.fill
+    seen = {"pos": 0, "lines": 0, "fill": 0}
+
+    def pos(self, node):
+        got = memo_pos(self, node)
+        assert got == taichi_pos(self, node)
+        seen["pos"] += 1
+        return got
+
+    def lines(obj):
+        got = memo_lines(obj)
+        assert got == inspect.getsourcelines(obj) and memo_file(obj) == inspect.getsourcefile(obj)
+        seen["lines"] += 1
+        return got
+
+    def fill(text, **kw):
+        got = memo_fill(text, **kw)
+        assert got == textwrap.fill(text, **kw)
+        seen["fill"] += 1
+        return got
+
+    monkeypatch.setattr(context, "get_pos_info", pos)
+    monkeypatch.setattr(kernel_impl, "getsourcelines", lines)
+    monkeypatch.setattr(kernel_impl.textwrap, "fill", fill)
+    runtime.init("cpu", "f32", threads=1)
+    scene = load_scene(SCENES / "test_small.toml")
+    w, _ = build_world(scene)
+    w.advance(scene.meta.substeps)
+    assert seen["pos"] > 10_000 and seen["lines"] > 100 and seen["fill"] > 1_000, seen
+
+    @ti.kernel
+    def broken(x: ti.types.ndarray()) -> ti.i32:
+        return x.undefined_attribute      # line of the error
+
+    with pytest.raises(ti.TaichiCompilationError) as e:
+        broken(np.zeros(2, np.int32))
+    line = inspect.getsourcelines(broken.__wrapped__ if hasattr(broken, "__wrapped__") else broken)[1] + 2
+    assert f'line {line}, in broken' in str(e.value) and "x.undefined_attribute" in str(e.value), str(e.value)
+    runtime.init("cpu", "f32", threads=1)    # (the module's runtime again)
