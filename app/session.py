@@ -14,12 +14,16 @@ from .render import OcclusionGrid, ParticleColors, Renderer, default_camera, gri
 from .scene import Scene
 
 
+class NeedsNewWorld(Exception):
+    """``Session(reuse=..., new_world=False)``: the reused World cannot take the scene."""
+
+
 class Session:
     def __init__(self, scene: Scene, arch: str | None = None, precision: str | None = None,
                  threads: int | None = None, render: bool = True, deterministic: bool | None = None,
                  width: int | None = None, height: int | None = None, live: bool = False,
                  renderer: str = "software", window=None, reuse_runtime: bool = False, reuse=None,
-                 headroom: bool = False):
+                 headroom: bool = False, new_world: bool = True):
         """``renderer``: "software" (app.render, any arch, no display), "ggui" (app.ggui_render:
         Taichi GGUI, needs Vulkan; offscreen unless ``window``, a ti.ui.Window, is given) or
         "auto" (ggui on a hardware Vulkan device, else software: on lavapipe, Vulkan on the CPU,
@@ -30,7 +34,9 @@ class Session:
         its capacity or fewer, and the same structure), so no kernel compiles again; ``reused``
         says whether it did.  The old session must not step after that: the world is this one's
         now.  ``headroom``: a World built here gets slots for more particles than the scene has
-        (app.builder.build_world), for later reloads (the window)."""
+        (app.builder.build_world), for later reloads (the window).  ``new_world`` False: where
+        ``reuse``'s World cannot take the scene, raise ``NeedsNewWorld`` before anything is built
+        (the window then starts Taichi again: app.viewer.Viewer.rebuild)."""
         from sim import runtime
         t0 = time.perf_counter()
         self.scene = scene
@@ -40,6 +46,8 @@ class Session:
         if reuse is not None:
             init = load_into_world(reuse.world, scene, deterministic=deterministic, live=live)
         self.reused = init is not None
+        if reuse is not None and not self.reused and not new_world:
+            raise NeedsNewWorld(scene.path)
         if self.reused:
             self.world, self.initial = reuse.world, init
         else:

@@ -125,6 +125,43 @@ class ImagePresenter:
         self._raw.set_image(self._info(self.packed))
 
 
+def forget_ggui_buffers() -> None:
+    """Empty GGUI's module-level staging caches (Taichi 1.7.4's ``taichi.ui.staging_buffer`` and
+    ``taichi.ui.scene``: VBOs, index / transform / depth arrays and images, keyed by the field or
+    window they were made for).  They outlive a ``ti.reset``: a field of the next program made at a
+    freed one's address finds the freed program's buffer (measured: ``scene.particles`` crashed on
+    the second or third restart without this)."""
+    import importlib
+    for module in ("taichi.ui.staging_buffer", "taichi.ui.scene"):
+        try:
+            m = importlib.import_module(module)
+        except ImportError:                        # pragma: no cover - another Taichi
+            continue
+        for name, value in vars(m).items():
+            if name.endswith("_cache") and isinstance(value, dict):   # vbo_field_cache, image_field_cache, ...
+                value.clear()
+
+
+@dataclasses.dataclass(frozen=True)
+class Restart:
+    """How a viewer that owns its window starts Taichi again for a reload that needs a new World
+    (``Viewer.rebuild``): the run's arch, precision and threads (None: the new scene's, as a new
+    launch would take them) and how its window is made.  A World built in the running program
+    allocates new fields, for which every kernel compiles again whatever the offline cache holds
+    (the cache keys name the fields): 37 s for test_small on the 2-core VM.  In a new program the
+    same fields have the keys they had in the first, and the cache serves them (7 s)."""
+    arch: str | None = None
+    precision: str | None = None
+    threads: int | None = None
+    show_window: bool = True
+    fps_limit: int = 120
+
+    def window(self, scene, size):
+        import taichi as ti
+        return ti.ui.Window(f"particle-sandbox - {scene.meta.name}", tuple(size), vsync=False,
+                            fps_limit=self.fps_limit, show_window=self.show_window)
+
+
 def over_panel(cursor, panel=PANEL) -> bool:
     """Whether window point (u, v) (v up) lies on the panel (placed with y down)."""
     x, y, w, h = panel
@@ -135,8 +172,13 @@ def over_panel(cursor, panel=PANEL) -> bool:
 class Viewer:
     """One window, the session it shows and the state of its controls."""
 
-    def __init__(self, scene, window, session, out_dir: Path, load, renderer: str = "auto"):
+    def __init__(self, scene, window, session, out_dir: Path, load, renderer: str = "auto",
+                 restart: Restart | None = None):
+        """``restart``: the viewer owns ``window`` and may replace it, with the Taichi program,
+        for a reload that needs a new World (``rebuild``); None: such a World is built in the
+        running program (the caller keeps its window)."""
         self.scene, self.window, self.session = scene, window, session
+        self.restart = restart
         self.renderer_kind = window_renderer(renderer)
         self.presenter = None
         self._edits = 0                # pushes: state changes that are no step
@@ -184,20 +226,53 @@ class Viewer:
         self.stats, self._stats_at = {}, -1.0
 
     def rebuild(self, scene) -> None:
-        """A new session for ``scene`` in the running runtime (reload, reset); the camera stays.
-        Where the running World takes the scene by field writes (no more particles than its
-        capacity, the same structure: app.builder.load_into_world) it is reused, with the renderer, so nothing
-        compiles again; else a new World is built.  A live session stays live: a new driver
-        (app.live) reads on from the same source."""
-        from .session import Session
+        """A new session for ``scene`` (reload, reset); the camera stays.  Where the running World
+        takes the scene by field writes (no more particles than its capacity, the same structure:
+        app.builder.load_into_world) it is reused, with the renderer, so nothing compiles again.
+        Else a new World: with ``restart``, in a new Taichi program and window (``_restarted``),
+        otherwise in the running program.  A live session stays live: a new driver (app.live)
+        reads on from the same source."""
+        from .session import NeedsNewWorld, Session
         old = self.session
-        session = Session(scene, render=False, reuse_runtime=True, live=old.live is not None, reuse=old, headroom=True)
-        if old.live is not None:
+        live = old.live.source if old.live is not None else None
+        try:
+            session = Session(scene, render=False, reuse_runtime=True, live=live is not None, reuse=old,
+                              headroom=True, new_world=self.restart is None)
+        except NeedsNewWorld:
+            session, scene = self._restarted(scene, live)
+            old = None
+        if live is not None:
             from .live import LiveDriver
-            session.live = LiveDriver(session, old.live.source)
-        session.steps_per_frame = old.steps_per_frame if scene is self.scene else session.steps_per_frame
+            session.live = LiveDriver(session, live)
+        if old is not None and scene is self.scene:
+            session.steps_per_frame = old.steps_per_frame
         self.scene = scene
         self._attach(session, keep_camera=True, old=old)
+
+    def _restarted(self, scene, live):
+        """(session, scene): ``scene`` built in a new Taichi program, shown in a new window of the
+        same size (the title names the new scene).  The window goes first: GGUI reads the fields
+        of the program it was made in, so a window made before ``ti.reset`` draws from freed
+        memory.  Where the new scene fails to build, the last good one is built instead, with
+        the message in the panel."""
+        from .session import Session
+        size = self.window.get_window_shape()
+        self.presenter = self.preview = None
+        self.session = None
+        self.window.destroy()
+        forget_ggui_buffers()
+        r = self.restart
+        try:
+            session = Session(scene, arch=r.arch, precision=r.precision, threads=r.threads, render=False,
+                              live=live is not None, headroom=True)
+        except Exception as e:                     # noqa: BLE001 - the window must come back
+            self.message = f"reload failed, last good scene kept: {e}"
+            scene = self.scene
+            session = Session(scene, arch=r.arch, precision=r.precision, threads=r.threads, render=False,
+                              live=live is not None, headroom=True)
+        self.window = r.window(scene, size)
+        self.gui = self.window.get_gui()
+        return session, scene
 
     def apply_live(self, scene) -> None:
         """A reload that changes only live parameters (app.controls.reload_plan): into the running world."""
@@ -222,12 +297,17 @@ class Viewer:
             print(f"sandbox: {error}", file=sys.stderr)
             return False
         how = reload_plan(self.scene, scene)
+        self.message = ""
         if how == "live":
             self.apply_live(scene)
         else:
+            window = self.window
             self.rebuild(scene)
-            how = "same world" if self.session.reused else "new world"
-        self.message = ""
+            if self.scene is not scene:            # (``_restarted``: it failed to build; the message says why)
+                print(f"sandbox: {self.message}", file=sys.stderr)
+                return True
+            how = ("same world" if self.session.reused else
+                   "new world, new Taichi program" if self.window is not window else "new world")
         self.note = f"reloaded {scene.path.name} ({how}) in {time.perf_counter() - t0:.2f} s"
         print(f"sandbox: {self.note}", file=sys.stderr)
         return True
@@ -420,21 +500,22 @@ def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, sess
         session = Session(scene, arch=arch, precision=precision, threads=threads, render=False, headroom=True)
     r = scene.render
     size = (int(width or r.width), int(height or r.height))
-    window = ti.ui.Window(f"particle-sandbox - {scene.meta.name}", size, vsync=False, fps_limit=120)
+    restart = Restart(arch=arch, precision=precision, threads=threads)
+    window = restart.window(scene, size)
     out = Path(out_dir) if out_dir is not None else (scene.output.dir or Path("out") / scene.path.stem)
-    viewer = Viewer(scene, window, session, out, load or load_scene, renderer=renderer)
+    viewer = Viewer(scene, window, session, out, load or load_scene, renderer=renderer, restart=restart)
     last = time.perf_counter()
-    while window.running:
+    while viewer.window.running:   # (a reload may replace the window: Viewer.rebuild)
         now = time.perf_counter()
         presses, held, cursor = viewer.events()
         if not viewer.frame(presses, held, cursor, now - last):
             break
         last = now
-        window.show()
+        viewer.window.show()
         viewer.tick()
         if frames is not None and viewer.session.frame_index >= frames:
             break
     if on_close is not None:
         on_close(viewer)
-    window.destroy()
+    viewer.window.destroy()
     return 0

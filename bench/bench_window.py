@@ -89,21 +89,20 @@ def export(args):
 
 
 def _viewer(scene_path, width, height, renderer="auto"):
-    import taichi as ti
-
     from app.session import Session
-    from app.viewer import Viewer
+    from app.viewer import Restart, Viewer
     scene = load(scene_path)
     session = Session(scene, arch="cpu", render=False, headroom=True)     # as app.viewer.run_viewer builds it
-    window = ti.ui.Window("particle-sandbox - bench", (width, height), vsync=False, fps_limit=1000)
-    return Viewer(scene, window, session, tempfile.mkdtemp(), load, renderer=renderer), window
+    restart = Restart(arch="cpu", fps_limit=1000)
+    window = restart.window(scene, (width, height))
+    return Viewer(scene, window, session, tempfile.mkdtemp(), load, renderer=renderer, restart=restart)
 
 
 def window(args):
     """Whole frames of the viewer (input, drawing, panel, show), median fps, in three states: paused
     with the camera still, paused while the camera moves (key d held: a new view every frame), and
     running (a step every frame)."""
-    v, win = _viewer(args.scene, args.width, args.height, args.renderer)
+    v = _viewer(args.scene, args.width, args.height, args.renderer)
     v.paused = True
 
     def frames(held, n):
@@ -111,7 +110,7 @@ def window(args):
         for _ in range(n):
             t0 = time.perf_counter()
             v.frame([], held, (0.5, 0.5), 1 / 60)
-            win.show()
+            v.window.show()
             times.append(time.perf_counter() - t0)
         return statistics.median(times)
 
@@ -137,16 +136,16 @@ def reload(args):
     shutil.copy(scene, path)
     if (scene.parent.parent / "assets").is_dir():
         shutil.copytree(scene.parent.parent / "assets", tmp / "assets")   # (a link would resolve outside)
-    v, win = _viewer(path, args.width, args.height)
+    v = _viewer(path, args.width, args.height)
     for _ in range(args.warm):                   # (what the scene's first frames compile: its contacts' kernels)
         v.frame([], set(), (0.5, 0.5), 1 / 60)
-        win.show()
+        v.window.show()
     text = path.read_text()
     if args.reset:
         for k in range(args.frames):
             t0 = time.perf_counter()
             v.frame(["r"], set(), (0.5, 0.5), 1 / 60)        # r: the scene again from frame 0
-            win.show()
+            v.window.show()
             print(f"reset {k} ({'same world' if v.session.reused else 'new world'}): {time.perf_counter() - t0:.3f} s "
                   f"from the key to the scene drawn; load {os.getloadavg()[0]:.2f}")
         return
@@ -164,7 +163,7 @@ def reload(args):
         while not v.reload_if_saved(time.monotonic()):
             time.sleep(0.01)
         v.frame([], set(), (0.5, 0.5), 1 / 60)
-        win.show()
+        v.window.show()
         w = v.session.world
         print(f"reload {k} ({v.note}; {w.particle_total} particles in {w.capacity} slots): "
               f"{time.perf_counter() - t_save:.3f} s from the save to the new scene drawn "

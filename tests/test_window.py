@@ -321,3 +321,54 @@ def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(t
     assert window_renderer("ggui") == "ggui" and window_renderer("software") == "software"
     with pytest.raises(ValueError):
         window_renderer("opengl")
+
+
+def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp_path):
+    # Reference: a saved scene that the running World cannot take (here gravity turned off, then
+    # on again: the stage plan differs) is built in a new Taichi program (Viewer.rebuild with a
+    # Restart), where the offline cache serves the kernels of a structure it has seen; a World
+    # built beside the old one in the same program compiles every kernel again.  The window goes
+    # before the program (GGUI reads the fields of the program it was made in) and a new one of
+    # the same size shows the new scene, titled by it, with the camera kept.  Twice in a row,
+    # GGUI's own renderer drawing each (its staging caches outlive a reset and are emptied:
+    # app.viewer.forget_ggui_buffers).  Offscreen GGUI windows (show_window=False), lavapipe here.
+    require_arch("vulkan")
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    import taichi as ti
+
+    from app.scene import load_scene
+    from app.session import Session
+    from app.viewer import PANEL, Restart, Viewer
+    small = (ROOT / "scenes" / "test_small.toml").read_text()
+    path = tmp_path / "small.toml"
+    path.write_text(small)
+    scene = load_scene(path)
+    restart = Restart(arch="cpu", precision="f32", show_window=False)
+    size = (64, 48)
+    viewer = Viewer(scene, restart.window(scene, size), Session(scene, render=False, headroom=True),
+                    tmp_path / "shots", load_scene, renderer="ggui", restart=restart)
+    assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
+    camera = viewer.input.camera
+    off = small.replace("seed = 7", "seed = 8").replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.0, 0.0, 0.0]")
+    assert off != small and "seed = 8" in off
+    for text, g in ((off, 0.0), (small, 9.81)):
+        program, shown = ti.lang.impl.get_runtime().prog, viewer.window
+        time.sleep(0.05)                                  # a new modification time
+        path.write_text(text)
+        deadline = time.monotonic() + 10
+        while not viewer.reload_if_saved(time.monotonic()):
+            assert time.monotonic() < deadline, "the save was not seen"
+            time.sleep(0.05)
+        assert "new Taichi program" in viewer.note and viewer.message == "", (viewer.note, viewer.message)
+        assert ti.lang.impl.get_runtime().prog is not program and viewer.window is not shown
+        assert viewer.window.get_window_shape() == size and viewer.input.camera is camera
+        s = viewer.session
+        assert not s.reused and s.scene is viewer.scene and abs(np.linalg.norm(s.world.gravity) - g) < 1e-9
+        n = s.world.particle_total
+        assert n == 729
+        np.testing.assert_array_equal(s.world.arrays()["x"][:n], s.initial.x.astype(np.float32))
+        assert viewer.frame([], set(), (0.9, 0.5), 1 / 30) and s.frame_index == 1
+        img = viewer.window.get_image_buffer_as_numpy()[int(np.ceil((PANEL[0] + PANEL[2]) * size[0])) + 1:]
+        assert img[..., :3].std() > 0                     # particles and walls drawn, not a blank window
+    viewer.window.destroy()
