@@ -72,7 +72,7 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
         os.environ.get("SANDBOX_TAICHI_LOG", "").lower(), ti.ERROR)
     quiet = contextlib.redirect_stdout(io.StringIO()) if level == ti.ERROR else contextlib.nullcontext()
     kwargs = dict(default_fp=fp, default_ip=ti.i32, offline_cache=True, debug=debug,
-                  log_level=level, random_seed=0,
+                  log_level=level, random_seed=0, offline_cache_max_size_of_files=cache_bytes(),
                   # SANDBOX_KERNEL_PROFILER=1: Taichi's per-kernel timings (bench/profile_kernels.py)
                   kernel_profiler=os.environ.get("SANDBOX_KERNEL_PROFILER", "") not in ("", "0"))
     want = "cuda" if arch == "auto" else arch
@@ -85,6 +85,23 @@ def init(arch: str = "cpu", precision: str = "f32", threads: int | None = None,
                                   f"(Taichi fell back to {got})")
     _current = Runtime(arch=got, precision=precision, threads=threads)
     return _current
+
+
+CACHE_MB = 1024    # the offline cache's size before Taichi deletes its least recently used kernels
+
+
+def cache_bytes() -> int:
+    """The offline cache's bound (``SANDBOX_KERNEL_CACHE_MB``, default ``CACHE_MB``).  Taichi's
+    own default, 100 MB, held about ten Worlds' kernels: past it Taichi deletes a quarter of the
+    files, least recently used first, when a program ends, so a warm start went cold again after
+    a few other scenes, precisions or window reloads had been compiled.  Here the cache stood at
+    93 MB, 1,623 files, every one of them written within the last hour of a day's work: all the
+    older ones had been deleted, and a warm start of test_small took 26 s instead of 7."""
+    try:
+        mb = float(os.environ.get("SANDBOX_KERNEL_CACHE_MB", CACHE_MB))
+    except ValueError:
+        mb = CACHE_MB
+    return int(min(max(mb, 1.0), 2047.0) * 2 ** 20)      # (Taichi holds it in 32 bits)
 
 
 SERIAL_PARTICLES = 16_384   # a cpu World of at most this capacity runs its light loops on one thread
