@@ -145,8 +145,8 @@ def forget_ggui_buffers() -> None:
 @dataclasses.dataclass(frozen=True)
 class Restart:
     """How a viewer that owns its window starts Taichi again for a reload that needs a new World
-    (``Viewer.rebuild``): the run's arch, precision and threads (None: the new scene's, as a new
-    launch would take them) and how its window is made.  A World built in the running program
+    or another precision or arch (``Viewer.rebuild``): the run's arch, precision and threads
+    (None: the new scene's, as a new launch would take them) and how its window is made.  A World built in the running program
     allocates new fields, for which every kernel compiles again whatever the offline cache holds
     (the cache keys name the fields): 37 s for test_small on the 2-core VM.  In a new program the
     same fields have the keys they had in the first, and the cache serves them (7 s)."""
@@ -155,6 +155,14 @@ class Restart:
     threads: int | None = None
     show_window: bool = True
     fps_limit: int = 120
+
+    def wants_new_program(self, scene) -> bool:
+        """Whether ``scene`` asks for another precision or arch than the running program's (and
+        the command line named none): only a new program can take it."""
+        from sim.runtime import current
+        rt = current()
+        arch = self.arch or scene.meta.arch
+        return (self.precision or scene.meta.precision) != rt.precision or arch not in ("auto", rt.arch)
 
     def window(self, scene, size):
         import taichi as ti
@@ -236,6 +244,8 @@ class Viewer:
         old = self.session
         live = old.live.source if old.live is not None else None
         try:
+            if self.restart is not None and self.restart.wants_new_program(scene):
+                raise NeedsNewWorld(scene.path)
             session = Session(scene, render=False, reuse_runtime=True, live=live is not None, reuse=old,
                               headroom=True, new_world=self.restart is None)
         except NeedsNewWorld:

@@ -372,3 +372,25 @@ def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp
         img = viewer.window.get_image_buffer_as_numpy()[int(np.ceil((PANEL[0] + PANEL[2]) * size[0])) + 1:]
         assert img[..., :3].std() > 0                     # particles and walls drawn, not a blank window
     viewer.window.destroy()
+
+
+def test_a_reload_asks_for_a_new_program_where_the_scene_changes_precision_or_arch(tmp_path):
+    # Reference: the running program has one precision and arch (sim.runtime.init); a saved scene
+    # that names others is built in a new one (Viewer.rebuild via Restart.wants_new_program),
+    # unless the command line fixed them, as a new launch with the same command would.
+    from tests.conftest import runtime_for
+    runtime_for("cpu", "f32")
+    from app.scene import load_scene
+    from app.viewer import Restart
+    small = (ROOT / "scenes" / "test_small.toml").read_text()
+    scenes = {}
+    for name, text in (("same", small), ("f64", small.replace('precision = "f32"', 'precision = "f64"')),
+                       ("auto", small.replace("[scene]", '[scene]\narch = "auto"')),
+                       ("vulkan", small.replace("[scene]", '[scene]\narch = "vulkan"'))):
+        (tmp_path / f"{name}.toml").write_text(text)
+        scenes[name] = load_scene(tmp_path / f"{name}.toml")
+    assert scenes["f64"].meta.precision == "f64" and scenes["vulkan"].meta.arch == "vulkan"
+    free = Restart()
+    assert [free.wants_new_program(scenes[k]) for k in ("same", "f64", "auto", "vulkan")] == [False, True, False, True]
+    fixed = Restart(arch="cpu", precision="f32")
+    assert not any(fixed.wants_new_program(s) for s in scenes.values())
