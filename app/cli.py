@@ -573,7 +573,9 @@ def _live(args) -> int:
             def report(viewer):          # the window's session (a reset or reload makes a new one)
                 s = viewer.session
                 print(summary(s.scene, s.frame_index, s.world.state.count(), s.live))
-            return run_viewer(scene, frames=args.frames, session=session, out_dir=args.out, width=args.width,
+            # (arch, precision, threads: what a reload that starts Taichi again keeps)
+            return run_viewer(scene, arch=args.arch, precision=args.precision, threads=args.threads,
+                              frames=args.frames, session=session, out_dir=args.out, width=args.width,
                               height=args.height, load=load_live_scene, on_close=report, renderer=args.renderer)
         from .export import run_headless
         from .live import summary

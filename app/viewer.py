@@ -146,10 +146,12 @@ def forget_ggui_buffers() -> None:
 class Restart:
     """How a viewer that owns its window starts Taichi again for a reload that needs a new World
     or another precision or arch (``Viewer.rebuild``): the run's arch, precision and threads
-    (None: the new scene's, as a new launch would take them) and how its window is made.  A World built in the running program
-    allocates new fields, for which every kernel compiles again whatever the offline cache holds
-    (the cache keys name the fields): 37 s for test_small on the 2-core VM.  In a new program the
-    same fields have the keys they had in the first, and the cache serves them (7 s)."""
+    (None: the new scene's, as a new launch would take them) and how its window is made.  A World
+    built in the running program allocates new fields, and the offline cache keys a kernel by
+    the fields it reads, so the cache serves it only where the same history of worlds happened in
+    an earlier process (else every kernel compiles: 42 s for test_small on the 2-core VM).  In a
+    new program the World's fields have the keys of any first World of that structure, and the
+    cache serves every structure compiled once before (6-8 s; docs/benchmarks.md)."""
     arch: str | None = None
     precision: str | None = None
     threads: int | None = None
@@ -499,11 +501,10 @@ class Viewer:
 def run_viewer(scene, arch=None, precision=None, threads=None, frames=None, session=None, out_dir=None,
                width=None, height=None, load=None, on_close=None, renderer: str = "auto") -> int:
     """The window until escape (or ``frames``).  ``session``: one already built (sandbox live
-    attaches its driver first); ``load``: how a saved scene is read again (default
+    attaches its driver first; ``arch``, ``precision`` and ``threads`` then say only what a
+    reload that starts Taichi again keeps: ``Restart``); ``load``: how a saved scene is read again (default
     app.scene.load_scene); ``on_close(viewer)``: called before the window goes; ``renderer``:
     ggui | software | auto (``window_renderer``)."""
-    import taichi as ti
-
     from .scene import load_scene
     from .session import Session
     if session is None:
