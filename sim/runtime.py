@@ -253,6 +253,7 @@ _FAST_FRONTEND = os.environ.get("SANDBOX_FAST_FRONTEND", "1") != "0" and tuple(t
 def _install_quick_frontend() -> None:
     import textwrap
     import types
+    import weakref
 
     from taichi.lang import kernel_impl
     from taichi.lang.ast import ast_transformer_utils
@@ -274,22 +275,29 @@ def _install_quick_frontend() -> None:
             msg = messages[key] = taichi_pos_info(self, node)
         return msg
 
-    sources: dict = {}
-    files: dict = {}
+    # by function, weakly: a kernel made inside a test or a closure is not kept alive by its entry
+    sources = weakref.WeakKeyDictionary()
+    files = weakref.WeakKeyDictionary()
     taichi_lines, taichi_file = kernel_impl.getsourcelines, kernel_impl.getsourcefile
 
     def getsourcelines(obj):
         # (a function's source as first read: a file edited later in the process is not read
         # again, where Taichi's reader would take the new text at the old code's line numbers)
-        got = sources.get(obj)
-        if got is None:
-            got = sources[obj] = taichi_lines(obj)
+        try:
+            got = sources.get(obj)
+            if got is None:
+                got = sources[obj] = taichi_lines(obj)
+        except TypeError:                           # (not weakly referable: read, not kept)
+            got = taichi_lines(obj)
         return list(got[0]), got[1]
 
     def getsourcefile(obj):
-        got = files.get(obj, files)
-        if got is files:
-            got = files[obj] = taichi_file(obj)
+        try:
+            got = files.get(obj, files)
+            if got is files:
+                got = files[obj] = taichi_file(obj)
+        except TypeError:
+            got = taichi_file(obj)
         return got
 
     fill = functools.lru_cache(maxsize=None)(textwrap.fill)   # kernel_impl fills every source line
