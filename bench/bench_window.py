@@ -172,8 +172,8 @@ def reload(args):
 
 def rebuild(args):
     """What a reload that rebuilds costs, part by part, without a window: a second Session in the
-    running runtime (as app.viewer.Viewer.rebuild does), software renderer, the world's first two
-    frames and the renderer's first two draws, each synced."""
+    running runtime (as app.viewer.Viewer.rebuild does for a viewer without a Restart), software
+    renderer, the world's first two frames and the renderer's first two draws, each synced."""
     import taichi as ti
 
     from app.session import Session
