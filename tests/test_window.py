@@ -346,8 +346,9 @@ def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp
     scene = load_scene(path)
     restart = Restart(arch="cpu", precision="f32", show_window=False)
     size = (64, 48)
-    viewer = Viewer(scene, restart.window(scene, size), Session(scene, render=False, headroom=True),
-                    tmp_path / "shots", load_scene, renderer="ggui", restart=restart)
+    session = Session(scene, render=False, headroom=True)   # (it starts Taichi: the window comes after)
+    viewer = Viewer(scene, restart.window(scene, size), session, tmp_path / "shots", load_scene,
+                    renderer="ggui", restart=restart)
     assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
     camera = viewer.input.camera
     off = small.replace("seed = 7", "seed = 8").replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.0, 0.0, 0.0]")
