@@ -71,7 +71,7 @@ from .hashing import hash_u32
 from .scan import Counts, PrefixScan
 from .runtime import current, data_oriented, serial_loops
 from . import slabs as slabs_module
-from .slabs import MAX_SLABS, SPREAD, TASKS, SlabOrder
+from .slabs import MAX_SLABS, SPREAD, SlabOrder
 
 MAX_COLOURS = 64      # the colouring uses at most max contact degree + 1 colours
 COLOUR_STEP = 8      # the fewest colours a sweep kernel is compiled for (then 16, 32, 64)
@@ -403,13 +403,8 @@ class GaussSeidel:
     """
 
     def __init__(self, colouring: ContactColouring, particle_capacity: int, slabs=None, workers: int = 0,
-                 packed=None, slab_packed=None):
+                 packed=None):
         self.colouring = colouring
-        # the slab order's contacts gathered per solve for the Eq. 11 and push-out sweeps, at
-        # their slab-order positions (``gather_slabs``; None: the slab tasks sweep through
-        # ``slab_contact``)
-        self.slab_packed = slab_packed
-        self.has_slab_packed = slab_packed is not None and slabs is not None
         # the cluster order's big clusters swept from gathered fields (``PackedClusters``;
         # None: every cluster through ``contact_order``)
         self.packed = packed
@@ -559,21 +554,18 @@ class GaussSeidel:
 
     @ti.kernel
     def sweep_slabs(self, op: ti.template(), state: ti.template(), model: ti.template(),
-                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(),
-                    packed: ti.template()):
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template()):
         """One sweep over the big clusters' contacts in slab order (sim.slabs): even slabs in
         parallel, odd slabs in parallel, the remainder on one thread.  An until-settled
         operation's sweep after one with no hit is a no-op (``op.settled``), and its sweeps
         count into ``op.sweeps_max`` as a cluster's do (a sweep counts where it met a live
-        contact).  ``packed``: from the fields ``gather_slabs`` filled (which also set
-        ``slabs.live``), in the same order."""
+        contact)."""
         slabs = self.slabs
         active = 1
         if ti.static(op.until_settled):
             active = 1 - op.settled[None]
         if active == 1:
-            if ti.static(not packed):
-                slabs.live[None] = 0
+            slabs.live[None] = 0
             if ti.static(op.until_settled):
                 op.hits[None] = 0
         # one worker per SPREAD iterations: Taichi's CPU backend runs a loop of up to 512
@@ -585,87 +577,16 @@ class GaussSeidel:
                 if u % SPREAD == 0:
                     w = u // SPREAD
                     for q in range(slabs.worker_first[p, w], slabs.worker_first[p, w + 1]):
-                        if ti.static(packed):
-                            self._slab_task_packed(op, state, p + 2 * q)
-                        else:
-                            slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
+                        slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
         ti.loop_config(serialize=True)
         for _ in range(active):
-            if ti.static(packed):
-                self._slab_task_packed(op, state, MAX_SLABS)
-            else:
-                slabs.sweep_task(self, op, state, model, contacts, clusters, extra, MAX_SLABS)
+            slabs.sweep_task(self, op, state, model, contacts, clusters, extra, MAX_SLABS)
         if ti.static(op.until_settled):
             if active == 1 and slabs.live[None] == 1:
                 op.sweep_count[None] += 1
                 op.sweeps_max[None] = ti.max(op.sweeps_max[None], op.sweep_count[None])
                 if op.hits[None] == 0:
                     op.settled[None] = 1
-
-    @ti.func
-    def _slab_task_packed(self, op: ti.template(), state: ti.template(), t):
-        """Task t's contacts from the gathered fields, in slab order; sets ``op.hits``."""
-        slabs = self.slabs
-        g = self.slab_packed
-        hits = 0
-        for j in range(slabs.task_start[t], slabs.task_start[t + 1]):
-            hits += op.apply_packed(state, g, j)
-        if ti.static(op.until_settled):
-            if hits > 0:
-                op.hits[None] = 1
-
-    @ti.kernel
-    def gather_slabs(self, op: ti.template(), model: ti.template(), contacts: ti.template(),
-                     clusters: ti.template(), geometry: ti.i32):
-        """The slab order's contacts into ``slab_packed`` at their slab-order positions, for
-        one solve's Eq. 11 and push-out sweeps: the same updates in the same order as through
-        ``slab_contact``, so the same bits, from consecutive fields (the slab order is the
-        (cluster, key) order inside a slab, which the contact buffer is not), without the
-        liveness check of every contact.  Not interleaved as ``PackedClusters`` are: in a
-        tall block the key order carries the floor's impulses up through the stack in one
-        sweep, and 4 interleaved runs cut that chain (tried: the 100k block's deepest overlap
-        per frame went 0.32 -> 0.96 r, docs/benchmarks.md "The slab sweeps gathered").  A
-        contact of a cluster that is not live gets zero inverse masses, on which every update
-        is a no-op, as the unpacked sweep's skip is;
-        ``slabs.live`` is 1 where a big cluster is live.  ``geometry`` 0: the contacts, masses,
-        clusters and liveness are those of the last gather (the same solve's push-out after
-        its Eq. 11 sweeps), so only the accumulator is gathered."""
-        slabs = self.slabs
-        g = self.slab_packed
-        ti.loop_config(serialize=True)
-        for _ in range(1):                       # a big cluster is live (one store, not one per contact)
-            live = 0
-            for c in range(clusters.cluster_count[None]):
-                if clusters.cluster_contact_count[c] > slabs.big_cluster and \
-                        self.label_live[clusters.cluster_root[c]] == 1:
-                    live = 1
-            slabs.live[None] = live
-        for j in range(slabs.task_start[TASKS]):
-            if geometry == 0:
-                g.acc[j] = op.accumulator[g.k[j]]
-            else:
-                k = slabs.slab_contact[j]
-                a = contacts.contact_a[k]
-                b = contacts.contact_b[k]
-                g.k[j] = k
-                g.a[j] = a
-                g.b[j] = b
-                g.normal[j] = contacts.contact_normal[k]
-                g.gap[j] = contacts.contact_gap[k]
-                wa = ti.cast(0.0, g.gap.dtype)
-                wb = ti.cast(0.0, g.gap.dtype)
-                if self.label_live[clusters.particle_cluster[a]] == 1:
-                    wa = model.particle_inv_mass[a]
-                    if b >= 0:
-                        wb = model.particle_inv_mass[b]
-                g.w[j] = ti.Vector([wa, wb])
-                g.acc[j] = op.accumulator[k]
-
-    @ti.kernel
-    def scatter_slabs(self, op: ti.template()):
-        g = self.slab_packed
-        for j in range(self.slabs.task_start[TASKS]):
-            op.accumulator[g.k[j]] = g.acc[j]
 
     def sweep(self, op, mode: str, iterations: int, state, model, contacts, clusters, extra,
               gathered: bool = False) -> None:
@@ -693,13 +614,8 @@ class GaussSeidel:
             if slabs:
                 # an until-settled operation's flags and counts start at 0 (its ``begin``)
                 self.slabs.ensure(state, model, contacts, clusters)
-                slab_packed = self.has_slab_packed and _packs(op)
-                if slab_packed:
-                    self.gather_slabs(op, model, contacts, clusters, int(not gathered))
                 for _ in range(int(iterations)):
-                    self.sweep_slabs(op, state, model, contacts, clusters, extra, slab_packed)
-                if slab_packed:
-                    self.scatter_slabs(op)
+                    self.sweep_slabs(op, state, model, contacts, clusters, extra)
 
 
 # ==================================================================== collision impulses
@@ -1159,10 +1075,8 @@ class ImpulseSolver:
         # 0: none) sweep their contact and push-out updates from gathered fields.
         packed_min = PACKED_MIN if packed_min is None else int(packed_min)
         packed = PackedClusters(self.contact_capacity, real, packed_min) if packed_min > 0 else None
-        # and so do the slab order's (``GaussSeidel.gather_slabs``), where both exist
-        slab_packed = PackedClusters(self.contact_capacity, real) if packed is not None and slabs is not None else None
         self.gauss_seidel = GaussSeidel(self.colouring, self.particle_capacity, slabs, workers=workers,
-                                        packed=packed, slab_packed=slab_packed)
+                                        packed=packed)
         self.collision_impulses = CollisionImpulses(real, self.particle_capacity)
         self.contact_impulses = ContactImpulses(self.particle_capacity, self.contact_capacity, real)
         self.push_out = PushOut(self.particle_capacity, self.contact_capacity, real)

@@ -275,9 +275,8 @@ def test_slab_order_is_a_conflict_free_permutation_in_key_order():
 def test_slab_sweep_is_gauss_seidel_in_slab_order():
     # Reference: one Eq. 11 sweep (cold start) in numpy, contact by contact in the slab
     # order, v_a += w_a dJ n, v_b -= w_b dJ n with J_k = max(J_k + (-max(gap, 0)/h - v_ab.n) /
-    # (w_a + w_b), 0), then the small clusters in key order; the sweep reads the slab order's
-    # contacts from the fields ``GaussSeidel.gather_slabs`` filled.  Squeezed so that
-    # approaching contacts overlap (Eq. 11 acts).  The parallel sweep must be that sequence: each velocity takes at most
+    # (w_a + w_b), 0), then the small clusters in key order.  Squeezed so that approaching
+    # contacts overlap (Eq. 11 acts).  The parallel sweep must be that sequence: each velocity takes at most
     # ~12 updates of a few roundings each (f64; the projection does not amplify them), so
     # 64 eps of the largest speed.
     rt = runtime_for("cpu", "f64")
@@ -293,7 +292,6 @@ def test_slab_sweep_is_gauss_seidel_in_slab_order():
     from sim.slabs import MAX_SLABS
     tasks = list(range(0, used, 2)) + list(range(1, used, 2)) + [MAX_SLABS]
     seq = [order[start[t]:start[t + 1]] for t in tasks]
-    assert hn.solver.gauss_seidel.has_slab_packed
     big = set(np.concatenate(seq).tolist())
     small = [k for k in cl.contact_order.to_numpy()[:m] if k not in big]
     a, b = co.contact_a.to_numpy()[:m], co.contact_b.to_numpy()[:m]
@@ -320,27 +318,6 @@ def test_slab_sweep_is_gauss_seidel_in_slab_order():
     np.testing.assert_allclose(hn.v(), v, rtol=0, atol=tol)
     # and the order is seen: the cluster order's sequence (not cut in slabs) gives other velocities
     assert np.abs(sweep(cl.contact_order.to_numpy()[:m]) - hn.v()).max() > 100 * tol
-
-
-def test_the_slab_sweeps_from_gathered_fields_give_the_bits_of_the_slab_order():
-    # Reference: gathering the slab order's contacts (GaussSeidel.gather_slabs) changes where
-    # the Eq. 11 and push-out sweeps read a contact, not which updates run or their order: the
-    # contacts of clusters that are not live get zero inverse masses, on which both updates
-    # are no-ops, as the unpacked sweep skips them.  So a whole contact solve (8 Eq. 11 and 8
-    # push-out sweeps of a squeezed pile in slabs) must give x and v bit for bit (f64, cpu).
-    runtime_for("cpu", "f64")
-    runs = []
-    for packed in (True, False):
-        hn, h = _slab_pile(squeeze=0.97)
-        assert hn.solver.gauss_seidel.has_slab_packed
-        hn.solver.gauss_seidel.has_slab_packed = packed
-        x0 = hn.x().copy()
-        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=8,
-                                 max_push_speed=0.05, slop=0.0, mode="cluster")
-        assert int(hn.solver.gauss_seidel.slabs.slabs[None]) >= 3        # swept in slabs
-        runs.append((hn.x().copy(), hn.v().copy()))
-    assert np.abs(runs[0][0] - x0).max() > 0                             # pushed apart
-    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
 
 
 def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
