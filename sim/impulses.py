@@ -803,25 +803,6 @@ class _AccumulatedUpdates:
     of the detection's buffer, or on position j of the gathered clusters (``PackedClusters``)."""
 
     packs = True          # big clusters sweep gathered fields
-    # A sweep that changes no accumulated value changes no velocity or push either, so the
-    # next sweep sees the same inputs and changes nothing again: it is a fixed point, and
-    # the sweeps after it are skipped (``GaussSeidel``: a cluster's, or in colour and slab
-    # order every later sweep) with the same bits as running them.  A hit is a changed
-    # accumulator (``new != old``); measured on the fountain's pool, every push-out sweep
-    # after the first changed nothing (docs/benchmarks.md, "Sweeps that change nothing").
-    until_settled = True
-
-    def _settle_fields(self) -> None:
-        self.hits = ti.field(ti.i32, ())          # 1: the current colour/slab-order sweep changed a value
-        self.settled = ti.field(ti.i32, ())       # 1: a colour/slab-order sweep changed none (the rest skip)
-        self.sweep_count = ti.field(ti.i32, ())   # colour/slab-order sweeps run
-        self.sweeps_max = ti.field(ti.i32, ())    # most sweeps any cluster ran (cluster order)
-
-    @ti.func
-    def _settle_reset(self):
-        self.settled[None] = 0
-        self.sweep_count[None] = 0
-        self.sweeps_max[None] = 0
 
     @ti.func
     def apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
@@ -831,24 +812,23 @@ class _AccumulatedUpdates:
         wb = ti.cast(0.0, self.real)
         if b >= 0:
             wb = model.particle_inv_mass[b]
-        old = self.accumulator[k]
-        new = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
-                           model.particle_inv_mass[a], wb, old)
-        self.accumulator[k] = new
-        return ti.select(new != old, 1, 0)
+        self.accumulator[k] = self._update(state, a, b, contacts.contact_normal[k], contacts.contact_gap[k],
+                                           model.particle_inv_mass[a], wb, self.accumulator[k])
+        return 0
 
     @ti.func
     def apply_packed(self, state: ti.template(), packed: ti.template(), j):
         w = packed.w[j]
-        old = packed.acc[j]
-        new = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j], w[0], w[1], old)
-        packed.acc[j] = new
-        return ti.select(new != old, 1, 0)
+        packed.acc[j] = self._update(state, packed.a[j], packed.b[j], packed.normal[j], packed.gap[j],
+                                     w[0], w[1], packed.acc[j])
+        return 0
 
 
 @data_oriented
 class ContactImpulses(_AccumulatedUpdates):
     """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
+
+    until_settled = False
 
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
@@ -866,7 +846,6 @@ class ContactImpulses(_AccumulatedUpdates):
         self.held = ti.field(ti.i32, ())                       # 1: a stored impulse is > 0 (World's inert gate)
         self.has_previous = False                              # host: a step was stored since forget()
         self.accumulator = self.contact_impulse                # what ``PackedClusters`` gathers
-        self._settle_fields()
 
     def set_parameters(self, h, warm_start) -> None:
         self._held = _set_parameters(self.parameter, (h, warm_start), self._held)
@@ -896,7 +875,6 @@ class ContactImpulses(_AccumulatedUpdates):
 
     @ti.kernel
     def cold_start(self, m: ti.i32):
-        self._settle_reset()
         ti.loop_config(serialize=self.serial)
         for k in range(m):
             self.contact_impulse[k] = 0.0
@@ -922,7 +900,6 @@ class ContactImpulses(_AccumulatedUpdates):
     @ti.kernel
     def warm_start_apply(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
                          clusters: ti.template()):
-        self._settle_reset()
         end = 0
         if self.previous_particles[None] > 0:   # none last step: cold start, nothing to apply
             end = state.particle_count[None]
@@ -989,6 +966,8 @@ class PushOut(_AccumulatedUpdates):
     not turn sub-slop gaps into velocity ``gap / h`` every step (jitter).
     """
 
+    until_settled = False
+
     def __init__(self, particle_capacity: int, contact_capacity: int, real):
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
@@ -998,7 +977,6 @@ class PushOut(_AccumulatedUpdates):
         self.particle_push = ti.Vector.field(3, real, P)       # [m] push-out displacement, (P, 3)
         self.contact_push = ti.field(real, C)                  # [kg m] accumulated push-out >= 0
         self.accumulator = self.contact_push                   # what ``PackedClusters`` gathers
-        self._settle_fields()
 
     def set_parameters(self, h, max_push_speed, slop) -> None:
         self._held = _set_parameters(self.parameter, (h, max_push_speed, slop), self._held)
@@ -1029,7 +1007,6 @@ class PushOut(_AccumulatedUpdates):
 
     @ti.kernel
     def begin(self, state: ti.template(), m: ti.i32):
-        self._settle_reset()
         ti.loop_config(serialize=self.serial)
         for i in range(state.particle_count[None]):
             self.particle_push[i] = ti.Vector.zero(self.real, 3)

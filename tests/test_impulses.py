@@ -540,39 +540,3 @@ def test_vulkan_deterministic_across_runs(arch):
         pytest.skip("vulkan case of the arch matrix")
     runs = [run_determinism("vulkan", 2, s, 8, ("parallel",)) for s in (1, 2)]
     assert runs[0]["parallel"] == runs[1]["parallel"], runs
-
-
-@pytest.mark.parametrize("mode,big_cluster,packed_min", [("cluster", 10 ** 9, 16), ("cluster", 8, None),
-                                                         ("parallel", 10 ** 9, None)])
-def test_sweeps_stop_at_a_fixed_point_with_the_bits_of_all_sweeps(monkeypatch, mode, big_cluster, packed_min):
-    # Reference: a Gauss-Seidel sweep that changes no accumulated value (Eq. 11 impulse or
-    # push) changes no velocity or push, so the next sweep reads the same inputs and changes
-    # nothing again.  The sweeps after such a sweep may therefore be skipped (a cluster's, in
-    # the cluster order; every later one in the colour and slab orders) and x and v must be
-    # the bits of running all of them (f64, cpu): here against the same solve built with
-    # ``until_settled`` off for both operations.  The pile is the snapshot's one cluster, swept
-    # gathered (packed), in slabs, or in colours, squeezed so that its contacts overlap and
-    # Eq. 11 stops their approach; the slop is twice the deepest overlap, so the push-out, as
-    # in a resting pool (docs/benchmarks.md, "Sweeps that change nothing"), finds nothing to
-    # push: its first sweep changes nothing and is its last.
-    runtime_for("cpu", "f64")
-    from sim.impulses import ContactImpulses, PushOut
-
-    def solve():
-        hn, h = _slab_pile(mode=mode, big_cluster=big_cluster, packed_min=packed_min, squeeze=0.97)
-        m = hn.clusters.contact_stored
-        deepest = -hn.contacts.contact_gap.to_numpy()[:m].min()
-        v0 = hn.v().copy()
-        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=24,
-                                 max_push_speed=0.05, slop=2 * deepest, mode=mode)
-        counter = "sweep_count" if mode == "parallel" else "sweeps_max"
-        ops = (hn.solver.contact_impulses, hn.solver.push_out)
-        return (hn.x().copy(), hn.v().copy(), np.abs(hn.v() - v0).max(), deepest,
-                [int(getattr(op, counter)[None]) if op.until_settled else 24 for op in ops])
-    x1, v1, dv, deepest, sweeps = solve()
-    for cls in (ContactImpulses, PushOut):
-        monkeypatch.setattr(cls, "until_settled", False)
-    x2, v2, _, _, _ = solve()
-    assert deepest > 0 and dv > 0                         # overlapping, and Eq. 11 stopped approaches
-    assert sweeps == [24, 1], sweeps                      # Eq. 11 swept on; the push-out stopped
-    assert np.array_equal(x1, x2) and np.array_equal(v1, v2), sweeps
