@@ -418,6 +418,7 @@ class GaussSeidel:
         # None: one thread per cluster whatever its size (Vulkan, or asked for)
         self.slabs = slabs
         self.has_slabs = slabs is not None
+        self.lanes = slabs_module.LANES         # slabs a worker sweeps at once (same bits for any)
         # host: sweep big clusters in slabs this solve (``note_most_contacts`` turns it off
         # while the last frame had no cluster of more than the threshold: no slab launches);
         # device: the same for the kernels (a big cluster is swept by one or the other)
@@ -554,12 +555,14 @@ class GaussSeidel:
 
     @ti.kernel
     def sweep_slabs(self, op: ti.template(), state: ti.template(), model: ti.template(),
-                    contacts: ti.template(), clusters: ti.template(), extra: ti.template()):
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(),
+                    lanes: ti.template()):
         """One sweep over the big clusters' contacts in slab order (sim.slabs): even slabs in
         parallel, odd slabs in parallel, the remainder on one thread.  An until-settled
         operation's sweep after one with no hit is a no-op (``op.settled``), and its sweeps
         count into ``op.sweeps_max`` as a cluster's do (a sweep counts where it met a live
-        contact)."""
+        contact).  ``lanes``: slabs a worker sweeps at once (sim.slabs.LANES; 1: one after
+        another), the same bits either way."""
         slabs = self.slabs
         active = 1
         if ti.static(op.until_settled):
@@ -576,8 +579,15 @@ class GaussSeidel:
             for u in range(W * SPREAD * active):
                 if u % SPREAD == 0:
                     w = u // SPREAD
-                    for q in range(slabs.worker_first[p, w], slabs.worker_first[p, w + 1]):
-                        slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
+                    q0 = slabs.worker_first[p, w]
+                    q1 = slabs.worker_first[p, w + 1]
+                    if ti.static(lanes == 1):
+                        for q in range(q0, q1):
+                            slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
+                    else:
+                        for g in range((q1 - q0 + lanes - 1) // lanes):
+                            slabs.sweep_tasks(self, op, state, model, contacts, clusters, extra, p,
+                                              q0 + g * lanes, q1, lanes)
         ti.loop_config(serialize=True)
         for _ in range(active):
             slabs.sweep_task(self, op, state, model, contacts, clusters, extra, MAX_SLABS)
@@ -615,7 +625,7 @@ class GaussSeidel:
                 # an until-settled operation's flags and counts start at 0 (its ``begin``)
                 self.slabs.ensure(state, model, contacts, clusters)
                 for _ in range(int(iterations)):
-                    self.sweep_slabs(op, state, model, contacts, clusters, extra)
+                    self.sweep_slabs(op, state, model, contacts, clusters, extra, self.lanes)
 
 
 # ==================================================================== collision impulses

@@ -62,6 +62,14 @@ _BOUNDS_BLOCK = 64    # particles per block of the bounds reduction (100k: 1,563
 # the work on every SPREAD-th, each thread gets its half of the slabs (measured on the
 # 2-core VM: 17 equal tasks 60 -> 31 ms).
 SPREAD = 512
+# Slabs a worker sweeps at once, one contact of each in turn (``sweep_tasks``).  Slabs of one
+# parity share no particle, so their updates commute and the bits are those of one slab after
+# another; but a slab's own updates form a chain (consecutive contacts in key order share
+# particle a: each waits for the last one's store of v_a), and several slabs' chains at once
+# let the CPU overlap them.  Each slab keeps its key order, which carries a stack's support
+# up through it in one sweep (interleaving runs of one slab's order instead cut that chain:
+# docs/benchmarks.md, "Several slabs at once").
+LANES = 4
 
 
 @data_oriented
@@ -285,5 +293,37 @@ class SlabOrder:
             if hits > 0:
                 op.hits[None] = 1
 
+    @ti.func
+    def sweep_tasks(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(), p, q0, q1,
+                    lanes: ti.template()):
+        """Slabs t = p + 2 q for q in [q0, q1), at most ``lanes`` of them, of one parity:
+        each in its own order, one contact of each in turn (``LANES``: the same updates as
+        ``sweep_task`` on each in turn, so the same bits); sets ``op.hits`` and ``live``."""
+        lo = ti.Vector.zero(ti.i32, lanes)
+        hi = ti.Vector.zero(ti.i32, lanes)
+        longest = 0
+        for s in ti.static(range(lanes)):
+            if q0 + s < q1:
+                t = p + 2 * (q0 + s)
+                lo[s] = self.task_start[t]
+                hi[s] = self.task_start[t + 1]
+                longest = ti.max(longest, hi[s] - lo[s])
+        hits = 0
+        live = 0
+        for i in range(longest):
+            for s in ti.static(range(lanes)):
+                j = lo[s] + i
+                if j < hi[s]:
+                    k = self.slab_contact[j]
+                    if gs.label_live[clusters.particle_cluster[contacts.contact_a[k]]] == 1:
+                        live = 1
+                        hits += op.apply(state, model, contacts, extra, k)
+        if live == 1:
+            self.live[None] = 1                    # every writer stores 1
+        if ti.static(op.until_settled):
+            if hits > 0:
+                op.hits[None] = 1
 
-__all__ = ["BIG_CLUSTER", "MAX_SLABS", "SPREAD", "SlabOrder"]
+
+__all__ = ["BIG_CLUSTER", "LANES", "MAX_SLABS", "SPREAD", "SlabOrder"]

@@ -320,6 +320,42 @@ def test_slab_sweep_is_gauss_seidel_in_slab_order():
     assert np.abs(sweep(cl.contact_order.to_numpy()[:m]) - hn.v()).max() > 100 * tol
 
 
+@pytest.mark.parametrize("lanes", [2, 3, 4])
+def test_slabs_swept_several_at_once_give_the_bits_of_one_after_another(lanes):
+    # Reference: slabs of one parity share no particle (test above), so a worker that sweeps
+    # ``lanes`` of them at once, one contact of each in turn (sim.slabs.LANES), runs the same
+    # updates on the same values as one slab after another, each in its own order: a whole
+    # contact solve (collisions, Eq. 11 and push-out, 8 sweeps each, in slabs on both
+    # threads) must give x and v bit for bit (f64, cpu), whatever the lanes.
+    rt = runtime_for("cpu", "f64")
+    # a row of 64 x 3 x 3 particles 1.98 r apart (overlapping), squeezed along the row and
+    # falling unevenly: one cluster, ~40 slabs of 3 r, several per worker and parity
+    r, h = 0.01, 1 / 600
+    g = np.stack(np.meshgrid(np.arange(64), np.arange(3), np.arange(3), indexing="ij"), -1).reshape(-1, 3)
+    x = (g * 1.98 * r + r * 1.5).astype(np.float64)
+    v = np.zeros_like(x)
+    v[:, 0] = -0.2 * (x[:, 0] - x[:, 0].mean())
+    v[:, 1] = -G * h * np.linspace(1, 3, len(x))
+    runs = []
+    for n in (1, lanes):
+        hn = ContactHarness(x, v, r, 1.0, h=h, box_min=(0, 0, 0), box_max=(1.4, 0.2, 0.2), mode="cluster",
+                            max_push_speed=0.05, margin=0.1 * r, big_cluster=8)
+        hn.generate_contacts()
+        hn.clusters.build(hn.contacts, hn.n)
+        hn.solver.forget()
+        hn.solver.gauss_seidel.lanes = n
+        x0 = hn.x().copy()
+        hn.solver.solve_collisions(hn.state, hn.model, hn.contacts, hn.clusters, hn.collider_restitution, h=h,
+                                   iterations=8, restitution=0.3, mode="cluster")
+        hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=8,
+                                 max_push_speed=0.05, slop=0.0, mode="cluster")
+        slabs = hn.solver.gauss_seidel.slabs
+        assert int(slabs.slabs[None]) >= 2 * lanes * rt.threads       # several slabs a worker and parity
+        runs.append((hn.x().copy(), hn.v().copy()))
+    assert np.abs(runs[0][0] - x0).max() > 0                           # pushed apart
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
+
+
 def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
     # Reference: the same contact solve (Eq. 11, then the push-out) with the push-out gathering
     # its big cluster's contacts and masses again, as it did before it reused the Eq. 11 sweeps'
