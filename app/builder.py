@@ -238,8 +238,11 @@ def _nozzles(init: InitialState, capacity: int) -> tuple:
 def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False, headroom: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
     ``live``: emitters get free slots that app.live fills as the sound arrives.  ``headroom``:
-    slots for more particles than the scene has (``sim.world.headroom_capacity``), so that a
-    reload with more of them can keep the World (the window)."""
+    slots for more particles than the scene has (``sim.world.headroom_capacity``) and the
+    fields a step under gravity needs also where the scene has none (``World(any_gravity)``),
+    so that a reload with more of them, or with gravity turned on, can keep the World (the
+    window).  A scene that binds ``physics.gravity`` gets those fields too (its gravity may
+    leave zero)."""
     from sim.runtime import current
     from sim.world import World, headroom_capacity
     rt = current()
@@ -247,7 +250,8 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
     init = initial_state(scene, live=live)
     n = init.x.shape[0]
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag,
-                  capacity=headroom_capacity(n) if headroom and not live else n)
+                  capacity=headroom_capacity(n) if headroom and not live else n,
+                  any_gravity=headroom or any(b.target.startswith("physics.gravity") for b in scene.bindings))
     if "emission" in world.enabled:
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check
@@ -272,8 +276,8 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     domain, how many colliders and of which compiled-in kinds (``Colliders.fits``) and the
     configuration (the stage plan, the shock pass) apart from the settings it takes
     between runs (``World.RECONFIGURABLE``), the restitution and gravity (a kernel argument,
-    as the panel's slider moves it: on or off, though, decides the stage plan and whether the
-    shock pass has fields, so gravity may not turn on or off).  Radii and what follows from
+    as the panel's slider moves it; also on or off, where the World has the shock pass's fields
+    or needs none: ``World.takes_gravity``, ``build_world(headroom=True)``).  Radii and what follows from
     them (the grid's cell floor, the contact margin, the push-out cap and slop, the shock band:
     kernel arguments), mass, colour tags, positions, velocities, the emission schedule (times,
     spawn points, nozzle boxes: ``Emitter.load``, where its candidates fit the emitter's
@@ -290,7 +294,7 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     rt = current()
     cfg = world_config(scene, _deterministic(scene, deterministic, rt.arch), rt.arch)
     kept = {k: getattr(world.cfg, k) for k in World.RECONFIGURABLE + ("restitution",)}
-    if (np.linalg.norm(cfg.gravity) > 0) == (np.linalg.norm(world.cfg.gravity) > 0):
+    if world.takes_gravity(cfg.gravity):     # (on or off: World.takes_gravity)
         kept["gravity"] = world.cfg.gravity
     for k in ("domain_min", "domain_max", "domain_restitution", "colliders"):   # where they fit: World.takes
         kept[k] = getattr(world.cfg, k)

@@ -37,7 +37,7 @@ PARTICLE_FIELDS = {
     "solver": (4, 4),              # sim.impulses: label_toi, particle_push (3); previous_key_start
     "slabs": (0, 10),              # sim.slabs.SlabOrder: label_big, particle_slab; per 64: bounds, moments
 }
-SHOCK_FIELDS = (0, 12)             # sim.shock.ShockPass (under gravity): band, order, label_grounded
+SHOCK_FIELDS = (0, 12)             # sim.shock.ShockPass (under gravity, or bound to it): band, order, label_grounded
 EMITTER_FIELDS = (9, 4)            # sim.emission.Emitter (particles enter over time): spawn_x, box lo/hi; near
 RENDER_PARTICLE_BYTES = 16         # app.render.Renderer: particle_color (3 f32), particle_seen (i32)
 # Per-contact device fields: (reals, integer bytes) per contact slot.
@@ -98,7 +98,8 @@ def estimate(scene, width: int | None = None, height: int | None = None, precisi
     n = int(scene.particle_count)
     real = 8 if (precision or scene.meta.precision) == "f64" else 4
     emits = bool(scene.emitters) or any(g.audio is not None and g.audio.emit != "start" for g in scene.particles)
-    gravity = any(c != 0 for c in scene.physics.gravity)
+    gravity = any(c != 0 for c in scene.physics.gravity) or \
+        any(b.target.startswith("physics.gravity") for b in scene.bindings)   # (app.builder.build_world)
     detection = n > 1 or bool(scene.colliders)
     per_particle = _bytes(PARTICLE_FIELDS["model"], real) + _bytes(PARTICLE_FIELDS["state"], real) \
         + _bytes(PARTICLE_FIELDS["backup"], real)

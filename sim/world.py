@@ -216,12 +216,17 @@ def _copy_xv(src_x: ti.template(), src_v: ti.template(), dst_x: ti.template(), d
 class World:
     """Model + State + stage plan for one scene; fields are allocated here, once."""
 
-    def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None, capacity: int | None = None):
+    def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None, capacity: int | None = None,
+                 any_gravity: bool = False):
         """``capacity``: slots for this many particles (default: the scene's ``n``).  Slots past
         ``n`` are never live (emission time inf) and cost no step work: they are headroom for a
-        scene with more particles loaded later (``load_particles``; the window's reload)."""
+        scene with more particles loaded later (``load_particles``; the window's reload).
+        ``any_gravity``: allocate what a step under gravity needs (the shock pass) also where
+        ``cfg`` has none, so that gravity may be turned on later (``set_parameters``; the
+        window's slider and reload)."""
         rt = current()
         self.cfg = cfg
+        self.any_gravity = bool(any_gravity)
         self.runtime = rt
         x = np.asarray(x, np.float64).reshape(-1, 3)
         n = x.shape[0]
@@ -245,6 +250,7 @@ class World:
         self._backup_x = ti.Vector.field(3, rt.real, cap)   # [m] snapshot for replaying a failed frame
         self._backup_v = ti.Vector.field(3, rt.real, cap)   # [m/s]
         self.plan = build_plan(cfg, n, emits=initial < n)
+        self._plan_args = (n, initial < n)     # (build_plan's; the plan's reasons follow gravity on or off)
         self.enabled = self.planned
         self.h = float(cfg.dt)
         self.gravity = tuple(float(c) for c in cfg.gravity)
@@ -300,10 +306,12 @@ class World:
         self._allocate_contacts(cfg.contact_capacity or max(1024, 8 * n))
         self.shock = None
         g = np.asarray(cfg.gravity, np.float64)
-        if cfg.shock_propagation and "contact_impulses" in self.enabled and np.linalg.norm(g) > 0:
+        self.up = (0.0, 1.0, 0.0)      # (the shock pass's; follows gravity where it is not zero)
+        if cfg.shock_propagation and "contact_impulses" in self.enabled and (np.linalg.norm(g) > 0 or self.any_gravity):
             from .shock import ShockPass
             self.shock = ShockPass(n, real, serial=self.runtime.arch == "cpu")
-            self.up = tuple(-g / np.linalg.norm(g))
+            if np.linalg.norm(g) > 0:
+                self.up = tuple(-g / np.linalg.norm(g))
 
     def _take_radii(self, radius: np.ndarray) -> None:
         """What the World derives from the scene's radii (at build, and for a scene loaded into
@@ -487,7 +495,7 @@ class World:
         if self.inert:
             return
         shock = None
-        if self.shock is not None:
+        if self.shock is not None and any(self.gravity):       # under gravity only (sim.shock)
             shock = functools.partial(self.shock.velocities, h=self.h, up=self.up, band_width=self.band_width)
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
@@ -503,17 +511,29 @@ class World:
 
     def set_parameters(self, gravity=None, restitution=None) -> None:
         """Change gravity [m/s^2] and the particle restitution between steps (bindings, live
-        controls): both are kernel arguments, so nothing recompiles.  The stage plan, the
-        restitution threshold and the walls' restitution keep the values the world was built
-        with; the shock pass follows gravity's direction while gravity is not zero."""
+        controls): both are kernel arguments, so nothing recompiles.  The walls' restitution
+        keeps the value the world was built with; the shock pass follows gravity's direction
+        while gravity is not zero.  ``cfg.gravity`` follows too, and with it what a step does
+        under gravity and without (``WorldConfig.contact_velocities``, ``passes``; the shock
+        pass runs under gravity only): turning gravity on or off also sets the restitution
+        threshold from it (``auto_threshold``) and the plan's reasons.  Turning it on needs the
+        shock pass's fields where the plan has one (``takes_gravity``)."""
         if gravity is not None:
             g = tuple(float(c) for c in gravity)
             if len(g) != 3 or not all(np.isfinite(g)):
                 raise ValueError(f"gravity must be 3 finite numbers (got {gravity!r})")
+            if not self.takes_gravity(g):
+                raise ValueError("this World was built without gravity and without the shock pass's fields: "
+                                 "build it with any_gravity=True to turn gravity on")
+            flips = any(g) != any(self.gravity)
             self.gravity = g
+            self.cfg = dataclasses.replace(self.cfg, gravity=g)
             norm = float(np.linalg.norm(g))
             if getattr(self, "shock", None) is not None and norm > 0:
                 self.up = tuple(-np.asarray(g) / norm)
+            if flips:
+                self.threshold = self.cfg.auto_threshold()
+                self.plan = build_plan(self.cfg, *self._plan_args)
         if restitution is not None:
             e = float(restitution)
             if not 0.0 <= e <= 1.0:
@@ -568,6 +588,15 @@ class World:
         self._last_momentum = None
         self.reset_timers()
 
+    def takes_gravity(self, gravity) -> bool:
+        """Whether this World can step under ``gravity``: always where it is zero or gravity is
+        on now; turning it on needs the shock pass's fields where the plan runs one (gravity
+        at build, or ``any_gravity``)."""
+        if not any(float(c) for c in gravity) or any(self.gravity):
+            return True
+        wants_shock = self.cfg.shock_propagation and "contact_impulses" in self.planned and self.contacts is not None
+        return not wants_shock or self.shock is not None
+
     @property
     def planned(self) -> set:
         """The stages the plan built (``enabled`` may have fewer: the panel's toggles)."""
@@ -576,7 +605,8 @@ class World:
     def takes(self, radius, emit_time, cfg: WorldConfig | None = None) -> bool:
         """Whether ``load_particles`` (and ``adopt(cfg)``) can take a scene of these radii and
         emission times into this World's fields: at most ``capacity`` particles, emitted later
-        where this World's were (the stage plan), a domain where this World has one, colliders
+        where this World's were (the stage plan), gravity it can step under (``takes_gravity``),
+        a domain where this World has one, colliders
         that fit its collider fields (``Colliders.fits``) and a grid that stays dense or hashed
         (a compile-time choice).  ``cfg``: the scene's (default: this World's)."""
         cfg = self.cfg if cfg is None else cfg
@@ -584,6 +614,8 @@ class World:
         n = radius.size
         if not 0 < n <= self.capacity or (due_count(np.asarray(emit_time, np.float64), 0.0) < n) != \
                 ("emission" in self.planned) or cfg.has_domain != self.cfg.has_domain:
+            return False
+        if not self.takes_gravity(cfg.gravity):
             return False
         if self.contacts is None:
             return True
@@ -609,9 +641,9 @@ class World:
     def adopt(self, cfg: WorldConfig, x) -> None:
         """Take ``cfg`` for a scene loaded into this World in place of a new one (app.builder.
         load_into_world, after ``rewind`` and ``reconfigure``): ``cfg`` may differ from the
-        built one only in ``RECONFIGURABLE`` settings, the restitution, gravity (not whether
-        there is any) and the domain and colliders where they fit (``takes``), so the stage
-        plan and every field stay.  Gravity (and the restitution threshold it sets), the
+        built one only in ``RECONFIGURABLE`` settings, the restitution, gravity (also on or
+        off, ``takes_gravity``) and the domain and colliders where they fit (``takes``), so the
+        stage plan and every field stay.  Gravity (and the restitution threshold it sets), the
         restitution (the particles', the walls' and each collider's, as at build), the domain
         and colliders and the enabled stages go back to ``cfg``'s (live controls may have moved
         them); the blow-up limit follows the new positions ``x``."""

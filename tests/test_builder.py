@@ -8,9 +8,11 @@ deterministic solver order), because it runs the same kernels on the same values
 for a B with fewer particles than the World's capacity, or more where the World was built with
 headroom (the window's), and other radii: the slots past B's count are never live, and what the
 World derives from the radii are kernel arguments; so does another gravity, domain box or
-collider placement (fields and kernel arguments).  Where B needs other fields (more particles
-than the capacity, a domain or collider more or less, gravity turned on or off), the World is
-left as it was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
+collider placement (fields and kernel arguments), and gravity turned off, or on where the
+World has the shock pass's fields (built with gravity, or with headroom).  Where B needs other
+fields (more particles than the capacity, a domain or collider more or less, gravity turned on
+in a World built without it and without headroom), the World is left as it was and a new one
+is built.  A scene that emits (the audio stream) loads its new schedule into
 the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
 they can.
 """
@@ -44,7 +46,6 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
         world.advance(2)
     x0 = world.state.particle_x.to_numpy()
     others = {"more particles than the capacity": SMALL.replace("min = [-0.2, 0.4", "min = [-0.3, 0.4"),
-              "gravity off (the stage plan, the shock pass)": SMALL.replace("gravity = [0.0, -9.81", "gravity = [0.0, 0.0"),
               "a collider (none built)": SMALL + SPHERE.format(center="[0.0, 0.2, 0.0]", radius=0.1)}
     for what, text in others.items():
         assert load_into_world(world, scene_from(tmp_path, "other", text)) is None, what
@@ -127,6 +128,54 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
     assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
     contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
     assert np.any(contacts == -2)               # the block rests on the moved sphere (collider 1)
+
+
+def test_gravity_turned_on_then_off_keeps_the_world_and_runs_bitwise_as_fresh_builds(tmp_path):
+    # What a step does under gravity and without it is a host-side choice (Eq. 11 on velocities
+    # and the shock pass, one collision pass; or the push-out on positions alone and up to 8
+    # passes: sim.world.WorldConfig) plus a kernel argument, so a World can turn gravity on or
+    # off in place where it has the shock pass's fields: the window's World (headroom) has
+    # them without gravity too.  Reference: fresh builds of the two scenes (f64, cpu): after
+    # each load the World must run bit for bit as the fresh one, with its settings, threshold
+    # and stage reasons.  A World built without gravity and without headroom has no shock pass
+    # and refuses gravity (a new World is built).
+    runtime_for("cpu", "f64")
+    from app.builder import build_world, load_into_world
+    off_text = SMALL.replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.0, 0.0, 0.0]")
+    a = scene_from(tmp_path, "a", off_text)
+    on = scene_from(tmp_path, "on", SMALL.replace("seed = 7", "seed = 8"))
+    off = scene_from(tmp_path, "off", off_text.replace("seed = 7", "seed = 9"))
+    world, _ = build_world(a, headroom=True)
+    assert world.shock is not None and not any(world.gravity)
+    for _ in range(4):
+        world.advance(2)
+    for scene in (on, off):
+        loaded = load_into_world(world, scene)
+        assert loaded is not None, scene.path
+        fresh, expected = build_world(scene)
+        assert np.array_equal(loaded.x, expected.x)
+        for attr in ("cfg", "gravity", "threshold", "enabled"):
+            assert getattr(world, attr) == getattr(fresh, attr), (scene.path, attr)
+        if any(fresh.gravity):
+            assert world.up == fresh.up
+        assert [(s.name, s.enabled, s.reason) for s in world.plan] == [(s.name, s.enabled, s.reason) for s in fresh.plan]
+        for frame in range(8):
+            world.advance(scene.meta.substeps)
+            fresh.advance(scene.meta.substeps)
+            ours, theirs = world.arrays(), fresh.arrays()
+            for key in ("x", "v"):
+                assert np.array_equal(ours[key], theirs[key]), (scene.path, frame, key)
+        assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
+    # ``fresh`` is the last scene's: built without gravity and without headroom, no shock pass
+    assert fresh.shock is None and not fresh.takes_gravity((0.0, -9.81, 0.0))
+    x0 = fresh.state.particle_x.to_numpy()
+    assert load_into_world(fresh, on) is None
+    assert np.array_equal(fresh.state.particle_x.to_numpy(), x0)        # untouched
+    try:
+        fresh.set_parameters(gravity=(0.0, -9.81, 0.0))
+        raise AssertionError("gravity turned on without the shock pass's fields")
+    except ValueError as e:
+        assert "any_gravity" in str(e)
 
 
 def test_an_emitting_world_takes_a_new_schedule_and_runs_bitwise_as_a_fresh_build(tmp_path):

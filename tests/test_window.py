@@ -324,8 +324,8 @@ def test_the_software_window_shows_its_frame_and_draws_again_only_what_changed(t
 
 
 def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp_path):
-    # Reference: a saved scene that the running World cannot take (here gravity turned off, then
-    # on again: the stage plan differs) is built in a new Taichi program (Viewer.rebuild with a
+    # Reference: a saved scene that the running World cannot take (here the domain's box taken
+    # away, then back: the walls are compiled in) is built in a new Taichi program (Viewer.rebuild with a
     # Restart), where the offline cache serves the kernels of a structure it has seen; a World
     # built beside the old one in the same program compiles every kernel again.  The window goes
     # before the program (GGUI reads the fields of the program it was made in) and a new one of
@@ -351,9 +351,9 @@ def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp
                     renderer="ggui", restart=restart)
     assert viewer.frame([], set(), (0.9, 0.5), 1 / 30)
     camera = viewer.input.camera
-    off = small.replace("seed = 7", "seed = 8").replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.0, 0.0, 0.0]")
-    assert off != small and "seed = 8" in off
-    for text, g in ((off, 0.0), (small, 9.81)):
+    off = small.replace("seed = 7", "seed = 8").replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")
+    assert "[domain]" not in off and "seed = 8" in off
+    for text, walls in ((off, False), (small, True)):
         program, shown = ti.lang.impl.get_runtime().prog, viewer.window
         time.sleep(0.05)                                  # a new modification time
         path.write_text(text)
@@ -365,7 +365,7 @@ def test_a_reload_that_needs_a_new_world_starts_taichi_again_in_a_new_window(tmp
         assert ti.lang.impl.get_runtime().prog is not program and viewer.window is not shown
         assert viewer.window.get_window_shape() == size and viewer.input.camera is camera
         s = viewer.session
-        assert not s.reused and s.scene is viewer.scene and abs(np.linalg.norm(s.world.gravity) - g) < 1e-9
+        assert not s.reused and s.scene is viewer.scene and s.world.cfg.has_domain == walls
         n = s.world.particle_total
         assert n == 729
         np.testing.assert_array_equal(s.world.arrays()["x"][:n], s.initial.x.astype(np.float32))
