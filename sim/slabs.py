@@ -277,38 +277,16 @@ class SlabOrder:
 
     # ---------------------------------------------------------------- one sweep
     @ti.func
-    def sweep_task(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
-                   contacts: ti.template(), clusters: ti.template(), extra: ti.template(), t):
-        """Task t's contacts in order; sets ``op.hits`` (until-settled ops) and ``live``."""
-        hits = 0
-        live = 0
-        for j in range(self.task_start[t], self.task_start[t + 1]):
-            k = self.slab_contact[j]
-            if gs.label_live[clusters.particle_cluster[contacts.contact_a[k]]] == 1:
-                live = 1
-                hits += op.apply(state, model, contacts, extra, k)
-        if live == 1:
-            self.live[None] = 1                    # every writer stores 1
-        if ti.static(op.until_settled):
-            if hits > 0:
-                op.hits[None] = 1
-
-    @ti.func
-    def sweep_tasks(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
-                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(), p, q0, q1,
+    def _sweep_runs(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(), lo, hi,
                     lanes: ti.template()):
-        """Slabs t = p + 2 q for q in [q0, q1), at most ``lanes`` of them, of one parity:
-        each in its own order, one contact of each in turn (``LANES``: the same updates as
-        ``sweep_task`` on each in turn, so the same bits); sets ``op.hits`` and ``live``."""
-        lo = ti.Vector.zero(ti.i32, lanes)
-        hi = ti.Vector.zero(ti.i32, lanes)
+        """Runs [lo[s], hi[s]) of ``slab_contact`` for s < ``lanes``, one contact of each in turn
+        (runs of different slabs of one parity share no particle: their updates commute, so
+        this is one run after another, bit for bit); sets ``op.hits`` (until-settled ops) and
+        ``live``."""
         longest = 0
         for s in ti.static(range(lanes)):
-            if q0 + s < q1:
-                t = p + 2 * (q0 + s)
-                lo[s] = self.task_start[t]
-                hi[s] = self.task_start[t + 1]
-                longest = ti.max(longest, hi[s] - lo[s])
+            longest = ti.max(longest, hi[s] - lo[s])
         hits = 0
         live = 0
         for i in range(longest):
@@ -324,6 +302,29 @@ class SlabOrder:
         if ti.static(op.until_settled):
             if hits > 0:
                 op.hits[None] = 1
+
+    @ti.func
+    def sweep_task(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
+                   contacts: ti.template(), clusters: ti.template(), extra: ti.template(), t):
+        """Task t's contacts in order; sets ``op.hits`` (until-settled ops) and ``live``."""
+        self._sweep_runs(gs, op, state, model, contacts, clusters, extra, ti.Vector([self.task_start[t]]),
+                         ti.Vector([self.task_start[t + 1]]), 1)
+
+    @ti.func
+    def sweep_tasks(self, gs: ti.template(), op: ti.template(), state: ti.template(), model: ti.template(),
+                    contacts: ti.template(), clusters: ti.template(), extra: ti.template(), p, q0, q1,
+                    lanes: ti.template()):
+        """Slabs t = p + 2 q for q in [q0, q1), at most ``lanes`` of them, of one parity:
+        each in its own order, one contact of each in turn (``LANES``: the same updates as
+        ``sweep_task`` on each in turn, so the same bits); sets ``op.hits`` and ``live``."""
+        lo = ti.Vector.zero(ti.i32, lanes)
+        hi = ti.Vector.zero(ti.i32, lanes)
+        for s in ti.static(range(lanes)):
+            if q0 + s < q1:
+                t = p + 2 * (q0 + s)
+                lo[s] = self.task_start[t]
+                hi[s] = self.task_start[t + 1]
+        self._sweep_runs(gs, op, state, model, contacts, clusters, extra, lo, hi, lanes)
 
 
 __all__ = ["BIG_CLUSTER", "LANES", "MAX_SLABS", "SPREAD", "SlabOrder"]
