@@ -17,7 +17,7 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import alternate, scene_frames_args, start_scene
+    from timing import ab_line, alternate, scene_frames_args, start_scene
     a = scene_frames_args()
     import numpy as np
     import taichi as ti
@@ -44,10 +44,7 @@ def main() -> None:
     worlds = [build_world(scene)[0] for _ in range(2)]
     times, same = alternate(worlds, scene.meta.substeps, a.skip, a.frames, before=use)
     use(1)
-    old_ms, new_ms = (float(np.median(t)) for t in times)
-    print(f"{a.scene}: frames {a.skip + 2}-{a.skip + 1 + a.frames}: from_numpy/to_numpy {old_ms:.2f} ms/step, "
-          f"kernel arguments/return value {new_ms:.2f} ms/step, ratio {new_ms / old_ms:.3f}; same bits: {same}; "
-          f"load {os.getloadavg()[0]:.2f}")
+    print(ab_line(a, ("from_numpy/to_numpy", "kernel arguments/return value"), times, same))
 
 
 if __name__ == "__main__":

@@ -19,8 +19,7 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 
 
 def main() -> None:
-    from timing import alternate, start_scene
-    import numpy as np
+    from timing import ab_line, alternate, start_scene
 
     from app.builder import build_world
     from sim import slabs
@@ -37,10 +36,7 @@ def main() -> None:
     def use(k):     # the solver is rebuilt where the contact buffer grows: set it every frame
         worlds[k].solver.gauss_seidel.lanes = lanes[k]
     times, same = alternate(worlds, scene.meta.substeps, a.skip, a.frames, before=use)
-    one, many = (float(np.median(t)) for t in times)
-    print(f"{a.scene}: frames {a.skip + 2}-{a.skip + 1 + a.frames}, {int(worlds[0].state.count())} particles: "
-          f"lanes 1 {one:.2f} ms/step, lanes {a.lanes} {many:.2f} ms/step, ratio {many / one:.3f}; "
-          f"same bits: {same}; load {os.getloadavg()[0]:.2f}")
+    print(ab_line(a, ("lanes 1", f"lanes {a.lanes}"), times, same, f", {int(worlds[0].state.count())} particles"))
 
 
 if __name__ == "__main__":

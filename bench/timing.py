@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import os
 import statistics
 import time
 
@@ -86,6 +87,16 @@ def alternate(worlds, substeps: int, skip: int, frames: int, before=None, each_f
     same = all(np.array_equal(getattr(worlds[0].state, f).to_numpy(), getattr(worlds[1].state, f).to_numpy())
                for f in ("particle_x", "particle_v"))
     return times, same
+
+
+def ab_line(a, names, times, same, extra: str = "") -> str:
+    """The result line of a one-process A/B (``alternate``): median ms/step of each variant, their
+    ratio (second over first), whether the states agree bit for bit, the load."""
+    import numpy as np
+    first, second = (float(np.median(t)) for t in times)
+    return (f"{a.scene}: frames {a.skip + 2}-{a.skip + 1 + a.frames}{extra}: {names[0]} {first:.2f} ms/step, "
+            f"{names[1]} {second:.2f} ms/step, ratio {second / first:.3f}; same bits: {same}; "
+            f"load {os.getloadavg()[0]:.2f}")
 
 
 @contextlib.contextmanager
