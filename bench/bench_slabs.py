@@ -43,7 +43,7 @@ def main() -> None:
     st, mo, co, cl = w.state, w.model, w.contacts, w.clusters
     extra = s.no_collider_restitution
     for g in (gs, plain):
-        g.mark_live(st, mo, co, cl, op.contact_impulse, cl.contact_stored, w.h)
+        g.mark_live(st, mo, co, cl, op.contact_impulse, w.h)
     gs.slabs_on[None] = 1
     plain.slabs_on[None] = 0
 

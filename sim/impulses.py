@@ -425,13 +425,14 @@ class GaussSeidel:
         self.use_slabs = self.has_slabs
         self.slabs_on = ti.field(ti.i32, ())
         self._slabs_on_host = 0
-        # 1: cluster label l has a contact some operation could change (``mark_live``); the
-        # sweeps skip the contacts of the other clusters (exact: see ``mark_live``)
+        # 1: cluster label l has a contact some operation could change (``mark_live``, which
+        # writes every cluster's label, the only labels the sweeps read); the sweeps skip the
+        # contacts of the other clusters (exact: see ``mark_live``)
         self.label_live = ti.field(ti.i32, int(particle_capacity))
 
     @ti.kernel
     def mark_live(self, state: ti.template(), model: ti.template(), contacts: ti.template(),
-                  clusters: ti.template(), impulse: ti.template(), m: ti.i32, h: ti.f64):
+                  clusters: ti.template(), impulse: ti.template(), h: ti.f64):
         """Which clusters a solve must visit.  A contact is *live* when its gap closes within
         the step under the current velocities or already overlaps, ``gap + h min(v_ab.n, 0) <
         0``, or it carries a warm-start impulse (``impulse[k] > 0``).  Every operation is a
@@ -440,15 +441,20 @@ class GaussSeidel:
         or the accumulated impulse is > 0; the push-out only where ``gap + h v_ab.n < -slop``.
         Velocities change only through such a change, so in a cluster with no live contact
         nothing changes in any sweep: skipping it gives the same bits.  A block in free fall
-        (first-shell contacts, none closing) then costs no sweep at all."""
-        ti.loop_config(serialize=self.serial)
-        for i in range(state.particle_count[None]):
-            self.label_live[i] = 0
+        (first-shell contacts, none closing) then costs no sweep at all.  Each cluster's
+        contacts are tested until its first live one (a landed block or a dam is one cluster,
+        and its first contacts are live: one test, not one per contact); every label the
+        sweeps read is a cluster's."""
         hh = ti.cast(h, contacts.contact_gap.dtype)
         ti.loop_config(serialize=self.serial)
-        for k in range(m):
-            if closes_or_overlaps(state, contacts, k, hh) or impulse[k] > 0:
-                self.label_live[clusters.particle_cluster[contacts.contact_a[k]]] = 1   # every writer stores 1
+        for c in range(clusters.cluster_count[None]):
+            live = 0
+            for j in range(clusters.cluster_start[c], clusters.cluster_start[c + 1]):
+                k = clusters.contact_order[j]
+                if closes_or_overlaps(state, contacts, k, hh) or impulse[k] > 0:
+                    live = 1
+                    break
+            self.label_live[clusters.cluster_root[c]] = live
 
     @ti.kernel
     def sweep_colours(self, op: ti.template(), colours: ti.template(), state: ti.template(),
@@ -1120,8 +1126,7 @@ class ImpulseSolver:
         op.begin(state, first)
         mode = self._order(mode, contacts, clusters)
         # no warm start here: the contact impulses of the last step stand in as "none"
-        self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse,
-                                    clusters.contact_stored, float(h))
+        self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse, float(h))
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
         sweeps = int(counter[None])                                   # host read: the return value
@@ -1156,7 +1161,7 @@ class ImpulseSolver:
         m = clusters.contact_stored
         if not velocities:
             mode = self._order(mode, contacts, clusters)
-            self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse, m, float(h))
+            self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse, float(h))
             self._push(state, model, contacts, clusters, h, max_push_speed, slop,
                        int(iterations if push_iterations is None else push_iterations), mode, m)
             return
@@ -1169,7 +1174,7 @@ class ImpulseSolver:
             op.cold_start(m)
         mode = self._order(mode, contacts, clusters)
         dummy = self.no_collider_restitution
-        self.gauss_seidel.mark_live(state, model, contacts, clusters, op.contact_impulse, m, float(h))
+        self.gauss_seidel.mark_live(state, model, contacts, clusters, op.contact_impulse, float(h))
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
         op.warm_start_store(state, contacts, clusters, m)
         op.has_previous = True

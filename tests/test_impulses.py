@@ -356,6 +356,49 @@ def test_slabs_swept_several_at_once_give_the_bits_of_one_after_another(lanes):
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
 
 
+def test_mark_live_marks_a_cluster_where_any_of_its_contacts_is_live():
+    # Reference (GaussSeidel.mark_live): a cluster is live iff one of its contacts closes
+    # within the step or overlaps, gap + h min(v_ab . n, 0) < 0, or carries an impulse > 0
+    # (numpy over every contact).  Clusters: pairs 2 r + 1 mm apart, approaching (live) or
+    # separating (dead), one dead pair with an impulse (live), and 6-particle chains whose only
+    # live contact is the first, or the last, in the cluster's order (the scan may stop at
+    # the first live contact only).  No gravity, f64.
+    runtime_for("cpu", "f64")
+    r, h, d = 0.01, 1e-3, 0.021
+    x, v = [], []
+    for p in range(6):                                   # pairs at y = 0.1 p
+        x += [[0.0, 0.1 * p, 0.0], [d, 0.1 * p, 0.0]]
+        s = 2.0 if p % 2 == 0 else -2.0                  # approaching: closes 4 mm in the step
+        v += [[s, 0.0, 0.0], [-s, 0.0, 0.0]]
+    for c, live_at in ((0, 0), (1, 4)):                  # chains at z = 0.2 c + 0.3
+        for i in range(6):                               # every pair separates at 0.5 m/s, but
+            x.append([d * i, 0.0, 0.3 + 0.2 * c])        # (live_at, live_at + 1) closes at 1.5 m/s
+            v.append([0.5 * i - (2.0 if i > live_at else 0.0), 0.0, 0.0])
+    x, v = np.array(x), np.array(v)
+    hn = ContactHarness(x, v, r, 1.0, h=h, gravity=(0.0, 0.0, 0.0), mode="cluster", margin=0.002)
+    m = hn.generate_contacts()
+    hn.clusters.build(hn.contacts, hn.n)
+    a, b = hn.contacts.contact_a.to_numpy()[:m], hn.contacts.contact_b.to_numpy()[:m]
+    nrm = hn.contacts.contact_normal.to_numpy()[:m]
+    gap = hn.contacts.contact_gap.to_numpy()[:m]
+    impulse = np.zeros(hn.contacts.capacity)
+    k_dead = int(np.nonzero((a == 2) & (b == 3))[0][0])  # pair 1 separates: give it an impulse
+    impulse[k_dead] = 1e-6
+    field = hn.solver._no_impulse
+    field.from_numpy(impulse)
+    gs = hn.solver.gauss_seidel
+    gs.mark_live(hn.state, hn.model, hn.contacts, hn.clusters, field, h)
+    vab = v[a] - v[b]
+    live = (gap + h * np.minimum(np.einsum("ij,ij->i", vab, nrm), 0.0) < 0) | (impulse[:m] > 0)
+    label = hn.clusters.particle_cluster.to_numpy()
+    roots = hn.clusters.cluster_root.to_numpy()[:hn.clusters.cluster_count[None]]
+    want = {int(root): bool(live[label[a] == root].any()) for root in roots}
+    got = {int(root): bool(gs.label_live[int(root)]) for root in roots}
+    assert len(roots) == 8 and got == want
+    assert sorted(want.values()) == [False, False, True, True, True, True, True, True]
+    field.fill(0)
+
+
 def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
     # Reference: the same contact solve (Eq. 11, then the push-out) with the push-out gathering
     # its big cluster's contacts and masses again, as it did before it reused the Eq. 11 sweeps'
