@@ -184,12 +184,14 @@ def _gate_kernel(contacts: ti.template(), state: ti.template(), held: ti.templat
     Returns 2 gate[0] + gate[1]: the host's one read, as the kernel's return value (a
     ``to_numpy`` of the two values cost ~0.25 ms on the 2-core VM, once per detection).
     ``scan`` 0: the count alone (gate[1] is then ``held`` only), for a recheck's detection,
-    which reads no liveness (a runtime flag: one compiled kernel)."""
+    which reads no liveness (a runtime flag: one compiled kernel).  Where ``held`` is 1 (a
+    resting pile, a dam, a pool: warm-start impulses) gate[1] is 1 whatever the contacts, so
+    they are not scanned."""
     gate[0] = contacts.contact_count[None]
     gate[1] = held[None]
     hh = ti.cast(h, contacts.contact_gap.dtype)
     ti.loop_config(serialize=serial)
-    for k in range(ti.min(contacts.contact_count[None], contacts.capacity) * scan):
+    for k in range(ti.min(contacts.contact_count[None], contacts.capacity) * scan * (1 - held[None])):
         if closes_or_overlaps(state, contacts, k, hh):
             gate[1] = 1
     return ti.cast(gate[0], ti.i64) * 2 + gate[1]
