@@ -251,7 +251,7 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
     n = init.x.shape[0]
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag,
                   capacity=headroom_capacity(n) if headroom and not live else n,
-                  any_gravity=headroom or any(b.target.startswith("physics.gravity") for b in scene.bindings))
+                  any_gravity=headroom or scene.binds_gravity)
     if "emission" in world.enabled:
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check

@@ -98,8 +98,7 @@ def estimate(scene, width: int | None = None, height: int | None = None, precisi
     n = int(scene.particle_count)
     real = 8 if (precision or scene.meta.precision) == "f64" else 4
     emits = bool(scene.emitters) or any(g.audio is not None and g.audio.emit != "start" for g in scene.particles)
-    gravity = any(c != 0 for c in scene.physics.gravity) or \
-        any(b.target.startswith("physics.gravity") for b in scene.bindings)   # (app.builder.build_world)
+    gravity = any(c != 0 for c in scene.physics.gravity) or scene.binds_gravity   # (app.builder.build_world)
     detection = n > 1 or bool(scene.colliders)
     per_particle = _bytes(PARTICLE_FIELDS["model"], real) + _bytes(PARTICLE_FIELDS["state"], real) \
         + _bytes(PARTICLE_FIELDS["backup"], real)

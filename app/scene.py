@@ -271,6 +271,12 @@ class Scene:
         return files
 
     @property
+    def binds_gravity(self) -> bool:
+        """A binding drives ``physics.gravity`` (or one of its components): the gravity may
+        leave zero during the run (app.builder.build_world allocates for it)."""
+        return any(b.target.startswith("physics.gravity") for b in self.bindings)
+
+    @property
     def needs_features(self) -> bool:
         """Onset/beat emission or a binding: the sound's features are computed at build."""
         return bool(self.bindings) or any(e.emit in ("onset", "beat") for e in self.emitters) or \

@@ -587,13 +587,9 @@ class GaussSeidel:
                     w = u // SPREAD
                     q0 = slabs.worker_first[p, w]
                     q1 = slabs.worker_first[p, w + 1]
-                    if ti.static(lanes == 1):
-                        for q in range(q0, q1):
-                            slabs.sweep_task(self, op, state, model, contacts, clusters, extra, p + 2 * q)
-                    else:
-                        for g in range((q1 - q0 + lanes - 1) // lanes):
-                            slabs.sweep_tasks(self, op, state, model, contacts, clusters, extra, p,
-                                              q0 + g * lanes, q1, lanes)
+                    for g in range((q1 - q0 + lanes - 1) // lanes):
+                        slabs.sweep_tasks(self, op, state, model, contacts, clusters, extra, p,
+                                          q0 + g * lanes, q1, lanes)
         ti.loop_config(serialize=True)
         for _ in range(active):
             slabs.sweep_task(self, op, state, model, contacts, clusters, extra, MAX_SLABS)
