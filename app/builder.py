@@ -235,6 +235,9 @@ def _nozzles(init: InitialState, capacity: int) -> tuple:
     return tuple(None if a is None else padded(a, capacity) for a in (init.nozzle_lo, init.nozzle_hi))
 
 
+COLLIDER_SLOTS = 16     # static surfaces (the domain's walls one of them) a window's World has room for
+
+
 def build_world(scene: Scene, deterministic: bool | None = None, live: bool = False, headroom: bool = False):
     """Initialise nothing: the caller has run ``sim.runtime.init``.  Returns (world, initial).
     ``live``: emitters get free slots that app.live fills as the sound arrives.  ``headroom``:
@@ -242,7 +245,7 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
     fields a step under gravity needs also where the scene has none (``World(any_gravity)``),
     so that a reload with more of them, or with gravity turned on, can keep the World (the
     window).  A scene that binds ``physics.gravity`` gets those fields too (its gravity may
-    leave zero)."""
+    leave zero), and room for colliders (``COLLIDER_SLOTS``) whose number a reload may change."""
     from sim.runtime import current
     from sim.world import World, headroom_capacity
     rt = current()
@@ -251,7 +254,7 @@ def build_world(scene: Scene, deterministic: bool | None = None, live: bool = Fa
     n = init.x.shape[0]
     world = World(world_config(scene, det, rt.arch), init.x, init.v, init.radius, init.mass, init.emit_time, init.tag,
                   capacity=headroom_capacity(n) if headroom and not live else n,
-                  any_gravity=headroom or scene.binds_gravity)
+                  any_gravity=headroom or scene.binds_gravity, collider_slots=COLLIDER_SLOTS if headroom else 0)
     if "emission" in world.enabled:
         # emitted particles enter where there is room (sim.emission): a stream's nozzle is its
         # spawn slab, and its first frame (live at t = 0) is released with the same check
@@ -273,10 +276,11 @@ def load_into_world(world, scene: Scene, deterministic: bool | None = None,
     its capacity (every field's size: the scene may have fewer particles, ``World.takes``, the
     rest of the slots never live), whether anything is emitted after t = 0 (the stage plan),
     whether the grid is dense or hashed (from the radii and the domain), whether there is a
-    domain, how many colliders and of which compiled-in kinds (``Colliders.fits``) and the
-    configuration (the stage plan, the shock pass) apart from the settings it takes
-    between runs (``World.RECONFIGURABLE``), the restitution and gravity (a kernel argument,
-    as the panel's slider moves it; also on or off, where the World has the shock pass's fields
+    domain, how many colliders (up to its room for them, the window's: ``COLLIDER_SLOTS``) and
+    whether a hull test is compiled in (``Colliders.fits``) and the configuration (the stage
+    plan, the shock pass) apart from the settings it takes between runs
+    (``World.RECONFIGURABLE``), the restitution and gravity (a kernel argument, as the
+    panel's slider moves it; also on or off, where the World has the shock pass's fields
     or needs none: ``World.takes_gravity``, ``build_world(headroom=True)``).  Radii and what follows from
     them (the grid's cell floor, the contact margin, the push-out cap and slop, the shock band:
     kernel arguments), mass, colour tags, positions, velocities, the emission schedule (times,

@@ -38,7 +38,7 @@ counts such steps.
 import taichi as ti
 
 from .runtime import data_oriented
-from .colliders import SHAPE_DOMAIN
+from .colliders import SHAPE_DOMAIN, tested as colliders_tested
 
 # out[...] of the kernels below (one f64 vector: one host read)
 _VMIN, _VMAX, _XMAX, _SPEED, _NEAR, _GAP = 0, 3, 6, 7, 8, 9
@@ -80,7 +80,7 @@ def _particle_bounds(x: ti.template(), v: ti.template(), radius: ti.template(), 
                 eps = ti.static(2.0 ** -52 if colliders.real == ti.f64 else 2.0 ** -23)
                 step = hh * vi.norm()
                 tol = 16.0 * eps * (xi.norm() + ri + step)      # as the narrow phase's collider test
-                for c in range(colliders.count):
+                for c in range(colliders.number()):
                     if colliders.collider_shape[c] == SHAPE_DOMAIN:
                         for w in ti.static(range(6)):
                             phi, _ = colliders.wall_distance(c, w, xi)
@@ -125,7 +125,7 @@ class CalmProof:
         self.A = 0.0           # [m] bound of the separation lost since
 
     def _bounds(self, state, model, colliders, h: float):
-        with_colliders = colliders is not None and colliders.count > 0
+        with_colliders = colliders_tested(colliders)
         _particle_bounds(state.particle_x, state.particle_v, model.particle_radius, state.particle_count,
                          colliders if with_colliders else self, with_colliders, float(h), self.out)
 

@@ -120,19 +120,36 @@ class ColliderSpec:
             self.a = self.points.mean(0)
 
 
+HULL_ROOM = 256      # hull vertices and faces a set with room (``slots``) holds beyond its own
+
+
+def tested(colliders) -> bool:
+    """Whether the kernels test particles against ``colliders`` (a compile-time choice): a set
+    with some now, or with room for some (``Colliders(slots=)``)."""
+    return colliders is not None and (colliders.count > 0 or colliders.dynamic)
+
+
 @data_oriented
 class Colliders:
-    """Static colliders in Taichi fields, allocated once from a list of specs."""
+    """Static colliders in Taichi fields, allocated once from a list of specs.
 
-    def __init__(self, specs, real):
+    ``slots`` (the window's World, for reloads that add or remove colliders): room for that
+    many colliders, and for ``HULL_ROOM`` more hull vertices and faces; the kernels then read
+    how many there are from a field (``number``), so ``load`` takes any set that fits.  The
+    hull test (GJK) stays a compile-time choice: it makes every collider kernel much longer
+    to compile, and hulls are rare.  0: the count of ``specs`` is compiled in too (what every
+    other World does: no field read per particle)."""
+
+    def __init__(self, specs, real, slots: int = 0):
         self.specs = [ColliderSpec(s) for s in specs]
         self.count = len(self.specs)
         self.real = real
+        self.dynamic = int(slots) > 0
         self.has_convex = any(s.shape == "convex" for s in self.specs)
-        self.has_advancing = any(s.shape in ("box", "capsule", "convex") for s in self.specs)
-        m = max(1, self.count)
-        nv = max(1, sum(len(s.points) for s in self.specs))
-        nf = max(1, sum(len(s.face_offset) for s in self.specs))
+        m = max(1, self.count, int(slots))
+        room = HULL_ROOM if self.dynamic else 0
+        nv = max(1, sum(len(s.points) for s in self.specs) + room)
+        nf = max(1, sum(len(s.face_offset) for s in self.specs) + room)
         self.collider_shape = ti.field(ti.i32, m)                 # SHAPE_*, (count,)
         self.collider_a = ti.Vector.field(3, real, m)             # [m] point/center/a/min, (count, 3)
         self.collider_b = ti.Vector.field(3, real, m)             # normal / half extents / b / max
@@ -146,31 +163,46 @@ class Colliders:
         self.vertex_x = ti.Vector.field(3, real, nv)              # [m] hull vertices, (vertices, 3)
         self.face_normal = ti.Vector.field(3, real, nf)           # unit outward, (faces, 3)
         self.face_offset = ti.field(real, nf)                     # [m] n . x + o = plane distance
+        self.active = ti.field(ti.i32, ())                        # colliders now (read with ``slots``)
         self._load()
 
+    @property
+    def slots(self) -> int:
+        """Colliders these fields hold."""
+        return self.collider_shape.shape[0]
+
+    @ti.func
+    def number(self):
+        """How many colliders the kernels test: compiled in, or (``slots``) read from a field."""
+        n = self.count
+        if ti.static(self.dynamic):
+            n = self.active[None]
+        return n
+
     def fits(self, specs) -> bool:
-        """Whether ``load`` can take these specs into this set's fields: as many colliders,
-        hull vertices and faces within what was allocated, and the same compiled-in choices
-        (any hull, any box / capsule / hull advancing test)."""
+        """Whether ``load`` can take these specs into this set's fields: the same count (with
+        ``slots``: at most that many) and compiled-in choice of a hull test, hull vertices and
+        faces within what was allocated."""
         return self._fits([ColliderSpec(s) for s in specs])
 
     def _fits(self, new: list) -> bool:
-        return len(new) == self.count and any(s.shape == "convex" for s in new) == self.has_convex \
-            and any(s.shape in ("box", "capsule", "convex") for s in new) == self.has_advancing \
-            and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
+        count = len(new) <= self.slots if self.dynamic else len(new) == self.count
+        return count and any(s.shape == "convex" for s in new) == self.has_convex and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
             and sum(len(s.face_offset) for s in new) <= self.face_offset.shape[0]
 
     def load(self, specs) -> None:
-        """Other colliders (``fits``) by field writes: shapes, placements, restitutions."""
+        """Other colliders (``fits``) by field writes: shapes, placements, restitutions (with
+        ``slots``: also how many)."""
         new = [ColliderSpec(s) for s in specs]
         if not self._fits(new):
             raise ValueError("these colliders need a new Colliders (another count or compiled-in shape)")
         self.specs = new
+        self.count = len(new)
         self._load()
 
     def _load(self):
         np_real = np.float64 if self.real == ti.f64 else np.float32
-        m = max(1, self.count)
+        m = self.slots
         shape = np.zeros(m, np.int32)
         a = np.zeros((m, 3)); b = np.zeros((m, 3)); rad = np.zeros(m); rest = np.zeros(m)
         rot = np.tile(np.eye(3), (m, 1, 1))
@@ -193,9 +225,11 @@ class Colliders:
         self.collider_restitution.from_numpy(rest.astype(np_real))
         self.collider_vertex_start.from_numpy(vs); self.collider_vertex_count.from_numpy(vc)
         self.collider_face_start.from_numpy(fs); self.collider_face_count.from_numpy(fc)
+        nv, nf = self.vertex_x.shape[0], self.face_offset.shape[0]     # (with room past this set's)
         self.vertex_x.from_numpy(pad(np.concatenate(verts), nv).astype(np_real))
         self.face_normal.from_numpy(pad(np.concatenate(fn), nf).astype(np_real))
         self.face_offset.from_numpy(pad(np.concatenate(fo), nf).astype(np_real))
+        self.active[None] = self.count
 
     # ------------------------------------------------------------------ closed forms
     @ti.func

@@ -87,7 +87,7 @@ import numpy as np
 import taichi as ti
 
 from sim import ccd
-from sim.colliders import SHAPE_DOMAIN
+from sim.colliders import SHAPE_DOMAIN, tested as colliders_tested
 from sim.runtime import data_oriented, serial_loops
 
 CCD_MODES = {"auto": 0, "on": 1, "off": 2}
@@ -322,7 +322,7 @@ def _approach_kernel(x: ti.template(), v: ti.template(), radius: ti.template(), 
         hh = ti.cast(h, extent.dtype)
         S = vi * 0.0
         if ti.static(with_colliders):
-            for c in range(colliders.count):
+            for c in range(colliders.number()):
                 if colliders.collider_shape[c] == SHAPE_DOMAIN:
                     for w in ti.static(range(6)):
                         phi, nw = colliders.wall_distance(c, w, xi)
@@ -362,7 +362,7 @@ def _collider_pass(x: ti.template(), v: ti.template(), radius: ti.template(), co
                 d = (1.0 - t) * d
             reach = sh * ri                                  # first shell (module docstring)
             tol = 16.0 * eps * (xi.norm() + ri + d.norm())   # distance accuracy of phi
-            for c in range(colliders.count):
+            for c in range(colliders.number()):
                 if colliders.collider_shape[c] == SHAPE_DOMAIN:
                     for w in ti.static(range(6)):
                         phi, nw = colliders.wall_distance(c, w, xi)
@@ -432,7 +432,7 @@ class NarrowPhase:
         Needed when ``detect`` is called with ``reach > 0`` or ``shell > 0``."""
         if self.owners is None or self.capacity < state.capacity:
             self._allocate(state.capacity)
-        with_colliders = colliders is not None and colliders.count > 0
+        with_colliders = colliders_tested(colliders)
         _approach_kernel(state.particle_x, state.particle_v, model.particle_radius, state.particle_count,
                          colliders if with_colliders else self, self.particle_approach, self.particle_reach,
                          float(h), float(reach), float(shell), with_colliders, self.serial)
@@ -519,7 +519,7 @@ class NarrowPhase:
         self.step_margin[None] = margin
         self.step_reach[None] = reach
         self.step_shell[None] = shell
-        with_colliders = colliders is not None and colliders.count > 0
+        with_colliders = colliders_tested(colliders)
         # incremental only over this detector's last detection into the same buffer and grid,
         # if it remembered what it saw
         incremental = incremental and clear and self._last == (id(contacts), id(grid))

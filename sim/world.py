@@ -219,16 +219,20 @@ class World:
     """Model + State + stage plan for one scene; fields are allocated here, once."""
 
     def __init__(self, cfg: WorldConfig, x, v, radius, mass, emit_time=None, tag=None, capacity: int | None = None,
-                 any_gravity: bool = False):
+                 any_gravity: bool = False, collider_slots: int = 0):
         """``capacity``: slots for this many particles (default: the scene's ``n``).  Slots past
         ``n`` are never live (emission time inf) and cost no step work: they are headroom for a
         scene with more particles loaded later (``load_particles``; the window's reload).
         ``any_gravity``: allocate what a step under gravity needs (the shock pass) also where
         ``cfg`` has none, so that gravity may be turned on later (``set_parameters``; the
-        window's slider and reload)."""
+        window's slider and reload).  ``collider_slots``: room for that many static surfaces
+        (the domain's walls count as one) of any kind, their number read from a field
+        (``sim.colliders.Colliders``), so that a reload may add or remove colliders; 0: the
+        scene's count and kinds are compiled in."""
         rt = current()
         self.cfg = cfg
         self.any_gravity = bool(any_gravity)
+        self.collider_slots = int(collider_slots)
         self.runtime = rt
         x = np.asarray(x, np.float64).reshape(-1, 3)
         n = x.shape[0]
@@ -295,7 +299,8 @@ class World:
         from .narrow_phase import NarrowPhase
         cfg, real = self.cfg, self.runtime.real
         specs = collider_specs(cfg)
-        self.colliders = Colliders(specs, real) if specs else None
+        slots = max(self.collider_slots, len(specs)) if self.collider_slots else 0
+        self.colliders = Colliders(specs, real, slots=slots) if specs or slots else None
         self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=self.cell_size_floor)
         self.narrow = NarrowPhase(real, n)
         self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step

@@ -8,11 +8,12 @@ deterministic solver order), because it runs the same kernels on the same values
 for a B with fewer particles than the World's capacity, or more where the World was built with
 headroom (the window's), and other radii: the slots past B's count are never live, and what the
 World derives from the radii are kernel arguments; so does another gravity, domain box or
-collider placement (fields and kernel arguments), and gravity turned off, or on where the
-World has the shock pass's fields (built with gravity, or with headroom).  Where B needs other
-fields (more particles than the capacity, a domain or collider more or less, gravity turned on
-in a World built without it and without headroom), the World is left as it was and a new one
-is built.  A scene that emits (the audio stream) loads its new schedule into
+collider placement (fields and kernel arguments), colliders added or removed where the World
+has room for them (the window's: their number is read from a field), and gravity turned off,
+or on where the World has the shock pass's fields (built with gravity, or with headroom).
+Where B needs other fields (more particles than the capacity, a domain more or less, another
+count of colliders in a World without room, a first hull, gravity turned on in a World built
+without it and without headroom), the World is left as it was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
 the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
 they can.
 """
@@ -25,6 +26,9 @@ from tests.conftest import SCENES, runtime_for
 
 SMALL = (SCENES / "test_small.toml").read_text()
 SPHERE = '\n[[colliders]]\nshape = "sphere"\ncenter = {center}\nradius = {radius}\n'
+BOX = ('\n[[colliders]]\nshape = "box"\ncenter = [0.13, 0.2, 0.1]\nhalf_extents = [0.06, 0.14, 0.06]\n'
+       'rotation = [0.0, 30.0, 10.0]\nrestitution = 0.2\n')
+CAPSULE = '\n[[colliders]]\nshape = "capsule"\na = [-0.2, 0.1, -0.15]\nb = [-0.05, 0.15, -0.15]\nradius = 0.05\n'
 STREAM = (SCENES / "test_audio.toml").read_text().replace('file = "../assets/chord.wav"', 'file = "chord.wav"')
 
 
@@ -80,11 +84,15 @@ def test_a_reused_world_runs_bitwise_as_a_fresh_build_of_the_new_scene(tmp_path)
 
 
 def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitwise_as_a_fresh_build(tmp_path):
-    # The window builds its World with headroom (sim.world.headroom_capacity: 729 -> 1024 slots);
+    # The window builds its World with headroom (sim.world.headroom_capacity: 729 -> 1024 slots;
+    # app.builder.COLLIDER_SLOTS: room for colliders, their number read from a field);
     # B has 810 particles of radius 21 mm instead of 729 of 20 mm, another gravity (its
-    # direction too: the shock pass's up), a bigger domain and its sphere collider moved and
-    # grown, which the block lands on.  Reference: B built fresh, with no headroom (its 810
-    # slots); the grid's budget is the same for both (4 x 1024 cells).
+    # direction too: the shock pass's up), a bigger domain, its sphere collider moved and
+    # grown and a box and a capsule more, which the block lands on.  Reference: B built fresh,
+    # with no headroom (its 810 slots, its count of colliders compiled in); the grid's budget is
+    # the same for both (4 x 1024 cells).  Then C, with no collider but the domain's walls,
+    # against a fresh C.  A hull where none was built (its test is compiled in or not), and
+    # another count in a World built without room, still need a new World.
     runtime_for("cpu", "f64")
     from app.builder import build_world, load_into_world
     a = scene_from(tmp_path, "a", SMALL + SPHERE.format(center="[0.0, 0.2, 0.0]", radius=0.1))
@@ -92,15 +100,16 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
                    .replace("radius = 0.02", "radius = 0.021").replace("seed = 7", "seed = 9")
                    .replace("gravity = [0.0, -9.81, 0.0]", "gravity = [0.5, -5.0, 0.0]")
                    .replace("max = [0.5, 1.0, 0.5]", "max = [0.6, 1.2, 0.5]")
-                   + SPHERE.format(center="[0.05, 0.25, 0.0]", radius=0.12))
+                   + SPHERE.format(center="[0.05, 0.25, 0.0]", radius=0.12) + BOX + CAPSULE)
     world, built = build_world(a, headroom=True)
     assert world.particle_total == built.x.shape[0] == 729 and world.capacity == 1024
     for _ in range(6):
         world.advance(2)
     x0 = world.state.particle_x.to_numpy()
     a_text = a.path.read_text()
+    hull = '\n[[colliders]]\nshape = "convex"\npoints = [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]\n'
     others = {"1,053 particles": a_text.replace("max = [0.2, 0.8, 0.2]", "max = [0.4, 0.8, 0.2]"),
-              "no collider": SMALL, "no domain": a_text.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")}
+              "a hull": a_text + hull, "no domain": a_text.replace("[domain]\nmin = [-0.5, 0.0, -0.5]\nmax = [0.5, 1.0, 0.5]\n", "")}
     assert "[domain]" not in others["no domain"]
     for what, text in others.items():
         assert load_into_world(world, scene_from(tmp_path, "c", text)) is None, what
@@ -115,19 +124,30 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
                  "band_width", "cell_size_floor", "position_limit", "enabled"):
         assert getattr(world, attr) == getattr(fresh, attr), attr
     assert world.grid.cell_size_min == fresh.grid.cell_size_min
+    assert world.colliders.dynamic and not fresh.colliders.dynamic and world.colliders.count == fresh.colliders.count == 4
     for f in ("collider_shape", "collider_a", "collider_b", "collider_radius", "collider_restitution"):
-        assert np.array_equal(getattr(world.colliders, f).to_numpy(), getattr(fresh.colliders, f).to_numpy()), f
-    for frame in range(10):
-        world.advance(b.meta.substeps)
-        fresh.advance(b.meta.substeps)
-        ours, theirs = world.arrays(), fresh.arrays()
-        for key in ("x", "v", "m", "r"):
-            assert np.array_equal(ours[key], theirs[key]), (frame, key)
-        assert world.health() == fresh.health(), frame
-    assert world.cluster_report() == fresh.cluster_report()
-    assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
-    contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
-    assert np.any(contacts == -2)               # the block rests on the moved sphere (collider 1)
+        assert np.array_equal(getattr(world.colliders, f).to_numpy()[:4], getattr(fresh.colliders, f).to_numpy()), f
+    c = scene_from(tmp_path, "c", SMALL.replace("seed = 7", "seed = 10"))
+    for scene, touched in ((b, {-2, -3, -4}), (c, {-1})):
+        if scene is c:
+            assert load_into_world(world, c) is not None
+            fresh = build_world(c)[0]
+            assert world.colliders.count == fresh.colliders.count == 1
+        for frame in range(10):
+            world.advance(scene.meta.substeps)
+            fresh.advance(scene.meta.substeps)
+            ours, theirs = world.arrays(), fresh.arrays()
+            for key in ("x", "v", "m", "r"):
+                assert np.array_equal(ours[key], theirs[key]), (scene.path, frame, key)
+            assert world.health() == fresh.health(), (scene.path, frame)
+        assert world.cluster_report() == fresh.cluster_report()
+        assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
+        contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
+        # the block lands on the sphere, box and capsule (colliders 1-3) in B, on the floor (0) in C
+        assert set(contacts[contacts < 0].tolist()) == touched, scene.path
+    x0 = fresh.state.particle_x.to_numpy()
+    assert load_into_world(fresh, b) is None                 # C's World, no room: three colliders more
+    assert np.array_equal(fresh.state.particle_x.to_numpy(), x0)
 
 
 def test_gravity_turned_on_then_off_keeps_the_world_and_runs_bitwise_as_fresh_builds(tmp_path):
