@@ -56,6 +56,8 @@ class ShockPass:
         P = int(particle_capacity)
         self.real = real
         self.serial = bool(serial)     # one serialized kernel (cpu) or a launch per band (GPU)
+        self.stop_early = True         # a particle's projection ends at a sweep that moves nothing
+                                       # (same bits; False: all LOCAL_SWEEPS, for bench/ab_shock_stop.py)
         self.particle_band = ti.field(ti.i32, P)            # band of particle i, -1: not shocked
         self.band_start = ti.field(ti.i32, MAX_BANDS + 1)   # first position of band b in band_order
         self.band_fill = ti.field(ti.i32, MAX_BANDS)        # scatter cursor, then count
@@ -126,6 +128,7 @@ class ShockPass:
             lo = clusters.particle_contact_start[i]
             hi = clusters.particle_contact_start[i + 1]
             for _ in range(LOCAL_SWEEPS):
+                moved = 0
                 for j in range(lo, hi):
                     k = clusters.particle_contact_list[j]
                     a = contacts.contact_a[k]
@@ -147,6 +150,14 @@ class ShockPass:
                         vn = (v - vs).dot(n)
                         if vn < target:
                             v += (target - vn) * n
+                            moved = 1
+                # a sweep that moved nothing ends the projection: the next would read the
+                # same v and the same supports (lower bands, final), so it would move nothing
+                # either (the same bits as LOCAL_SWEEPS sweeps; most of a resting pile's
+                # particles stop after the first)
+                if ti.static(self.stop_early):
+                    if moved == 0:
+                        break
             if (v - v0).norm_sqr() > 0:
                 state.particle_v[i] = v
                 ti.atomic_add(self.changed[None], 1)

@@ -39,7 +39,8 @@ def _settling_world(n=400, seed=5):
     return w
 
 
-def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, label, h, up, w, sweeps):
+def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, label, h, up, w, sweeps, moving=None):
+    """``moving``: a list that gets, per projected particle, how many of its sweeps moved it."""
     v = v.copy()
     height = x @ up
     grounded = set(label[a[b < 0]].tolist())
@@ -47,7 +48,9 @@ def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, label, h, up, w, swee
         if inv_mass[i] <= 0 or label[i] not in grounded:
             continue
         vi = v[i].copy()
+        moved = 0
         for _ in range(sweeps):
+            before = vi.copy()
             for k in lst[start[i]:start[i + 1]]:
                 other = b[k] if a[k] == i else a[k]
                 n = nrm[k] if a[k] == i else -nrm[k]
@@ -61,6 +64,9 @@ def _reference(x, v, a, b, nrm, gap, start, lst, inv_mass, label, h, up, w, swee
                 vn = (vi - vs) @ n
                 if vn < t:
                     vi = vi + (t - vn) * n
+            moved += int(np.any(vi != before))
+        if moving is not None:
+            moving.append(moved)
         v[i] = vi
     return v
 
@@ -84,13 +90,23 @@ def test_shock_pass_matches_sequential_reference(serial):
                 start=cl.particle_contact_start.to_numpy()[:n + 1], lst=cl.particle_contact_list.to_numpy(),
                 inv_mass=w.model.particle_inv_mass.to_numpy()[:n], label=cl.particle_cluster.to_numpy()[:n])
     up, bw = np.array([0.0, 1.0, 0.0]), 0.25 * 0.02
-    shock = ShockPass(w.capacity, w.runtime.real, serial=serial)
-    shock.velocities(w.state, w.model, c, cl, h=w.h, up=up, band_width=bw)
-    changed = shock.changed_count()
-    got = w.state.particle_v.to_numpy()[:n]
-    want = _reference(**args, h=w.h, up=up, w=bw, sweeps=LOCAL_SWEEPS)
+    # ``stop_early`` (the default) ends a particle's projection at a sweep that moves nothing,
+    # which the next would repeat: bit for bit the projection with every sweep
+    runs = []
+    for stop_early in (True, False):
+        w.state.particle_v.from_numpy(full)
+        shock = ShockPass(w.capacity, w.runtime.real, serial=serial)
+        shock.stop_early = stop_early
+        shock.velocities(w.state, w.model, c, cl, h=w.h, up=up, band_width=bw)
+        runs.append((shock.changed_count(), w.state.particle_v.to_numpy()[:n]))
+    (changed, got), (changed_all, got_all) = runs
+    moving = []
+    want = _reference(**args, h=w.h, up=up, w=bw, sweeps=LOCAL_SWEEPS, moving=moving)
     assert changed > n // 10                                   # the perturbation gave it work
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert changed == changed_all and np.array_equal(got, got_all)
+    moving = np.array(moving)                                  # stops after 1, 2, 3 moving sweeps all met
+    assert (moving == 1).sum() > 0 and (moving >= 2).sum() > 0 and (moving < LOCAL_SWEEPS).sum() > n // 10
 
 
 def test_falling_stack_is_caught_by_the_speculative_reach():
