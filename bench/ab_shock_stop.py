@@ -12,7 +12,6 @@ the end).  Both advance ``skip`` frames, then ``frames`` frames alternately
 the whole step of each, and their ratios.  cpu arch, the scene's precision; scenes under gravity
 (the shock pass runs there only).
 """
-import argparse
 import os
 import sys
 import time
@@ -24,14 +23,10 @@ sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().p
 def main() -> None:
     import numpy as np
     import taichi as ti
-    from timing import ab_line, alternate, start_scene
+    from timing import ab_line, alternate, scene_frames_args, start_scene
 
     from app.builder import build_world
-    ap = argparse.ArgumentParser()
-    ap.add_argument("scene")
-    ap.add_argument("--skip", type=int, default=5)
-    ap.add_argument("--frames", type=int, default=8)
-    a = ap.parse_args()
+    a = scene_frames_args()
     scene = start_scene(a.scene)
     worlds = [build_world(scene)[0] for _ in range(2)]
     if worlds[0].shock is None:
