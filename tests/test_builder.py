@@ -90,9 +90,10 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
     # direction too: the shock pass's up), a bigger domain, its sphere collider moved and
     # grown and a box and a capsule more, which the block lands on.  Reference: B built fresh,
     # with no headroom (its 810 slots, its count of colliders compiled in); the grid's budget is
-    # the same for both (4 x 1024 cells).  Then C, with no collider but the domain's walls,
-    # against a fresh C.  A hull where none was built (its test is compiled in or not), and
-    # another count in a World built without room, still need a new World.
+    # the same for both (4 x 1024 cells).  Then A again, two colliders fewer: the World's own
+    # first frames from its build again, bit for bit.  A hull where none was built (its test is
+    # compiled in or not), and another count in a World built without room, still need a new
+    # World.
     runtime_for("cpu", "f64")
     from app.builder import build_world, load_into_world
     a = scene_from(tmp_path, "a", SMALL + SPHERE.format(center="[0.0, 0.2, 0.0]", radius=0.1))
@@ -103,8 +104,10 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
                    + SPHERE.format(center="[0.05, 0.25, 0.0]", radius=0.12) + BOX + CAPSULE)
     world, built = build_world(a, headroom=True)
     assert world.particle_total == built.x.shape[0] == 729 and world.capacity == 1024
+    first = []
     for _ in range(6):
         world.advance(2)
+        first.append((world.state.particle_x.to_numpy(), world.state.particle_v.to_numpy()))
     x0 = world.state.particle_x.to_numpy()
     a_text = a.path.read_text()
     hull = '\n[[colliders]]\nshape = "convex"\npoints = [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]]\n'
@@ -127,26 +130,24 @@ def test_a_world_with_headroom_takes_more_particles_of_other_radii_and_runs_bitw
     assert world.colliders.dynamic and not fresh.colliders.dynamic and world.colliders.count == fresh.colliders.count == 4
     for f in ("collider_shape", "collider_a", "collider_b", "collider_radius", "collider_restitution"):
         assert np.array_equal(getattr(world.colliders, f).to_numpy()[:4], getattr(fresh.colliders, f).to_numpy()), f
-    c = scene_from(tmp_path, "c", SMALL.replace("seed = 7", "seed = 10"))
-    for scene, touched in ((b, {-2, -3, -4}), (c, {-1})):
-        if scene is c:
-            assert load_into_world(world, c) is not None
-            fresh = build_world(c)[0]
-            assert world.colliders.count == fresh.colliders.count == 1
-        for frame in range(10):
-            world.advance(scene.meta.substeps)
-            fresh.advance(scene.meta.substeps)
-            ours, theirs = world.arrays(), fresh.arrays()
-            for key in ("x", "v", "m", "r"):
-                assert np.array_equal(ours[key], theirs[key]), (scene.path, frame, key)
-            assert world.health() == fresh.health(), (scene.path, frame)
-        assert world.cluster_report() == fresh.cluster_report()
-        assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
-        contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
-        # the block lands on the sphere, box and capsule (colliders 1-3) in B, on the floor (0) in C
-        assert set(contacts[contacts < 0].tolist()) == touched, scene.path
+    for frame in range(10):
+        world.advance(b.meta.substeps)
+        fresh.advance(b.meta.substeps)
+        ours, theirs = world.arrays(), fresh.arrays()
+        for key in ("x", "v", "m", "r"):
+            assert np.array_equal(ours[key], theirs[key]), (frame, key)
+        assert world.health() == fresh.health(), frame
+    assert world.cluster_report() == fresh.cluster_report()
+    assert world.contact_report()["contacts"] == fresh.contact_report()["contacts"] > 0
+    contacts = world.contacts.contact_b.to_numpy()[: world.contacts.count()]
+    assert set(contacts[contacts < 0].tolist()) == {-2, -3, -4}     # on the sphere, the box and the capsule
+    assert load_into_world(world, a) is not None and world.colliders.count == 2     # two colliders fewer
+    for frame, (x, v) in enumerate(first):
+        world.advance(a.meta.substeps)
+        assert np.array_equal(world.state.particle_x.to_numpy(), x), frame
+        assert np.array_equal(world.state.particle_v.to_numpy(), v), frame
     x0 = fresh.state.particle_x.to_numpy()
-    assert load_into_world(fresh, b) is None                 # C's World, no room: three colliders more
+    assert load_into_world(fresh, a) is None                 # B's World, no room: two colliders fewer
     assert np.array_equal(fresh.state.particle_x.to_numpy(), x0)
 
 
