@@ -187,7 +187,8 @@ class Colliders:
 
     def _fits(self, new: list) -> bool:
         count = len(new) <= self.slots if self.dynamic else len(new) == self.count
-        return count and any(s.shape == "convex" for s in new) == self.has_convex and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
+        return count and any(s.shape == "convex" for s in new) == self.has_convex \
+            and sum(len(s.points) for s in new) <= self.vertex_x.shape[0] \
             and sum(len(s.face_offset) for s in new) <= self.face_offset.shape[0]
 
     def load(self, specs) -> None:

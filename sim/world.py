@@ -299,8 +299,7 @@ class World:
         from .narrow_phase import NarrowPhase
         cfg, real = self.cfg, self.runtime.real
         specs = collider_specs(cfg)
-        slots = max(self.collider_slots, len(specs)) if self.collider_slots else 0
-        self.colliders = Colliders(specs, real, slots=slots) if specs or slots else None
+        self.colliders = Colliders(specs, real, slots=self.collider_slots) if specs or self.collider_slots else None
         self.grid = Grid(n, real, cfg.domain_min, cfg.domain_max, cell_size_hint=self.cell_size_floor)
         self.narrow = NarrowPhase(real, n)
         self.penetration_step = ti.field(ti.f64, 3)    # max, sum, count of depth / r: last step

@@ -13,9 +13,10 @@ has room for them (the window's: their number is read from a field), and gravity
 or on where the World has the shock pass's fields (built with gravity, or with headroom).
 Where B needs other fields (more particles than the capacity, a domain more or less, another
 count of colliders in a World without room, a first hull, gravity turned on in a World built
-without it and without headroom), the World is left as it was and a new one is built.  A scene that emits (the audio stream) loads its new schedule into
-the World's emitter the same way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so the tests build as few as
-they can.
+without it and without headroom), the World is left as it was and a new one is built.  A
+scene that emits (the audio stream) loads its new schedule into the World's emitter the same
+way, where its candidates fit the emitter's buffers.  Each World compiles its kernels anew, so
+the tests build as few as they can.
 """
 import dataclasses
 import shutil

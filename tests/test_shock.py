@@ -105,7 +105,7 @@ def test_shock_pass_matches_sequential_reference(serial):
     assert changed > n // 10                                   # the perturbation gave it work
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     assert changed == changed_all and np.array_equal(got, got_all)
-    moving = np.array(moving)                                  # stops after 1, 2, 3 moving sweeps all met
+    moving = np.array(moving)      # projections that stop after 1 and after 2+ moving sweeps both met
     assert (moving == 1).sum() > 0 and (moving >= 2).sum() > 0 and (moving < LOCAL_SWEEPS).sum() > n // 10
 
 
