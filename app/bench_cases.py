@@ -111,12 +111,12 @@ PILE = """
 name = "pile_small"
 seed = 3
 fps = 60
-substeps = 4
+substeps = 8
 precision = "f32"
 [physics]
 gravity = [0.0, -9.81, 0.0]
 restitution = 0.1
-solver_iterations = 16
+solver_iterations = 12
 [domain]
 min = [-0.2, 0.0, -0.2]
 max = [0.2, 1.0, 0.2]

@@ -189,13 +189,16 @@ def test_pile_settles():
     # Reference: a resting stack has zero kinetic energy and no overlap; after the landing
     # (peak KE ~ M g 6 cm) inelastic contact must dissipate it and the resting-contact solver
     # must hold 24 layers without jitter (energy injected by push-out or warm start) or
-    # explosion.  Bounds (measured, docs/solver.md "Pile"): from 1 s on, KE stays below
-    # 2e-4 of peak at every step, with a median below 1e-4; overlaps: mean below 0.5 % r
-    # (the slop is 0.5 % r), the deepest contact below 5 % r.
+    # explosion.  The scene's own step (8 substeps of 12 sweeps: docs/solver.md "Resting
+    # piles"), 3 s of it.  Issue 14's targets (physical): from 1 s on, the mean overlap <= 0.3 %
+    # r (below the slop of 0.5 % r that resting contacts keep) and the deepest <= 1 % r (twice
+    # the slop) at every step; the kinetic energy <= 1e-5 of its peak; every speed below 1 mm/s
+    # at 3 s (a millimetre a second is a visible creep at a 60 fps frame).
     scene, w = _world_from(SCENES / "pile.toml")
     assert w.state.count() >= 20_000
+    steps, after = round(3.0 / w.h), round(1.0 / w.h)
     ke, pen_max, pen_mean = [], [], []
-    for _ in range(720):
+    for _ in range(steps):
         w.step()
         ke.append(w.health()["kinetic_energy"])
         c = w.contact_report()
@@ -204,23 +207,25 @@ def test_pile_settles():
     ke = np.array(ke)
     peak = ke.max()
     assert peak > 100.0                            # it did fall: M g h ~ 700 kg * 9.81 * 0.06
-    late = slice(240, None)
+    late = slice(after, None)
+    speed = np.linalg.norm(w.arrays()["v"], axis=1)
     print("late KE max / peak", ke[late].max() / peak, "median / peak", np.median(ke[late]) / peak,
-          "overlap mean max", max(pen_mean[240:]), "deepest", max(pen_max[240:]))
+          "overlap mean max", max(pen_mean[late]), "deepest", max(pen_max[late]), "speeds >= 1 mm/s at 3 s",
+          int((speed >= 1e-3).sum()))
     assert np.all(np.isfinite(w.arrays()["x"]))
-    assert max(pen_mean[240:]) <= 0.005
+    assert max(pen_mean[late]) <= 0.003
+    # Regression guards, looser than the targets (the bounds this test held before the small
+    # steps, with 4 x 16 sweeps: a median KE of 1e-4 of peak, the deepest 5 % r); a pile is
+    # chaotic, so a machine whose rounding differs may meet a late slip the targets do not allow.
     assert np.median(ke[late]) <= 1e-4 * peak
-    # Known defect (issue 14's pile target: deepest <= 1 % r, KE <= 1e-5 of peak within 3 s):
-    # the two bounds below were measured on an earlier machine and do not hold on this
-    # session's (AMD EPYC, 2026-12-17: late KE max 4.4e-4 of peak, deepest 6.6 % r; the same
-    # figures at 1105b1f, 72ccdc8 and now, so no change of ours moved them; the machine did):
-    # the pile is still settling at 2 s.  Reported as an expected failure with the figures
-    # until the resting-contact solver meets the issue's target.
+    assert max(pen_max[late]) <= 0.05
     misses = []
-    if ke[late].max() > 2e-4 * peak:
-        misses.append(f"late KE max {ke[late].max() / peak:.2e} of peak > 2e-4")
-    if max(pen_max[240:]) > 0.05:
-        misses.append(f"deepest {max(pen_max[240:]):.3f} r > 0.05 r")
+    if ke[late].max() > 1e-5 * peak:
+        misses.append(f"late KE max {ke[late].max() / peak:.2e} of peak > 1e-5")
+    if max(pen_max[late]) > 0.01:
+        misses.append(f"deepest {max(pen_max[late]):.4f} r > 0.01 r")
+    if speed.max() >= 1e-3:
+        misses.append(f"{int((speed >= 1e-3).sum())} speeds >= 1 mm/s at 3 s (max {speed.max():.2e} m/s)")
     if misses:
         pytest.xfail("; ".join(misses) + " (issue 14)")
 

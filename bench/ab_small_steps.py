@@ -1,0 +1,61 @@
+"""Small steps against big ones: two scenes in one process, frames alternating.
+
+    PYTHONPATH=. python bench/ab_small_steps.py A.toml B.toml [--skip 0] [--frames 180]
+
+A and B are the same scene at other ``substeps`` / ``solver_iterations`` (Macklin et al.,
+"Small Steps in Physics Simulation", 2019: n substeps of fewer sweeps each instead of one
+step of many).  Their steps differ in length, so the unit here is the *frame* (the same
+simulated time for both): each World advances its own substeps per frame, which World goes
+first swapping every frame (as ``bench/timing.alternate``), after ``skip`` frames run in turn
+untimed.  Prints ms per frame (median, mean) and B / A, and per World the deepest and mean
+overlap and the kinetic energy per frame (read at the frame's end, outside the timing).
+"""
+import argparse
+import time
+
+import numpy as np
+
+from app.builder import build_world
+from app.scene import load_scene
+from sim import runtime
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("scenes", nargs=2)
+    p.add_argument("--skip", type=int, default=0)
+    p.add_argument("--frames", type=int, default=180)
+    a = p.parse_args()
+    scenes = [load_scene(s) for s in a.scenes]
+    runtime.init("cpu", scenes[0].meta.precision)
+    worlds = [build_world(s)[0] for s in scenes]
+    subs = [int(s.meta.substeps) for s in scenes]
+    for w, k in zip(worlds, subs):
+        print(f"{w.state.count()} particles, {k} substeps of {w.h * 1e3:.3f} ms, "
+              f"{w.cfg.solver_iterations} iterations")
+    times = ([], [])
+    rows = ([], [])
+    for f in range(a.skip + a.frames):
+        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
+            w = worlds[k]
+            t = time.perf_counter()
+            w.advance(subs[k])
+            dt = time.perf_counter() - t
+            if f >= a.skip:
+                times[k].append(dt * 1e3)
+            c = w.contact_report()
+            rows[k].append((w.health()["kinetic_energy"], c["penetration_max"], c["penetration_mean"]))
+    med = [float(np.median(t)) for t in times]
+    print(f"ms per frame (frames {a.skip}-{a.skip + a.frames}): A median {med[0]:.1f} mean {np.mean(times[0]):.1f}, "
+          f"B median {med[1]:.1f} mean {np.mean(times[1]):.1f}; B / A {med[1] / med[0]:.3f} (medians), "
+          f"{np.sum(times[1]) / np.sum(times[0]):.3f} (sums)")
+    for name, r in zip("AB", rows):
+        r = np.array(r)
+        peak = r[:, 0].max()
+        late = r[len(r) // 3:]          # from a third of the run on (pile.toml: after its first second)
+        print(f"{name}: from frame {len(r) // 3}: KE / peak max {late[:, 0].max() / peak:.2e}, last {r[-1, 0] / peak:.2e}; "
+              f"deepest max {late[:, 1].max():.4f} r, mean max {late[:, 2].max():.5f} r")
+
+
+if __name__ == "__main__":
+    main()
