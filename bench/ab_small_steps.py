@@ -7,8 +7,9 @@ A and B are the same scene at other ``substeps`` / ``solver_iterations`` (Mackli
 step of many).  Their steps differ in length, so the unit here is the *frame* (the same
 simulated time for both): each World advances its own substeps per frame, which World goes
 first swapping every frame (as ``bench/timing.alternate``), after ``skip`` frames run in turn
-untimed.  Prints ms per frame (median, mean) and B / A, and per World the deepest and mean
-overlap and the kinetic energy per frame (read at the frame's end, outside the timing).
+untimed.  Prints ms per frame (median, mean) and B / A, and per World the kinetic energy at
+each frame's end and the deepest and mean overlap over each frame's steps (read outside the
+timing).
 """
 import argparse
 import time
@@ -44,7 +45,7 @@ def main():
             if f >= a.skip:
                 times[k].append(dt * 1e3)
             c = w.contact_report()
-            rows[k].append((w.health()["kinetic_energy"], c["penetration_max"], c["penetration_mean"]))
+            rows[k].append((w.health()["kinetic_energy"], c["penetration_frame_max"], c["penetration_frame_mean"]))
     med = [float(np.median(t)) for t in times]
     print(f"ms per frame (frames {a.skip}-{a.skip + a.frames}): A median {med[0]:.1f} mean {np.mean(times[0]):.1f}, "
           f"B median {med[1]:.1f} mean {np.mean(times[1]):.1f}; B / A {med[1] / med[0]:.3f} (medians), "
@@ -54,7 +55,8 @@ def main():
         peak = r[:, 0].max()
         late = r[len(r) // 3:]          # from a third of the run on (pile.toml: after its first second)
         print(f"{name}: from frame {len(r) // 3}: KE / peak max {late[:, 0].max() / peak:.2e}, last {r[-1, 0] / peak:.2e}; "
-              f"deepest max {late[:, 1].max():.4f} r, mean max {late[:, 2].max():.5f} r")
+              f"deepest per frame max {late[:, 1].max():.4f} r, median {np.median(late[:, 1]):.4f} r, "
+              f"over 10 % r in {int((late[:, 1] > 0.1).sum())} of {len(late)} frames; mean max {late[:, 2].max():.5f} r")
 
 
 if __name__ == "__main__":
