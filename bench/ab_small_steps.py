@@ -6,46 +6,45 @@ A and B are the same scene at other ``substeps`` / ``solver_iterations`` (Mackli
 "Small Steps in Physics Simulation", 2019: n substeps of fewer sweeps each instead of one
 step of many).  Their steps differ in length, so the unit here is the *frame* (the same
 simulated time for both): each World advances its own substeps per frame, which World goes
-first swapping every frame (as ``bench/timing.alternate``), after ``skip`` frames run in turn
-untimed.  Prints ms per frame (median, mean) and B / A, and per World the kinetic energy at
-each frame's end and the deepest and mean overlap over each frame's steps (read outside the
-timing).
+first swapping every frame (``bench/timing.alternate``), after ``skip`` frames run in turn
+untimed.  Prints ms per frame (median, mean) and B / A, and per World, over the timed frames,
+the kinetic energy at each frame's end and the deepest and mean overlap over each frame's
+steps (read outside the timing).
 """
 import argparse
-import time
+import os
+import sys
+from pathlib import Path
 
-import numpy as np
-
-from app.builder import build_world
-from app.scene import load_scene
-from sim import runtime
+sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().parents[1])))
 
 
 def main():
+    import numpy as np
+    from timing import alternate, start_scene
+
+    from app.builder import build_world
+    from app.scene import load_scene
     p = argparse.ArgumentParser()
     p.add_argument("scenes", nargs=2)
     p.add_argument("--skip", type=int, default=0)
     p.add_argument("--frames", type=int, default=180)
     a = p.parse_args()
-    scenes = [load_scene(s) for s in a.scenes]
-    runtime.init("cpu", scenes[0].meta.precision)
+    scenes = [start_scene(a.scenes[0]), load_scene(a.scenes[1])]
     worlds = [build_world(s)[0] for s in scenes]
     subs = [int(s.meta.substeps) for s in scenes]
     for w, k in zip(worlds, subs):
         print(f"{w.state.count()} particles, {k} substeps of {w.h * 1e3:.3f} ms, "
               f"{w.cfg.solver_iterations} iterations")
-    times = ([], [])
     rows = ([], [])
-    for f in range(a.skip + a.frames):
-        for k in ((0, 1) if f % 2 == 0 else (1, 0)):
-            w = worlds[k]
-            t = time.perf_counter()
-            w.advance(subs[k])
-            dt = time.perf_counter() - t
-            if f >= a.skip:
-                times[k].append(dt * 1e3)
+
+    def each_frame():
+        for w, r in zip(worlds, rows):
             c = w.contact_report()
-            rows[k].append((w.health()["kinetic_energy"], c["penetration_frame_max"], c["penetration_frame_mean"]))
+            r.append((w.health()["kinetic_energy"], c["penetration_frame_max"], c["penetration_frame_mean"]))
+
+    per_step, _ = alternate(worlds, subs, a.skip - 1, a.frames, each_frame=each_frame)
+    times = [np.array(t) * k for t, k in zip(per_step, subs)]           # ms per frame
     med = [float(np.median(t)) for t in times]
     print(f"ms per frame (frames {a.skip}-{a.skip + a.frames}): A median {med[0]:.1f} mean {np.mean(times[0]):.1f}, "
           f"B median {med[1]:.1f} mean {np.mean(times[1]):.1f}; B / A {med[1] / med[0]:.3f} (medians), "
@@ -54,9 +53,10 @@ def main():
         r = np.array(r)
         peak = r[:, 0].max()
         late = r[len(r) // 3:]          # from a third of the run on (pile.toml: after its first second)
-        print(f"{name}: from frame {len(r) // 3}: KE / peak max {late[:, 0].max() / peak:.2e}, last {r[-1, 0] / peak:.2e}; "
-              f"deepest per frame max {late[:, 1].max():.4f} r, median {np.median(late[:, 1]):.4f} r, "
-              f"over 10 % r in {int((late[:, 1] > 0.1).sum())} of {len(late)} frames; mean max {late[:, 2].max():.5f} r")
+        print(f"{name}: from frame {a.skip + len(r) // 3}: KE / peak max {late[:, 0].max() / peak:.2e}, "
+              f"last {r[-1, 0] / peak:.2e}; deepest per frame max {late[:, 1].max():.4f} r, "
+              f"median {np.median(late[:, 1]):.4f} r, over 10 % r in {int((late[:, 1] > 0.1).sum())} of "
+              f"{len(late)} frames; mean max {late[:, 2].max():.5f} r")
 
 
 if __name__ == "__main__":

@@ -62,26 +62,28 @@ def scene_frames_args(threads: bool = False, passes: bool = False, threshold: bo
     return ap.parse_args()
 
 
-def alternate(worlds, substeps: int, skip: int, frames: int, before=None, each_frame=None):
+def alternate(worlds, substeps, skip: int, frames: int, before=None, each_frame=None):
     """The one-process A/B loop of ``bench/ab_*.py``: both Worlds advance ``skip + 1`` frames
     untimed (the first compiles), then ``frames`` frames alternately, which World goes first
     swapping every frame (``before(k)`` runs before World k's frame, ``each_frame()`` after both;
-    ``skip = -1``: no untimed frame).
+    ``skip = -1``: no untimed frame).  ``substeps``: steps a frame, one for both or a pair (two
+    step lengths, ``bench/ab_small_steps.py``).
     Returns the two lists of ms/step and whether the two states agree bit for bit."""
     import numpy as np
+    subs = tuple(substeps) if isinstance(substeps, (list, tuple)) else (substeps, substeps)
     for _ in range(skip + 1):
         for k, w in enumerate(worlds):
             if before is not None:
                 before(k)
-            w.advance(substeps)
+            w.advance(subs[k])
     times = ([], [])
     for f in range(frames):
         for k in ((0, 1) if f % 2 == 0 else (1, 0)):
             if before is not None:
                 before(k)
             t = time.perf_counter()
-            worlds[k].advance(substeps)
-            times[k].append((time.perf_counter() - t) / substeps * 1e3)
+            worlds[k].advance(subs[k])
+            times[k].append((time.perf_counter() - t) / subs[k] * 1e3)
         if each_frame is not None:
             each_frame()
     same = all(np.array_equal(getattr(worlds[0].state, f).to_numpy(), getattr(worlds[1].state, f).to_numpy())
