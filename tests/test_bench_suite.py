@@ -127,6 +127,37 @@ def test_lammps_peer_lands_the_block_at_the_calibrated_overlap():
     assert got["dt"] == pytest.approx(np.pi / (np.sqrt(got["k_n"] / (m / 2)) * np.sqrt(1 - zeta ** 2)) / 20, rel=1e-9)
 
 
+
+def test_dem_pile_reference_falls_freely_then_comes_to_rest():
+    """bench/pile_dem_reference.py (LAMMPS, optional `bench` extra) on a 4^3 block dropped 5 cm.
+    Reference: in free fall every sphere has v = g t (velocity Verlet integrates a constant force
+    exactly, so to rounding); after the landing (t = sqrt(2 h / g) ~ 0.1 s) the walls keep every
+    sphere and the dashpots (damping ratio 0.59 for e = 0.1: an e-fold in ~1 ms at this k) bring the
+    aligned block to rest standing in columns, so 0.9 s later nothing moves faster than 1 mm/s."""
+    import importlib.util
+    peers = _peers()
+    try:
+        peers.load_lammps().lammps(cmdargs=["-log", "none", "-screen", "none"]).close()
+    except Exception as err:            # not installed, or libmpi.so.12 not found
+        pytest.skip(f"lammps not usable: {err}")
+    spec = importlib.util.spec_from_file_location("pile_dem_reference", ROOT / "bench" / "pile_dem_reference.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    r, m, g = 0.008, 1000 * 4 / 3 * np.pi * 0.008 ** 3, 9.81
+    s = np.arange(4) * 2.06 * r
+    x0 = np.array([[a, 0.05 + r + b, c] for a in s for b in s for c in s]) + [0.03, 0.0, 0.03]
+    doc = mod.settle(x0, r, m, 0.1, g, (0.0, 0.0, 0.0), (0.12, 0.3, 0.12), 1.0, 0.02, 2e3)
+    rows = doc["rows"]
+    falling = [row for row in rows if row["t"] < 0.09]
+    assert len(falling) >= 3
+    for row in falling:
+        assert row["fastest"] == pytest.approx(g * row["t"], rel=1e-9)
+        assert row["moving"] == len(x0) and row["ke_over_peak"] == 1.0
+    assert all(row["atoms"] == len(x0) for row in rows)
+    assert max(row["deepest_overlap_r"] for row in rows) > 0          # it landed
+    assert rows[-1]["moving"] == 0 and rows[-1]["ke_over_peak"] < 1e-6
+
+
 # ------------------------------------------------------------------ World.rewind / reconfigure
 
 def _small_world():
