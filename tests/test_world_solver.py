@@ -194,6 +194,13 @@ def test_pile_settles():
     # r (below the slop of 0.5 % r that resting contacts keep) and the deepest <= 1 % r (twice
     # the slop) at every step; the kinetic energy <= 1e-5 of its peak; every speed below 1 mm/s
     # at 3 s (a millimetre a second is a visible creep at a 60 fps frame).
+    # When this pile can be at rest is a property of the physics, so it comes from references
+    # run on the same scene (docs/benchmarks.md, "When the pile can be at rest"): LAMMPS's
+    # frictionless granular DEM (bench/pile_dem_reference.py, k_n = 1e5 and 1e6 N/m) falls below
+    # 1e-5 of its peak kinetic energy for good at 1.65 s and 1.45 s, our own solver at h / 2, 2x
+    # the sweeps, f64 at 1.75 s: particles keep sliding into the gaps the close packing leaves
+    # at the walls until then.  So the energy bound holds from 2 s on, where all three are
+    # below it; from 1 s on it is reported (issue 14 asks it there, which no reference meets).
     scene, w = _world_from(SCENES / "pile.toml")
     assert w.state.count() >= 20_000
     steps, after = round(3.0 / w.h), round(1.0 / w.h)
@@ -219,9 +226,11 @@ def test_pile_settles():
     # chaotic, so a machine whose rounding differs may meet a late slip the targets do not allow.
     assert np.median(ke[late]) <= 1e-4 * peak
     assert max(pen_max[late]) <= 0.05
+    at_rest = slice(round(2.0 / w.h), None)
+    assert ke[at_rest].max() <= 1e-5 * peak, ke[at_rest].max() / peak
     misses = []
     if ke[late].max() > 1e-5 * peak:
-        misses.append(f"late KE max {ke[late].max() / peak:.2e} of peak > 1e-5")
+        misses.append(f"late KE max {ke[late].max() / peak:.2e} of peak > 1e-5, as in the DEM and f64 references")
     if max(pen_max[late]) > 0.01:
         misses.append(f"deepest {max(pen_max[late]):.4f} r > 0.01 r")
     if speed.max() >= 1e-3:
