@@ -18,8 +18,11 @@ per second and the deepest overlap it reached (fraction of r).  Peers are option
   (``m_eff = m`` there), ``fix nve/sphere``, ``fix gravity``; dt = t_collision / 20 (particle
   pair), neighbour skin 0.3 r, rebuilt when needed.  ``k_n`` is calibrated (one thread, deepest
   overlap recorded every step inside LAMMPS: ``compute pair/local dist`` and the walls) until the
-  deepest overlap is within 3 % of ours; the calibrated input is then run again per OpenMP thread
-  count (``-sf omp -pk omp N``) with nothing recorded, and only that ``run`` is timed.
+  deepest overlap is within 3 % of ours (4 runs at most, bracketing the target once runs lie on both
+  sides of it: a pile's overlap is not smooth in k; the run nearest it is kept, and where that is not
+  within 3 % the comparison says so instead of calling the target met or missed); the calibrated
+  input is then run again per OpenMP thread count (``-sf omp -pk omp N``) with nothing recorded,
+  and only that ``run`` is timed.
 * **warp**: ``warp.examples.core.example_dem``'s contact model (its ``contact_force``:
   spring ``k_n`` + dashpot ``k_d``, Coulomb friction, here 0: our spheres are frictionless) and its
   explicit integrator, on ``wp.HashGrid``, device ``cpu``; its hard-coded cohesion (lengths for its
@@ -73,19 +76,43 @@ def impact_stiffness(x0, radius, mass, lo_y, target_overlap) -> float:
     return mass / 2 * (v_hit / max(target_overlap * radius, 1e-9)) ** 2
 
 
-def calibrate(run, k, target, tries, tol=0.03) -> dict:
-    """Run at stiffness ``k``, then correct it until the deepest overlap is within ``tol`` of the
-    target: an impact's overlap goes as k^-1/2 (the first correction), later ones take the exponent
+def _next_stiffness(runs, target) -> float:
+    """The next stiffness to try.  With a run on each side of the target (one too deep, one too
+    shallow), interpolate between the nearest of each in log k, log overlap (or bisect in log k
+    where those two disagree with a stiffer spring overlapping less: a pile's deepest overlap is
+    set by which wedges form and is not a smooth function of k).  Else extrapolate from the last
+    run: an impact's overlap goes as k^-1/2 (the first correction), later ones take the exponent
     from the last two runs (a pile pressed by its weight goes nearer k^-1)."""
+    def off(r):
+        return abs(math.log(r["deepest_overlap_r"] / target))
+    deep = [r for r in runs if r["deepest_overlap_r"] > target]
+    shallow = [r for r in runs if 0 < r["deepest_overlap_r"] < target]
+    if deep and shallow:
+        a, b = min(deep, key=off), min(shallow, key=off)
+        (ka, da), (kb, db) = (a["k_n"], a["deepest_overlap_r"]), (b["k_n"], b["deepest_overlap_r"])
+        same_side = len(runs) >= 3 and ((runs[-1]["deepest_overlap_r"] > target) == (runs[-2]["deepest_overlap_r"] > target))
+        if kb > ka and not same_side:                      # a stiffer spring overlaps less: interpolate
+            p = math.log(db / da) / math.log(kb / ka)
+            return ka * (target / da) ** (1 / p)
+        return math.sqrt(ka * kb)                          # (after two on one side: bisect, or it stalls)
+    p = -0.5
+    if len(runs) >= 2:
+        (k1, d1), (k2, d2) = [(r["k_n"], r["deepest_overlap_r"]) for r in runs[-2:]]
+        if k1 != k2 and d1 > 0 and d2 > 0:
+            p = min(-0.2, max(-1.5, math.log(d2 / d1) / math.log(k2 / k1)))
+    return runs[-1]["k_n"] * (runs[-1]["deepest_overlap_r"] / target) ** (-1 / p)
+
+
+def calibrate(run, k, target, tries, tol=0.03) -> dict:
+    """Run at stiffness ``k``, then correct it (``_next_stiffness``) until the deepest overlap is
+    within ``tol`` of the target or ``tries`` runs were made.  Returns the run nearest the target,
+    with ``calibrated`` (whether it is within ``tol``) and every run's k and overlap."""
     runs = [run(k)]
     while len(runs) < tries and runs[-1]["deepest_overlap_r"] > 0 and abs(runs[-1]["deepest_overlap_r"] / target - 1) > tol:
-        p = -0.5
-        if len(runs) >= 2:
-            (k1, d1), (k2, d2) = [(r["k_n"], r["deepest_overlap_r"]) for r in runs[-2:]]
-            if k1 != k2 and d1 > 0 and d2 > 0:
-                p = min(-0.2, max(-1.5, math.log(d2 / d1) / math.log(k2 / k1)))
-        runs.append(run(runs[-1]["k_n"] * (runs[-1]["deepest_overlap_r"] / target) ** (-1 / p)))
-    best = dict(runs[-1])
+        runs.append(run(_next_stiffness(runs, target)))
+    touched = [r for r in runs if r["deepest_overlap_r"] > 0] or runs[-1:]
+    best = dict(min(touched, key=lambda r: abs(math.log(max(r["deepest_overlap_r"], 1e-300) / target))))
+    best["calibrated"] = abs(best["deepest_overlap_r"] / target - 1) <= tol
     best["calibration"] = [{"k_n": r["k_n"], "deepest_overlap_r": r["deepest_overlap_r"]} for r in runs]
     return best
 
@@ -203,6 +230,7 @@ def lammps_dem(x0, radius, mass, e, lo, hi, seconds, target_overlap, threads=(1,
         row = run(cal["k_n"], n, record=False)
         row["deepest_overlap_r"] = cal["deepest_overlap_r"]
         row["overlap_from"] = "the calibration run (1 thread, same input)"
+        row["calibrated"] = cal["calibrated"]
         row["calibration"] = cal["calibration"]
         rows.append(row)
     return rows
@@ -330,9 +358,13 @@ def comparisons(rows) -> list[str]:
             continue
         best = max(theirs, key=lambda r: r["simulated_s_per_wall_s"])
         ratio = mine["simulated_s_per_wall_s"] / best["simulated_s_per_wall_s"]
+        verdict = 'met' if ratio >= target else 'not met'
+        if best.get("calibrated") is False:    # its overlap is not ours: the ratio is not at equal accuracy
+            verdict = (f"not decided: its stiffness calibration ended {best['deepest_overlap_r'] / mine['deepest_overlap_r']:.2f}x "
+                       f"from our deepest overlap")
         lines.append(f"- ours / {best['engine']}: **{ratio:.3g}x** the simulated seconds per wall second at deepest "
                      f"overlap {mine['deepest_overlap_r']:.3g} r (ours) vs {best['deepest_overlap_r']:.3g} r "
-                     f"(target >= {target:g}x: {'met' if ratio >= target else 'not met'})")
+                     f"(target >= {target:g}x: {verdict})")
     return lines if len(lines) > 1 else []
 
 

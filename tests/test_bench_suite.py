@@ -8,6 +8,7 @@ NaN/Inf, no particle centre through a wall, energy growth <= 1 % of the peak kin
 e <= 1, memory flat to 5 % over the long elastic run).
 """
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -87,6 +88,31 @@ def test_stiffness_calibration_reaches_the_target_overlap(exponent):
     assert len(calls) == len(got["calibration"]) <= (2 if exponent == -0.5 else 4)
     # a run that never touched (overlap 0) stops the calibration instead of dividing by it
     assert len(peers.calibrate(lambda k: {"k_n": k, "deepest_overlap_r": 0.0}, 1e5, 0.16, tries=4)["calibration"]) == 1
+
+
+def test_stiffness_calibration_brackets_an_overlap_that_is_not_smooth_in_k():
+    """A pile's deepest overlap is set by which wedges form: over a stiffness range it can rise with
+    k.  The calibration then interpolates (or bisects) between the nearest runs on each side of the
+    target, returns the run nearest it, and says whether that is within the tolerance; the
+    comparison line does not call a target met or missed against a peer at another overlap."""
+    peers = _peers()
+
+    def wedgy(k):                        # falls as k^-0.9 with a 50 % bump near 9e5 (it rises there)
+        x = math.log(k / 9e5)
+        return {"k_n": k, "deepest_overlap_r": 0.03 * (3e5 / k) ** 0.9 * (1 + 0.5 * math.exp(-x * x / 0.05))}
+    assert wedgy(8.4e5)["deepest_overlap_r"] > wedgy(6.6e5)["deepest_overlap_r"]    # not monotone
+    for target in (0.0122, 0.02, 0.008):
+        got = peers.calibrate(wedgy, 3e5, target, tries=6)
+        assert got["calibrated"] and got["deepest_overlap_r"] == pytest.approx(target, rel=0.03), target
+    short = peers.calibrate(wedgy, 3e5, 0.0122, tries=2)                        # stopped early
+    nearest = min(short["calibration"], key=lambda c: abs(np.log(c["deepest_overlap_r"] / 0.0122)))
+    assert short["deepest_overlap_r"] == nearest["deepest_overlap_r"]
+    assert short["calibrated"] == (abs(nearest["deepest_overlap_r"] / 0.0122 - 1) <= 0.03)
+    rows = [{"engine": "ours (cpu, f32)", "simulated_s_per_wall_s": 0.03, "deepest_overlap_r": 0.0122},
+            {"engine": "lammps x (2 threads)", "simulated_s_per_wall_s": 0.021, "deepest_overlap_r": 0.029,
+             "calibrated": False}]
+    line = peers.comparisons(rows)[1]
+    assert "not decided" in line and "met" not in line.replace("not decided", "")
 
 
 def test_damping_ratio_gives_a_linear_dashpots_restitution():
