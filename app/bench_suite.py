@@ -357,6 +357,10 @@ PEER_COMMANDS = (
     ("LAMMPS on fall_100k (97,336 particles, 0.4 s from rest), calibrated to our deepest overlap, 1 OpenMP thread "
      "(the 10k run above compares 1 and 2)",
      ["bench/bench_peers.py", "--scene", "scenes/bench/fall_100k.toml", "--peers", "lammps", "--lammps-threads", "1"]),
+    ("LAMMPS on the pile (scenes/pile.toml, 23,840 particles, 0.5 s from rest: the landing and the first settling), "
+     "calibrated to our deepest overlap, 2 OpenMP threads (issue 12 asks the pile as well as the block; ~15 min)",
+     ["bench/bench_peers.py", "--scene", "scenes/pile.toml", "--seconds", "0.5", "--peers", "lammps",
+      "--lammps-threads", "2"]),
 )
 
 
