@@ -141,17 +141,17 @@ LAMMPS_SKIN = 0.3
 """Neighbour skin, in radii."""
 
 
-def lammps_run(lammps, x0, radius, mass, e, lo, hi, seconds, k_n, threads, record) -> dict:
-    """One LAMMPS run of the block from rest; ``record``: the deepest overlap (pairs, the floor and
-    the four side walls; the block never reaches the ceiling; fraction of r) every step, else
-    nothing but the timed ``run``."""
+def lammps_setup(lammps, x0, radius, mass, e, lo, hi, k_n, threads, g=9.81):
+    """A LAMMPS instance holding spheres of one radius and mass at rest at ``x0`` in the box [lo, hi]:
+    frictionless ``gran/hooke`` with a normal dashpot for restitution ``e``, the six walls as
+    ``wall/gran hooke`` planes, ``nve/sphere``, gravity ``g`` along -y, dt = t_collision / 20.
+    Returns (lmp, dt)."""
     zeta = damping_ratio(e)
     m_eff = mass / 2
     gamma_pair = 2 * zeta * math.sqrt(k_n / m_eff)       # LAMMPS's dashpot force is m_eff gamma_n v_n
     gamma_wall = 2 * zeta * math.sqrt(k_n / mass)        # against a wall m_eff = m: the same damping ratio
     t_c = math.pi / (math.sqrt(k_n / m_eff) * math.sqrt(1 - zeta ** 2))
     dt = t_c / 20
-    steps = int(round(seconds / dt))
     lmp = lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite", "-sf", "omp", "-pk", "omp", str(threads)])
     pad = 4 * radius
     box = " ".join(f"{lo[a] - pad} {hi[a] + pad}" for a in range(3))
@@ -178,11 +178,21 @@ pair_coeff * *
 neighbor {LAMMPS_SKIN * radius} bin
 neigh_modify delay 0 every 1 check yes
 fix integrate all nve/sphere
-fix gravity all gravity 9.81 vector 0 -1 0
+fix gravity all gravity {g} vector 0 -1 0
 {walls}
 timestep {dt}
 thermo 0
 """)
+    return lmp, dt
+
+
+def lammps_run(lammps, x0, radius, mass, e, lo, hi, seconds, k_n, threads, record) -> dict:
+    """One LAMMPS run of the block from rest; ``record``: the deepest overlap (pairs, the floor and
+    the four side walls; the block never reaches the ceiling; fraction of r) every step, else
+    nothing but the timed ``run``."""
+    lmp, dt = lammps_setup(lammps, x0, radius, mass, e, lo, hi, k_n, threads)
+    steps = int(round(seconds / dt))
+    n = len(x0)
     lmp.command("run 0")                                   # setup (neighbour lists, threads) outside the timing
     if record:
         lmp.commands_string("""

@@ -36,50 +36,15 @@ def settle(x0, radius, mass, e, g, lo, hi, seconds, every, k_n, threads=1, repor
     ``x0`` in the box [lo, hi] under gravity ``g`` [m/s^2] along -y, restitution ``e``, spring
     ``k_n``; a row every ``every`` simulated seconds (``report(row)`` as it comes).  Returns the
     run's settings and rows."""
-    from bench_peers import damping_ratio, load_lammps
-    lammps = load_lammps()
-    zeta = damping_ratio(e)
-    m_eff = mass / 2
-    gamma_pair = 2 * zeta * math.sqrt(k_n / m_eff)      # LAMMPS's dashpot force is m_eff gamma_n v_n
-    gamma_wall = 2 * zeta * math.sqrt(k_n / mass)       # against a wall m_eff = m: the same damping ratio
-    t_c = math.pi / (math.sqrt(k_n / m_eff) * math.sqrt(1 - zeta ** 2))
-    dt = t_c / 20
+    from bench_peers import lammps_setup, load_lammps
+    lmp, dt = lammps_setup(load_lammps(), x0, radius, mass, e, lo, hi, k_n, threads, g=g)
     chunk = max(1, int(round(every / dt)))
     chunks = int(math.ceil(seconds / (chunk * dt)))
-    lmp = lammps.lammps(cmdargs=["-log", "none", "-screen", "none", "-nocite", "-sf", "omp", "-pk", "omp",
-                                 str(threads)])
-    pad = 4 * radius
-    box = " ".join(f"{lo[k] - pad} {hi[k] + pad}" for k in range(3))
-    lmp.commands_string(f"""
-units si
-atom_style sphere
-atom_modify map array
-boundary f f f
-newton off
-comm_modify vel yes
-region box block {box}
-create_box 1 box
-""")
     n = len(x0)
-    lmp.create_atoms(n, list(range(1, n + 1)), [1] * n, np.ascontiguousarray(x0, dtype=np.float64).ravel().tolist())
-    walls = "\n".join(f"fix w{k} all wall/gran hooke {k_n} NULL {gamma_wall} NULL 0.0 0 {ax}plane {lo[k]} {hi[k]}"
-                      for k, ax in enumerate("xyz"))
-    lmp.commands_string(f"""
-set type 1 diameter {2 * radius}
-set type 1 mass {mass}
-velocity all set 0 0 0
-pair_style gran/hooke {k_n} NULL {gamma_pair} NULL 0.0 0
-pair_coeff * *
-neighbor {0.3 * radius} bin
-neigh_modify delay 0 every 1 check yes
-fix integrate all nve/sphere
-fix gravity all gravity {g} vector 0 -1 0
-{walls}
+    lmp.commands_string("""
 compute pairs all pair/local dist
 compute closest all reduce min c_pairs inputs local
 thermo_style custom step c_closest
-timestep {dt}
-thermo 0
 """)
     doc = {"particles": n, "k_n": k_n, "dt": dt, "steps_a_row": chunk, "lammps": lmp.version(), "threads": threads,
            "rows": []}
