@@ -201,6 +201,9 @@ def test_pile_settles():
     # the sweeps, f64 at 1.75 s: particles keep sliding into the gaps the close packing leaves
     # at the walls until then.  So the energy bound holds from 2 s on, where all three are
     # below it; from 1 s on it is reported (issue 14 asks it there, which no reference meets).
+    # This is one trajectory of a chaotic pile: a jittered copy of it (seed 1, session 32) slipped
+    # at 2.5-3 s (8.8e-5 of peak), so other rounding could meet a late slip; the shipped one is at
+    # 4e-8 from 2 s on.
     scene, w = _world_from(SCENES / "pile.toml")
     assert w.state.count() >= 20_000
     steps, after = round(3.0 / w.h), round(1.0 / w.h)
