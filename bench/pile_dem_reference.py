@@ -39,7 +39,7 @@ def settle(x0, radius, mass, e, g, lo, hi, seconds, every, k_n, threads=1, repor
     from bench_peers import lammps_setup, load_lammps
     lmp, dt = lammps_setup(load_lammps(), x0, radius, mass, e, lo, hi, k_n, threads, g=g)
     chunk = max(1, int(round(every / dt)))
-    chunks = int(math.ceil(seconds / (chunk * dt)))
+    chunks = max(1, round(seconds / (chunk * dt)))      # rows of whole chunks, nearest to ``seconds``
     n = len(x0)
     lmp.commands_string("""
 compute pairs all pair/local dist
