@@ -76,6 +76,13 @@ def impact_stiffness(x0, radius, mass, lo_y, target_overlap) -> float:
     return mass / 2 * (v_hit / max(target_overlap * radius, 1e-9)) ** 2
 
 
+def _miss(run, target) -> float:
+    """How far a run's deepest overlap is from the target: |log(overlap / target)| (a run that
+    never touched counts as infinitely far)."""
+    d = run["deepest_overlap_r"]
+    return abs(math.log(d / target)) if d > 0 else math.inf
+
+
 def _next_stiffness(runs, target) -> float:
     """The next stiffness to try.  With a run on each side of the target (one too deep, one too
     shallow), interpolate between the nearest of each in log k, log overlap (or bisect in log k
@@ -83,12 +90,10 @@ def _next_stiffness(runs, target) -> float:
     set by which wedges form and is not a smooth function of k).  Else extrapolate from the last
     run: an impact's overlap goes as k^-1/2 (the first correction), later ones take the exponent
     from the last two runs (a pile pressed by its weight goes nearer k^-1)."""
-    def off(r):
-        return abs(math.log(r["deepest_overlap_r"] / target))
     deep = [r for r in runs if r["deepest_overlap_r"] > target]
     shallow = [r for r in runs if 0 < r["deepest_overlap_r"] < target]
     if deep and shallow:
-        a, b = min(deep, key=off), min(shallow, key=off)
+        a, b = (min(side, key=lambda r: _miss(r, target)) for side in (deep, shallow))
         (ka, da), (kb, db) = (a["k_n"], a["deepest_overlap_r"]), (b["k_n"], b["deepest_overlap_r"])
         same_side = len(runs) >= 3 and ((runs[-1]["deepest_overlap_r"] > target) == (runs[-2]["deepest_overlap_r"] > target))
         if kb > ka and not same_side:                      # a stiffer spring overlaps less: interpolate
@@ -110,8 +115,7 @@ def calibrate(run, k, target, tries, tol=0.03) -> dict:
     runs = [run(k)]
     while len(runs) < tries and runs[-1]["deepest_overlap_r"] > 0 and abs(runs[-1]["deepest_overlap_r"] / target - 1) > tol:
         runs.append(run(_next_stiffness(runs, target)))
-    touched = [r for r in runs if r["deepest_overlap_r"] > 0] or runs[-1:]
-    best = dict(min(touched, key=lambda r: abs(math.log(max(r["deepest_overlap_r"], 1e-300) / target))))
+    best = dict(min(runs, key=lambda r: _miss(r, target)))   # (a run that never touched ends the loop)
     best["calibrated"] = abs(best["deepest_overlap_r"] / target - 1) <= tol
     best["calibration"] = [{"k_n": r["k_n"], "deepest_overlap_r": r["deepest_overlap_r"]} for r in runs]
     return best
@@ -378,6 +382,18 @@ def comparisons(rows) -> list[str]:
     return lines if len(lines) > 1 else []
 
 
+def scene_spheres(scene):
+    """(x0, radius, mass) of a scene of one particle group of one radius and one mass (what the
+    peers model); SystemExit naming the scene's problem otherwise."""
+    if len(scene.particles) != 1:
+        raise SystemExit(f"{scene.meta.name}: the peers take one particle group, not {len(scene.particles)}")
+    (group,) = scene.particles
+    x0, radius, mass = group.positions, float(group.radii[0]), float(group.masses[0])
+    if not (np.allclose(group.radii, radius) and np.allclose(group.masses, mass)):
+        raise SystemExit(f"{scene.meta.name}: the peers take one radius and one mass")
+    return x0, radius, mass
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="scenes/bench/fall_1k.toml")
@@ -393,8 +409,7 @@ def main() -> int:
     scene = load_scene(args.scene)
     if not args.target_overlap:
         runtime.init("cpu", scene.meta.precision)
-    (group,) = scene.particles
-    x0, radius, mass = group.positions, float(group.radii[0]), float(group.masses[0])
+    x0, radius, mass = scene_spheres(scene)
     rows = [] if args.target_overlap else [ours(scene, args.seconds)]
     target = args.target_overlap or rows[0]["deepest_overlap_r"]
     peers = [p.strip() for p in args.peers.split(",") if p.strip()]

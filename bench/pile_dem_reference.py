@@ -71,9 +71,9 @@ thermo_style custom step c_closest
 
 
 def main():
-    from app.builder import build_world
+    from bench_peers import scene_spheres
+
     from app.scene import load_scene
-    from sim import runtime
     ap = argparse.ArgumentParser()
     ap.add_argument("scene")
     ap.add_argument("--seconds", type=float, default=3.0)
@@ -83,18 +83,13 @@ def main():
     ap.add_argument("--json")
     a = ap.parse_args()
     scene = load_scene(a.scene)
-    runtime.init("cpu", "f64")
-    world, _ = build_world(scene)
-    arr = world.arrays()
-    x0, radius, mass = arr["x"], float(arr["r"][0]), float(arr["m"][0])
-    if not (np.allclose(arr["r"], radius) and np.allclose(arr["m"], mass)):
-        raise SystemExit(f"{a.scene}: one radius and one mass only")
-    g, e = float(np.linalg.norm(world.gravity)), float(world.restitution)
+    x0, radius, mass = scene_spheres(scene)
+    g, e = float(np.linalg.norm(scene.physics.gravity)), float(scene.physics.restitution)
     print(f"{a.scene}: {len(x0)} particles, r {radius} m, m {mass:.4g} kg, e {e}, k_n {a.stiffness:g} N/m, "
           f"{a.threads} thread(s)", flush=True)
     print("| t (s) | KE / peak | speeds > 1 mm/s | fastest (m/s) | its distance to a side wall (r) | deepest pair overlap (r) |")
     print("|---|---|---|---|---|---|")
-    doc = settle(x0, radius, mass, e, g, world.cfg.domain_min, world.cfg.domain_max, a.seconds, a.every,
+    doc = settle(x0, radius, mass, e, g, scene.domain.min, scene.domain.max, a.seconds, a.every,
                  a.stiffness, a.threads,
                  report=lambda r: print(f"| {r['t']:.3f} | {r['ke_over_peak']:.2e} | {r['moving']} | {r['fastest']:.4f} "
                                         f"| {r['fastest_wall_distance_r']:.2f} | {r['deepest_overlap_r']:.4f} |", flush=True))

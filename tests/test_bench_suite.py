@@ -65,12 +65,27 @@ def test_scaling_scenes_are_the_generators_output_at_their_nominal_sizes():
 
 # ------------------------------------------------------------------ the peers (bench/bench_peers.py)
 
-def _peers():
+def _bench(name):
+    """The script bench/NAME.py as a module."""
     import importlib.util
-    spec = importlib.util.spec_from_file_location("bench_peers", ROOT / "bench" / "bench_peers.py")
+    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+def _peers():
+    return _bench("bench_peers")
+
+
+def _lammps_or_skip(peers):
+    """The lammps module, or a skip with the reason (the optional `bench` extra)."""
+    try:
+        lammps = peers.load_lammps()
+        lammps.lammps(cmdargs=["-log", "none", "-screen", "none"]).close()
+    except Exception as err:            # not installed, or libmpi.so.12 not found
+        pytest.skip(f"lammps not usable: {err}")
+    return lammps
 
 
 @pytest.mark.parametrize("exponent", [-0.5, -0.8, -1.0])
@@ -134,11 +149,7 @@ def test_lammps_peer_lands_the_block_at_the_calibrated_overlap():
     """LAMMPS (optional `bench` extra) on a 4^3 block dropped 5 cm: nothing lost through the
     wall/gran walls, and the calibration lands within 3 % of the asked-for deepest overlap."""
     peers = _peers()
-    try:
-        lammps = peers.load_lammps()
-        lammps.lammps(cmdargs=["-log", "none", "-screen", "none"]).close()
-    except Exception as err:            # not installed, or libmpi.so.12 not found
-        pytest.skip(f"lammps not usable: {err}")
+    lammps = _lammps_or_skip(peers)
     r, m = 0.008, 1000 * 4 / 3 * np.pi * 0.008 ** 3
     g = np.arange(4) * 2.06 * r
     x0 = np.array([[a, 0.05 + b, c] for a in g for b in g for c in g])
@@ -153,22 +164,14 @@ def test_lammps_peer_lands_the_block_at_the_calibrated_overlap():
     assert got["dt"] == pytest.approx(np.pi / (np.sqrt(got["k_n"] / (m / 2)) * np.sqrt(1 - zeta ** 2)) / 20, rel=1e-9)
 
 
-
 def test_dem_pile_reference_falls_freely_then_comes_to_rest():
     """bench/pile_dem_reference.py (LAMMPS, optional `bench` extra) on a 4^3 block dropped 5 cm.
     Reference: in free fall every sphere has v = g t (velocity Verlet integrates a constant force
     exactly, so to rounding); after the landing (t = sqrt(2 h / g) ~ 0.1 s) the walls keep every
     sphere and the dashpots (damping ratio 0.59 for e = 0.1: an e-fold in ~1 ms at this k) bring the
     aligned block to rest standing in columns, so 0.9 s later nothing moves faster than 1 mm/s."""
-    import importlib.util
-    peers = _peers()
-    try:
-        peers.load_lammps().lammps(cmdargs=["-log", "none", "-screen", "none"]).close()
-    except Exception as err:            # not installed, or libmpi.so.12 not found
-        pytest.skip(f"lammps not usable: {err}")
-    spec = importlib.util.spec_from_file_location("pile_dem_reference", ROOT / "bench" / "pile_dem_reference.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    _lammps_or_skip(_peers())
+    mod = _bench("pile_dem_reference")
     r, m, g = 0.008, 1000 * 4 / 3 * np.pi * 0.008 ** 3, 9.81
     s = np.arange(4) * 2.06 * r
     x0 = np.array([[a, 0.05 + r + b, c] for a in s for b in s for c in s]) + [0.03, 0.0, 0.03]
