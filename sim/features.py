@@ -336,6 +336,7 @@ class FeatureKernels:
         self.events = self.capacity + self.lookahead + 1       # decisions per run, bound
         # compile-time constants (rounded once to the working precision inside the kernels)
         self.gamma = float(cfg.compression)
+        self.fold_limit = 2.0 ** 1000 if self.real == ti.f64 else 2.0 ** 100   # see gather
         self.amplitude_scale, self.energy_scale = plan.amplitude_scale, plan.energy_scale
         self.attack_coef, self.decay_coef, self.peak_decay = plan.attack_coef, plan.decay_coef, plan.peak_decay
         self.threshold = float(cfg.onset_threshold)
@@ -370,22 +371,46 @@ class FeatureKernels:
 
     @ti.func
     def rise(self, magnitude, previous):
-        """max(0, c − c_prev) of one bin, c = log(1 + γ a), a = |X|·2/Σw (γ = 0: c = a).
+        """One bin's share of the flux Σ max(0, c − c_prev), c = log(1 + γ a), a = |X|·2/Σw.
 
-        Taken as log(x / x_prev), x = 1 + γa ≥ 1, and only where x rises: one log per rising bin
-        (about half of them) instead of one per bin and frame, and no compressed row to store and
-        read back.  log of the ratio rounds once (≤ 1 u of the rise, plus the ratio's u) where the
-        difference of two logs rounded each (≤ u·c, c up to ~5)."""
+        γ > 0: the factor r = max(x / x_prev, 1), x = 1 + γa ≥ 1, whose log is the bin's rise; the
+        factors of a column are multiplied (``gather``) and their product taken to its log once
+        (``flux_of``), so a frame costs a division per bin and a log per column instead of a log per
+        rising bin (libm's logf, ~13 ns, was most of the kernel).  γ = 0: the linear rise
+        max(0, a − b), summed."""
         a = magnitude * ti.cast(self.amplitude_scale, self.real)
         b = previous * ti.cast(self.amplitude_scale, self.real)
         result = ti.max(a - b, 0.0)
         if ti.static(self.gamma > 0):
             gamma = ti.cast(self.gamma, self.real)
-            x = 1.0 + gamma * a
-            x_prev = 1.0 + gamma * b
-            result = ti.cast(0.0, self.real)
-            if x > x_prev:
-                result = ti.log(x / x_prev)
+            result = ti.max((1.0 + gamma * a) / (1.0 + gamma * b), 1.0)
+        return result
+
+    @ti.func
+    def gather(self, acc, term):
+        """Bin terms [f_k|X|, |X|, |X|², rise] into a column's acc = [Σ f_k|X|, Σ|X|, Σ|X|², p, s], where
+        the flux is s + log p (γ > 0: p the running product of the factors, folded into s as log p
+        before p·r could pass 2^100 (f32) / 2^1000 (f64), so it never overflows; a factor of 1, a bin
+        that does not rise, leaves p exactly as it was) or s (γ = 0: the sum of the rises, p = 1)."""
+        acc[0] += term[0]
+        acc[1] += term[1]
+        acc[2] += term[2]
+        if ti.static(self.gamma > 0):
+            q = acc[3] * term[3]
+            if q > ti.cast(self.fold_limit, self.real):      # also q = inf
+                acc[4] += ti.log(acc[3]) + ti.log(term[3])
+                q = 1.0
+            acc[3] = q
+        else:
+            acc[4] += term[3]
+        return acc
+
+    @ti.func
+    def flux_of(self, acc):
+        """A column's flux from its ``gather`` accumulator (exactly 0 where no bin rose)."""
+        result = acc[4]
+        if ti.static(self.gamma > 0):
+            result += ti.log(acc[3])
         return result
 
     @ti.func
@@ -438,25 +463,25 @@ class FeatureKernels:
                 v = samples[start + t]                  # select in the body (a branch cost 4×, a select 3×
                 square += v * v                         # this loop on cpu: 2.3 → 0.7 ms for 10 s)
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
-            total = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)          # the mix: all bins
+            total = ti.Vector([0.0, 0.0, 0.0, 1.0, 0.0], dt=self.real)     # the mix: all bins
             for k in range(0, self.column_bins[1, 0]):                      # below the first band
-                total += self.bin_terms(magnitude, g, k)
+                total = self.gather(total, self.bin_terms(magnitude, g, k))
             for b in range(self.bands):
-                band = ti.Vector([0.0, 0.0, 0.0, 0.0], dt=self.real)
+                band = ti.Vector([0.0, 0.0, 0.0, 1.0, 0.0], dt=self.real)
                 for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
                     term = self.bin_terms(magnitude, g, k)
-                    band += term
-                    total += term
+                    band = self.gather(band, term)
+                    total = self.gather(total, term)
                 self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
-                self.frame_row[g, self.row_flux + 1 + b] = band[3]
+                self.frame_row[g, self.row_flux + 1 + b] = self.flux_of(band)
             for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
-                total += self.bin_terms(magnitude, g, k)
+                total = self.gather(total, self.bin_terms(magnitude, g, k))
             centroid = ti.cast(0.0, self.real)
             if total[1] > 0:
                 centroid = total[0] / total[1]
             self.frame_row[g, self.row_centroid] = centroid
             self.frame_row[g, self.row_energy] = total[2] * ti.cast(self.energy_scale, self.real)
-            self.frame_row[g, self.row_flux] = total[3]
+            self.frame_row[g, self.row_flux] = self.flux_of(total)
 
     @ti.kernel
     def column_state_kernel(self, magnitude: ti.template(), frames: ti.i32, frame_base: ti.i32, final: ti.i32):

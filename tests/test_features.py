@@ -199,10 +199,12 @@ def test_kernels_match_numpy_reference_on_random_audio(rt):
     #   rms        relative ≤ (N/2 + 2)u      (N + 1 roundings in Σs², halved by the sqrt, + sqrt)
     #   centroid   relative ≤ (2 bins + 8)u   (numerator: bins + 3 roundings, denominator: bins)
     #   band energy relative ≤ (n_b + 3)u      (n_b squares summed, one scale)
-    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (each term is log(x/x_prev), x = 1 + γa: x and
-    #              x_prev carry ≤ 3u each, the ratio 1u, the log ≤ u(1 + c): ≤ 8u(1 + c); a bin on the edge
+    #   flux       absolute ≤ n·(8u(1 + c_max)) + n·u·flux   (the flux is log Π r, r = x/x_prev of the rising
+    #              bins, x = 1 + γa: x and x_prev carry ≤ 3u each and the ratio 1u, so log r is off by ≤ 7u; each
+    #              product rounds once more (1u of log p), and each log of a product (one per column and frame,
+    #              more only past 2^100) ≤ u(1 + log p): within 8u(1 + c) a term plus n·u·flux; a bin on the edge
     #              of rising, counted or not, is off by less than that; the same as the 4u(1 + c) of each of
-    #              two logs c − c_prev, the form before)
+    #              two logs c − c_prev, the form before last)
     #   band_smooth absolute ≤ tol(energy) + 4u·max x / a_min   (each step rounds 3×; errors decay as (1 − a))
     from sim import features
     x = random_audio()
