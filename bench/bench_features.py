@@ -62,6 +62,13 @@ def music_like(n: int, seed: int = 0) -> np.ndarray:
     return x
 
 
+def fetch(kernels, frames: int):
+    """The rows and decided onsets (one export launch; older checkouts: rows() and decided())."""
+    if hasattr(kernels, "results"):
+        return kernels.results(frames)
+    return kernels.rows(frames), kernels.decided()
+
+
 def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
     """Where the time of "features, kernels only" goes: each launch on its own, round-robin."""
     transform.run(x)
@@ -82,7 +89,7 @@ def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
             transform.bin_magnitude, transform.sample_value, transform.frames, x.size)),
         "feature column-state kernel (smoothing, onsets)": synced(lambda: kernels.column_state_kernel(
             transform.bin_magnitude, transform.frames, 0, 1)),
-        "rows and onsets copied to the host": lambda: (kernels.rows(transform.frames), kernels.decided()),
+        "rows and onsets copied to the host": lambda: fetch(kernels, transform.frames),
     }
     result = timed_together(cases, repeats)
     base, base_cpu = result["numpy rfft of prepared frames (float64)"][1:]
@@ -118,7 +125,7 @@ def main() -> None:
         transform.run(x, "auto", layout)
         kernels.reset()
         kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
-        return kernels.rows(transform.frames), kernels.decided()
+        return fetch(kernels, transform.frames)
 
     if args.parts:
         parts(x, frames, transform, kernels, args.repeats, rt, load_start)

@@ -364,6 +364,10 @@ class FeatureKernels:
         self.event_frame = ti.field(ti.i32, (C, self.events, 2))           # (C, E, 2)
         self.event_strength = ti.field(self.real, (C, self.events))        # (C, E)
         self.bin_hz = plan.sample_rate / cfg.frame_size                    # [Hz] f_k = k · bin_hz
+        # host buffers the export kernel fills in one launch (on cpu it writes them in place): the rows,
+        # then per column the strengths; per column [count, frames (E), deciding frames (E)]
+        self.real_out = np.zeros(K * self.row_width + C * self.events, self.np_real)
+        self.int_out = np.zeros(C * (1 + 2 * self.events), np.int32)
         self.column_bins.from_numpy(np.stack([plan.column_lo, plan.column_hi], axis=1).astype(np.int32))
         self.reset()
 
@@ -525,6 +529,26 @@ class FeatureKernels:
             self.event_count[c] = count
 
     @ti.kernel
+    def export_kernel(self, frames: ti.i32, real_out: ti.types.ndarray(), int_out: ti.types.ndarray()):
+        """The first ``frames`` rows and every column's decided onsets into the host buffers, one
+        thread per row and then per column (a to_numpy per field was 0.2–0.4 ms each, most of it
+        Python; this is one launch)."""
+        W, E = ti.static(self.row_width, self.events)
+        for i in range(frames + self.columns):
+            if i < frames:
+                for j in range(W):
+                    real_out[i * W + j] = self.frame_row[i, j]
+            else:
+                c = i - frames
+                count = self.event_count[c]
+                base = c * (1 + 2 * E)
+                int_out[base] = count
+                for e in range(count):
+                    int_out[base + 1 + e] = self.event_frame[c, e, 0]
+                    int_out[base + 1 + E + e] = self.event_frame[c, e, 1]
+                    real_out[self.capacity * W + c * E + e] = self.event_strength[c, e]
+
+    @ti.kernel
     def reset_kernel(self):
         """Zero the state that links blocks, one thread per column (the mix's also clears the row)."""
         for c in range(self.columns):
@@ -553,25 +577,28 @@ class FeatureKernels:
         self.frame_kernel(magnitude, samples, frames, valid_samples)
         self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0)
 
-    def rows(self, frames: int) -> dict:
-        """The block's per-frame outputs as float64 arrays (first ``frames`` rows)."""
-        row = self.frame_row.to_numpy()[:frames].astype(np.float64)
-        C, B = self.columns, self.bands
+    def results(self, frames: int) -> tuple[dict, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+        """The last run's outputs in one launch (``export_kernel``): (rows, decided).
+
+        rows: the per-frame outputs of the first ``frames`` rows as float64 arrays; decided: per
+        column, (frames, strengths, deciding frame or −1) of the onsets the run decided."""
+        if not 0 <= frames <= self.capacity:
+            raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
+        self.export_kernel(frames, self.real_out, self.int_out)
+        W, C, B, E = self.row_width, self.columns, self.bands, self.events
+        row = self.real_out[: frames * W].reshape(frames, W).astype(np.float64)
         part = (lambda start, width: np.ascontiguousarray(row[:, start: start + width]))
-        return {"rms": part(self.row_rms, 1)[:, 0].copy(), "centroid": part(self.row_centroid, 1)[:, 0].copy(),
+        rows = {"rms": part(self.row_rms, 1)[:, 0].copy(), "centroid": part(self.row_centroid, 1)[:, 0].copy(),
                 "flux": part(self.row_flux, 1)[:, 0].copy(), "band_energy": part(self.row_energy + 1, B),
                 "band_onset": part(self.row_flux + 1, B), "band_smooth": part(self.row_smooth, B)}
-
-    def decided(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per column: (frames, strengths, deciding frame or −1) of the onsets of the last run
-        (the event arrays are copied only when some column decided an onset)."""
-        count = self.event_count.to_numpy()
-        if not count.any():
-            empty = np.zeros(0, np.int64)
-            return [(empty, np.zeros(0), empty) for _ in range(self.columns)]
-        frame = self.event_frame.to_numpy().astype(np.int64)
-        strength = self.event_strength.to_numpy().astype(np.float64)
-        return [(frame[c, :count[c], 0], strength[c, :count[c]], frame[c, :count[c], 1]) for c in range(self.columns)]
+        ints = self.int_out.reshape(C, 1 + 2 * E)
+        strength = self.real_out[self.capacity * W:].reshape(C, E)
+        decided = []
+        for c in range(C):
+            n = int(ints[c, 0])
+            decided.append((ints[c, 1: 1 + n].astype(np.int64), strength[c, :n].astype(np.float64),
+                            ints[c, 1 + E: 1 + E + n].astype(np.int64)))
+        return rows, decided
 
 
 # one FeatureKernels per (runtime, frames, plan) for the offline path; ti.init drops them all
@@ -971,8 +998,8 @@ def analyze(samples: np.ndarray, sample_rate: float, config: FeatureConfig | Non
     kernels = kernels_for(transform.frames, plan)
     kernels.reset()
     kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
-    rows = kernels.rows(transform.frames)
-    picks = [(fr, st) for fr, st, _ in kernels.decided()]
+    rows, decided = kernels.results(transform.frames)
+    picks = [(fr, st) for fr, st, _ in decided]
     tempo, beat_frames, beats, phase = tempo_and_beats(plan, rows["flux"])
     return _assemble(plan, rows, picks, tempo, beat_frames, beats, phase)
 
@@ -1127,12 +1154,12 @@ class FeatureStream:
         # count analyze() gives the same frame, so the two sum alike (bitwise)
         self.kernels.run(self.transform.bin_magnitude, self.transform.sample_value, frames, self.frames_done,
                          samples.size, final)
-        rows = self.kernels.rows(frames)
+        rows, decided = self.kernels.results(frames)
         rows["frames"] = np.arange(self.frames_done, self.frames_done + frames)
         self.frames_done += frames
         events = []
         n, hop = self.config.frame_size, self.config.hop
-        for c, (fr, st, dec) in enumerate(self.kernels.decided()):
+        for c, (fr, st, dec) in enumerate(decided):
             for f, s, d in zip(fr.tolist(), st.tolist(), dec.tolist()):
                 at = self.samples_pushed if d < 0 else min(d * hop + n, self.samples_pushed)
                 events.append(OnsetEvent(c, f, float(self.plan.frame_times(np.array([f]))[0]), s, int(at)))
