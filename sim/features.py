@@ -336,7 +336,7 @@ class FeatureKernels:
         self.events = self.capacity + self.lookahead + 1       # decisions per run, bound
         # compile-time constants (rounded once to the working precision inside the kernels)
         self.gamma = float(cfg.compression)
-        self.fold_limit = 2.0 ** 1000 if self.real == ti.f64 else 2.0 ** 100   # see gather
+        self.fold_limit = 2.0 ** 1000 if self.real == ti.f64 else 2.0 ** 100   # see fold
         self.amplitude_scale, self.energy_scale = plan.amplitude_scale, plan.energy_scale
         self.attack_coef, self.decay_coef, self.peak_decay = plan.attack_coef, plan.decay_coef, plan.peak_decay
         self.threshold = float(cfg.onset_threshold)
@@ -375,46 +375,68 @@ class FeatureKernels:
 
     @ti.func
     def rise(self, magnitude, previous):
-        """One bin's share of the flux Σ max(0, c − c_prev), c = log(1 + γ a), a = |X|·2/Σw.
+        """One bin's share of the flux Σ max(0, c − c_prev), c = log(1 + γ a), a = |X|·2/Σw, as a pair
+        [numerator, denominator].
 
-        γ > 0: the factor r = max(x / x_prev, 1), x = 1 + γa ≥ 1, whose log is the bin's rise; the
-        factors of a column are multiplied (``gather``) and their product taken to its log once
-        (``flux_of``), so a frame costs a division per bin and a log per column instead of a log per
-        rising bin (libm's logf, ~13 ns, was most of the kernel).  γ = 0: the linear rise
-        max(0, a − b), summed."""
+        γ > 0: [max(x, x_prev), x_prev], x = 1 + γa ≥ 1: the log of their ratio is the bin's rise (0
+        where x does not rise: the two are equal).  A column multiplies the numerators and the
+        denominators (``gather``) and takes the log of the two products' ratio once (``flux_of``), so
+        a frame costs four multiplications per bin and a log per column instead of a log per rising bin
+        (libm's logf, ~13 ns, was most of the kernel) or a division per bin.  γ = 0: [max(0, a − b), 1],
+        the linear rise, summed."""
         a = magnitude * ti.cast(self.amplitude_scale, self.real)
         b = previous * ti.cast(self.amplitude_scale, self.real)
-        result = ti.max(a - b, 0.0)
+        result = ti.Vector([ti.max(a - b, 0.0), 1.0], dt=self.real)
         if ti.static(self.gamma > 0):
             gamma = ti.cast(self.gamma, self.real)
-            result = ti.max((1.0 + gamma * a) / (1.0 + gamma * b), 1.0)
+            x_prev = 1.0 + gamma * b
+            result = ti.Vector([ti.max(1.0 + gamma * a, x_prev), x_prev], dt=self.real)
         return result
 
     @ti.func
-    def gather(self, acc, term):
-        """Bin terms [f_k|X|, |X|, |X|², rise] into a column's acc = [Σ f_k|X|, Σ|X|, Σ|X|², p, s], where
-        the flux is s + log p (γ > 0: p the running product of the factors, folded into s as log p
-        before p·r could pass 2^100 (f32) / 2^1000 (f64), so it never overflows; a factor of 1, a bin
-        that does not rise, leaves p exactly as it was) or s (γ = 0: the sum of the rises, p = 1)."""
-        acc[0] += term[0]
-        acc[1] += term[1]
-        acc[2] += term[2]
+    def fold(self, acc, num, den):
+        """acc[3:6] = [P_num, P_den, s] (the flux is s + log(P_num / P_den)) times the factor num/den ≥ 1.
+
+        P_den ≤ P_num (each factor has den ≤ num, both ≥ 1).  Where P_num·num would pass 2^100 (f32) /
+        2^1000 (f64; also where it is inf), the products go to s as log(P_num/P_den) + log(num/den)
+        and restart at 1, so neither overflows."""
         if ti.static(self.gamma > 0):
-            q = acc[3] * term[3]
-            if q > ti.cast(self.fold_limit, self.real):      # also q = inf
-                acc[4] += ti.log(acc[3]) + ti.log(term[3])
-                q = 1.0
-            acc[3] = q
+            q = acc[3] * num
+            if q > ti.cast(self.fold_limit, self.real):
+                acc[5] += ti.log(acc[3] / acc[4]) + ti.log(num / den)
+                acc[3] = 1.0
+                acc[4] = 1.0
+            else:
+                acc[3] = q
+                acc[4] *= den
         else:
-            acc[4] += term[3]
+            acc[5] += num
         return acc
 
     @ti.func
+    def gather(self, acc, term):
+        """Bin terms [f_k|X|, |X|, |X|², rise numerator, rise denominator] into a column's
+        acc = [Σ f_k|X|, Σ|X|, Σ|X|², P_num, P_den, s]."""
+        acc[0] += term[0]
+        acc[1] += term[1]
+        acc[2] += term[2]
+        return self.fold(acc, term[3], term[4])
+
+    @ti.func
+    def merge(self, acc, part):
+        """A band's accumulator into the mix's: the sums added, the band's factor P_num/P_den folded in."""
+        acc[0] += part[0]
+        acc[1] += part[1]
+        acc[2] += part[2]
+        acc[5] += part[5]
+        return self.fold(acc, part[3], part[4])
+
+    @ti.func
     def flux_of(self, acc):
-        """A column's flux from its ``gather`` accumulator (exactly 0 where no bin rose)."""
-        result = acc[4]
+        """A column's flux from its accumulator (exactly 0 where no bin rose: P_num = P_den)."""
+        result = acc[5]
         if ti.static(self.gamma > 0):
-            result += ti.log(acc[3])
+            result += ti.log(acc[3] / acc[4])
         return result
 
     @ti.func
@@ -451,15 +473,15 @@ class FeatureKernels:
         previous = self.previous_magnitude[k]
         if g > 0:
             previous = magnitude[g - 1, k]
-        return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m,
-                          self.rise(m, previous)])
+        r = self.rise(m, previous)
+        return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m, r[0], r[1]])
 
     @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
         """One thread per frame: rms of the raw samples; then one pass over the bins for the centroid and,
         per column (0 = all bins, 1 + b = band b), the energy (2/(NΣw²))·Σ|X|² and the flux
         Σ max(0, c_fk − c_(f−1)k).  The bands are consecutive runs of bins, so each bin is read once and
-        added to the mix and to its band; the mix sums in bin order."""
+        added to its band (or, outside the bands, to the mix); each band's sums then go to the mix."""
         for g in range(frames):
             square = ti.cast(0.0, self.real)
             start = g * self.hop                        # the samples the frame has (zeros past the end add
@@ -467,17 +489,17 @@ class FeatureKernels:
                 v = samples[start + t]                  # select in the body (a branch cost 4×, a select 3×
                 square += v * v                         # this loop on cpu: 2.3 → 0.7 ms for 10 s)
             self.frame_row[g, self.row_rms] = ti.sqrt(square / ti.cast(self.frame_size, self.real))
-            total = ti.Vector([0.0, 0.0, 0.0, 1.0, 0.0], dt=self.real)     # the mix: all bins
+            zero = ti.Vector([0.0, 0.0, 0.0, 1.0, 1.0, 0.0], dt=self.real)
+            total = zero                                                    # the mix: all bins
             for k in range(0, self.column_bins[1, 0]):                      # below the first band
                 total = self.gather(total, self.bin_terms(magnitude, g, k))
             for b in range(self.bands):
-                band = ti.Vector([0.0, 0.0, 0.0, 1.0, 0.0], dt=self.real)
+                band = zero
                 for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
-                    term = self.bin_terms(magnitude, g, k)
-                    band = self.gather(band, term)
-                    total = self.gather(total, term)
+                    band = self.gather(band, self.bin_terms(magnitude, g, k))
                 self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
                 self.frame_row[g, self.row_flux + 1 + b] = self.flux_of(band)
+                total = self.merge(total, band)
             for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
                 total = self.gather(total, self.bin_terms(magnitude, g, k))
             centroid = ti.cast(0.0, self.real)
