@@ -30,6 +30,7 @@ rfft of the prepared frames.  Prints a markdown table.
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 from pathlib import Path
@@ -62,6 +63,21 @@ def music_like(n: int, seed: int = 0) -> np.ndarray:
     return x
 
 
+def takes_fresh(kernels) -> bool:
+    """Whether this checkout's feature kernels start a clip themselves (``run(..., fresh=True)``)."""
+    return "fresh" in inspect.signature(type(kernels).run).parameters
+
+
+def run_fresh(kernels, transform, n_samples: int) -> None:
+    """The kernels over every frame of a new clip (older checkouts: ``reset()`` first)."""
+    if takes_fresh(kernels):
+        kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, n_samples, final=True,
+                    fresh=True)
+    else:
+        kernels.reset()
+        kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, n_samples, final=True)
+
+
 def fetch(kernels, frames: int):
     """The rows and decided onsets (one export launch; older checkouts: rows() and decided())."""
     if hasattr(kernels, "results"):
@@ -75,6 +91,7 @@ def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
     kernels.reset()
     bins = transform.bins
     mags = np.abs(frames[:, :bins]).astype(np.float32)
+    extra = (0,) if takes_fresh(kernels) else ()       # the kernels' ``fresh`` argument, where they take it
 
     def synced(fn):
         return lambda: (fn(), ti.sync())
@@ -86,9 +103,9 @@ def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
         "FFT kernel(s), magnitudes only": synced(lambda: transform.run_frames(transform.frames, "auto",
                                                                              features.stft_layout())),
         "feature frame kernel (rms, centroid, energy, flux)": synced(lambda: kernels.frame_kernel(
-            transform.bin_magnitude, transform.sample_value, transform.frames, x.size)),
+            transform.bin_magnitude, transform.sample_value, transform.frames, x.size, *extra)),
         "feature column-state kernel (smoothing, onsets)": synced(lambda: kernels.column_state_kernel(
-            transform.bin_magnitude, transform.frames, 0, 1)),
+            transform.bin_magnitude, transform.frames, 0, 1, *extra)),
         "rows and onsets copied to the host": lambda: fetch(kernels, transform.frames),
     }
     result = timed_together(cases, repeats)
@@ -123,8 +140,7 @@ def main() -> None:
 
     def kernels_only():
         transform.run(x, "auto", layout)
-        kernels.reset()
-        kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
+        run_fresh(kernels, transform, x.size)
         return fetch(kernels, transform.frames)
 
     if args.parts:

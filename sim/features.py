@@ -466,18 +466,20 @@ class FeatureKernels:
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.func
-    def bin_terms(self, magnitude: ti.template(), g, k):
-        """Bin k of frame g's terms of [Σ f_k|X|, Σ|X|, Σ|X|², Σ rise]; the frame before frame g is row
-        g − 1 (for g = 0 the previous block's last frame, zeros at the start)."""
+    def bin_terms(self, magnitude: ti.template(), g, k, fresh):
+        """Bin k of frame g's terms of [Σ f_k|X|, Σ|X|, Σ|X|², rise numerator, rise denominator]; the
+        frame before frame g is row g − 1 (for g = 0 the previous block's last frame; zeros where
+        ``fresh``, a new clip, as after ``reset``)."""
         m = magnitude[g, k]
-        previous = self.previous_magnitude[k]
+        previous = ti.select(fresh != 0, 0.0, self.previous_magnitude[k])
         if g > 0:
             previous = magnitude[g - 1, k]
         r = self.rise(m, previous)
         return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m, r[0], r[1]])
 
     @ti.kernel
-    def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32):
+    def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32,
+                     fresh: ti.i32):
         """One thread per frame: rms of the raw samples; then one pass over the bins for the centroid and,
         per column (0 = all bins, 1 + b = band b), the energy (2/(NΣw²))·Σ|X|² and the flux
         Σ max(0, c_fk − c_(f−1)k).  The bands are consecutive runs of bins, so each bin is read once and
@@ -492,16 +494,16 @@ class FeatureKernels:
             zero = ti.Vector([0.0, 0.0, 0.0, 1.0, 1.0, 0.0], dt=self.real)
             total = zero                                                    # the mix: all bins
             for k in range(0, self.column_bins[1, 0]):                      # below the first band
-                total = self.gather(total, self.bin_terms(magnitude, g, k))
+                total = self.gather(total, self.bin_terms(magnitude, g, k, fresh))
             for b in range(self.bands):
                 band = zero
                 for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
-                    band = self.gather(band, self.bin_terms(magnitude, g, k))
+                    band = self.gather(band, self.bin_terms(magnitude, g, k, fresh))
                 self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
                 self.frame_row[g, self.row_flux + 1 + b] = self.flux_of(band)
                 total = self.merge(total, band)
             for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
-                total = self.gather(total, self.bin_terms(magnitude, g, k))
+                total = self.gather(total, self.bin_terms(magnitude, g, k, fresh))
             centroid = ti.cast(0.0, self.real)
             if total[1] > 0:
                 centroid = total[0] / total[1]
@@ -510,7 +512,8 @@ class FeatureKernels:
             self.frame_row[g, self.row_flux] = self.flux_of(total)
 
     @ti.kernel
-    def column_state_kernel(self, magnitude: ti.template(), frames: ti.i32, frame_base: ti.i32, final: ti.i32):
+    def column_state_kernel(self, magnitude: ti.template(), frames: ti.i32, frame_base: ti.i32, final: ti.i32,
+                            fresh: ti.i32):
         """One thread per column, serial over the block's frames: the column's onsets, and for a band
         column its attack/decay envelope; the mix column also keeps the last magnitude row.
 
@@ -519,6 +522,8 @@ class FeatureKernels:
         Envelope of band b = c − 1: y = y + a(x − y), a = attack while x > y, else decay.
         """
         for c in range(self.columns):
+            if fresh != 0:                                  # a new clip: the column's state as reset_kernel leaves it
+                self.reset_column(c)
             if c == 0 and frames > 0:                       # the next block's flux starts from this row
                 for k in range(self.bins):
                     self.previous_magnitude[k] = magnitude[frames - 1, k]
@@ -570,21 +575,26 @@ class FeatureKernels:
                     int_out[base + 1 + E + e] = self.event_frame[c, e, 1]
                     real_out[self.capacity * W + c * E + e] = self.event_strength[c, e]
 
+    @ti.func
+    def reset_column(self, c):
+        """Zero the state of column c that links blocks (the mix's also clears the previous row)."""
+        self.peak_state[c] = 0.0
+        self.last_onset[c] = NO_ONSET
+        self.event_count[c] = 0
+        if c > 0:
+            self.smooth_state[c - 1] = 0.0
+        for j in range(self.ring):
+            self.ring_value[c, j] = 0.0
+            self.ring_peak[c, j] = 0.0
+        if c == 0:
+            for k in range(self.bins):
+                self.previous_magnitude[k] = 0.0
+
     @ti.kernel
     def reset_kernel(self):
-        """Zero the state that links blocks, one thread per column (the mix's also clears the row)."""
+        """Zero the state that links blocks, one thread per column."""
         for c in range(self.columns):
-            self.peak_state[c] = 0.0
-            self.last_onset[c] = NO_ONSET
-            self.event_count[c] = 0
-            if c > 0:
-                self.smooth_state[c - 1] = 0.0
-            for j in range(self.ring):
-                self.ring_value[c, j] = 0.0
-                self.ring_peak[c, j] = 0.0
-            if c == 0:
-                for k in range(self.bins):
-                    self.previous_magnitude[k] = 0.0
+            self.reset_column(c)
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -592,12 +602,14 @@ class FeatureKernels:
         """Zero the state that links blocks (a new clip or stream starts)."""
         self.reset_kernel()
 
-    def run(self, magnitude, samples, frames: int, frame_base: int, valid_samples: int, final: bool) -> None:
-        """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g)."""
+    def run(self, magnitude, samples, frames: int, frame_base: int, valid_samples: int, final: bool,
+            fresh: bool = False) -> None:
+        """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g).
+        ``fresh``: a new clip, as if ``reset()`` ran first (without its launch)."""
         if not 0 <= frames <= self.capacity:
             raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
-        self.frame_kernel(magnitude, samples, frames, valid_samples)
-        self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0)
+        self.frame_kernel(magnitude, samples, frames, valid_samples, int(fresh))
+        self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0, int(fresh))
 
     def results(self, frames: int) -> tuple[dict, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
         """The last run's outputs in one launch (``export_kernel``): (rows, decided).
@@ -1018,8 +1030,7 @@ def analyze(samples: np.ndarray, sample_rate: float, config: FeatureConfig | Non
     transform = fourier.transform_for(x.size, config.frame_size, config.hop, config.window)
     transform.run(x, "auto", stft_layout())
     kernels = kernels_for(transform.frames, plan)
-    kernels.reset()
-    kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True)
+    kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, x.size, final=True, fresh=True)
     rows, decided = kernels.results(transform.frames)
     picks = [(fr, st) for fr, st, _ in decided]
     tempo, beat_frames, beats, phase = tempo_and_beats(plan, rows["flux"])
