@@ -1,0 +1,84 @@
+"""Features "kernels only" of another tree's sim/features.py against this tree's, in one process.
+
+    PYTHONPATH=. python bench/ab_features.py BEFORE_TREE [--threads T] [--repeats 31]
+
+Cross-process runs of bench/bench_features.py on this host move by up to 2× with the same code
+(the STFT's speed relative to numpy's rfft changes from one process to the next), so a change to
+the feature kernels is measured here: BEFORE_TREE's ``sim/features.py`` is loaded as a second
+module beside this tree's (it must work with this tree's ``sim.fourier`` and ``sim.runtime``).
+Both run on the same transform's magnitudes, round-robin with numpy's rfft of the prepared frames
+(10 s of 44.1 kHz, frames 1024, hop 512: 861 frames); medians of wall and CPU time.  Prints a
+markdown table and checks that both give the same onset frames.
+"""
+# ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import taichi as ti
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_features as bf  # noqa: E402
+from timing import timed_together  # noqa: E402
+
+from sim import features, fourier, runtime  # noqa: E402
+
+
+def load_before(tree: str):
+    path = Path(tree) / "sim" / "features.py"
+    spec = importlib.util.spec_from_file_location("sim.features_before", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("before", help="a checkout whose sim/features.py is the 'before'")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=31)
+    a = ap.parse_args()
+    rt = runtime.init("cpu", "f32", threads=a.threads)
+    old = load_before(a.before)
+    x = bf.music_like(int(bf.SAMPLE_RATE * bf.SECONDS))
+    cfg = features.FeatureConfig()
+    plan = features.FeaturePlan.build(cfg, bf.SAMPLE_RATE)
+    frames = fourier.frames_reference(x, cfg.frame_size, cfg.hop, cfg.window)
+    transform = fourier.transform_for(x.size, cfg.frame_size, cfg.hop, cfg.window)
+    layout = features.stft_layout()
+    after_kernels = features.FeatureKernels(transform.frames, plan)
+    before_kernels = old.FeatureKernels(transform.frames, old.FeaturePlan.build(old.FeatureConfig(), bf.SAMPLE_RATE))
+
+    def kernels_only(kernels):
+        transform.run(x, "auto", layout)
+        bf.run_fresh(kernels, transform, x.size)
+        return bf.fetch(kernels, transform.frames)
+
+    cases = {
+        "numpy rfft of prepared frames": lambda: np.fft.rfft(frames, axis=1),
+        "Taichi STFT alone": lambda: (transform.run(x, "auto", layout), ti.sync()),
+        f"kernels only, before ({a.before})": lambda: kernels_only(before_kernels),
+        "kernels only, after (this tree)": lambda: kernels_only(after_kernels),
+    }
+    result = timed_together(cases, a.repeats)
+    base, base_cpu = result["numpy rfft of prepared frames"][1:]
+    print(f"machine: {rt.arch}, {rt.precision}, {rt.threads} threads; {a.repeats} rounds")
+    print()
+    print("| case | median ms | × numpy rfft | CPU ms | × numpy rfft (CPU) |")
+    print("|---|---:|---:|---:|---:|")
+    for name, (_, med, cpu) in result.items():
+        print(f"| {name} | {med:.2f} | {med / base:.2f} | {cpu:.2f} | {cpu / base_cpu:.2f} |")
+    (rows_b, dec_b), (rows_a, dec_a) = kernels_only(before_kernels), kernels_only(after_kernels)
+    same = all(np.array_equal(p[0], q[0]) for p, q in zip(dec_b, dec_a))
+    print(f"\nflux max |after − before| {np.abs(rows_a['flux'] - rows_b['flux']).max():.3g} "
+          f"(max flux {rows_b['flux'].max():.4g}); onset frames the same: {same}")
+
+
+if __name__ == "__main__":
+    main()
