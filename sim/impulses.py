@@ -1073,6 +1073,7 @@ class ImpulseSolver:
         self._no_impulse = ti.field(real, self.contact_capacity)   # zeros: mark_live without warm start
         self.contact_impulse = self.contact_impulses.contact_impulse  # [N s] accumulated Eq. 11 impulse
         self.last_sweeps = 0
+        self._sweep_counter = None          # the field holding the last collision solve's sweeps
         self.shock_changed = 0
 
     # ---------------------------------------------------------------- colouring (delegated)
@@ -1101,11 +1102,13 @@ class ImpulseSolver:
     def solve_collisions(self, state, model, contacts, clusters, collider_restitution=None, *,
                          h: float, iterations: int = 8, restitution: float = 0.0,
                          threshold: float = 0.0, mode: str = "parallel", first: bool = True,
-                         last: bool = True) -> int:
+                         last: bool = True, read: bool = True) -> int | None:
         """Collision impulses (Eq. 9-10) on the contacts of the last ``clusters.build``.
 
         Sweeps until no contact approaches, at most ``iterations``; returns the sweeps used
-        (the most any cluster needed in the cluster modes).  Writes ``particle_v`` and
+        (the most any cluster needed in the cluster modes), or with ``read`` False None: the
+        count then stays on the device (``sweeps_used()`` reads it later), since a caller with
+        no use for it (a step of one collision pass) should not wait for the device.  Writes ``particle_v`` and
         ``particle_impact_toi``.  ``collider_restitution``: a real field, e per collider.
 
         A step may solve in passes over contact sets detected again from the solved
@@ -1125,11 +1128,16 @@ class ImpulseSolver:
         self.gauss_seidel.mark_live(state, model, contacts, clusters, self._no_impulse, float(h))
         self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, rest)
         counter = op.sweep_count if mode == "parallel" else op.sweeps_max
-        sweeps = int(counter[None])                                   # host read: the return value
+        self._sweep_counter = counter
+        sweeps = int(counter[None]) if read else None                 # host read: the return value
         if last:
             op.finish(state, clusters)
         self.last_sweeps = sweeps
         return sweeps
+
+    def sweeps_used(self) -> int:
+        """The sweeps the last collision solve used (one host read; 0 before any solve)."""
+        return 0 if self._sweep_counter is None else int(self._sweep_counter[None])
 
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,

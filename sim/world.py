@@ -278,6 +278,7 @@ class World:
         self.inert_steps = 0        # steps whose clusters and solves were skipped
         self.detections_skipped = 0  # inert steps whose broad and narrow phases were skipped too (sim.calm)
         self.collision_passes_run = 0   # collision passes solved (a step's first + its rechecks)
+        self._collision_sweeps = 0  # the last step's first-pass sweeps; None: on the device still
         self._gated = False         # the inert gate applies (``_init_detection``)
         self._init_detection(cap, np.asarray(radius, np.float64))
         self.position_limit = position_limit(cfg, x)
@@ -446,12 +447,20 @@ class World:
                 else:
                     self.calm.clear()
 
+    def _live_bound(self) -> int:
+        """An upper bound of the live particle count known on the host: the particles due by the
+        end of the step (emission releases only due ones and may hold some back, on the device;
+        live emission writes its slots' times into the shared schedule first).  The clusters are
+        built over it: a particle past the live prefix has no contact, so it joins no cluster and
+        counts in no statistic, and the step reads no count back."""
+        return min(self.capacity, due_count(self.emit_time, self.time + self.h))
+
     def _stage_clusters(self):
         if self.inert:
             self.inert_steps += 1
-            self.clusters.clear(self.state.count())
+            self.clusters.clear(self._live_bound())
             return
-        self.clusters.build(self.contacts, self.state.count(), stored=min(self.contact_last, self.contacts.capacity))
+        self.clusters.build(self.contacts, self._live_bound(), stored=min(self.contact_last, self.contacts.capacity))
 
     def _stage_collision_impulses(self):
         """Collision impulses, then (``collision_passes`` > 1) the recheck: where the solve
@@ -464,7 +473,7 @@ class World:
 
         How many passes: ``WorldConfig.passes`` (what each costs and buys, measured)."""
         if self.inert:
-            self.collision_sweeps = 0
+            self._collision_sweeps = 0
             self.solver.collision_impulses.no_impact(self.state)
             return
         rest = self.colliders.collider_restitution if self.colliders is not None else None
@@ -480,12 +489,16 @@ class World:
                 self._stage_clusters()
                 self.solver.collision_impulses.restore(self.state)
             self.collision_passes_run += 1
+            # the sweeps used decide whether another pass runs and how a recheck ends; a step of
+            # one pass has no use for them, so they stay on the device (``collision_sweeps``)
             sweeps = self.solver.solve_collisions(
                 self.state, self.model, self.contacts, self.clusters, rest, h=self.h,
                 iterations=iterations, restitution=self.restitution, threshold=self.threshold,
-                mode=self.cfg.solver_mode, first=p == 0, last=False)
+                mode=self.cfg.solver_mode, first=p == 0, last=False, read=passes > 1)
             if p == 0:
-                self.collision_sweeps = sweeps
+                self._collision_sweeps = sweeps
+            if sweeps is None:
+                break
             # a sweep that hit nothing ends the sweeps: fewer than 2 sweeps = no impulse (with
             # one iteration allowed, a single sweep may have hit: recheck then)
             converged = sweeps < 2 and not (iterations == 1 and sweeps == 1)
@@ -602,6 +615,14 @@ class World:
             return True
         wants_shock = self.cfg.shock_propagation and "contact_impulses" in self.planned and self.contacts is not None
         return not wants_shock or self.shock is not None
+
+    @property
+    def collision_sweeps(self) -> int:
+        """Sweeps the last step's first collision pass used (0 for an inert step).  A step of one
+        pass leaves the count on the device; it is read here, when asked, not in the step."""
+        if self._collision_sweeps is None:
+            self._collision_sweeps = self.solver.sweeps_used()
+        return self._collision_sweeps
 
     @property
     def planned(self) -> set:

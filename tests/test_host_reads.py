@@ -17,10 +17,11 @@ from tests.conftest import SCENES, runtime_for
 # The reads a step still makes (each a single scalar), with where they are:
 REMAINING = {
     "contact count and the inert gate after the narrow phase (overflow check; World._found)": 1,
-    "live particle count (emission decides it on the device)": 1,
     "hook-and-jump fixed point, once per batch of rounds (sim/clusters.py)": 1,
-    "collision sweeps used (the return value of solve_collisions)": 1,
 }
+# No longer read: the sweeps a step of one collision pass used (``World.collision_sweeps`` reads them
+# when asked; a recheck still reads each pass's, since they decide the next pass) and the live
+# particle count (the clusters are built over the host's bound of it, ``World._live_bound``).
 
 
 @contextlib.contextmanager
@@ -74,6 +75,7 @@ def test_default_step_host_reads():
     print("host reads per step:", per_step, sorted(set(calls)))
     assert w.contact_last > 0 and "clusters" in w.enabled
     assert per_step <= sum(REMAINING.values()), (per_step, calls)
+    assert not any("impulses.py" in c or "model.py" in c for c in calls), calls   # sweeps, live count: no read
     # a frame's reports are read once per frame, not per step: the cluster events of these
     # steps are still on the device until the frame's flush
     with count_reads() as calls:
