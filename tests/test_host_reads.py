@@ -6,7 +6,8 @@ a World steps; writes from the host (``field[i] = v``) are launches, not waits f
 and are not counted.  The aim is 0.  What a default step still reads,
 each once, is listed in ``REMAINING``; the test fails if a step reads more than those, so a new
 round trip cannot creep in unnoticed.  (drop.toml has gravity, so its steps take one collision
-pass: a recheck pass, ``WorldConfig.passes``, would repeat the first, third and fourth.)
+pass; a recheck pass, ``WorldConfig.passes``, reads the gate and its solve's sweeps again.  Its
+clusters are small enough for the serial union-find, which needs no hook-and-jump read.)
 """
 import contextlib
 
