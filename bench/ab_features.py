@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -42,8 +43,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("before", help="a checkout whose sim/features.py is the 'before'")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--pin", type=int, default=None, metavar="CORE",
+                    help="run the process (and Taichi's threads) on this core only: on this shared VM the "
+                         "figures then repeat to a few percent (use with --threads 1)")
     ap.add_argument("--repeats", type=int, default=31)
     a = ap.parse_args()
+    if a.pin is not None:
+        os.sched_setaffinity(0, {a.pin})      # before ti.init: its threads inherit the mask
     rt = runtime.init("cpu", "f32", threads=a.threads)
     old = load_before(a.before)
     x = bf.music_like(int(bf.SAMPLE_RATE * bf.SECONDS))

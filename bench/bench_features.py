@@ -22,9 +22,15 @@ float64) and ``FeatureStream.push`` of one hop (live path), per hop, against the
 ``--parts``: instead, the parts of "features, kernels only" (samples in, FFT kernel, feature
 kernels, copies out) and numpy's log1p of as many values, round-robin with numpy's rfft.
 
-Runs against any checkout that has these APIs (``PYTHONPATH=<tree> python bench/bench_features.py``),
-so a before/after can be measured with the same script.  Target (issue 10): features ≤ 2× numpy's
-rfft of the prepared frames.  Prints a markdown table.
+``--pin CORE --threads 1`` runs everything on one core: unpinned, the ratios move by up to 2×
+between processes on the 2-core VM (threads migrate between the cores); pinned, they repeat to a
+few percent.
+
+Runs the tree it sits in (it puts that tree first on ``sys.path``, whatever PYTHONPATH says), and
+any older checkout's copy runs that checkout (it falls back to their APIs: ``reset()`` +
+``rows()`` / ``decided()``).  A before/after of the feature kernels is best measured in one process:
+``bench/ab_features.py``.  Target (issue 10): features ≤ 2× numpy's rfft of the prepared frames.
+Prints a markdown table.
 """
 # ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
 from __future__ import annotations
@@ -124,9 +130,14 @@ def main() -> None:
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--precision", default="f32")
     ap.add_argument("--threads", type=int, default=None, help="Taichi cpu threads (default: all cores)")
+    ap.add_argument("--pin", type=int, default=None, metavar="CORE",
+                    help="run the process (and Taichi's threads) on this core only: on this shared VM the "
+                         "figures then repeat to a few percent (use with --threads 1)")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--parts", action="store_true", help="time the parts of 'features, kernels only' instead")
     args = ap.parse_args()
+    if args.pin is not None:
+        os.sched_setaffinity(0, {args.pin})      # before ti.init: its threads inherit the mask
     rt = runtime.init(args.arch, args.precision, threads=args.threads)
     load_start = os.getloadavg()[0]
     x = music_like(int(SAMPLE_RATE * SECONDS))
