@@ -44,8 +44,8 @@ def main() -> None:
     ap.add_argument("before", help="a checkout whose sim/features.py is the 'before'")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--pin", type=int, default=None, metavar="CORE",
-                    help="run the process (and Taichi's threads) on this core only: on this shared VM the "
-                         "figures then repeat to a few percent (use with --threads 1)")
+                    help="run the process (and Taichi's threads) on this core only: steadier figures on "
+                         "this shared VM (use with --threads 1)")
     ap.add_argument("--repeats", type=int, default=31)
     a = ap.parse_args()
     if a.pin is not None:

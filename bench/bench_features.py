@@ -23,8 +23,8 @@ float64) and ``FeatureStream.push`` of one hop (live path), per hop, against the
 kernels, copies out) and numpy's log1p of as many values, round-robin with numpy's rfft.
 
 ``--pin CORE --threads 1`` runs everything on one core: unpinned, the ratios move by up to 2×
-between processes on the 2-core VM (threads migrate between the cores); pinned, they repeat to a
-few percent.
+between processes on the 2-core VM (threads migrate between the cores); pinned, a run is steadier,
+though the ratio still moves with the host's load.
 
 Runs the tree it sits in (it puts that tree first on ``sys.path``, whatever PYTHONPATH says), and
 any older checkout's copy runs that checkout (it falls back to their APIs: ``reset()`` +
@@ -131,8 +131,8 @@ def main() -> None:
     ap.add_argument("--precision", default="f32")
     ap.add_argument("--threads", type=int, default=None, help="Taichi cpu threads (default: all cores)")
     ap.add_argument("--pin", type=int, default=None, metavar="CORE",
-                    help="run the process (and Taichi's threads) on this core only: on this shared VM the "
-                         "figures then repeat to a few percent (use with --threads 1)")
+                    help="run the process (and Taichi's threads) on this core only: steadier figures on "
+                         "this shared VM (use with --threads 1)")
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--parts", action="store_true", help="time the parts of 'features, kernels only' instead")
     args = ap.parse_args()
