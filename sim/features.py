@@ -497,8 +497,16 @@ class FeatureKernels:
                 total = self.gather(total, self.bin_terms(magnitude, g, k, fresh))
             for b in range(self.bands):
                 band = zero
-                for k in range(self.column_bins[1 + b, 0], self.column_bins[1 + b, 1]):
-                    band = self.gather(band, self.bin_terms(magnitude, g, k, fresh))
+                lo = self.column_bins[1 + b, 0]
+                hi = self.column_bins[1 + b, 1]
+                for k in range(lo, hi):         # the sums: no test in the loop, so LLVM may vectorise it
+                    m = magnitude[g, k]
+                    band[0] += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
+                    band[1] += m
+                    band[2] += m * m
+                for k in range(lo, hi):         # the flux factors, with the fold's overflow test
+                    term = self.bin_terms(magnitude, g, k, fresh)
+                    band = self.fold(band, term[3], term[4])
                 self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
                 self.frame_row[g, self.row_flux + 1 + b] = self.flux_of(band)
                 total = self.merge(total, band)
