@@ -414,13 +414,25 @@ class FeatureKernels:
         return acc
 
     @ti.func
-    def gather(self, acc, term):
-        """Bin terms [f_k|X|, |X|, |X|², rise numerator, rise denominator] into a column's
-        acc = [Σ f_k|X|, Σ|X|, Σ|X|², P_num, P_den, s]."""
-        acc[0] += term[0]
-        acc[1] += term[1]
-        acc[2] += term[2]
-        return self.fold(acc, term[3], term[4])
+    def add_sums(self, acc, magnitude: ti.template(), g, k):
+        """Bin k of frame g into a column's sums acc[0:3] = [Σ f_k|X|, Σ|X|, Σ|X|²] (no test: a loop
+        of these alone may vectorise)."""
+        m = magnitude[g, k]
+        acc[0] += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
+        acc[1] += m
+        acc[2] += m * m
+        return acc
+
+    @ti.func
+    def add_rise(self, acc, magnitude: ti.template(), g, k, fresh):
+        """Bin k of frame g's rise factor into acc[3:6] (``fold``)."""
+        r = self.bin_rise(magnitude, g, k, fresh)
+        return self.fold(acc, r[0], r[1])
+
+    @ti.func
+    def gather(self, acc, magnitude: ti.template(), g, k, fresh):
+        """Bin k of frame g into a column's acc = [Σ f_k|X|, Σ|X|, Σ|X|², P_num, P_den, s]."""
+        return self.add_rise(self.add_sums(acc, magnitude, g, k), magnitude, g, k, fresh)
 
     @ti.func
     def merge(self, acc, part):
@@ -466,16 +478,14 @@ class FeatureKernels:
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.func
-    def bin_terms(self, magnitude: ti.template(), g, k, fresh):
-        """Bin k of frame g's terms of [Σ f_k|X|, Σ|X|, Σ|X|², rise numerator, rise denominator]; the
-        frame before frame g is row g − 1 (for g = 0 the previous block's last frame; zeros where
-        ``fresh``, a new clip, as after ``reset``)."""
-        m = magnitude[g, k]
+    def bin_rise(self, magnitude: ti.template(), g, k, fresh):
+        """Bin k of frame g's rise [numerator, denominator] (``rise``); the frame before frame g is row
+        g − 1 (for g = 0 the previous block's last frame; zeros where ``fresh``, a new clip, as after
+        ``reset``)."""
         previous = ti.select(fresh != 0, 0.0, self.previous_magnitude[k])
         if g > 0:
             previous = magnitude[g - 1, k]
-        r = self.rise(m, previous)
-        return ti.Vector([ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m, m, m * m, r[0], r[1]])
+        return self.rise(magnitude[g, k], previous)
 
     @ti.kernel
     def frame_kernel(self, magnitude: ti.template(), samples: ti.template(), frames: ti.i32, valid: ti.i32,
@@ -494,24 +504,20 @@ class FeatureKernels:
             zero = ti.Vector([0.0, 0.0, 0.0, 1.0, 1.0, 0.0], dt=self.real)
             total = zero                                                    # the mix: all bins
             for k in range(0, self.column_bins[1, 0]):                      # below the first band
-                total = self.gather(total, self.bin_terms(magnitude, g, k, fresh))
+                total = self.gather(total, magnitude, g, k, fresh)
             for b in range(self.bands):
                 band = zero
                 lo = self.column_bins[1 + b, 0]
                 hi = self.column_bins[1 + b, 1]
                 for k in range(lo, hi):         # the sums: no test in the loop, so LLVM may vectorise it
-                    m = magnitude[g, k]
-                    band[0] += ti.cast(k, self.real) * ti.cast(self.bin_hz, self.real) * m
-                    band[1] += m
-                    band[2] += m * m
+                    band = self.add_sums(band, magnitude, g, k)
                 for k in range(lo, hi):         # the flux factors, with the fold's overflow test
-                    term = self.bin_terms(magnitude, g, k, fresh)
-                    band = self.fold(band, term[3], term[4])
+                    band = self.add_rise(band, magnitude, g, k, fresh)
                 self.frame_row[g, self.row_energy + 1 + b] = band[2] * ti.cast(self.energy_scale, self.real)
                 self.frame_row[g, self.row_flux + 1 + b] = self.flux_of(band)
                 total = self.merge(total, band)
             for k in range(self.column_bins[self.bands, 1], self.bins):    # above the last band
-                total = self.gather(total, self.bin_terms(magnitude, g, k, fresh))
+                total = self.gather(total, magnitude, g, k, fresh)
             centroid = ti.cast(0.0, self.real)
             if total[1] > 0:
                 centroid = total[0] / total[1]
