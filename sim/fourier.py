@@ -284,7 +284,8 @@ class FourierTransform:
         self.passes = radix_plan(self.half, self.radix_bits) if self.pow2 else []   # log2 radix per pass
         self.batch = min(self.frames, FRAME_BATCH)
         self.safe_square = (2.0 ** -1000, 2.0 ** 1000) if self.real == ti.f64 else (2.0 ** -100, 2.0 ** 100)
-        self.sample_value = ti.field(self.real, self.sample_count)          # [-] mono samples, (n,)
+        self.padded_count = (self.frames - 1) * self.hop + self.frame_size   # ≥ n: every frame's samples
+        self.sample_value = ti.field(self.real, self.padded_count)         # [-] mono samples, zeros past n, (P,)
         self.window_value = ti.field(self.real, self.frame_size)            # [-] w_t, (N,)
         self.root_value = ti.Vector.field(2, self.real, self.frame_size)    # W_j = e^{-i2πj/N}, (N, 2)
         # ping-pong scratch of the Stockham passes, flat: [(g·2 + buffer)·M + t] -> [re, im]
@@ -299,10 +300,9 @@ class FourierTransform:
 
     @ti.func
     def windowed_sample(self, f, t):
-        """x_ft = s[f·hop + t] · w_t, zero past the clip's end (padding of the last frame); branch-free."""
-        j = f * self.hop + t
-        value = self.sample_value[ti.min(j, self.sample_count - 1)]
-        return ti.select(j < self.sample_count, value, 0.0) * self.window_value[t]
+        """x_ft = s[f·hop + t] · w_t; the field's zero tail pads the last frame, so no test (a select
+        with a clamped index here cost the "frame" FFT ~20 %)."""
+        return self.sample_value[f * self.hop + t] * self.window_value[t]
 
     @ti.func
     def scratch(self, g, buffer, t):
@@ -310,7 +310,7 @@ class FourierTransform:
         return (g * 2 + buffer) * self.half + t
 
     @ti.func
-    def stockham_pass(self, f, g, i, bits: ti.template(), first: ti.template(), log_s, src):
+    def stockham_pass(self, f, g, i, bits: ti.template(), first: ti.template(), last: ti.template(), log_s, src):
         """Butterfly group i of one radix-R (R = 2^bits) DIF pass of the M-point Stockham FFT.
 
         Before the pass the sub-transforms have length n = M/s, s = 2^log_s = the product of the
@@ -342,7 +342,9 @@ class FourierTransform:
             t = 0                                           # t = bitrev(u): position u holds Y_t
             for b in range(bits):
                 t |= ((u >> b) & 1) << (bits - 1 - b)
-            y = complex_mul(ti.Vector([v[0, u], v[1, u]]), self.root_value[2 * s * t * p])
+            y = ti.Vector([v[0, u], v[1, u]])
+            if ti.static(not last):                         # the last pass has p = 0: W^0 = 1
+                y = complex_mul(y, self.root_value[2 * s * t * p])
             self.frame_value[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
 
     @ti.func
@@ -379,6 +381,13 @@ class FourierTransform:
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
     @ti.kernel
+    def load_kernel_samples(self, samples: ti.types.ndarray(), count: ti.i32):
+        """s_j = samples[j], j < count, rounded to the working precision (as numpy's astype rounds).  The
+        field's tail j ≥ n is zero from its allocation, and no kernel writes it."""
+        for j in range(count):
+            self.sample_value[j] = ti.cast(samples[j], self.real)
+
+    @ti.kernel
     def dft_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
         """Eq. 5 as a matrix–vector product per frame: X_fk = Σ_t x_ft F_tk, F_tk = W_{kt mod N}."""
         for g, k in ti.ndrange(frames, self.bins):
@@ -404,21 +413,26 @@ class FourierTransform:
                 self.load_packed(f, g)
             else:
                 for i in range(self.half >> self.passes[0]):
-                    self.stockham_pass(f, g, i, self.passes[0], True, 0, 0)
+                    self.stockham_pass(f, g, i, self.passes[0], True, len(self.passes) == 1, 0, 0)
             for group in ti.static(pass_groups(self.passes)):           # runs of passes of one radix
                 bits, first_pass, count, log_s = ti.static(group)
-                for j in range(count):
+                ends = ti.static(first_pass + count == len(self.passes))  # the run holding the last pass
+                for j in range(count - ends):
                     for i in range(self.half >> bits):
-                        self.stockham_pass(f, g, i, bits, False, log_s + j * bits, (first_pass + j) % 2)
+                        self.stockham_pass(f, g, i, bits, False, False, log_s + j * bits, (first_pass + j) % 2)
+                if ti.static(ends):
+                    for i in range(self.half >> bits):
+                        self.stockham_pass(f, g, i, bits, False, True, log_s + (count - 1) * bits,
+                                           (first_pass + count - 1) % 2)
             for k in range(self.half // 2 + 1):
                 self.store_bin_pair(f, g, k, complex_out)
 
     @ti.kernel
     def pass_kernel(self, frame_offset: ti.i32, frames: ti.i32, bits: ti.template(), first: ti.template(),
-                    log_s: ti.i32, src: ti.i32):
+                    last: ti.template(), log_s: ti.i32, src: ti.i32):
         """One Stockham pass of every frame: one thread per butterfly group (stage layout)."""
         for g, i in ti.ndrange(frames, self.half >> bits):
-            self.stockham_pass(frame_offset + g, g, i, bits, first, log_s, src)
+            self.stockham_pass(frame_offset + g, g, i, bits, first, last, log_s, src)
 
     @ti.kernel
     def load_kernel(self, frame_offset: ti.i32, frames: ti.i32):
@@ -442,7 +456,7 @@ class FourierTransform:
             samples = samples.astype(self.np_real, copy=False)
         # on cpu the copy kernel rounds float64 to float32 itself (as astype does: tested bitwise),
         # which saves numpy's pass over the clip: 2.3 -> 1.6 ms of CPU for 10 s at 44.1 kHz
-        self.sample_value.from_numpy(np.ascontiguousarray(samples))
+        self.load_kernel_samples(np.ascontiguousarray(samples), self.sample_count)
 
     def resolve(self, method: str = "auto", layout: str = "auto") -> tuple[str, str]:
         """(method, layout) actually run: "auto" → fft for power-of-two N, else dft;
@@ -479,7 +493,8 @@ class FourierTransform:
             if not self.passes:
                 self.load_kernel(frame_offset, frames)
             for p_index, bits in enumerate(self.passes):
-                self.pass_kernel(frame_offset, frames, bits, p_index == 0, sum(self.passes[:p_index]), p_index % 2)
+                self.pass_kernel(frame_offset, frames, bits, p_index == 0, p_index == len(self.passes) - 1,
+                                 sum(self.passes[:p_index]), p_index % 2)
             self.bins_kernel(frame_offset, frames, complex_out)
 
     def run(self, samples: np.ndarray | None = None, method: str = "auto", layout: str = "auto",

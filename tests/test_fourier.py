@@ -114,7 +114,7 @@ def test_load_rounds_float64_samples_as_numpy_does():
                         [0.0, -0.0, 1.0 + 2.0 ** -24, 1.0 + 3 * 2.0 ** -24, 3.4e38, 1e-46]])
     transform = fourier.FourierTransform(x.size, 64, 32, "hann")
     transform.load(x)
-    assert np.array_equal(transform.sample_value.to_numpy().view(np.uint32), x.astype(np.float32).view(np.uint32))
+    assert np.array_equal(transform.sample_value.to_numpy()[:x.size].view(np.uint32), x.astype(np.float32).view(np.uint32))
 
 
 def test_framing_zero_pads_the_last_frame():
