@@ -4,11 +4,12 @@
 
 Cross-process runs of bench/bench_features.py on this host move by up to 2× with the same code
 (the STFT's speed relative to numpy's rfft changes from one process to the next), so a change to
-the feature kernels is measured here: BEFORE_TREE's ``sim/features.py`` is loaded as a second
-module beside this tree's (it must work with this tree's ``sim.fourier`` and ``sim.runtime``).
-Both run on the same transform's magnitudes, round-robin with numpy's rfft of the prepared frames
-(10 s of 44.1 kHz, frames 1024, hop 512: 861 frames); medians of wall and CPU time.  Prints a
-markdown table and checks that both give the same onset frames.
+the STFT or the feature kernels is measured here: BEFORE_TREE's ``sim/fourier.py`` and
+``sim/features.py`` are loaded as second modules beside this tree's (the old features module bound
+to the old fourier; both use this tree's ``sim.runtime``).  Each tree runs its own STFT and
+kernels on the same clip, samples in and rows out, round-robin with numpy's rfft of the prepared
+frames (10 s of 44.1 kHz, frames 1024, hop 512: 861 frames); medians of wall and CPU time.  Prints
+a markdown table and checks that both give the same onset frames.
 """
 # ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
 from __future__ import annotations
@@ -31,12 +32,23 @@ from timing import timed_together  # noqa: E402
 from sim import features, fourier, runtime  # noqa: E402
 
 
-def load_before(tree: str):
-    path = Path(tree) / "sim" / "features.py"
-    spec = importlib.util.spec_from_file_location("sim.features_before", path)
+def load_module(tree: str, name: str):
+    spec = importlib.util.spec_from_file_location(f"sim.{name}_before", Path(tree) / "sim" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def load_before(tree: str):
+    """The tree's features module, its ``from sim import fourier`` bound to the tree's fourier."""
+    import sim
+    old_fourier = load_module(tree, "fourier")
+    saved = sys.modules["sim.fourier"]
+    sys.modules["sim.fourier"], sim.fourier = old_fourier, old_fourier
+    try:
+        return load_module(tree, "features")
+    finally:
+        sys.modules["sim.fourier"], sim.fourier = saved, saved
 
 
 def main() -> None:
@@ -56,21 +68,23 @@ def main() -> None:
     cfg = features.FeatureConfig()
     plan = features.FeaturePlan.build(cfg, bf.SAMPLE_RATE)
     frames = fourier.frames_reference(x, cfg.frame_size, cfg.hop, cfg.window)
-    transform = fourier.transform_for(x.size, cfg.frame_size, cfg.hop, cfg.window)
     layout = features.stft_layout()
+    transform = fourier.FourierTransform(x.size, cfg.frame_size, cfg.hop, cfg.window)
+    before_transform = old.fourier.FourierTransform(x.size, cfg.frame_size, cfg.hop, cfg.window)
     after_kernels = features.FeatureKernels(transform.frames, plan)
     before_kernels = old.FeatureKernels(transform.frames, old.FeaturePlan.build(old.FeatureConfig(), bf.SAMPLE_RATE))
 
-    def kernels_only(kernels):
+    def kernels_only(kernels, transform):
         transform.run(x, "auto", layout)
         bf.run_fresh(kernels, transform, x.size)
         return bf.fetch(kernels, transform.frames)
 
     cases = {
         "numpy rfft of prepared frames": lambda: np.fft.rfft(frames, axis=1),
-        "Taichi STFT alone": lambda: (transform.run(x, "auto", layout), ti.sync()),
-        f"kernels only, before ({a.before})": lambda: kernels_only(before_kernels),
-        "kernels only, after (this tree)": lambda: kernels_only(after_kernels),
+        f"STFT alone, before ({a.before})": lambda: (before_transform.run(x, "auto", layout), ti.sync()),
+        "STFT alone, after (this tree)": lambda: (transform.run(x, "auto", layout), ti.sync()),
+        f"kernels only, before ({a.before})": lambda: kernels_only(before_kernels, before_transform),
+        "kernels only, after (this tree)": lambda: kernels_only(after_kernels, transform),
     }
     result = timed_together(cases, a.repeats)
     base, base_cpu = result["numpy rfft of prepared frames"][1:]
@@ -80,7 +94,7 @@ def main() -> None:
     print("|---|---:|---:|---:|---:|")
     for name, (_, med, cpu) in result.items():
         print(f"| {name} | {med:.2f} | {med / base:.2f} | {cpu:.2f} | {cpu / base_cpu:.2f} |")
-    (rows_b, dec_b), (rows_a, dec_a) = kernels_only(before_kernels), kernels_only(after_kernels)
+    (rows_b, dec_b), (rows_a, dec_a) = kernels_only(before_kernels, before_transform), kernels_only(after_kernels, transform)
     same = all(np.array_equal(p[0], q[0]) for p, q in zip(dec_b, dec_a))
     print(f"\nflux max |after − before| {np.abs(rows_a['flux'] - rows_b['flux']).max():.3g} "
           f"(max flux {rows_b['flux'].max():.4g}); onset frames the same: {same}")

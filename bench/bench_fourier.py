@@ -9,8 +9,9 @@ call whose extra time (kernel compilation, field allocation) is reported separat
 (what a caller pays).  Error: max over frames of ||X − X̂||₂/||X̂||₂, X̂ = numpy float64.
 
 ``--radix``: only the FFT pass-radix comparison instead — the 10 s clip's STFT (frames 1024,
-hop 512, "frame" layout, magnitudes only, samples already loaded) with passes of radix 2, 4, 8 and
-32/16 (``FourierTransform(radix_bits=…)``), timed round-robin with numpy's rfft of the prepared
+hop 512, "frame" layout — four frames side by side —, magnitudes only, samples already loaded) with
+passes of radix 2, 4 (the layout's default) and 8 (``FourierTransform(radix_bits=…)``; radix 16
+and 32 left out: four lanes of them take minutes to compile), timed round-robin with numpy's rfft of the prepared
 frames (wall and CPU-time medians; first call = compilation).
 
 Targets (issue 5): (1) 10 s clip parameterized (transform + bin selection + mapping,
@@ -49,7 +50,7 @@ def rel_error(got, ref) -> float:
 
 
 def radix_comparison(args) -> None:
-    """The same STFT with passes of radix 2, 4, 8, 32/16, round-robin with numpy's rfft."""
+    """The same STFT with passes of radix 2, 4, 8, round-robin with numpy's rfft."""
     import os
     rt = runtime.init(args.arch, args.precision[0], threads=args.threads)
     load_start = os.getloadavg()[0]
@@ -58,7 +59,7 @@ def radix_comparison(args) -> None:
     ref = fourier.spectrum_reference(x, 1024, 512)
     cases = {"numpy rfft of prepared frames": lambda: np.fft.rfft(frames, axis=1)}
     errors = {}
-    for bits in (1, 2, 3, 5):
+    for bits in (1, 2, 3):
         transform = fourier.FourierTransform(x.size, 1024, 512, "hann", radix_bits=bits)
         transform.load(x)
         name = f"Taichi FFT, radix {2 ** bits} passes (log2 radix {fourier.radix_plan(512, bits)})"

@@ -1195,7 +1195,7 @@ class FeatureStream:
         self._staging[:] = 0
         self._staging[: samples.size] = samples
         if frames > 0:
-            self.transform.sample_value.from_numpy(self._staging)
+            self.transform.load(self._staging)
             transform_frames(self.transform, frames, self.layout)
         # valid = the real samples of the block (the rest is zeros): the rms loop then has the trip
         # count analyze() gives the same frame, so the two sum alike (bitwise)

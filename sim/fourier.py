@@ -14,12 +14,14 @@ so it stopped at N = 1024.  Here the same transform runs per *frame* of an audio
 * ``fft``: Stockham autosort FFT for power-of-two N, O(N log N), natural-order output without
   a bit-reversal pass.  The real frame is packed as an M = N/2-point complex one and unpacked
   after (X_k = E_k + W_N^k O_k, two bins per load).  The M-point transform runs in as few
-  passes of radix ≤ 8 as cover log2 M (M = 512: three radix-8 passes), each butterfly group's 8
-  points in registers; the window is applied as pass 0 loads the samples, and only magnitudes
-  are written unless a caller asks for the complex bins.  Two layouts of the same passes:
-  ``"frame"`` — one thread per frame runs every pass (one kernel launch; best on CPUs and
+  passes of radix ≤ R as cover log2 M, each butterfly group's R points in registers; the window
+  is applied as pass 0 loads the samples, and only magnitudes are written unless a caller asks
+  for the complex bins.  Two layouts:
+  ``"frame"`` — one thread runs every pass of LANES = 4 frames side by side, in SIMD registers
+  (radix ≤ 4: M = 512 in a radix-2 and four radix-4 passes; one kernel launch; best on CPUs and
   whenever frames ≥ cores), ``"stage"`` — one kernel per pass with one thread per butterfly
-  group of every frame (best on GPUs when frames are few; 4 launches at N = 1024).
+  group of every frame (radix ≤ 8: three radix-8 passes; best on GPUs when frames are few; 4
+  launches at N = 1024).
   Non-power-of-two frames go through ``dft`` ("auto").
 * Only the non-negative bins k = 0 … N/2 of the real input are produced (the rest are their
   conjugates).
@@ -48,7 +50,9 @@ WINDOWS = ("hann", "rect")
 METHODS = ("auto", "fft", "dft")
 LAYOUTS = ("auto", "frame", "stage")
 FRAME_BATCH = 2048          # frames per batch of scratch buffers (2 × 2048 × N/2 complex)
-RADIX_BITS = 3              # FFT passes of radix ≤ 2^3 = 8 (measured against 2, 4, 16: docs/fourier.md)
+RADIX_BITS = 3              # "stage" layout: FFT passes of radix ≤ 2^3 = 8 (against 2, 4, 16: docs/fourier.md)
+FRAME_RADIX_BITS = 2        # "frame" layout: radix ≤ 4, its LANES frames side by side (against 8 and 1, 2, 8
+LANES = 4                   # lanes: docs/benchmarks.md, "The FFT four frames at a time")
 
 
 # --------------------------------------------------------------------------------------
@@ -147,7 +151,7 @@ def paper_matrix_dft(samples: np.ndarray) -> np.ndarray:
 # FFT plan (host side)
 # --------------------------------------------------------------------------------------
 
-def radix_plan(half: int, radix_bits: int = RADIX_BITS) -> list[int]:
+def radix_plan(half: int, radix_bits: int) -> list[int]:
     """log2 of each pass's radix for an M = ``half``-point FFT (M a power of two): as few passes of
     radix ≤ 2^radix_bits as cover log2 M, their sizes as even as possible, the smaller first (M = 512,
     radix_bits 3: [3, 3, 3], three radix-8 passes; M = 256: [2, 3, 3]; M = 1: no pass).  Smaller
@@ -216,18 +220,24 @@ def hypot(a, b, tiny: ti.template(), huge: ti.template()):
 
 
 @ti.func
-def dft_in_registers(v, bits: ti.template()):
-    """In-place radix-2 decimation-in-frequency DFT of R = 2^bits points held in registers.
+def dft_in_registers(v, bits: ti.template(), lanes: ti.template()):
+    """In-place radix-2 decimation-in-frequency DFT of R = 2^bits points held in registers, for
+    ``lanes`` frames side by side.
 
-    ``v`` is a (2, R) matrix [re; im] indexed only with compile-time constants (so it stays in
-    registers); its twiddles W_R^p = e^{-i2πp/R} are compile-time constants rounded once from
+    ``v`` is a (2·lanes, R) matrix, row j the real parts of lane j's points and row lanes + j their
+    imaginary parts ((2, R) = [re; im] for one lane), indexed only with compile-time constants (so it
+    stays in registers).  Every lane goes through the same operations, written lane after lane, so
+    LLVM's SLP vectoriser packs the lanes into SIMD registers; each lane's arithmetic is the one-lane
+    arithmetic.  Its twiddles W_R^p = e^{-i2πp/R} are compile-time constants rounded once from
     float64, and p = 0 (W = 1) and 4p = n (W = −i) are exact.  Returns v with v[:, u] = Y_{bitrev(u)},
     Y_t = Σ_l x_l W_R^{tl} (the bit-reversed order of an in-place DIF).
 
-    Unrolled (ti.static) because its constant twiddles and register-resident v are what make a
-    radix-8 pass fast; the passes' loads and stores around it are plain loops of constant trip count
-    (LLVM unrolls them), which cut the kernel's compile time from 5.3 s to 2.5 s (cpu, N = 1024) at
-    the same speed.  The same butterflies as loops over a table ran 20 % slower."""
+    Unrolled (ti.static) because its constant twiddles and register-resident v are what make a pass
+    fast; the same butterflies as loops over a table ran 20 % slower.  The passes' loads and stores
+    around it are unrolled too: as plain loops (which LLVM unrolls only after its vectoriser ran)
+    four lanes were not vectorised and ran 1.25× slower than one.  Compile time grows with radix ×
+    lanes: radix 8 × 4 lanes took 13.6 s for the "frame" kernel, radix 4 × 4 lanes 1.6 s, radix 8 ×
+    1 lane 0.6 s (cpu, N = 1024; docs/benchmarks.md, "The FFT four frames at a time")."""
     R = ti.static(1 << bits)
     for level in ti.static(range(bits)):
         n = ti.static(R >> level)
@@ -236,22 +246,24 @@ def dft_in_registers(v, bits: ti.template()):
             for p in ti.static(range(h)):
                 a = ti.static(block * n + p)
                 b = ti.static(block * n + p + h)
-                ar, ai, br, bi = v[0, a], v[1, a], v[0, b], v[1, b]
-                v[0, a] = ar + br
-                v[1, a] = ai + bi
-                dr = ar - br
-                di = ai - bi
-                if ti.static(p == 0):
-                    v[0, b] = dr
-                    v[1, b] = di
-                elif ti.static(4 * p == n):                 # W = −i
-                    v[0, b] = di
-                    v[1, b] = -dr
-                else:
-                    wr = ti.static(math.cos(2.0 * math.pi * p / n))
-                    wi = ti.static(-math.sin(2.0 * math.pi * p / n))
-                    v[0, b] = dr * wr - di * wi
-                    v[1, b] = dr * wi + di * wr
+                for j in ti.static(range(lanes)):
+                    re, im = ti.static(j, lanes + j)
+                    ar, ai, br, bi = v[re, a], v[im, a], v[re, b], v[im, b]
+                    v[re, a] = ar + br
+                    v[im, a] = ai + bi
+                    dr = ar - br
+                    di = ai - bi
+                    if ti.static(p == 0):
+                        v[re, b] = dr
+                        v[im, b] = di
+                    elif ti.static(4 * p == n):                 # W = −i
+                        v[re, b] = di
+                        v[im, b] = -dr
+                    else:
+                        wr = ti.static(math.cos(2.0 * math.pi * p / n))
+                        wi = ti.static(-math.sin(2.0 * math.pi * p / n))
+                        v[re, b] = dr * wr - di * wi
+                        v[im, b] = dr * wi + di * wr
     return v
 
 
@@ -264,11 +276,11 @@ class FourierTransform:
     """
 
     def __init__(self, sample_count: int, frame_size: int, hop: int, window: str = "hann", real=None,
-                 radix_bits: int = RADIX_BITS):
+                 radix_bits: int | None = None):
         check_framing(frame_size, hop, window)
         if sample_count < 1:
             raise ValueError(f"sample_count must be >= 1 (got {sample_count})")
-        if int(radix_bits) != radix_bits or not 1 <= radix_bits <= 5:
+        if radix_bits is not None and (int(radix_bits) != radix_bits or not 1 <= radix_bits <= 5):
             raise ValueError(f"radix_bits must be an integer in 1 … 5 (got {radix_bits!r})")
         self.real = runtime.current().real if real is None else real
         self.np_real = np.float64 if self.real == ti.f64 else np.float32
@@ -280,19 +292,28 @@ class FourierTransform:
         self.bins = self.frame_size // 2 + 1
         self.half = self.frame_size // 2                 # M: length of the packed complex FFT
         self.pow2 = is_power_of_two(self.frame_size)
-        self.radix_bits = int(radix_bits)
-        self.passes = radix_plan(self.half, self.radix_bits) if self.pow2 else []   # log2 radix per pass
+        # log2 radix per pass, per layout (``radix_bits``: the same for both, for benchmarks)
+        self.radix_bits = {"frame": FRAME_RADIX_BITS if radix_bits is None else int(radix_bits),
+                           "stage": RADIX_BITS if radix_bits is None else int(radix_bits)}
+        self.passes = {layout: radix_plan(self.half, bits) if self.pow2 else []
+                       for layout, bits in self.radix_bits.items()}
         self.batch = min(self.frames, FRAME_BATCH)
         self.safe_square = (2.0 ** -1000, 2.0 ** 1000) if self.real == ti.f64 else (2.0 ** -100, 2.0 ** 100)
-        self.padded_count = (self.frames - 1) * self.hop + self.frame_size   # ≥ n: every frame's samples
+        # the "frame" layout transforms LANES frames at a time: rows and samples to a whole last group
+        self.padded_frames = -(-self.frames // LANES) * LANES
+        self.padded_count = (self.padded_frames - 1) * self.hop + self.frame_size   # ≥ n: every lane's samples
         self.sample_value = ti.field(self.real, self.padded_count)         # [-] mono samples, zeros past n, (P,)
         self.window_value = ti.field(self.real, self.frame_size)            # [-] w_t, (N,)
         self.root_value = ti.Vector.field(2, self.real, self.frame_size)    # W_j = e^{-i2πj/N}, (N, 2)
-        # ping-pong scratch of the Stockham passes, flat: [(g·2 + buffer)·M + t] -> [re, im]
-        # (flat indexing: a 3-d field's address arithmetic cost ~6× a 1-d one's in the pass loops)
-        self.frame_value = ti.Vector.field(2, self.real, max(1, self.batch * 2 * max(self.half, 1)))
-        self.bin_value = ti.Vector.field(2, self.real, (self.frames, self.bins))   # X_fk, (frames, bins, 2)
-        self.bin_magnitude = ti.field(self.real, (self.frames, self.bins))         # |X_fk|, (frames, bins)
+        # ping-pong scratch of the Stockham passes, flat: [(g·2 + buffer)·M + t] -> [re, im] per frame g
+        # ("stage" layout), [re of LANES frames, im of LANES frames] per group g of LANES frames ("frame");
+        # each allocated at its layout's first run (flat indexing: a 3-d field's address arithmetic
+        # cost ~6× a 1-d one's in the pass loops)
+        self.frame_value = None
+        self.lane_value = None
+        # rows past the last frame (to a whole group of lanes) hold the transforms of zeros
+        self.bin_value = ti.Vector.field(2, self.real, (self.padded_frames, self.bins))   # X_fk, (F', bins, 2)
+        self.bin_magnitude = ti.field(self.real, (self.padded_frames, self.bins))         # |X_fk|, (F', bins)
         self.window_value.from_numpy(window_values(window, self.frame_size).astype(self.np_real))
         self.root_value.from_numpy(roots_of_unity(self.frame_size).astype(self.np_real))
 
@@ -306,12 +327,14 @@ class FourierTransform:
 
     @ti.func
     def scratch(self, g, buffer, t):
-        """Flat index of z_t of frame g of the batch in ping-pong buffer ``buffer``."""
+        """Flat index of z_t of frame (or group of lanes) g of the batch in ping-pong buffer ``buffer``."""
         return (g * 2 + buffer) * self.half + t
 
     @ti.func
-    def stockham_pass(self, f, g, i, bits: ti.template(), first: ti.template(), last: ti.template(), log_s, src):
-        """Butterfly group i of one radix-R (R = 2^bits) DIF pass of the M-point Stockham FFT.
+    def stockham_pass(self, scratch: ti.template(), lanes: ti.template(), f, g, i, bits: ti.template(),
+                      first: ti.template(), last: ti.template(), log_s, src):
+        """Butterfly group i of one radix-R (R = 2^bits) DIF pass of the M-point Stockham FFT, for
+        frames f … f + lanes − 1 (slot g of ``scratch``: ``frame_value`` for one lane, else ``lane_value``).
 
         Before the pass the sub-transforms have length n = M/s, s = 2^log_s = the product of the
         earlier radices (the stride), m = n/R.  Group i = q + s·p (q < s, p < m) loads
@@ -327,56 +350,89 @@ class FourierTransform:
         m = (self.half >> log_s) >> bits
         q = i & (s - 1)
         p = i >> log_s
-        v = ti.Matrix.zero(self.real, 2, R)
-        for l in range(R):
+        v = ti.Matrix.zero(self.real, 2 * lanes, R)
+        for l in ti.static(range(R)):
             t = q + s * (p + l * m)
             if ti.static(first):
-                v[0, l] = self.windowed_sample(f, 2 * t)
-                v[1, l] = self.windowed_sample(f, 2 * t + 1)
+                for j in ti.static(range(lanes)):
+                    v[j, l] = self.windowed_sample(f + j, 2 * t)
+                    v[lanes + j, l] = self.windowed_sample(f + j, 2 * t + 1)
             else:
-                z = self.frame_value[self.scratch(g, src, t)]
-                v[0, l] = z[0]
-                v[1, l] = z[1]
-        v = dft_in_registers(v, bits)
-        for u in range(R):
-            t = 0                                           # t = bitrev(u): position u holds Y_t
-            for b in range(bits):
-                t |= ((u >> b) & 1) << (bits - 1 - b)
-            y = ti.Vector([v[0, u], v[1, u]])
+                z = scratch[self.scratch(g, src, t)]
+                for j in ti.static(range(2 * lanes)):
+                    v[j, l] = z[j]
+        v = dft_in_registers(v, bits, lanes)
+        for u in ti.static(range(R)):
+            t = ti.static(bit_reverse(u, bits))             # position u holds Y_t
+            y = ti.Vector.zero(self.real, 2 * lanes)
+            for j in ti.static(range(2 * lanes)):
+                y[j] = v[j, u]
             if ti.static(not last):                         # the last pass has p = 0: W^0 = 1
-                y = complex_mul(y, self.root_value[2 * s * t * p])
-            self.frame_value[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
+                w = self.root_value[2 * s * t * p]
+                for j in ti.static(range(lanes)):           # complex_mul's order, lane by lane
+                    y[j] = v[j, u] * w[0] - v[lanes + j, u] * w[1]
+                    y[lanes + j] = v[j, u] * w[1] + v[lanes + j, u] * w[0]
+            scratch[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
 
     @ti.func
-    def load_packed(self, f, g):
+    def load_packed(self, scratch: ti.template(), lanes: ti.template(), f, g):
         """z_t into buffer 0 without a pass (M = 1, N = 2: the frame is its own transform)."""
         for t in range(self.half):
-            self.frame_value[self.scratch(g, 0, t)] = ti.Vector([self.windowed_sample(f, 2 * t),
-                                                                 self.windowed_sample(f, 2 * t + 1)])
+            z = ti.Vector.zero(self.real, 2 * lanes)
+            for j in ti.static(range(lanes)):
+                z[j] = self.windowed_sample(f + j, 2 * t)
+                z[lanes + j] = self.windowed_sample(f + j, 2 * t + 1)
+            scratch[self.scratch(g, 0, t)] = z
 
     @ti.func
-    def store_bin_pair(self, f, g, k, complex_out: ti.template()):
+    def bin_pair(self, z, zc, w, re, im):
+        """(X_{M−k}, X_k) as (re, im, re, im) from Z_k = z[re] + i z[im], Z_{M−k} = zc[re] + i zc[im]
+        and w = W_N^k (``store_bin_pair``)."""
+        cr, ci = zc[re], -zc[im]                                    # conj Z_{M−k}
+        er, ei = 0.5 * (z[re] + cr), 0.5 * (z[im] + ci)             # E_k
+        dr, di = 0.5 * (z[re] - cr), 0.5 * (z[im] - ci)
+        o_r = w[0] * di - w[1] * (-dr)                              # O_k = W_N^k · d/i (complex_mul's order)
+        o_i = w[0] * (-dr) + w[1] * di
+        return er - o_r, -(ei - o_i), er + o_r, ei + o_i
+
+    @ti.func
+    def store_bin_pair(self, scratch: ti.template(), lanes: ti.template(), src: ti.template(), f, g, k,
+                       complex_out: ti.template(), guarded: ti.template(), lane):
         """X_k and X_{M−k} (k = 0 … M/2) from Z = FFT_M(z) (real-input FFT identity):
         E_k = (Z_k + conj Z_{M−k})/2,  O_k = (Z_k − conj Z_{M−k})/(2i),  X_k = E_k + W_N^k O_k,
         and, since E_{M−k} = conj E_k, O_{M−k} = conj O_k, W_N^{M−k} = −conj W_N^k:
         X_{M−k} = conj(E_k − W_N^k O_k).  One load of each Z and of W for two bins.  X_{M−k} is
-        stored first, so at k = M/2 (both the same bin) X_k is the value kept."""
-        src = ti.static(len(self.passes) % 2)
-        z = self.frame_value[self.scratch(g, src, k & (self.half - 1))]
-        zc = self.frame_value[self.scratch(g, src, (self.half - k) & (self.half - 1))]
-        zc[1] = -zc[1]
-        even = 0.5 * (z + zc)
-        d = 0.5 * (z - zc)
-        odd = complex_mul(self.root_value[k], ti.Vector([d[1], -d[0]]))      # W_N^k · d/i
+        stored first, so at k = M/2 (both the same bin) X_k is the value kept.
+
+        Buffer ``src`` of slot g of ``scratch`` holds Z of ``lanes`` frames, f the first.  ``guarded``:
+        lane ``lane`` only (frame f + lane), its magnitudes by ``hypot``, right for any square.  Otherwise every lane, by the
+        plain sqrt(re² + im²) with no branch (so the lanes vectorise), which is ``hypot``'s value
+        wherever the square lies in its safe range; returns 1 where some lane's square does not (the
+        caller then stores those bins again, guarded), else 0."""
+        z = scratch[self.scratch(g, src, k & (self.half - 1))]
+        zc = scratch[self.scratch(g, src, (self.half - k) & (self.half - 1))]
+        w = self.root_value[k]
         tiny, huge = ti.static(self.safe_square)
-        mirror = even - odd
-        mirror[1] = -mirror[1]
-        value = even + odd
-        self.bin_magnitude[f, self.half - k] = hypot(mirror[0], mirror[1], tiny, huge)
-        self.bin_magnitude[f, k] = hypot(value[0], value[1], tiny, huge)
-        if ti.static(complex_out):
-            self.bin_value[f, self.half - k] = mirror
-            self.bin_value[f, k] = value
+        unsafe = 0
+        if ti.static(guarded):
+            mr, mi, vr, vi = self.bin_pair(z, zc, w, lane, lanes + lane)
+            self.bin_magnitude[f + lane, self.half - k] = hypot(mr, mi, tiny, huge)
+            self.bin_magnitude[f + lane, k] = hypot(vr, vi, tiny, huge)
+            if ti.static(complex_out):
+                self.bin_value[f + lane, self.half - k] = ti.Vector([mr, mi])
+                self.bin_value[f + lane, k] = ti.Vector([vr, vi])
+        else:
+            for j in ti.static(range(lanes)):
+                mr, mi, vr, vi = self.bin_pair(z, zc, w, j, lanes + j)
+                s_m = mr * mr + mi * mi
+                s_v = vr * vr + vi * vi
+                self.bin_magnitude[f + j, self.half - k] = ti.sqrt(s_m)
+                self.bin_magnitude[f + j, k] = ti.sqrt(s_v)
+                unsafe |= ti.select((s_m >= tiny) & (s_m <= huge) & (s_v >= tiny) & (s_v <= huge), 0, 1)
+                if ti.static(complex_out):
+                    self.bin_value[f + j, self.half - k] = ti.Vector([mr, mi])
+                    self.bin_value[f + j, k] = ti.Vector([vr, vi])
+        return unsafe
 
     # ---- kernels (one top-level parallel loop each) ------------------------------------
 
@@ -406,45 +462,55 @@ class FourierTransform:
 
     @ti.kernel
     def fft_by_frame_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
-        """Whole FFT of one frame per thread: the windowed load fused into pass 0, the passes, the bins."""
-        for g in range(frames):
-            f = frame_offset + g
-            if ti.static(len(self.passes) == 0):
-                self.load_packed(f, g)
+        """Whole FFT of LANES frames per thread, side by side: the windowed load fused into pass 0, the
+        passes, the bins (plain magnitudes, then the group's again by ``hypot`` where a square is not
+        safe: digital silence, and the zero frames past the last).  frame_offset is a multiple of LANES.
+
+        The last pass multiplies by its twiddles W^0 = 1 like the others: a body of its own without
+        them (as the stage layout has) cost more compile time here than it saved (docs/benchmarks.md)."""
+        L = ti.static(LANES)
+        plan = ti.static(self.passes["frame"])
+        final = ti.static(len(plan) % 2)                                # the buffer the last pass wrote
+        for g in range((frames + L - 1) // L):
+            f = frame_offset + g * L
+            if ti.static(len(plan) == 0):
+                self.load_packed(self.lane_value, L, f, g)
             else:
-                for i in range(self.half >> self.passes[0]):
-                    self.stockham_pass(f, g, i, self.passes[0], True, len(self.passes) == 1, 0, 0)
-            for group in ti.static(pass_groups(self.passes)):           # runs of passes of one radix
+                for i in range(self.half >> plan[0]):
+                    self.stockham_pass(self.lane_value, L, f, g, i, plan[0], True, False, 0, 0)
+            for group in ti.static(pass_groups(plan)):                  # runs of passes of one radix
                 bits, first_pass, count, log_s = ti.static(group)
-                ends = ti.static(first_pass + count == len(self.passes))  # the run holding the last pass
-                for j in range(count - ends):
+                for j in range(count):
                     for i in range(self.half >> bits):
-                        self.stockham_pass(f, g, i, bits, False, False, log_s + j * bits, (first_pass + j) % 2)
-                if ti.static(ends):
-                    for i in range(self.half >> bits):
-                        self.stockham_pass(f, g, i, bits, False, True, log_s + (count - 1) * bits,
-                                           (first_pass + count - 1) % 2)
+                        self.stockham_pass(self.lane_value, L, f, g, i, bits, False, False, log_s + j * bits,
+                                           (first_pass + j) % 2)
+            unsafe = 0
             for k in range(self.half // 2 + 1):
-                self.store_bin_pair(f, g, k, complex_out)
+                unsafe |= self.store_bin_pair(self.lane_value, L, final, f, g, k, complex_out, False, 0)
+            if unsafe != 0:
+                for j in range(L):
+                    for k in range(self.half // 2 + 1):
+                        self.store_bin_pair(self.lane_value, L, final, f, g, k, complex_out, True, j)
 
     @ti.kernel
     def pass_kernel(self, frame_offset: ti.i32, frames: ti.i32, bits: ti.template(), first: ti.template(),
                     last: ti.template(), log_s: ti.i32, src: ti.i32):
         """One Stockham pass of every frame: one thread per butterfly group (stage layout)."""
         for g, i in ti.ndrange(frames, self.half >> bits):
-            self.stockham_pass(frame_offset + g, g, i, bits, first, last, log_s, src)
+            self.stockham_pass(self.frame_value, 1, frame_offset + g, g, i, bits, first, last, log_s, src)
 
     @ti.kernel
     def load_kernel(self, frame_offset: ti.i32, frames: ti.i32):
         """z_t of every frame into buffer 0 (stage layout, M = 1 only: otherwise pass 0 loads)."""
         for g in range(frames):
-            self.load_packed(frame_offset + g, g)
+            self.load_packed(self.frame_value, 1, frame_offset + g, g)
 
     @ti.kernel
     def bins_kernel(self, frame_offset: ti.i32, frames: ti.i32, complex_out: ti.template()):
         """Bins k and M − k and their magnitudes from the last pass's buffer (stage layout)."""
         for g, k in ti.ndrange(frames, self.half // 2 + 1):
-            self.store_bin_pair(frame_offset + g, g, k, complex_out)
+            self.store_bin_pair(self.frame_value, 1, ti.static(len(self.passes["stage"]) % 2), frame_offset + g, g,
+                                k, complex_out, True, 0)
 
     # ---- launchers ---------------------------------------------------------------------
 
@@ -485,17 +551,30 @@ class FourierTransform:
         if frames == 0:
             return
         complex_out = bool(complex_out)
+        if method == "fft":
+            if layout == "frame" and frame_offset % LANES:
+                raise ValueError(f"frame_offset must be a multiple of {LANES} in the frame layout (got {frame_offset})")
+            self._allocate_scratch(layout)
         if method == "dft":
             self.dft_kernel(frame_offset, frames, complex_out)
         elif layout == "frame":
             self.fft_by_frame_kernel(frame_offset, frames, complex_out)
         else:
-            if not self.passes:
+            plan = self.passes["stage"]
+            if not plan:
                 self.load_kernel(frame_offset, frames)
-            for p_index, bits in enumerate(self.passes):
-                self.pass_kernel(frame_offset, frames, bits, p_index == 0, p_index == len(self.passes) - 1,
-                                 sum(self.passes[:p_index]), p_index % 2)
+            for p_index, bits in enumerate(plan):
+                self.pass_kernel(frame_offset, frames, bits, p_index == 0, p_index == len(plan) - 1,
+                                 sum(plan[:p_index]), p_index % 2)
             self.bins_kernel(frame_offset, frames, complex_out)
+
+    def _allocate_scratch(self, layout: str) -> None:
+        """The layout's ping-pong scratch, at its first run (once per transform)."""
+        size = max(1, 2 * max(self.half, 1))
+        if layout == "frame" and self.lane_value is None:
+            self.lane_value = ti.Vector.field(2 * LANES, self.real, -(-self.batch // LANES) * size)
+        if layout == "stage" and self.frame_value is None:
+            self.frame_value = ti.Vector.field(2, self.real, self.batch * size)
 
     def run(self, samples: np.ndarray | None = None, method: str = "auto", layout: str = "auto",
             complex_out: bool = False) -> None:
@@ -508,11 +587,11 @@ class FourierTransform:
 
     def magnitudes(self) -> np.ndarray:
         """|X_fk| as float64 (frames, N/2+1)."""
-        return self.bin_magnitude.to_numpy().astype(np.float64, copy=False)
+        return self.bin_magnitude.to_numpy()[: self.frames].astype(np.float64)
 
     def spectrum(self) -> np.ndarray:
         """X_fk as complex128 (frames, N/2+1); needs a run with ``complex_out``."""
-        value = self.bin_value.to_numpy().astype(np.float64, copy=False)
+        value = self.bin_value.to_numpy()[: self.frames].astype(np.float64)
         return value[..., 0] + 1j * value[..., 1]
 
 

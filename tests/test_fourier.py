@@ -7,9 +7,10 @@ a direct DFT's like c·eps·√N (twiddles are rounded once from float64, so c i
 eps = 2^-23, c = 8: FFT 8·eps·log2(4096) = 1.1e-5, DFT 8·eps·√1024 = 3.1e-5 in the worst
 case; measured f32 errors are 1.5e-7 (FFT, N ≤ 16384) and 6e-7 (DFT, N = 1024), so the
 issue's 1e-5 holds for the sizes tested here (see docs/fourier.md).  f64: 8·eps·√4096 = 1e-13.
-The FFT runs in radix-8 passes (an 8-point DFT in registers per butterfly group): the same
-log2 N levels of butterflies, each rounding as a radix-2 one would, with the twiddles rounded
-once, so the c·eps·log2 N bound holds unchanged; N = 2 (no pass) and 8 (one radix-4 pass) are cases.
+The FFT runs in passes of radix ≤ 8 ("stage") or ≤ 4 ("frame", four frames side by side): a
+radix-R DFT in registers per butterfly group, the same log2 N levels of butterflies, each rounding
+as a radix-2 one would, with the twiddles rounded once, so the c·eps·log2 N bound holds unchanged;
+N = 2 (no pass) and 8 (a radix-2 and a radix-4 pass, or one radix-4 pass) are cases.
 """
 from __future__ import annotations
 
@@ -115,6 +116,46 @@ def test_load_rounds_float64_samples_as_numpy_does():
     transform = fourier.FourierTransform(x.size, 64, 32, "hann")
     transform.load(x)
     assert np.array_equal(transform.sample_value.to_numpy()[:x.size].view(np.uint32), x.astype(np.float32).view(np.uint32))
+
+
+@pytest.mark.parametrize("precision", ["f32", "f64"])
+def test_magnitudes_hold_over_the_whole_range_in_every_lane(precision):
+    # The "frame" layout takes |X| = sqrt(re² + im²) plainly for LANES frames at a time, and stores a
+    # group's bins again by the scaled hypot where some square leaves [2^-100, 2^100] (f64: 2^∓1000):
+    # a frame whose squares under- or overflow must still get |X̂| to round-off, next to ordinary
+    # frames in the same group of lanes.  Reference: |numpy.fft.rfft| (float64) per frame, relative
+    # to the frame's norm, bound as test_transforms_match_numpy_fft_on_random_signals.
+    runtime_for("cpu", precision)
+    from sim import fourier
+    tiny, huge = (1e-30, 1e25) if precision == "f32" else (1e-160, 1e150)
+    n, hop = 64, 64
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1.0, 1.0, 11 * n)                           # 11 frames: two full groups and a part
+    for f, scale in ((1, tiny), (5, huge), (6, 0.0), (10, tiny)):
+        x[f * n:(f + 1) * n] *= scale                             # one quiet, loud or silent frame per group
+    ref = np.abs(fourier.spectrum_reference(x, n, hop, "hann"))
+    got = fourier.spectrogram(x, n, hop, "hann", "fft", "frame")
+    norm = np.maximum(np.linalg.norm(ref, axis=1), np.finfo(float).tiny)
+    err = np.linalg.norm(got - ref, axis=1) / norm
+    assert got.shape == ref.shape
+    assert np.all(err[np.arange(11) != 6] <= ISSUE_BOUND[precision]), err
+    assert np.all(got[6] == 0.0)                                  # digital silence: exact zeros
+
+
+def test_lanes_across_batches_equal_one_frame_at_a_time():
+    # More frames than one batch (FRAME_BATCH), in groups of LANES: every frame's magnitudes equal
+    # those of the same frame transformed alone (a clip of just its samples), bit for bit: a lane's
+    # arithmetic does not depend on its neighbours, its group or its batch.
+    runtime_for("cpu", "f32")
+    from sim import fourier
+    n, hop = 8, 4
+    frames = fourier.FRAME_BATCH + 2 * fourier.LANES + 1
+    x = np.random.default_rng(9).uniform(-1.0, 1.0, (frames - 1) * hop + n)
+    got = fourier.spectrogram(x, n, hop, "hann", "fft", "frame")
+    assert got.shape[0] == frames
+    for f in (0, 1, fourier.LANES + 2, fourier.FRAME_BATCH - 1, fourier.FRAME_BATCH, frames - 1):
+        alone = fourier.spectrogram(x[f * hop: f * hop + n], n, hop, "hann", "fft", "frame")
+        assert np.array_equal(got[f], alone[0]), f
 
 
 def test_framing_zero_pads_the_last_frame():
