@@ -51,9 +51,11 @@ def load_before(tree: str):
         sys.modules["sim.fourier"], sim.fourier = saved, saved
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("before", help="a checkout whose sim/features.py is the 'before'")
+def start(doc: str, what: str):
+    """The A/B scripts' command line (BEFORE_TREE [--threads T] [--pin CORE] [--repeats R]), the
+    process pinned where asked, Taichi started on cpu in f32: (args, runtime)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("before", help=f"a checkout whose {what} is the 'before'")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--pin", type=int, default=None, metavar="CORE",
                     help="run the process (and Taichi's threads) on this core only: steadier figures on "
@@ -62,7 +64,11 @@ def main() -> None:
     a = ap.parse_args()
     if a.pin is not None:
         os.sched_setaffinity(0, {a.pin})      # before ti.init: its threads inherit the mask
-    rt = runtime.init("cpu", "f32", threads=a.threads)
+    return a, runtime.init("cpu", "f32", threads=a.threads)
+
+
+def main() -> None:
+    a, rt = start(__doc__, "sim/features.py (and sim/fourier.py)")
     old = load_before(a.before)
     x = bf.music_like(int(bf.SAMPLE_RATE * bf.SECONDS))
     cfg = features.FeatureConfig()

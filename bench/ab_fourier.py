@@ -13,8 +13,6 @@ magnitudes, relative to the largest magnitude.
 # ruff: noqa: B023 -- each timing lambda is called inside its own loop iteration
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import os
 import sys
 from pathlib import Path
@@ -26,31 +24,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_features as bf  # noqa: E402
+from ab_features import load_module, start  # noqa: E402
 from timing import timed_together  # noqa: E402
 
-from sim import features, fourier, runtime  # noqa: E402
-
-
-def load_before(tree: str):
-    path = Path(tree) / "sim" / "fourier.py"
-    spec = importlib.util.spec_from_file_location("sim.fourier_before", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from sim import features, fourier  # noqa: E402
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("before", help="a checkout whose sim/fourier.py is the 'before'")
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--pin", type=int, default=None, metavar="CORE",
-                    help="run the process (and Taichi's threads) on this core only (use with --threads 1)")
-    ap.add_argument("--repeats", type=int, default=31)
-    a = ap.parse_args()
-    if a.pin is not None:
-        os.sched_setaffinity(0, {a.pin})      # before ti.init: its threads inherit the mask
-    rt = runtime.init("cpu", "f32", threads=a.threads)
-    old = load_before(a.before)
+    a, rt = start(__doc__, "sim/fourier.py")
+    old = load_module(a.before, "fourier")
     x = bf.music_like(int(bf.SAMPLE_RATE * bf.SECONDS))
     cfg = features.FeatureConfig()
     n, hop = cfg.frame_size, cfg.hop
