@@ -51,8 +51,9 @@ METHODS = ("auto", "fft", "dft")
 LAYOUTS = ("auto", "frame", "stage")
 FRAME_BATCH = 2048          # frames per batch of scratch buffers (2 × 2048 × N/2 complex)
 RADIX_BITS = 3              # "stage" layout: FFT passes of radix ≤ 2^3 = 8 (against 2, 4, 16: docs/fourier.md)
-FRAME_RADIX_BITS = 2        # "frame" layout: radix ≤ 4, its LANES frames side by side (against 8 and 1, 2, 8
-LANES = 4                   # lanes: docs/benchmarks.md, "The FFT four frames at a time")
+FRAME_RADIX_BITS = 2        # "frame" layout: radix ≤ 4 (against 2 and 8, four lanes) ...
+LANES = 4                   # ... for this many frames side by side (against 1, 2, 8): docs/benchmarks.md,
+                            # "The FFT four frames at a time"
 
 
 # --------------------------------------------------------------------------------------
