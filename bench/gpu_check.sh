@@ -4,7 +4,8 @@
 # download command, run beforehand on a machine with network), then in one go, well inside
 # 10 minutes:
 #   1. the correctness tests that matter on cuda (arch matrix cpu + cuda),
-#   2. the benchmark scenes timed on cuda and cpu in the same run,
+#   2. the audio features on cuda (against numpy's rfft in the same process) and the benchmark
+#      scenes timed on cuda and cpu in the same run,
 #   3. a table in $OUT (or the folder given as $1).
 # Usage: bash bench/gpu_check.sh [OUT_DIR]
 set -uo pipefail
@@ -37,6 +38,8 @@ a, b = np.load("/tmp/gc_cpu/state.npz"), np.load("/tmp/gc_cuda/state.npz")
 print("cpu vs cuda max |dx| =", float(np.abs(a["x"] - b["x"]).max()))
 PY
   fi
+  echo "== audio features on cuda (issue 10: against numpy's rfft of the prepared frames, same process)"
+  timeout 90 python3 bench/bench_features.py --arch cuda --repeats 5 2>&1 | tail -14
   echo "== benchmark scenes, cuda and cpu in the same run"
   for s in scenes/drop.toml scenes/pile.toml scenes/dam_break.toml; do
     timeout 150 python3 -m app.cli bench "$s" --arch cuda,cpu --frames 10 --repeats 2 \
