@@ -206,6 +206,12 @@ def scaled_hypot(a, b):
 
 
 @ti.func
+def safe_square(s, tiny: ti.template(), huge: ti.template()):
+    """Whether a sum of squares s lies in ``hypot``'s safe range tiny ≤ s ≤ huge (false for NaN)."""
+    return (s >= tiny) & (s <= huge)
+
+
+@ti.func
 def hypot(a, b, tiny: ti.template(), huge: ti.template()):
     """sqrt(a² + b²): the plain form where the sum of squares is safe, else ``scaled_hypot``.
 
@@ -215,7 +221,7 @@ def hypot(a, b, tiny: ti.template(), huge: ti.template()):
     division; the scaled one two divisions (it ran on every bin before)."""
     s = a * a + b * b
     result = ti.sqrt(s)
-    if not (s >= tiny and s <= huge):       # also NaN / inf: the scaled form decides
+    if not safe_square(s, tiny, huge):      # also NaN / inf: the scaled form decides
         result = scaled_hypot(a, b)
     return result
 
@@ -370,9 +376,10 @@ class FourierTransform:
                 y[j] = v[j, u]
             if ti.static(not last):                         # the last pass has p = 0: W^0 = 1
                 w = self.root_value[2 * s * t * p]
-                for j in ti.static(range(lanes)):           # complex_mul's order, lane by lane
-                    y[j] = v[j, u] * w[0] - v[lanes + j, u] * w[1]
-                    y[lanes + j] = v[j, u] * w[1] + v[lanes + j, u] * w[0]
+                for j in ti.static(range(lanes)):           # lane by lane
+                    yj = complex_mul(ti.Vector([v[j, u], v[lanes + j, u]]), w)
+                    y[j] = yj[0]
+                    y[lanes + j] = yj[1]
             scratch[self.scratch(g, 1 - src, q + s * (R * p + t))] = y
 
     @ti.func
@@ -392,9 +399,8 @@ class FourierTransform:
         cr, ci = zc[re], -zc[im]                                    # conj Z_{M−k}
         er, ei = 0.5 * (z[re] + cr), 0.5 * (z[im] + ci)             # E_k
         dr, di = 0.5 * (z[re] - cr), 0.5 * (z[im] - ci)
-        o_r = w[0] * di - w[1] * (-dr)                              # O_k = W_N^k · d/i (complex_mul's order)
-        o_i = w[0] * (-dr) + w[1] * di
-        return er - o_r, -(ei - o_i), er + o_r, ei + o_i
+        odd = complex_mul(w, ti.Vector([di, -dr]))                  # O_k = W_N^k · d/i
+        return er - odd[0], -(ei - odd[1]), er + odd[0], ei + odd[1]
 
     @ti.func
     def store_bin_pair(self, scratch: ti.template(), lanes: ti.template(), src: ti.template(), f, g, k,
@@ -429,7 +435,7 @@ class FourierTransform:
                 s_v = vr * vr + vi * vi
                 self.bin_magnitude[f + j, self.half - k] = ti.sqrt(s_m)
                 self.bin_magnitude[f + j, k] = ti.sqrt(s_v)
-                unsafe |= ti.select((s_m >= tiny) & (s_m <= huge) & (s_v >= tiny) & (s_v <= huge), 0, 1)
+                unsafe |= ti.select(safe_square(s_m, tiny, huge) & safe_square(s_v, tiny, huge), 0, 1)
                 if ti.static(complex_out):
                     self.bin_value[f + j, self.half - k] = ti.Vector([mr, mi])
                     self.bin_value[f + j, k] = ti.Vector([vr, vi])
@@ -571,7 +577,7 @@ class FourierTransform:
 
     def _allocate_scratch(self, layout: str) -> None:
         """The layout's ping-pong scratch, at its first run (once per transform)."""
-        size = max(1, 2 * max(self.half, 1))
+        size = 2 * self.half                            # frame_size ≥ 2: M ≥ 1
         if layout == "frame" and self.lane_value is None:
             self.lane_value = ti.Vector.field(2 * LANES, self.real, -(-self.batch // LANES) * size)
         if layout == "stage" and self.frame_value is None:
