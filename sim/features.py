@@ -616,12 +616,15 @@ class FeatureKernels:
         """Zero the state that links blocks (a new clip or stream starts)."""
         self.reset_kernel()
 
+    def _check_frames(self, frames: int) -> None:
+        if not 0 <= frames <= self.capacity:
+            raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
+
     def run(self, magnitude, samples, frames: int, frame_base: int, valid_samples: int, final: bool,
             fresh: bool = False) -> None:
         """Features of frames 0 … frames−1 of ``magnitude`` (global frame index frame_base + g).
         ``fresh``: a new clip, as if ``reset()`` ran first (without its launch)."""
-        if not 0 <= frames <= self.capacity:
-            raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
+        self._check_frames(frames)
         self.frame_kernel(magnitude, samples, frames, valid_samples, int(fresh))
         self.column_state_kernel(magnitude, frames, frame_base, 1 if final else 0, int(fresh))
 
@@ -630,8 +633,7 @@ class FeatureKernels:
 
         rows: the per-frame outputs of the first ``frames`` rows as float64 arrays; decided: per
         column, (frames, strengths, deciding frame or −1) of the onsets the run decided."""
-        if not 0 <= frames <= self.capacity:
-            raise ValueError(f"frames must be in 0 … {self.capacity} (got {frames})")
+        self._check_frames(frames)
         self.export_kernel(frames, self.real_out, self.int_out)
         W, C, B, E = self.row_width, self.columns, self.bands, self.events
         row = self.real_out[: frames * W].reshape(frames, W).astype(np.float64)

@@ -1072,7 +1072,6 @@ class ImpulseSolver:
         self.no_collider_restitution = ti.field(real, 1)      # e = 0 when the caller gives none
         self._no_impulse = ti.field(real, self.contact_capacity)   # zeros: mark_live without warm start
         self.contact_impulse = self.contact_impulses.contact_impulse  # [N s] accumulated Eq. 11 impulse
-        self.last_sweeps = 0
         self._sweep_counter = None          # the field holding the last collision solve's sweeps
         self.shock_changed = 0
 
@@ -1132,7 +1131,6 @@ class ImpulseSolver:
         sweeps = int(counter[None]) if read else None                 # host read: the return value
         if last:
             op.finish(state, clusters)
-        self.last_sweeps = sweeps
         return sweeps
 
     def sweeps_used(self) -> int:

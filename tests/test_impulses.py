@@ -79,7 +79,7 @@ def test_linear_momentum_conserved(precision, rel_tol):
     impulses = 0
     for _ in range(60):
         hn.step()
-        impulses += hn.solver.last_sweeps > 0
+        impulses += hn.solver.sweeps_used() > 0
         assert np.all(hn.contacts.contact_b.to_numpy()[: hn.contacts.count()] >= 0), "reached a wall"
     assert impulses > 20, "too few collisions to test anything"
     assert np.max(np.abs(hn.momentum() - p0)) <= rel_tol * scale
@@ -160,7 +160,7 @@ def test_elastic_gas_keeps_energy():
     worst = 0.0
     collisions = 0
     for _ in range(300):
-        collisions += hn.solver.last_sweeps > 0
+        collisions += hn.solver.sweeps_used() > 0
         hn.step()
         worst = max(worst, abs(hn.kinetic_energy() - e0) / e0)
     assert collisions > 100, "too few collisions to test anything"
