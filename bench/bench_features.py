@@ -74,19 +74,14 @@ def takes_fresh(kernels) -> bool:
     return "fresh" in inspect.signature(type(kernels).run).parameters
 
 
-def samples_of(transform):
-    """What the feature kernels read the samples from (older checkouts: the ``sample_value`` field)."""
-    return transform.source if hasattr(transform, "source") else transform.sample_value
-
-
 def run_fresh(kernels, transform, n_samples: int) -> None:
     """The kernels over every frame of a new clip (older checkouts: ``reset()`` first)."""
     if takes_fresh(kernels):
-        kernels.run(transform.bin_magnitude, samples_of(transform), transform.frames, 0, n_samples, final=True,
+        kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, n_samples, final=True,
                     fresh=True)
     else:
         kernels.reset()
-        kernels.run(transform.bin_magnitude, samples_of(transform), transform.frames, 0, n_samples, final=True)
+        kernels.run(transform.bin_magnitude, transform.sample_value, transform.frames, 0, n_samples, final=True)
 
 
 def fetch(kernels, frames: int):
@@ -114,7 +109,7 @@ def parts(x, frames, transform, kernels, repeats, rt, load_start) -> None:
         "FFT kernel(s), magnitudes only": synced(lambda: transform.run_frames(transform.frames, "auto",
                                                                              features.stft_layout())),
         "feature frame kernel (rms, centroid, energy, flux)": synced(lambda: kernels.frame_kernel(
-            transform.bin_magnitude, samples_of(transform), transform.frames, x.size, *extra)),
+            transform.bin_magnitude, transform.sample_value, transform.frames, x.size, *extra)),
         "feature column-state kernel (smoothing, onsets)": synced(lambda: kernels.column_state_kernel(
             transform.bin_magnitude, transform.frames, 0, 1, *extra)),
         "rows and onsets copied to the host": lambda: fetch(kernels, transform.frames),
