@@ -17,7 +17,11 @@ PHASE = {"fall": "free fall (frames 2+: the block lands at frame ~8)", "dam": "c
 TIME_MARGIN = 0.9
 """A setting dominates the default only if it is at least 10 % faster (CPU time) at no more
 error, or has at least 10 % less error at no more time: CPU times on the shared VM move by ~10 %
-between runs of the same setting."""
+between runs of the same setting.  Where the repeats' times are known (``dominators``'s
+``runs``), "faster" also needs every repeat of the setting faster than every repeat of the
+default: the 2026-12-25 suite had settings that run the very same steps as the default (the
+iteration cap of a two-body collision that converges in one sweep) 12-20 % faster by their
+medians of 3, in runs of 0.05-0.1 s.  "No more time" stays the medians' comparison."""
 
 
 def _mib(n) -> str:
@@ -43,11 +47,23 @@ def pareto_front(points: list[tuple[float, float]]) -> list[int]:
     return front
 
 
-def dominators(points, i: int) -> list[int]:
-    """Points that beat point ``i`` by more than the noise (TIME_MARGIN)."""
+def dominators(points, i: int, runs=None) -> list[int]:
+    """Points that beat point ``i`` by more than the noise (TIME_MARGIN).  ``runs``: per point
+    the times of its repeats (``points`` holds their medians), or None where unknown; a point's
+    time range is then its repeats' (``TIME_MARGIN``'s docstring)."""
+    def span(k):
+        r = runs[k] if runs is not None and runs[k] else None
+        return (min(r), max(r)) if r else (points[k][0], points[k][0])
     t, e = points[i]
-    return [j for j, (t2, e2) in enumerate(points) if j != i and
-            ((t2 < TIME_MARGIN * t and e2 <= e) or (e2 < TIME_MARGIN * e and t2 <= t))]
+    lo = span(i)[0]
+    out = []
+    for j, (t2, e2) in enumerate(points):
+        if j == i:
+            continue
+        faster = t2 < TIME_MARGIN * t and span(j)[1] < lo
+        if (faster and e2 <= e) or (e2 < TIME_MARGIN * e and t2 <= t):
+            out.append(j)
+    return out
 
 
 def sweep_points(doc) -> dict:
@@ -74,7 +90,7 @@ def defaults_verdict(rows) -> tuple[str, list]:
     idx = next((i for i, r in enumerate(rows) if r["setting"] == "default" and r["precision"] == "f32"), None)
     if idx is None:
         return "no default row", front
-    beat = dominators(pts, idx)
+    beat = dominators(pts, idx, [r.get("cpu_s_per_simulated_s_runs") for r in rows])
     if not beat:
         strict = "on the front" if idx in front else "within the noise of the front"
         return strict, front
@@ -110,15 +126,18 @@ def sweep_tables(doc) -> list[str]:
         n = next((res["particles"] for res in doc["sweep"] if res.get("case") == case and "particles" in res), "?")
         lines += ["", f"#### {case} ({n} particles; Pareto error: `{PRIMARY_ERROR[case]}`) — default: {verdict}", ""]
         keys = sorted({k for r in rows for k in r["errors"] if k != "nonfinite"})
-        lines.append("| setting | precision | steps | CPU s / simulated s | ms/step | front | "
+        lines.append("| setting | precision | steps | CPU s / simulated s | range | ms/step | front | "
                      + " | ".join(keys) + " |")
-        lines.append("|" + "---|" * (6 + len(keys)))
+        lines.append("|" + "---|" * (7 + len(keys)))
         for i, r in enumerate(sorted(range(len(rows)), key=lambda j: rows[j]["cpu_s_per_simulated_s"])):
             row = rows[r]
             mark = "yes" if r in front else ""
             name = f"**{row['setting']}**" if row["setting"] == "default" else row["setting"]
+            runs = row.get("cpu_s_per_simulated_s_runs") or []
+            span = f"{min(runs):.3g}–{max(runs):.3g}" if len(runs) > 1 else "—"
             lines.append(f"| {name} | {row['precision']} | {row['steps']} | {row['cpu_s_per_simulated_s']:.3g} | "
-                         f"{row['ms_per_step']:.2f} | {mark} | " + " | ".join(_g(row["errors"].get(k)) for k in keys) + " |")
+                         f"{span} | {row['ms_per_step']:.2f} | {mark} | "
+                         + " | ".join(_g(row["errors"].get(k)) for k in keys) + " |")
     return lines
 
 
@@ -246,7 +265,9 @@ def write_report(doc, out: Path, docs: Path | None) -> Path:
                   "than wall time); the per-step health reads are not timed. `front`: on the Pareto front of CPU time "
                   "against the case's error (f32 and f64 rows together). A default counts as dominated only by a "
                   f"setting at least {100 * (1 - TIME_MARGIN):.0f} % faster at no more error, or with at least "
-                  f"{100 * (1 - TIME_MARGIN):.0f} % less error at no more time.", "",
+                  f"{100 * (1 - TIME_MARGIN):.0f} % less error at no more time (medians); with its repeats "
+                  "timed, faster also means every repeat of the setting faster than every repeat of the default "
+                  "(the CPU s / simulated s column is the median, `range` the repeats' fastest and slowest).", "",
                   "![pareto](bench_pareto.png)"] + sweep_tables(doc) + [""]
         errs = [r for r in doc["sweep"] if "error" in r]
         lines += [f"- sweep {r.get('case')} {r.get('precision')}: error: {r['error']}" for r in errs]

@@ -169,6 +169,7 @@ def sweep_worker(case: str, precision: str, labels: list[str], reference_path: s
         wall = float(np.median([t for _, t in runs[label]]))
         row.update({"repeats": len(runs[label]), "cpu_s": cpu, "wall_s": wall,
                     "cpu_s_per_simulated_s": cpu / row["simulated_s"], "wall_s_per_simulated_s": wall / row["simulated_s"],
+                    "cpu_s_per_simulated_s_runs": [c / row["simulated_s"] for c, _ in runs[label]],
                     "ms_per_step": 1e3 * wall / row["steps"]})
     rows = list(rows.values())
     return {"case": case, "precision": precision, "particles": w.capacity, "rows": rows, "peak_rss": peak_rss()}

@@ -41,6 +41,19 @@ def test_dominators_ignore_differences_inside_the_timing_noise():
     assert dominators(pts, 0) == [2, 4]
 
 
+def test_dominators_weigh_time_against_the_spread_of_the_repeats():
+    # with the repeats' times known, "faster" needs every repeat of the setting faster than every
+    # repeat of point 0; "no more time" (for less error) compares the medians
+    pts = [(1.0, 1e-3), (0.5, 1e-3), (0.5, 1e-3), (1.0, 0.5e-3), (1.1, 0.5e-3)]
+    runs = [[0.8, 1.0, 1.2],
+            [0.4, 0.5, 0.9],      # half the median time, but a repeat slower than point 0's fastest
+            [0.45, 0.5, 0.55],    # every repeat faster: dominates
+            [0.7, 1.0, 1.3],      # half the error at the same median time: dominates
+            [0.9, 1.1, 1.2]]      # half the error, 1.1x the median time: no
+    assert dominators(pts, 0, runs) == [2, 3]
+    assert dominators(pts, 0, [None] * 5) == [1, 2, 3]      # unknown repeats: the medians alone
+
+
 def test_two_body_answer_keeps_momentum_and_follows_newtons_restitution_law():
     m, v, e = (1e-3, 4e-3), (1.5, -0.5), 0.5
     v1, v2 = two_body_answer(m, v, e)
