@@ -29,7 +29,12 @@ for 5 m/s although nothing in it moves relative to anything else.  Each build ta
 cheaper of two frames, measured on the device: c = 0 (the colliders' frame) and c = the
 mid-range of the velocities per axis, ``(min v + max v) / 2``; it keeps the one with the
 smaller sum of relative speeds.  The choice changes which pairs are *candidates*, never which
-are contacts (the narrow phase's test is exact), so results do not depend on it.
+are contacts (the narrow phase's test is exact).  It may change which particle of a pair owns
+it, and with that which of the narrow phase's two inlined copies of the pair test (an owner's
+list, or a grid scan again for owners of more than ``OWNER_LIST``) writes the contact: the same
+values up to the last bit, since Taichi's fast math rounds the two copies differently (an
+impact time 1 ulp apart in f32 under another split ratio; docs/benchmarks.md, "The fountain's
+pool step").  Each configuration is deterministic.
 
 Levels (mixed radii stay exact and bounded in memory).  The cell size of level 0 is
 ``c0 = 2 min(e_max, split_ratio * e_min)`` (never below ``cell_size_hint``); particles with
