@@ -91,6 +91,25 @@ def alternate(worlds, substeps, skip: int, frames: int, before=None, each_frame=
     return times, same
 
 
+def rotate(worlds, substeps: int, frames: int, before=None, after=None) -> list:
+    """The many-World form of ``alternate``: the Worlds advance ``frames`` frames of
+    ``substeps`` steps each, frame by frame, who goes first turning every frame, so the
+    machine's load falls on all alike (``before(k)`` runs before World k's frame, ``after(k)``
+    after it, untimed).  Returns per World the ms/step of every frame (the first compiles)."""
+    ms = [[] for _ in worlds]
+    order = list(range(len(worlds)))
+    for f in range(frames):
+        for k in order[f % len(order):] + order[:f % len(order)]:
+            if before is not None:
+                before(k)
+            t = time.perf_counter()
+            worlds[k].advance(substeps)
+            ms[k].append((time.perf_counter() - t) / substeps * 1e3)
+            if after is not None:
+                after(k)
+    return ms
+
+
 def ab_line(a, names, times, same, extra: str = "") -> str:
     """The result line of a one-process A/B (``alternate``): median ms/step of each variant, their
     ratio (second over first), whether the states agree bit for bit, the load."""

@@ -302,6 +302,7 @@ def _packs(op) -> bool:
 
 
 STREAMS = 4         # interleaved runs of a big cluster's key order (bench/bench_sweep_order.py)
+RUN = 0             # >0: interleave within blocks of STREAMS * RUN key-order contacts; 0: whole cluster
 PACKED_MIN = 256    # contacts from which a cluster's sweeps read gathered fields
 
 
@@ -320,7 +321,8 @@ class PackedClusters:
 
     def __init__(self, contact_capacity: int, real, min_contacts: int = PACKED_MIN):
         C = int(contact_capacity)
-        self.min_contacts = max(int(min_contacts), STREAMS * STREAMS)   # (S - 1) q < L: one short run
+        self.streams, self.run = STREAMS, RUN     # the visit order (read when the World is built)
+        self.min_contacts = max(int(min_contacts), self.streams * self.streams)   # (S - 1) q < L: one short run
         self.k = ti.field(ti.i32, C)              # the buffer index of gathered position j
         self.a = ti.field(ti.i32, C)
         self.b = ti.field(ti.i32, C)
@@ -333,11 +335,22 @@ class PackedClusters:
     def visit(self, pos, L):
         """Position in the visit order of key-order position ``pos`` of a cluster of L contacts
         (the S - 1 full runs have q contacts, the last r = L - (S - 1) q; visits of the last
-        run past r are holes, and the t - r of them before visit u = t S + s are skipped)."""
-        q = (L + STREAMS - 1) // STREAMS
-        s = pos // q
-        t = pos - s * q
-        return t * STREAMS + s - ti.max(0, t - (L - (STREAMS - 1) * q))
+        run past r are holes, and the t - r of them before visit u = t S + s are skipped).
+        With ``run`` > 0 (a benchmark variant, bench/ab_visit_order.py) the same inside every
+        block of S run key-order contacts, a last block of fewer than S S in key order."""
+        S = ti.static(self.streams)
+        base = 0
+        n = L
+        if ti.static(self.run > 0):
+            base = (pos // (S * self.run)) * (S * self.run)
+            n = ti.min(S * self.run, L - base)
+        v = pos - base
+        if n >= S * S:
+            q = (n + S - 1) // S
+            s = v // q
+            t = v - s * q
+            v = t * S + s - ti.max(0, t - (n - (S - 1) * q))
+        return base + v
 
     @ti.func
     def gathers(self, gs: ti.template(), c, L):
