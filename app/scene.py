@@ -64,7 +64,8 @@ class Physics:
     gravity: Vec3 = (0.0, -9.81, 0.0)     # [m/s^2]
     restitution: float = 0.5              # [-] particle-particle and default wall restitution
     restitution_threshold: float = -1.0   # [m/s] below this approach speed no bounce; <0: auto (2|g|h)
-    solver_iterations: int = 8            # Gauss-Seidel sweeps per step
+    solver_iterations: int = 8            # Gauss-Seidel sweeps per step (Eq. 11 and push-out)
+    collision_iterations: int = 0         # cap on the collision sweeps a pass; 0: auto (4 x solver_iterations)
     ccd: str = "auto"                     # auto | on | off
     max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
@@ -492,7 +493,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
     r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
                                     "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages",
                                     "speculative_reach", "speculative_shell", "shock_propagation",
-                                    "contact_slop", "collision_passes"))
+                                    "contact_slop", "collision_passes", "collision_iterations"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -527,6 +528,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         speculative_shell=r.number("speculative_shell", d.speculative_shell, ge=0, le=1),
         shock_propagation=r.boolean("shock_propagation", d.shock_propagation),
         collision_passes=r.number("collision_passes", d.collision_passes, ge=0, le=16, integer=True),
+        collision_iterations=r.number("collision_iterations", d.collision_iterations, ge=0, le=10_000, integer=True),
         contact_slop=r.number("contact_slop", d.contact_slop),
         stages=stages,
     )

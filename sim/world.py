@@ -27,6 +27,7 @@ from .impulses import closes_or_overlaps
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
+COLLISION_SWEEPS = 4   # auto cap on the collision sweeps, x solver_iterations (WorldConfig.collision_sweeps)
 
 
 class NumericalError(RuntimeError):
@@ -44,7 +45,8 @@ class WorldConfig:
     gravity: tuple = (0.0, -9.81, 0.0)          # [m/s^2]
     restitution: float = 0.5                    # [-] particle-particle
     restitution_threshold: float = -1.0         # [m/s]; <0: auto = 2 |g| h (+ tiny floor)
-    solver_iterations: int = 8
+    solver_iterations: int = 8                  # Eq. 11 and push-out sweeps a step
+    collision_iterations: int = 0               # cap on the collision sweeps; 0: auto (collision_sweeps)
     ccd: str = "auto"                           # auto | on | off
     max_push_speed: float = -1.0                # [m/s]; <0: auto (0.01 r_min / h)
     contact_slop: float = -1.0                  # [m] penetration left alone; <0: auto (0.005 r_min)
@@ -71,6 +73,18 @@ class WorldConfig:
         """The contact stage solves Eq. 11 on velocities (under gravity, or asked for with
         ``stages.contact_impulses = true``); else it is the push-out on positions alone."""
         return float(np.linalg.norm(self.gravity)) > 0 or self.stages.get("contact_impulses") is True
+
+    def collision_sweeps(self) -> int:
+        """The most collision sweeps (Eq. 9-10) a pass may take.  They stop at the first sweep
+        that applies no impulse, so the cap only bounds how far an impact travels through a
+        cluster in one step: in key order about one layer of a stack a sweep.  Auto (0):
+        ``COLLISION_SWEEPS`` x ``solver_iterations``.  Measured (docs/benchmarks.md "Where the
+        deep overlaps come from"): a 22-layer block (fall_10k) landing with a cap of 8 was not
+        stopped within the step, turned into a disordered heap and reached 1.35 r deepest
+        overlap at 40 ms a step; with 32, 3.75 % r at 18 ms."""
+        if self.collision_iterations > 0:
+            return int(self.collision_iterations)
+        return COLLISION_SWEEPS * int(self.solver_iterations)
 
     def passes(self) -> int:
         """Collision passes a step may take (``World._stage_collision_impulses``: the recheck;
@@ -478,7 +492,7 @@ class World:
             return
         rest = self.colliders.collider_restitution if self.colliders is not None else None
         passes = self.cfg.passes()
-        iterations = self.cfg.solver_iterations
+        iterations = self.cfg.collision_sweeps()
         for p in range(passes):
             if p > 0:
                 # detect from where each particle's second leg starts (CollisionImpulses.shift_to_effective)
@@ -564,7 +578,7 @@ class World:
     # calm proof on in a World built without it allocates its few fields once).
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
-    RECONFIGURABLE = ("dt", "solver_iterations", "solver_mode", "ccd", "speculative_reach",
+    RECONFIGURABLE = ("dt", "solver_iterations", "collision_iterations", "solver_mode", "ccd", "speculative_reach",
                       "speculative_shell", "collision_passes", "incremental_recheck", "skip_inert_steps",
                       "skip_calm_detection")
 
@@ -1016,6 +1030,7 @@ def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, 
         "ccd": cfg.ccd,
         "solver_mode": cfg.solver_mode,
         "solver_iterations": int(cfg.solver_iterations),
+        "collision_iterations": cfg.collision_sweeps(),
         "collision_passes": cfg.passes(),
         "deterministic": bool(cfg.deterministic),
         "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled

@@ -58,6 +58,17 @@ def runtime_for(arch: str = "cpu", precision: str = "f64", threads: int | None =
     return runtime.init(arch, precision, threads=threads)
 
 
+def world_from_scene(scene_path, precision=None):
+    """(scene, World) of a shipped scene as users run it, on the cpu at the scene's precision
+    (or ``precision``)."""
+    from app.builder import build_world
+    from app.scene import load_scene
+    scene = load_scene(scene_path)
+    runtime_for("cpu", precision or scene.meta.precision)
+    world, _ = build_world(scene)
+    return scene, world
+
+
 @pytest.fixture(params=ARCH_MATRIX)
 def arch(request) -> str:
     """Arch matrix: cpu and vulkan (lavapipe) here, cpu and cuda on a GPU machine."""

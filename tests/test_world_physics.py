@@ -20,7 +20,7 @@ import functools
 import numpy as np
 import pytest
 
-from tests.conftest import runtime_for
+from tests.conftest import SCENES, runtime_for, world_from_scene
 
 G = 9.81
 H = 1.0 / 240.0                  # [s] the shipped scenes' step (fps 60 x 4 substeps)
@@ -329,6 +329,27 @@ def test_block_collision_overlap():
     deepest = float(run["pen"].max())
     print(f"block collision: deepest overlap per step {np.round(run['pen'], 4)} r")
     assert deepest <= 0.10, deepest
+
+
+def test_a_tall_block_lands_without_deep_overlaps():
+    # Bound (physical, as test_block_collision_overlap): scenes/bench/fall_10k.toml, a cubic
+    # lattice of 22 x 22 x 22 particles (gaps of 6 % r) falls 0.3 m and lands at 2.4 m/s, 2.5 r
+    # a step (h = 1/120 s).  Its layers have no relative velocity, so each is stopped in the
+    # step it lands only if the collision sweeps carry the floor's impulse up the column: in
+    # key order about one layer a sweep, 22 sweeps for the block.  A layer stopped a step late
+    # would crash 2.5 r into the one below.  The issue allows 10 % r at any step of an impact.
+    # With the collision sweeps capped at 8 (the Eq. 11 sweep count) the block broke into a
+    # heap, 1.35 r deepest overlap; the auto cap (WorldConfig.collision_sweeps, 4 x 8 = 32)
+    # measured 3.75 % r over the same 30 frames (docs/benchmarks.md).
+    scene, w = world_from_scene(SCENES / "bench" / "fall_10k.toml")
+    assert w.cfg.collision_sweeps() >= 22
+    deepest = []
+    for _ in range(scene.meta.frames):      # 1 s: free fall, impact (frame 7), settling
+        w.advance(scene.meta.substeps)
+        deepest.append(w.contact_report()["penetration_frame_max"])
+    print(f"fall_10k: deepest overlap per frame {np.round(deepest, 4)} r")
+    assert max(deepest[7:]) > 0                                # it landed
+    assert max(deepest) <= 0.10, deepest
 
 
 # ---------------------------------------------------------------------------------------------
