@@ -9,23 +9,14 @@ import json
 import numpy as np
 import pytest
 
-from app.builder import build_world
-from app.scene import load_scene
-from tests.conftest import SCENES, SMALL_RUN_FRAMES, runtime_for
+from tests.conftest import SCENES, SMALL_RUN_FRAMES, runtime_for, world_from_scene
 from tests.test_cli import sandbox
-
-
-def _world_from(scene_path, precision=None, **overrides):
-    scene = load_scene(scene_path)
-    runtime_for("cpu", precision or scene.meta.precision)
-    world, _ = build_world(scene)
-    return scene, world
 
 
 def test_newtons_cradle_scene():
     # Reference: five equal touching balls, e = 1, no gravity: the struck chain passes the
     # impulse ball to ball, so the last ball leaves with v0 and the others keep ~0.
-    scene, w = _world_from(SCENES / "cradle.toml")
+    scene, w = world_from_scene(SCENES / "cradle.toml")
     v0 = 1.0
     for _ in range(40):                      # 40 steps of 1/240 s: 4 cm of travel, well inside the box
         w.step()
@@ -204,7 +195,7 @@ def test_pile_settles():
     # This is one trajectory of a chaotic pile: a jittered copy of it (seed 1, session 32) slipped
     # at 2.5-3 s (8.8e-5 of peak), so other rounding could meet a late slip; the shipped one is at
     # 4e-8 from 2 s on.
-    scene, w = _world_from(SCENES / "pile.toml")
+    scene, w = world_from_scene(SCENES / "pile.toml")
     assert w.state.count() >= 20_000
     steps, after = round(3.0 / w.h), round(1.0 / w.h)
     ke, pen_max, pen_mean = [], [], []
