@@ -56,6 +56,7 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         restitution_threshold=p.restitution_threshold,
         solver_iterations=p.solver_iterations,
         collision_iterations=p.collision_iterations,
+        contact_relaxation=p.contact_relaxation,
         ccd=p.ccd,
         max_push_speed=p.max_push_speed,
         contact_margin=p.contact_margin,

@@ -66,6 +66,7 @@ class Physics:
     restitution_threshold: float = -1.0   # [m/s] below this approach speed no bounce; <0: auto (2|g|h)
     solver_iterations: int = 8            # Gauss-Seidel sweeps per step (Eq. 11 and push-out)
     collision_iterations: int = 0         # cap on the collision sweeps a pass; 0: auto (4 x solver_iterations)
+    contact_relaxation: float = 1.0       # Eq. 11's over-relaxation omega (0, 1.9]; 1: Gauss-Seidel
     ccd: str = "auto"                     # auto | on | off
     max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
@@ -493,7 +494,8 @@ def _physics(ctx: _Ctx, t) -> Physics:
     r = _Reader(ctx, t, "physics", ("gravity", "restitution", "restitution_threshold", "solver_iterations",
                                     "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages",
                                     "speculative_reach", "speculative_shell", "shock_propagation",
-                                    "contact_slop", "collision_passes", "collision_iterations"))
+                                    "contact_slop", "collision_passes", "collision_iterations",
+                                    "contact_relaxation"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -529,6 +531,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
         shock_propagation=r.boolean("shock_propagation", d.shock_propagation),
         collision_passes=r.number("collision_passes", d.collision_passes, ge=0, le=16, integer=True),
         collision_iterations=r.number("collision_iterations", d.collision_iterations, ge=0, le=10_000, integer=True),
+        contact_relaxation=r.number("contact_relaxation", d.contact_relaxation, gt=0, le=1.9),
         contact_slop=r.number("contact_slop", d.contact_slop),
         stages=stages,
     )

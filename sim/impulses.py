@@ -851,7 +851,9 @@ class _AccumulatedUpdates:
 
 @data_oriented
 class ContactImpulses(_AccumulatedUpdates):
-    """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses."""
+    """Eq. 11 as a clamped projected Gauss-Seidel, warm-started from last step's impulses, over-
+    relaxed by ``relaxation`` (omega: projected SOR, which converges to the same impulses for
+    0 < omega < 2; 1 is plain Gauss-Seidel)."""
 
     until_settled = False
 
@@ -859,7 +861,7 @@ class ContactImpulses(_AccumulatedUpdates):
         P, C = int(particle_capacity), int(contact_capacity)
         self.real = real
         self.serial = serial_loops(P)   # light loops on one thread (sim.runtime)
-        self.parameter = ti.field(real, 2)                     # h, warm_start
+        self.parameter = ti.field(real, 3)                     # h, warm_start, relaxation
         self._held = None                                      # the values ``parameter`` holds (host copy)
         self.contact_impulse = ti.field(real, C)               # [N s] accumulated Eq. 11 impulse >= 0
         # Warm start: last step's accumulated contact impulses by key rank, matched by key.
@@ -872,13 +874,14 @@ class ContactImpulses(_AccumulatedUpdates):
         self.has_previous = False                              # host: a step was stored since forget()
         self.accumulator = self.contact_impulse                # what ``PackedClusters`` gathers
 
-    def set_parameters(self, h, warm_start) -> None:
-        self._held = _set_parameters(self.parameter, (h, warm_start), self._held)
+    def set_parameters(self, h, warm_start, relaxation=1.0) -> None:
+        self._held = _set_parameters(self.parameter, (h, warm_start, relaxation), self._held)
 
     @ti.func
     def _update(self, state: ti.template(), a, b, n, gap, wa, wb, old):
         """One projected Gauss-Seidel update of a contact's accumulated impulse ``old``
-        (Eq. 11); writes v_a, v_b and returns the new impulse."""
+        (Eq. 11), its step scaled by the relaxation omega; writes v_a, v_b and returns the new
+        impulse."""
         h = self.parameter[0]
         new = old
         va = state.particle_v[a]
@@ -891,7 +894,7 @@ class ContactImpulses(_AccumulatedUpdates):
             # adds no kinetic energy and does not feed back through the warm start.
             target = -ti.max(gap, 0.0) / h
             vn = (va - vb).dot(n)
-            new = ti.max(old + (target - vn) / (wa + wb), 0.0)  # accumulated impulse >= 0
+            new = ti.max(old + self.parameter[2] * (target - vn) / (wa + wb), 0.0)  # accumulated >= 0
             dj = new - old
             state.particle_v[a] = va + (dj * wa) * n
             if b >= 0:
@@ -1153,7 +1156,7 @@ class ImpulseSolver:
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
                        push_iterations=None, mode: str = "parallel", shock=None,
-                       velocities: bool = True) -> None:
+                       velocities: bool = True, relaxation: float = 1.0) -> None:
         """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps,
         then the push-out of penetrations on positions (``push_iterations`` sweeps, default
         ``iterations``; ``max_push_speed`` [m/s] caps it; penetrations up to ``slop`` [m] stay).  Writes ``particle_v`` and, where
@@ -1161,6 +1164,9 @@ class ImpulseSolver:
 
         ``warm_start``: fraction of last step's accumulated impulse each matching contact
         starts from (0 = cold start).  Call ``forget()`` when the particles are reloaded.
+
+        ``relaxation``: omega of the Eq. 11 sweeps (projected SOR; 1: Gauss-Seidel; the World
+        passes ``WorldConfig.contact_relaxation``).  The push-out is not over-relaxed.
 
         ``shock``: ``shock(state, model, contacts, clusters)``, run after the velocity sweeps
         (after the impulses are kept for the warm start), before the push-out; the World
@@ -1181,7 +1187,7 @@ class ImpulseSolver:
                        int(iterations if push_iterations is None else push_iterations), mode, m)
             return
         op = self.contact_impulses
-        op.set_parameters(h, warm_start)
+        op.set_parameters(h, warm_start, relaxation)
         if warm_start > 0 and op.has_previous:
             op.warm_start_match(contacts, m)
             op.warm_start_apply(state, model, contacts, clusters)

@@ -47,6 +47,7 @@ class WorldConfig:
     restitution_threshold: float = -1.0         # [m/s]; <0: auto = 2 |g| h (+ tiny floor)
     solver_iterations: int = 8                  # Eq. 11 and push-out sweeps a step
     collision_iterations: int = 0               # cap on the collision sweeps; 0: auto (collision_sweeps)
+    contact_relaxation: float = 1.0             # Eq. 11's omega (projected SOR), 0 < omega < 2; 1: Gauss-Seidel
     ccd: str = "auto"                           # auto | on | off
     max_push_speed: float = -1.0                # [m/s]; <0: auto (0.01 r_min / h)
     contact_slop: float = -1.0                  # [m] penetration left alone; <0: auto (0.005 r_min)
@@ -85,6 +86,19 @@ class WorldConfig:
         if self.collision_iterations > 0:
             return int(self.collision_iterations)
         return COLLISION_SWEEPS * int(self.solver_iterations)
+
+    def relaxation(self) -> float:
+        """The over-relaxation omega of the Eq. 11 sweeps (projected SOR: each update's step
+        scaled by omega; the same converged impulses for 0 < omega < 2; 1, the default, is plain
+        Gauss-Seidel).  It is a trade, measured (docs/benchmarks.md, "Over-relaxed Eq. 11"):
+        at the same sweeps and time, omega 1.4 took the deepest overlaps of a collapsing dam, a
+        jittered block's landing and the fountain's pool to 0.5-0.8x of Gauss-Seidel's over
+        three seeds each, but a settled pile rested 1,700x less still (kinetic energy 7.5e-6
+        of its peak against 4.4e-9) and a lattice block's landing went 3.3x deeper."""
+        w = float(self.contact_relaxation)
+        if not 0 < w < 2:
+            raise ValueError(f"contact_relaxation must lie in (0, 2) (got {self.contact_relaxation!r})")
+        return w
 
     def passes(self) -> int:
         """Collision passes a step may take (``World._stage_collision_impulses``: the recheck;
@@ -533,7 +547,7 @@ class World:
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
                                    slop=self.slop, mode=self.cfg.solver_mode, shock=shock,
-                                   velocities=self.cfg.contact_velocities())
+                                   velocities=self.cfg.contact_velocities(), relaxation=self.cfg.relaxation())
 
     def _stage_integrate_positions(self):
         if self.cfg.has_domain:
@@ -578,7 +592,8 @@ class World:
     # calm proof on in a World built without it allocates its few fields once).
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
-    RECONFIGURABLE = ("dt", "solver_iterations", "collision_iterations", "solver_mode", "ccd", "speculative_reach",
+    RECONFIGURABLE = ("dt", "solver_iterations", "collision_iterations", "contact_relaxation", "solver_mode", "ccd",
+                      "speculative_reach",
                       "speculative_shell", "collision_passes", "incremental_recheck", "skip_inert_steps",
                       "skip_calm_detection")
 
@@ -1031,6 +1046,7 @@ def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, 
         "solver_mode": cfg.solver_mode,
         "solver_iterations": int(cfg.solver_iterations),
         "collision_iterations": cfg.collision_sweeps(),
+        "contact_relaxation": cfg.relaxation(),
         "collision_passes": cfg.passes(),
         "deterministic": bool(cfg.deterministic),
         "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled

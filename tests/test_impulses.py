@@ -194,13 +194,14 @@ def pile_snapshot(seed=3):
 def test_parallel_contact_solve_converges_to_sequential(precision):
     # Reference: the contact solve is the projection of v onto {v : v_ab.n >= target_k}
     # in the mass metric, whose solution is unique; projected Gauss-Seidel converges to it
-    # in any order.  The coloured order and the sequential (paper) order must agree once
-    # both have converged: to 1e-6 of g h after 3000 sweeps.
+    # in any order, and so does projected SOR for 0 < omega < 2 (the World's over-relaxed
+    # Eq. 11).  The coloured order, the sequential (paper) order and the coloured order
+    # over-relaxed by 1.5 must agree once all have converged: to 1e-6 of g h after 3000 sweeps.
     rt = runtime_for("cpu", precision)
     x, r = pile_snapshot()
     h = 1 / 600
     results = {}
-    for mode in ("parallel", "sequential"):
+    for mode, omega in (("parallel", 1.0), ("sequential", 1.0), ("parallel", 1.5)):
         hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
                             contact_iterations=3000, mode=mode, max_push_speed=0.05, margin=0.1 * r)
         v = np.zeros_like(x)
@@ -209,10 +210,12 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
         hn.generate_contacts()
         hn.clusters.build(hn.contacts, hn.n)
         hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=3000,
-                                 max_push_speed=0.05, mode=mode)
-        results[mode] = hn.v()
+                                 max_push_speed=0.05, mode=mode, relaxation=omega)
+        results[mode, omega] = hn.v()
     assert int(hn.clusters.cluster_largest[None]) > 0.9 * len(x)
-    np.testing.assert_allclose(results["parallel"], results["sequential"], atol=1e-6 * G * h + 100 * rt.eps)
+    tol = 1e-6 * G * h + 100 * rt.eps
+    np.testing.assert_allclose(results["parallel", 1.0], results["sequential", 1.0], atol=tol)
+    np.testing.assert_allclose(results["parallel", 1.5], results["sequential", 1.0], atol=tol)
 
 
 # ---------------------------------------------------------------------------- slab order (sim.slabs)
@@ -429,13 +432,15 @@ def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
     assert np.abs(x1 - x0).max() > 0              # the squeezed pile is pushed apart
     assert np.array_equal(x1, x2) and np.array_equal(v1, v2)
 
-@pytest.mark.parametrize("arch_name,push", [("cpu", False), ("cpu", True), ("vulkan", False)])
-def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push):
+@pytest.mark.parametrize("arch_name,push,omega", [("cpu", False, 1.0), ("cpu", False, 1.5), ("cpu", True, 1.0),
+                                                   ("vulkan", False, 1.5)])
+def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push, omega):
     # Reference (sim.impulses PackedClusters): a cluster of at least ``packed_min`` contacts
     # is swept in its visit order, S = STREAMS interleaved runs of its key order: visit
     # u = t S + s is key-order position s q + t (q = ceil(L / S); positions >= L skipped);
-    # smaller clusters in key order.  One sweep (cold start) in numpy in that order: Eq. 11,
-    # J_k = max(J_k + (-max(gap, 0)/h - v_ab.n) / (w_a + w_b), 0), v_a += w_a dJ n,
+    # smaller clusters in key order.  One sweep (cold start) in numpy in that order: Eq. 11
+    # over-relaxed by omega (projected SOR; the World's default omega is not 1),
+    # J_k = max(J_k + omega (-max(gap, 0)/h - v_ab.n) / (w_a + w_b), 0), v_a += w_a dJ n,
     # v_b -= w_b dJ n; or (push) the push-out's split impulse on displacements d with the
     # predicted gap p = gap + h v_ab.n, P_k = max(P_k + (min(-(p + slop), h u_max) - d_ab.n) /
     # (w_a + w_b), 0).  Each particle takes at most ~12 updates of a few roundings (f64 on
@@ -454,7 +459,8 @@ def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push):
         hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=u_max,
                                  slop=slop, mode="cluster", velocities=False)
     else:
-        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=0.0, mode="cluster")
+        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=0.0, mode="cluster",
+                                 relaxation=omega)
     order = cl.contact_order.to_numpy()[:m]
     starts = cl.cluster_start.to_numpy()
     counts = cl.cluster_contact_count.to_numpy()[:int(cl.cluster_count[None])]
@@ -481,7 +487,7 @@ def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push):
             dab = d[a[k]] - (d[b[k]] if b[k] >= 0 else 0.0)
             new = max(J[k] + (target - dab @ nrm[k]) / (wa + wb), 0.0)
         else:
-            new = max(J[k] + (-max(gap[k], 0.0) / h - vab @ nrm[k]) / (wa + wb), 0.0)
+            new = max(J[k] + omega * (-max(gap[k], 0.0) / h - vab @ nrm[k]) / (wa + wb), 0.0)
         dj, J[k] = new - J[k], new
         moved = d if push else v
         moved[a[k]] += dj * wa * nrm[k]
