@@ -17,7 +17,6 @@ rest).  cpu arch, the scene's precision.  docs/benchmarks.md, "Over-relaxed Eq. 
 import argparse
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 sys.path.insert(0, os.environ.get("SANDBOX_TREE", str(Path(__file__).resolve().parents[1])))
@@ -34,21 +33,15 @@ def main() -> None:
     a = ap.parse_args()
     import numpy as np
 
-    from ab_visit_order import scene_text
+    from ab_visit_order import seeded_scene
     from app.builder import build_world
-    from app.scene import load_scene
     from sim import runtime
     from timing import rotate
     omegas = [float(w) for w in a.omegas.split(",")]
     path = Path(a.scene)
     runs = []
     for seed in range(a.seeds):
-        with tempfile.NamedTemporaryFile("w", suffix=".toml", dir=path.parent, delete=False) as f:
-            f.write(scene_text(path, seed, a.jitter))
-        try:
-            scene = load_scene(f.name)
-        finally:
-            os.unlink(f.name)
+        scene = seeded_scene(path, seed, a.jitter)
         if not runs:
             runtime.init("cpu", scene.meta.precision)
         for w in omegas:

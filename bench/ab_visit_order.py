@@ -41,6 +41,18 @@ def scene_text(path: Path, seed_offset: int, jitter: float) -> str:
     return text
 
 
+def seeded_scene(path: Path, seed_offset: int, jitter: float):
+    """The scene at ``path`` loaded with its seed + ``seed_offset`` (and ``jitter``:
+    ``scene_text``), from a copy beside it so that its relative paths hold."""
+    from app.scene import load_scene
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", dir=path.parent, delete=False) as f:
+        f.write(scene_text(path, seed_offset, jitter))
+    try:
+        return load_scene(f.name)
+    finally:
+        os.unlink(f.name)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("scenes", nargs="+")
@@ -52,7 +64,6 @@ def main() -> None:
     import numpy as np
 
     from app.builder import build_world
-    from app.scene import load_scene
     from sim import impulses, runtime
     from timing import rotate
     variants = [tuple(int(x) for x in v.split(":")) for v in a.variants.split(",")]
@@ -62,12 +73,7 @@ def main() -> None:
     for scene_path in a.scenes:
         path = Path(scene_path)
         for seed in range(a.seeds):
-            with tempfile.NamedTemporaryFile("w", suffix=".toml", dir=path.parent, delete=False) as f:
-                f.write(scene_text(path, seed, a.jitter))
-            try:
-                scene = load_scene(f.name)
-            finally:
-                os.unlink(f.name)
+            scene = seeded_scene(path, seed, a.jitter)
             if not started:
                 runtime.init("cpu", scene.meta.precision)
                 started = True
