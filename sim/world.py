@@ -92,10 +92,10 @@ class WorldConfig:
         scaled by omega; the same converged impulses for 0 < omega < 2; 1, the default, is plain
         Gauss-Seidel).  It is a trade, measured (docs/benchmarks.md, "Over-relaxed Eq. 11"):
         at the same sweeps and time, omega 1.4 took the deepest overlaps of a collapsing dam, a
-        jittered block's landing and the fountain's pool to 0.5-0.8x of Gauss-Seidel's over
+        jittered landing and the fountain's pool to 0.43-0.87x of Gauss-Seidel's (one landing 1.03x) over
         three seeds each, but a settled pile rested 1,700x less still (kinetic energy 7.5e-6
         of its peak against 4.4e-9) and a lattice block's landing went 3.3x deeper; 1.2 kept
-        both within the suite's bounds at 0.55-0.8x the worst frames (the candidate default)."""
+        both within the suite's bounds at 0.55-0.85x the worst frames (the candidate default)."""
         w = float(self.contact_relaxation)
         if not 0 < w < 2:
             raise ValueError(f"contact_relaxation must lie in (0, 2) (got {self.contact_relaxation!r})")
