@@ -57,6 +57,7 @@ def world_config(scene: Scene, deterministic: bool, arch: str = "cpu"):
         solver_iterations=p.solver_iterations,
         collision_iterations=p.collision_iterations,
         contact_relaxation=p.contact_relaxation,
+        contact_relaxation_tail=p.contact_relaxation_tail,
         ccd=p.ccd,
         max_push_speed=p.max_push_speed,
         contact_margin=p.contact_margin,

@@ -67,6 +67,7 @@ class Physics:
     solver_iterations: int = 8            # Gauss-Seidel sweeps per step (Eq. 11 and push-out)
     collision_iterations: int = 0         # cap on the collision sweeps a pass; 0: auto (4 x solver_iterations)
     contact_relaxation: float = 1.0       # Eq. 11's over-relaxation omega (0, 1.9]; 1: Gauss-Seidel
+    contact_relaxation_tail: int = 0      # the last Eq. 11 sweeps a step at omega 1
     ccd: str = "auto"                     # auto | on | off
     max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts
@@ -495,7 +496,7 @@ def _physics(ctx: _Ctx, t) -> Physics:
                                     "ccd", "max_push_speed", "contact_margin", "deterministic", "solver", "stages",
                                     "speculative_reach", "speculative_shell", "shock_propagation",
                                     "contact_slop", "collision_passes", "collision_iterations",
-                                    "contact_relaxation"))
+                                    "contact_relaxation", "contact_relaxation_tail"))
     d = Physics()
     stages = {}
     if r.has("stages"):
@@ -532,6 +533,8 @@ def _physics(ctx: _Ctx, t) -> Physics:
         collision_passes=r.number("collision_passes", d.collision_passes, ge=0, le=16, integer=True),
         collision_iterations=r.number("collision_iterations", d.collision_iterations, ge=0, le=10_000, integer=True),
         contact_relaxation=r.number("contact_relaxation", d.contact_relaxation, gt=0, le=1.9),
+        contact_relaxation_tail=r.number("contact_relaxation_tail", d.contact_relaxation_tail, ge=0, le=10_000,
+                                         integer=True),
         contact_slop=r.number("contact_slop", d.contact_slop),
         stages=stages,
     )

@@ -1,12 +1,15 @@
 """Eq. 11's over-relaxation (``physics.contact_relaxation``, omega) over scenes and seeds, in one
 process: the deepest overlaps and the rest they leave, then time.
 
-    PYTHONPATH=. python bench/ab_relaxation.py SCENE [--omegas 1,1.2,1.4] [--seeds 3]
+    PYTHONPATH=. python bench/ab_relaxation.py SCENE [--omegas 1,1.2,1.4,1.6:2] [--seeds 3]
         [--jitter J] [--frames F]
+
+An entry ``omega:tail`` runs the last ``tail`` sweeps of each step at omega 1
+(``physics.contact_relaxation_tail``, the Gauss-Seidel tail); plain ``omega`` has none.
 
 Per seed (the scene's own + 0 .. seeds-1; with ``--jitter J`` a block without jitter gets J, so
 the seed moves its particles: ``bench/ab_visit_order.scene_text``) one World per omega, set
-through ``World.reconfigure(contact_relaxation=...)``; the Worlds advance frame by frame in
+through ``World.reconfigure(contact_relaxation=..., contact_relaxation_tail=...)``; the Worlds advance frame by frame in
 rotation (``bench/timing.rotate``), so the machine's load falls on all alike.  Printed per seed
 and omega: the deepest overlap per frame (``contact_report()['penetration_frame_max']``, depth
 / r): worst, median and 90th percentile over the frames, the frames over 10 % r; the largest
@@ -37,17 +40,17 @@ def main() -> None:
     from app.builder import build_world
     from sim import runtime
     from timing import rotate
-    omegas = [float(w) for w in a.omegas.split(",")]
+    omegas = [(float(w.split(":")[0]), int(w.split(":")[1]) if ":" in w else 0) for w in a.omegas.split(",")]
     path = Path(a.scene)
     runs = []
     for seed in range(a.seeds):
         scene = seeded_scene(path, seed, a.jitter)
         if not runs:
             runtime.init("cpu", scene.meta.precision)
-        for w in omegas:
+        for w, tail in omegas:
             world = build_world(scene)[0]
-            world.reconfigure(contact_relaxation=w)
-            runs.append((seed, w, world))
+            world.reconfigure(contact_relaxation=w, contact_relaxation_tail=tail)
+            runs.append((seed, f"{w}:{tail}" if tail else f"{w}", world))
     worlds = [w for _, _, w in runs]
     deep, mean, ke = ([[] for _ in runs] for _ in range(3))
 

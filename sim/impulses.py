@@ -1156,7 +1156,7 @@ class ImpulseSolver:
     def solve_contacts(self, state, model, contacts, clusters, *, h: float, iterations: int = 8,
                        max_push_speed: float = 0.05, slop: float = 0.0, warm_start: float = 1.0,
                        push_iterations=None, mode: str = "parallel", shock=None,
-                       velocities: bool = True, relaxation: float = 1.0) -> None:
+                       velocities: bool = True, relaxation: float = 1.0, tail: int = 0) -> None:
         """Contact impulses (Eq. 11 as a clamped projected Gauss-Seidel), ``iterations`` sweeps,
         then the push-out of penetrations on positions (``push_iterations`` sweeps, default
         ``iterations``; ``max_push_speed`` [m/s] caps it; penetrations up to ``slop`` [m] stay).  Writes ``particle_v`` and, where
@@ -1167,6 +1167,10 @@ class ImpulseSolver:
 
         ``relaxation``: omega of the Eq. 11 sweeps (projected SOR; 1: Gauss-Seidel; the World
         passes ``WorldConfig.contact_relaxation``).  The push-out is not over-relaxed.
+        ``tail``: the last ``tail`` of the ``iterations`` sweeps run at omega 1, plain
+        Gauss-Seidel (``WorldConfig.contact_relaxation_tail``): the over-relaxed sweeps carry
+        an impulse through a deep cluster in fewer sweeps, the plain ones damp the overshoot
+        they leave on a cluster at rest (docs/benchmarks.md, "SOR with a Gauss-Seidel tail").
 
         ``shock``: ``shock(state, model, contacts, clusters)``, run after the velocity sweeps
         (after the impulses are kept for the warm start), before the push-out; the World
@@ -1196,7 +1200,13 @@ class ImpulseSolver:
         mode = self._order(mode, contacts, clusters)
         dummy = self.no_collider_restitution
         self.gauss_seidel.mark_live(state, model, contacts, clusters, op.contact_impulse, float(h))
-        self.gauss_seidel.sweep(op, mode, iterations, state, model, contacts, clusters, dummy)
+        tail = min(int(tail), int(iterations)) if relaxation != 1.0 else 0
+        if iterations > tail:
+            self.gauss_seidel.sweep(op, mode, iterations - tail, state, model, contacts, clusters, dummy)
+        if tail > 0:
+            op.set_parameters(h, warm_start, 1.0)
+            self.gauss_seidel.sweep(op, mode, tail, state, model, contacts, clusters, dummy,
+                                    gathered=iterations > tail)
         op.warm_start_store(state, contacts, clusters, m)
         op.has_previous = True
         self.shock_changed = shock(state, model, contacts, clusters) if shock is not None else 0

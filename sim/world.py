@@ -48,6 +48,7 @@ class WorldConfig:
     solver_iterations: int = 8                  # Eq. 11 and push-out sweeps a step
     collision_iterations: int = 0               # cap on the collision sweeps; 0: auto (collision_sweeps)
     contact_relaxation: float = 1.0             # Eq. 11's omega (projected SOR), 0 < omega < 2; 1: Gauss-Seidel
+    contact_relaxation_tail: int = 0            # the last sweeps of Eq. 11 a step at omega 1 (relaxation_tail)
     ccd: str = "auto"                           # auto | on | off
     max_push_speed: float = -1.0                # [m/s]; <0: auto (0.01 r_min / h)
     contact_slop: float = -1.0                  # [m] penetration left alone; <0: auto (0.005 r_min)
@@ -100,6 +101,17 @@ class WorldConfig:
         if not 0 < w < 2:
             raise ValueError(f"contact_relaxation must lie in (0, 2) (got {self.contact_relaxation!r})")
         return w
+
+    def relaxation_tail(self) -> int:
+        """How many of a step's ``solver_iterations`` Eq. 11 sweeps, the last ones, run at
+        omega 1 (plain Gauss-Seidel) when ``contact_relaxation`` is not 1 (0: all relaxed;
+        at least ``solver_iterations``: none).  Over-relaxed sweeps carry an impulse through
+        a deep cluster in fewer sweeps; the plain ones after them damp the overshoot SOR leaves
+        in a cluster at rest (docs/benchmarks.md, "SOR with a Gauss-Seidel tail")."""
+        t = int(self.contact_relaxation_tail)
+        if t < 0:
+            raise ValueError(f"contact_relaxation_tail must be >= 0 (got {self.contact_relaxation_tail!r})")
+        return min(t, int(self.solver_iterations)) if self.relaxation() != 1.0 else 0
 
     def passes(self) -> int:
         """Collision passes a step may take (``World._stage_collision_impulses``: the recheck;
@@ -548,7 +560,8 @@ class World:
         self.solver.solve_contacts(self.state, self.model, self.contacts, self.clusters, h=self.h,
                                    iterations=self.cfg.solver_iterations, max_push_speed=self.max_push_speed,
                                    slop=self.slop, mode=self.cfg.solver_mode, shock=shock,
-                                   velocities=self.cfg.contact_velocities(), relaxation=self.cfg.relaxation())
+                                   velocities=self.cfg.contact_velocities(), relaxation=self.cfg.relaxation(),
+                                   tail=self.cfg.relaxation_tail())
 
     def _stage_integrate_positions(self):
         if self.cfg.has_domain:
@@ -594,7 +607,7 @@ class World:
     # A new World compiles every kernel again for its fields (~30 s on the 2-core VM), which is
     # what a sweep over settings cannot afford (app.bench_sweep).
     RECONFIGURABLE = ("dt", "solver_iterations", "collision_iterations", "contact_relaxation", "solver_mode", "ccd",
-                      "speculative_reach",
+                      "contact_relaxation_tail", "speculative_reach",
                       "speculative_shell", "collision_passes", "incremental_recheck", "skip_inert_steps",
                       "skip_calm_detection")
 
@@ -1048,6 +1061,7 @@ def resolved_settings(cfg: WorldConfig, particle_count: int, radius_min: float, 
         "solver_iterations": int(cfg.solver_iterations),
         "collision_iterations": cfg.collision_sweeps(),
         "contact_relaxation": cfg.relaxation(),
+        "contact_relaxation_tail": cfg.relaxation_tail(),
         "collision_passes": cfg.passes(),
         "deterministic": bool(cfg.deterministic),
         "shock_propagation": bool(cfg.shock_propagation and any(s.name == "contact_impulses" and s.enabled

@@ -196,12 +196,13 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
     # in the mass metric, whose solution is unique; projected Gauss-Seidel converges to it
     # in any order, and so does projected SOR for 0 < omega < 2 (the World's over-relaxed
     # Eq. 11).  The coloured order, the sequential (paper) order and the coloured order
-    # over-relaxed by 1.5 must agree once all have converged: to 1e-6 of g h after 3000 sweeps.
+    # over-relaxed by 1.5 (and by 1.6 with the last two sweeps at omega 1, the Gauss-Seidel
+    # tail) must agree once all have converged: to 1e-6 of g h after 3000 sweeps.
     rt = runtime_for("cpu", precision)
     x, r = pile_snapshot()
     h = 1 / 600
     results = {}
-    for mode, omega in (("parallel", 1.0), ("sequential", 1.0), ("parallel", 1.5)):
+    for mode, omega, tail in (("parallel", 1.0, 0), ("sequential", 1.0, 0), ("parallel", 1.5, 0), ("parallel", 1.6, 2)):
         hn = ContactHarness(x, np.zeros_like(x), r, 1.0, h=h, box_min=(0, 0, 0), box_max=(0.4, 1, 0.4),
                             contact_iterations=3000, mode=mode, max_push_speed=0.05, margin=0.1 * r)
         v = np.zeros_like(x)
@@ -210,12 +211,13 @@ def test_parallel_contact_solve_converges_to_sequential(precision):
         hn.generate_contacts()
         hn.clusters.build(hn.contacts, hn.n)
         hn.solver.solve_contacts(hn.state, hn.model, hn.contacts, hn.clusters, h=h, iterations=3000,
-                                 max_push_speed=0.05, mode=mode, relaxation=omega)
+                                 max_push_speed=0.05, mode=mode, relaxation=omega, tail=tail)
         results[mode, omega] = hn.v()
     assert int(hn.clusters.cluster_largest[None]) > 0.9 * len(x)
     tol = 1e-6 * G * h + 100 * rt.eps
     np.testing.assert_allclose(results["parallel", 1.0], results["sequential", 1.0], atol=tol)
     np.testing.assert_allclose(results["parallel", 1.5], results["sequential", 1.0], atol=tol)
+    np.testing.assert_allclose(results["parallel", 1.6], results["sequential", 1.0], atol=tol)
 
 
 # ---------------------------------------------------------------------------- slab order (sim.slabs)
@@ -432,19 +434,21 @@ def test_the_push_out_reuses_the_eq11_gather_bitwise(monkeypatch):
     assert np.abs(x1 - x0).max() > 0              # the squeezed pile is pushed apart
     assert np.array_equal(x1, x2) and np.array_equal(v1, v2)
 
-@pytest.mark.parametrize("arch_name,push,omega", [("cpu", False, 1.0), ("cpu", False, 1.5), ("cpu", True, 1.0),
-                                                   ("vulkan", False, 1.5)])
-def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push, omega):
+@pytest.mark.parametrize("arch_name,push,omega,sweeps,tail", [
+    ("cpu", False, 1.0, 1, 0), ("cpu", False, 1.5, 1, 0), ("cpu", True, 1.0, 1, 0), ("cpu", False, 1.5, 3, 1),
+    ("vulkan", False, 1.5, 1, 0), ("vulkan", False, 1.6, 3, 2)])
+def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push, omega, sweeps, tail):
     # Reference (sim.impulses PackedClusters): a cluster of at least ``packed_min`` contacts
     # is swept in its visit order, S = STREAMS interleaved runs of its key order: visit
     # u = t S + s is key-order position s q + t (q = ceil(L / S); positions >= L skipped);
-    # smaller clusters in key order.  One sweep (cold start) in numpy in that order: Eq. 11
-    # over-relaxed by omega (projected SOR; the World's default omega is not 1),
+    # smaller clusters in key order.  ``sweeps`` sweeps (cold start) in numpy in that order:
+    # Eq. 11 over-relaxed by omega (projected SOR), the last ``tail`` of them at omega 1
+    # (the Gauss-Seidel tail, ``solve_contacts(tail=)``),
     # J_k = max(J_k + omega (-max(gap, 0)/h - v_ab.n) / (w_a + w_b), 0), v_a += w_a dJ n,
     # v_b -= w_b dJ n; or (push) the push-out's split impulse on displacements d with the
     # predicted gap p = gap + h v_ab.n, P_k = max(P_k + (min(-(p + slop), h u_max) - d_ab.n) /
-    # (w_a + w_b), 0).  Each particle takes at most ~12 updates of a few roundings (f64 on
-    # the cpu, f32 on Vulkan), so 64 eps of the largest speed (or push).
+    # (w_a + w_b), 0).  Each particle takes at most ~12 updates a sweep of a few roundings (f64
+    # on the cpu, f32 on Vulkan), so 64 eps of the largest speed (or push) a sweep.
     from sim.impulses import STREAMS
     rt = runtime_for(arch_name, "f64" if arch_name == "cpu" else "f32")
     # no slabs; clusters of >= 16 contacts gathered; squeezed to 1.99 r apart (overlaps)
@@ -459,8 +463,8 @@ def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push, omega):
         hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=u_max,
                                  slop=slop, mode="cluster", velocities=False)
     else:
-        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=1, max_push_speed=0.0, mode="cluster",
-                                 relaxation=omega)
+        hn.solver.solve_contacts(hn.state, hn.model, co, cl, h=h, iterations=sweeps, max_push_speed=0.0,
+                                 mode="cluster", relaxation=omega, tail=tail)
     order = cl.contact_order.to_numpy()[:m]
     starts = cl.cluster_start.to_numpy()
     counts = cl.cluster_contact_count.to_numpy()[:int(cl.cluster_count[None])]
@@ -479,26 +483,28 @@ def test_packed_sweep_is_gauss_seidel_in_visit_order(arch_name, push, omega):
     w = 1.0 / hn.mass
     J = np.zeros(m)
     d = np.zeros_like(v)
-    for k in seq:
-        wa, wb = w[a[k]], (w[b[k]] if b[k] >= 0 else 0.0)
-        vab = v[a[k]] - (v[b[k]] if b[k] >= 0 else 0.0)
-        if push:
-            target = min(-(gap[k] + h * (vab @ nrm[k]) + slop), h * u_max)
-            dab = d[a[k]] - (d[b[k]] if b[k] >= 0 else 0.0)
-            new = max(J[k] + (target - dab @ nrm[k]) / (wa + wb), 0.0)
-        else:
-            new = max(J[k] + omega * (-max(gap[k], 0.0) / h - vab @ nrm[k]) / (wa + wb), 0.0)
-        dj, J[k] = new - J[k], new
-        moved = d if push else v
-        moved[a[k]] += dj * wa * nrm[k]
-        if b[k] >= 0:
-            moved[b[k]] -= dj * wb * nrm[k]
+    for i in range(sweeps):
+        w_i = omega if i < sweeps - tail else 1.0
+        for k in seq:
+            wa, wb = w[a[k]], (w[b[k]] if b[k] >= 0 else 0.0)
+            vab = v[a[k]] - (v[b[k]] if b[k] >= 0 else 0.0)
+            if push:
+                target = min(-(gap[k] + h * (vab @ nrm[k]) + slop), h * u_max)
+                dab = d[a[k]] - (d[b[k]] if b[k] >= 0 else 0.0)
+                new = max(J[k] + (target - dab @ nrm[k]) / (wa + wb), 0.0)
+            else:
+                new = max(J[k] + w_i * (-max(gap[k], 0.0) / h - vab @ nrm[k]) / (wa + wb), 0.0)
+            dj, J[k] = new - J[k], new
+            moved = d if push else v
+            moved[a[k]] += dj * wa * nrm[k]
+            if b[k] >= 0:
+                moved[b[k]] -= dj * wb * nrm[k]
     if push:
         assert np.abs(d).max() > 0                     # the pile penetrates: something to push
         np.testing.assert_allclose(hn.x() - x0, d, rtol=0, atol=64 * rt.eps * np.abs(x0).max())
     else:
         assert np.abs(hn.v() - v0).max() > 0              # overlapping and approaching: Eq. 11 acts
-        np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * rt.eps * np.abs(v).max())
+        np.testing.assert_allclose(hn.v(), v, rtol=0, atol=64 * sweeps * rt.eps * np.abs(v).max())
 
 
 def test_slab_order_converges_to_sequential():

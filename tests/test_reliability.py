@@ -160,6 +160,7 @@ def test_validate_checks_the_features_against_the_sample_rate(tmp_path):
     ('[physics]\nsolver_iterations = 1000000000', "physics.solver_iterations", "must be <= 10000"),
     ('[physics]\ncontact_relaxation = 2', "physics.contact_relaxation", "must be <= 1.9"),
     ('[physics]\ncontact_relaxation = 0', "physics.contact_relaxation", "must be > 0"),
+    ('[physics]\ncontact_relaxation_tail = -1', "physics.contact_relaxation_tail", "must be >= 0"),
     ('[physics]\ngravity = [0, 1e300, 0]', "physics.gravity", "within +-1e+09"),
     ('[render]\nwidth = 60000', "render.width", "must be <= 8192"),
 ])
@@ -311,7 +312,8 @@ def test_resolved_config_is_what_the_world_holds(tmp_path):
     assert doc["cell_size"] == pytest.approx(world.grid.cell_size_min, rel=1e-12)
     assert doc["stages"] == world.plan_report() and doc["deterministic"] == world.cfg.deterministic
     assert doc["shock_propagation"] == (world.shock is not None)
-    assert doc["contact_relaxation"] == world.cfg.relaxation() == 1.0
+    assert doc["contact_relaxation"] == world.cfg.relaxation() == scene.physics.contact_relaxation
+    assert doc["contact_relaxation_tail"] == world.cfg.relaxation_tail()
 
 
 def test_taichi_python_warnings_stay_out_of_the_terminal(monkeypatch):
