@@ -248,6 +248,8 @@ def sweep_settings(substeps: int, iterations: int) -> list[tuple[str, dict]]:
              ("shell 0.25", {"speculative_shell": 0.25}), ("shell 1", {"speculative_shell": 1.0}),
              ("reach 0", {"speculative_reach": 0.0}), ("reach 0.5", {"speculative_reach": 0.5}),
              ("passes 2", {"collision_passes": 2}),
+             ("omega 1 (Gauss-Seidel)", {"contact_relaxation": 1.0}),
+             ("omega 1.8, tail 3", {"contact_relaxation": 1.8, "contact_relaxation_tail": 3}),
              (f"substeps {2 * substeps}, iterations {2 * iterations}", {"substeps": 2 * substeps,
                                                                         "solver_iterations": 2 * iterations})]
     return rows

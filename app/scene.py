@@ -66,8 +66,8 @@ class Physics:
     restitution_threshold: float = -1.0   # [m/s] below this approach speed no bounce; <0: auto (2|g|h)
     solver_iterations: int = 8            # Gauss-Seidel sweeps per step (Eq. 11 and push-out)
     collision_iterations: int = 0         # cap on the collision sweeps a pass; 0: auto (4 x solver_iterations)
-    contact_relaxation: float = 1.0       # Eq. 11's over-relaxation omega (0, 1.9]; 1: Gauss-Seidel
-    contact_relaxation_tail: int = 0      # the last Eq. 11 sweeps a step at omega 1
+    contact_relaxation: float = 1.6       # Eq. 11's over-relaxation omega (0, 1.9]; 1: Gauss-Seidel
+    contact_relaxation_tail: int = 2      # the last Eq. 11 sweeps a step at omega 1
     ccd: str = "auto"                     # auto | on | off
     max_push_speed: float = -1.0          # [m/s] cap on penetration push-out; <0: auto
     contact_margin: float = 0.0           # [m] extra distance at which pairs become contacts

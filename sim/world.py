@@ -47,8 +47,8 @@ class WorldConfig:
     restitution_threshold: float = -1.0         # [m/s]; <0: auto = 2 |g| h (+ tiny floor)
     solver_iterations: int = 8                  # Eq. 11 and push-out sweeps a step
     collision_iterations: int = 0               # cap on the collision sweeps; 0: auto (collision_sweeps)
-    contact_relaxation: float = 1.0             # Eq. 11's omega (projected SOR), 0 < omega < 2; 1: Gauss-Seidel
-    contact_relaxation_tail: int = 0            # the last sweeps of Eq. 11 a step at omega 1 (relaxation_tail)
+    contact_relaxation: float = 1.6             # Eq. 11's omega (projected SOR), 0 < omega < 2; 1: Gauss-Seidel
+    contact_relaxation_tail: int = 2            # the last sweeps of Eq. 11 a step at omega 1 (relaxation_tail)
     ccd: str = "auto"                           # auto | on | off
     max_push_speed: float = -1.0                # [m/s]; <0: auto (0.01 r_min / h)
     contact_slop: float = -1.0                  # [m] penetration left alone; <0: auto (0.005 r_min)
@@ -90,13 +90,15 @@ class WorldConfig:
 
     def relaxation(self) -> float:
         """The over-relaxation omega of the Eq. 11 sweeps (projected SOR: each update's step
-        scaled by omega; the same converged impulses for 0 < omega < 2; 1, the default, is plain
-        Gauss-Seidel).  It is a trade, measured (docs/benchmarks.md, "Over-relaxed Eq. 11"):
-        at the same sweeps and time, omega 1.4 took the deepest overlaps of a collapsing dam, a
-        jittered landing and the fountain's pool to 0.43-0.87x of Gauss-Seidel's (one landing 1.03x) over
-        three seeds each, but a settled pile rested 1,700x less still (kinetic energy 7.5e-6
-        of its peak against 4.4e-9) and a lattice block's landing went 3.3x deeper; 1.2 kept
-        both within the suite's bounds at 0.55-0.85x the worst frames (the candidate default)."""
+        scaled by omega; the same converged impulses for 0 < omega < 2; 1 is plain
+        Gauss-Seidel).  The default, 1.6 with the last two sweeps at 1 (``relaxation_tail``),
+        measured (docs/benchmarks.md, "SOR with a Gauss-Seidel tail", three seeds a scene, same
+        sweeps): the worst frame's deepest overlap of a collapsing dam 0.54-0.62x Gauss-Seidel's,
+        of a jittered landing 0.40-0.54x, of the fountain 0.69-0.80x, at 0.99-1.06x the time; the
+        dam's energy follows a 256-sweep run's closer.  Without the tail, 1.4 and above left a
+        pile at rest 1,700x more restless and a lattice block's landing 3.3x deeper; with it,
+        the lattice lands as with Gauss-Seidel and the pile rests at 2.8e-7 of its peak
+        kinetic energy.  1.8 (tail 2) broke the lattice landing (0.77 r)."""
         w = float(self.contact_relaxation)
         if not 0 < w < 2:
             raise ValueError(f"contact_relaxation must lie in (0, 2) (got {self.contact_relaxation!r})")
