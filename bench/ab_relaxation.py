@@ -9,13 +9,14 @@ An entry ``omega:tail`` runs the last ``tail`` sweeps of each step at omega 1
 
 Per seed (the scene's own + 0 .. seeds-1; with ``--jitter J`` a block without jitter gets J, so
 the seed moves its particles: ``bench/ab_visit_order.scene_text``) one World per omega, set
-through ``World.reconfigure(contact_relaxation=..., contact_relaxation_tail=...)``; the Worlds advance frame by frame in
-rotation (``bench/timing.rotate``), so the machine's load falls on all alike.  Printed per seed
+through ``World.reconfigure(contact_relaxation=..., contact_relaxation_tail=...)``; the Worlds
+advance frame by frame in rotation (``bench/timing.rotate``), so the machine's load falls on all alike.  Printed per seed
 and omega: the deepest overlap per frame (``contact_report()['penetration_frame_max']``, depth
 / r): worst, median and 90th percentile over the frames, the frames over 10 % r; the largest
 mean overlap of a frame; the median ms/step and its ratio to the first omega of the seed; and
 the largest kinetic energy of the last quarter of the frames over the run's peak (a pile's
-rest).  cpu arch, the scene's precision.  docs/benchmarks.md, "Over-relaxed Eq. 11".
+rest).  cpu arch, the scene's precision.  docs/benchmarks.md, "Over-relaxed Eq. 11" and
+"SOR with a Gauss-Seidel tail".
 """
 import argparse
 import os

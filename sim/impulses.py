@@ -126,6 +126,12 @@ def _parameter_kernel(field: ti.template(), a: ti.f64, b: ti.f64, c: ti.f64, d: 
         field[3] = ti.cast(d, field.dtype)
 
 
+def gauss_seidel_tail(relaxation: float, tail: int, iterations: int) -> int:
+    """How many of ``iterations`` Eq. 11 sweeps, the last ones, run at omega 1: ``tail``, at
+    most all of them, and none when ``relaxation`` is 1 (every sweep is Gauss-Seidel then)."""
+    return min(int(tail), int(iterations)) if relaxation != 1.0 else 0
+
+
 def _set_parameters(field, values, held):
     """Write ``values`` into ``field`` unless they are the ``held`` ones (the host's copy of what
     the field holds: nothing else writes these fields); returns the new held values."""
@@ -1200,7 +1206,7 @@ class ImpulseSolver:
         mode = self._order(mode, contacts, clusters)
         dummy = self.no_collider_restitution
         self.gauss_seidel.mark_live(state, model, contacts, clusters, op.contact_impulse, float(h))
-        tail = min(int(tail), int(iterations)) if relaxation != 1.0 else 0
+        tail = gauss_seidel_tail(relaxation, tail, iterations)
         if iterations > tail:
             self.gauss_seidel.sweep(op, mode, iterations - tail, state, model, contacts, clusters, dummy)
         if tail > 0:

@@ -23,7 +23,7 @@ from .health import HealthProbe
 from .model import Model, State
 from .clusters import HISTOGRAM_BINS, ClusterEvents
 from .emission import due_count
-from .impulses import closes_or_overlaps
+from .impulses import closes_or_overlaps, gauss_seidel_tail
 from .runtime import current
 
 LOG_ROWS = 64   # steps of cluster events kept on the device between two copies to the host
@@ -113,7 +113,7 @@ class WorldConfig:
         t = int(self.contact_relaxation_tail)
         if t < 0:
             raise ValueError(f"contact_relaxation_tail must be >= 0 (got {self.contact_relaxation_tail!r})")
-        return min(t, int(self.solver_iterations)) if self.relaxation() != 1.0 else 0
+        return gauss_seidel_tail(self.relaxation(), t, self.solver_iterations)
 
     def passes(self) -> int:
         """Collision passes a step may take (``World._stage_collision_impulses``: the recheck;
